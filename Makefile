@@ -1,0 +1,31 @@
+# Two commands on a fresh clone: `make demo` and `make test`. Each bootstraps .venv if it is missing.
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+export RL_LOGGING_LEVEL ?= WARNING
+export MUJOCO_GL ?= egl
+
+.PHONY: demo test lint venv clean
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q torch==2.13.0
+	$(PY) -m pip install -q -e ".[dev]"
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(PY) -m postbc.demo
+
+lint: $(STAMP)
+	$(PY) -m ruff check postbc tests recipes benchmarks
+
+test: lint
+	$(PY) -m pytest
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache
