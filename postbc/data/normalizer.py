@@ -73,7 +73,9 @@ class Normalizer(nn.Module):
             if low.shape != high.shape:
                 raise ValueError(f"{name}_low {tuple(low.shape)} and {name}_high {tuple(high.shape)} differ")
             if (high < low).any():
-                raise ValueError(f"{name}_high < {name}_low in dims {torch.nonzero(high < low).flatten().tolist()}")
+                raise ValueError(
+                    f"{name}_high < {name}_low in dims {torch.nonzero(high < low).flatten().tolist()}"
+                )
             half = (high - low) / 2
             scale = torch.where(half < self.eps, torch.ones_like(half), half)
             self.register_buffer(f"{name}_center", (high + low) / 2)
@@ -134,7 +136,9 @@ class Normalizer(nn.Module):
 
     def _check(self, x: torch.Tensor, dim: int, what: str) -> None:
         if x.shape[-1] != dim:
-            raise ValueError(f"Normalizer: {what} has last dim {x.shape[-1]}, expected {dim} (shape {tuple(x.shape)})")
+            raise ValueError(
+                f"Normalizer: {what} has last dim {x.shape[-1]}, expected {dim} (shape {tuple(x.shape)})"
+            )
 
     def normalize_obs(self, obs: torch.Tensor) -> torch.Tensor:
         self._check(obs, self.obs_dim, "observation")

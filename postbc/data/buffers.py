@@ -1,0 +1,177 @@
+"""Chunked demonstration buffers: every transition is a chunk start, sampled uniformly.
+
+The chunks are built once, when the buffer is made, with TorchRL's own windowing transforms
+(:class:`~torchrl.envs.transforms.ActionChunkTransform` for the action chunk and its pad mask,
+:class:`~torchrl.envs.transforms.CatFrames` for the observation history), applied to the whole
+demo set laid out as one time axis with episode boundaries marked as ``done``. Rows are then
+sampled uniformly with replacement, so a transition near the end of a long episode is as likely a
+chunk start as any other, including the last ``H - 1`` steps (their chunks are padded and masked).
+This is why a :class:`~torchrl.data.SliceSampler` is not used here: it samples episodes uniformly
+(short episodes dominate) and drops the last ``H - 1`` starts of each episode.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
+from torchrl.envs.transforms import ActionChunkTransform, CatFrames, Transform
+
+from postbc import keys
+
+
+def episode_ends(episode: torch.Tensor) -> torch.Tensor:
+    """Boolean ``[N]``: True on the last row of each episode (rows of an episode are contiguous).
+
+    >>> episode_ends(torch.tensor([0, 0, 1, 1, 1, 2]))
+    tensor([False,  True, False, False,  True,  True])
+    """
+    ends = torch.ones_like(episode, dtype=torch.bool)
+    ends[:-1] = episode[1:] != episode[:-1]
+    return ends
+
+
+def _check_episodes(demos: TensorDictBase) -> torch.Tensor:
+    if keys.EPISODE not in demos.keys():
+        raise KeyError(
+            f"demos need an {keys.EPISODE!r} column (one index per row); keys are {list(demos.keys())}"
+        )
+    if demos.batch_dims != 1:
+        raise ValueError(
+            f"demos must be one flat TensorDict of transitions, got batch_size {tuple(demos.batch_size)}"
+        )
+    episode = demos.get(keys.EPISODE).reshape(-1)
+    ends = episode_ends(episode)
+    if torch.unique(episode).numel() != int(ends.sum()):
+        raise ValueError(
+            "demos: the rows of each episode must be contiguous (an 'episode' index reappears later)"
+        )
+    return ends
+
+
+def chunk_demos(
+    demos: TensorDictBase,
+    horizon: int = 1,
+    *,
+    obs_history: int = 1,
+    action_key=keys.ACTION,
+    obs_key=keys.OBSERVATION,
+) -> TensorDict:
+    """One training row per transition: observation (history), the action chunk and its pad mask.
+
+    Returns a flat TensorDict ``[N]`` with ``"observation"`` ``[N, D]`` (``[N, To, D]`` when
+    ``obs_history = To > 1``, oldest first, padded by repeating the episode's first observation),
+    ``"action"`` ``[N, H, A]`` (actions t..t+H-1 of the same episode, padded by repeating the
+    episode's last action) and ``"action_is_pad"`` ``[N, H]``, plus every other root column of
+    ``demos`` (``"episode"``, ``"step_count"``, posterior annotations, ...). The ``"next"`` entries
+    are dropped: behaviour cloning does not use them.
+
+    Example:
+        >>> demos = TensorDict(observation=torch.arange(5.).unsqueeze(-1), action=torch.arange(5.).unsqueeze(-1),
+        ...                    episode=torch.tensor([0, 0, 0, 1, 1]), batch_size=[5])
+        >>> rows = chunk_demos(demos, horizon=2, obs_history=2)
+        >>> rows["action"][..., 0]
+        tensor([[0., 1.],
+                [1., 2.],
+                [2., 2.],
+                [3., 4.],
+                [4., 4.]])
+        >>> rows["action_is_pad"][:, 1]
+        tensor([False, False,  True, False,  True])
+        >>> rows["observation"][..., 0]
+        tensor([[0., 0.],
+                [0., 1.],
+                [1., 2.],
+                [3., 3.],
+                [3., 4.]])
+    """
+    if horizon < 1 or obs_history < 1:
+        raise ValueError(f"horizon and obs_history must be >= 1, got {horizon} and {obs_history}")
+    ends = _check_episodes(demos)
+    for key in (obs_key, action_key):
+        if key not in demos.keys(include_nested=True):
+            raise KeyError(f"demos have no {key!r}; keys are {list(demos.keys())}")
+    n = demos.shape[0]
+    action = demos.get(action_key)
+    obs = demos.get(obs_key)
+    if action.ndim != 2 or obs.ndim != 2:
+        raise ValueError(
+            f"demos must hold one step per row: {action_key!r} {tuple(action.shape)} and {obs_key!r} "
+            f"{tuple(obs.shape)} should be [N, A] and [N, D]"
+        )
+    # One time axis holding every episode, boundaries marked as done: [1, N, ...]
+    window = TensorDict(
+        {
+            "action": action.unsqueeze(0),
+            "observation": obs.unsqueeze(0),
+            ("next", "done"): ends.view(1, n, 1),
+        },
+        batch_size=[1, n],
+    )
+    chunker = ActionChunkTransform(horizon, chunk_key="_chunk", pad_key="_is_pad")
+    window = chunker(window)
+    out = demos.exclude("next").clone(recurse=False)
+    out.set(action_key, window.get("_chunk")[0])  # (N, H, A)
+    out.set(keys.ACTION_IS_PAD, window.get("_is_pad")[0])  # (N, H)
+    if obs_history > 1:
+        history = CatFrames(
+            N=obs_history,
+            dim=-1,
+            in_keys=["observation"],
+            out_keys=["_history"],
+            padding="same",
+            done_key="done",
+        )
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # the time-dim naming hint
+            stacked = history(window.refine_names(None, "time")).get("_history")[0]  # (N, To*D)
+        out.set(obs_key, stacked.unflatten(-1, (obs_history, obs.shape[-1])))  # (N, To, D)
+    return out
+
+
+def demo_buffer(
+    demos: TensorDictBase,
+    *,
+    batch_size: int,
+    horizon: int = 1,
+    obs_history: int = 1,
+    transform: Transform | None = None,
+    seed: int | None = None,
+) -> TensorDictReplayBuffer:
+    """A TorchRL replay buffer over chunked demos, rows sampled uniformly with replacement.
+
+    Args:
+        demos: flat demonstrations (see :func:`postbc.data.collect_demos`), with an ``"episode"`` column.
+        batch_size: rows per ``sample()``.
+        horizon: action chunk length H.
+        obs_history: observation history length To (``1``: a single observation ``[B, D]``).
+        transform: a replay-buffer transform applied at every ``sample()``, e.g.
+            :class:`postbc.transforms.PosteriorNoise` (PostBC) or ``IsotropicNoise`` (sigma-BC).
+        seed: seeds the buffer's own ``torch.Generator`` (sampling is then reproducible and its state
+            is part of ``buffer.state_dict()``).
+
+    Samples hold ``"observation"`` ``[B, D]`` or ``[B, To, D]``, ``"action"`` ``[B, H, A]``,
+    ``"action_is_pad"`` ``[B, H]``, ``"index"`` and the demos' other root columns.
+
+    Example:
+        >>> demos = TensorDict(observation=torch.randn(10, 3), action=torch.randn(10, 2),
+        ...                    episode=torch.arange(10) // 4, batch_size=[10])
+        >>> rb = demo_buffer(demos, batch_size=6, horizon=4, seed=0)
+        >>> batch = rb.sample()
+        >>> batch["action"].shape, batch["action_is_pad"].shape
+        (torch.Size([6, 4, 2]), torch.Size([6, 4]))
+    """
+    rows = chunk_demos(demos, horizon, obs_history=obs_history)
+    generator = None if seed is None else torch.Generator().manual_seed(seed)
+    buffer = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(rows.shape[0]),
+        sampler=RandomSampler(),
+        batch_size=batch_size,
+        generator=generator,
+    )
+    buffer.extend(rows)
+    if transform is not None:
+        buffer.append_transform(transform)
+    return buffer

@@ -1,0 +1,156 @@
+"""Roll a policy out and report its success rate with a Wilson 95% interval.
+
+Success follows Meta-World's convention: an episode succeeds if ``("next", "success")`` is true at
+any step. A chunk policy (``"action"`` ``[*B, H, A]``) is executed receding-horizon: the first
+``action_steps`` actions of each chunk run through :class:`postbc.transforms.ExecuteChunk`, then the
+policy is queried again.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs import EnvBase, TransformedEnv
+from tqdm.auto import tqdm
+
+from postbc import keys
+from postbc.transforms.execute_chunk import ExecuteChunk
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """Wilson score interval for a binomial proportion (95% by default).
+
+    >>> [round(x, 3) for x in wilson_interval(8, 10)]
+    [0.49, 0.943]
+    >>> wilson_interval(0, 0)
+    (0.0, 1.0)
+    """
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    denom = 1 + z**2 / n
+    center = (p + z**2 / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z**2 / (4 * n**2)) / denom
+    return max(0.0, center - half), min(1.0, center + half)
+
+
+class ChunkActor(TensorDictModuleBase):
+    """Adapter: a chunk policy's ``[*B, H, A]`` action -> the first ``action_steps`` actions, flattened.
+
+    The policy's full chunk is kept under ``"action_chunk"`` for inspection.
+    """
+
+    def __init__(self, policy, action_steps: int, *, action_key=keys.ACTION) -> None:
+        super().__init__()
+        self.policy, self.action_steps, self.action_key = policy, int(action_steps), action_key
+        self.in_keys = list(getattr(policy, "in_keys", [keys.OBSERVATION]))
+        self.out_keys = [action_key, "action_chunk"]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        out = self.policy(tensordict)
+        chunk = out.get(self.action_key)  # (*B, H, A)
+        if chunk.shape[-2] < self.action_steps:
+            raise ValueError(
+                f"policy chunk has {chunk.shape[-2]} actions, cannot execute action_steps={self.action_steps}"
+            )
+        out.set("action_chunk", chunk)
+        return out.set(self.action_key, chunk[..., : self.action_steps, :].flatten(-2))  # (*B, h*A)
+
+
+def _policy_horizon(policy, env: EnvBase) -> int | None:
+    """Chunk length of ``policy``'s action, or None for a one-step policy."""
+    td = env.fake_tensordict()
+    with torch.no_grad():
+        action = policy(td.clone()).get(keys.ACTION)
+    base = env.action_spec.shape
+    if action.shape == base:
+        return None
+    if action.ndim == len(base) + 1 and action.shape[-1] == base[-1]:
+        return int(action.shape[-2])
+    raise ValueError(
+        f"policy action shape {tuple(action.shape)} matches neither the env action {tuple(base)} nor a chunk"
+    )
+
+
+def evaluate(
+    policy,
+    env: EnvBase,
+    num_episodes: int,
+    *,
+    seed: int = 0,
+    action_steps: int | None = None,
+    max_steps: int = 100_000,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Success rate (Wilson 95% CI), mean return and episode lengths over ``num_episodes`` rollouts.
+
+    Args:
+        policy: a TensorDictModule writing ``"action"``, one step ``[A]`` or a chunk ``[H, A]``.
+        env: an unbatched TorchRL env reporting ``("next", "success")``; evaluate on held-out
+            configurations (``make_env(..., configs="eval")``), never on the demos' own.
+        num_episodes: rollouts.
+        seed: ``env.set_seed(seed)`` before the first episode.
+        action_steps: actions executed per chunk (default: the whole chunk).
+        max_steps: guard for envs without a step limit (base-env steps).
+        progress: tqdm bar.
+
+    Returns:
+        dict with ``success_rate``, ``success_ci`` (low, high), ``num_episodes``, ``mean_return``,
+        ``mean_length``, and per-episode ``successes``, ``returns``, ``lengths``, ``config_ids``.
+
+    Example:
+        >>> from torchrl.envs import GymEnv, StepCounter, TransformedEnv
+        >>> from torchrl.envs.utils import RandomPolicy
+        >>> env = TransformedEnv(GymEnv("Pendulum-v1"), StepCounter(max_steps=8))
+        >>> result = evaluate(RandomPolicy(env.action_spec), env, 2, progress=False)
+        >>> result["num_episodes"], result["lengths"]
+        (2, [8, 8])
+    """
+    horizon = _policy_horizon(policy, env)
+    if horizon is not None:
+        steps = horizon if action_steps is None else action_steps
+        env = _with_chunks(env, steps)
+        policy = ChunkActor(policy, steps)
+    elif action_steps not in (None, 1):
+        raise ValueError(f"action_steps={action_steps} given, but the policy outputs single actions")
+    env.set_seed(seed)
+    successes, returns, lengths, configs = [], [], [], []
+    with torch.no_grad():
+        for _ in tqdm(range(num_episodes), desc="evaluating", disable=not progress, leave=False):
+            rollout = env.rollout(max_steps, policy, break_when_any_done=True)
+            nxt = rollout.get(keys.NEXT)
+            success_key = keys.SUCCESS
+            successes.append(bool(nxt.get(success_key).any()) if success_key in nxt.keys() else False)
+            returns.append(float(nxt.get(keys.REWARD).sum()))
+            if keys.EXECUTED_STEPS in nxt.keys():
+                lengths.append(int(nxt.get(keys.EXECUTED_STEPS).sum()))
+            else:
+                lengths.append(int(rollout.shape[0]))
+            if keys.CONFIG_ID in rollout.keys():
+                configs.append(int(rollout.get(keys.CONFIG_ID)[0].item()))
+    k = sum(successes)
+    return {
+        "success_rate": k / num_episodes,
+        "success_ci": wilson_interval(k, num_episodes),
+        "num_episodes": num_episodes,
+        "mean_return": sum(returns) / num_episodes,
+        "mean_length": sum(lengths) / num_episodes,
+        "successes": successes,
+        "returns": returns,
+        "lengths": lengths,
+        "config_ids": configs,
+    }
+
+
+def _with_chunks(env: EnvBase, action_steps: int) -> EnvBase:
+    """``env`` with an :class:`ExecuteChunk` appended, without modifying the caller's env."""
+    if isinstance(env, TransformedEnv):
+        chunked = TransformedEnv(env.base_env, env.transform.clone(), auto_unwrap=False)
+    else:
+        chunked = TransformedEnv(env, auto_unwrap=False)
+    chunked.append_transform(ExecuteChunk(action_steps, gamma=1.0))
+    return chunked

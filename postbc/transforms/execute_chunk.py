@@ -1,0 +1,169 @@
+"""Execute a whole action chunk as one env step (the chunk-level MDP of DSRL, DPPO and Best-of-N).
+
+One decision of a chunk policy is ``h`` base-env steps. :class:`ExecuteChunk` turns the env's action
+into a flat chunk ``[h * A]`` (flat, so stock TorchRL actors, MLPs and critics work on it), runs the
+sub-steps, and reports one transition:
+
+* reward ``R = sum_{k < h'} gamma^k r_k`` over the ``h'`` sub-steps actually executed,
+* ``success`` OR-ed over the sub-steps,
+* ``"executed_steps"`` ``h'`` (so a value target can discount the bootstrap by ``gamma^h'``),
+* done/terminated/truncated of the last executed sub-step: like TorchRL's ``MultiAction``, the rest
+  of a chunk is skipped once a sub-step ends the episode (it uses the same ``"_step"`` skip).
+
+The transforms appended before it (StepCounter, DoubleToFloat, ...) see every sub-step.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs.transforms import Transform
+
+from postbc import keys
+
+
+class ExecuteChunk(Transform):
+    """Env transform: a flat chunk action ``[action_steps * A]`` runs ``action_steps`` base steps.
+
+    Args:
+        action_steps: actions executed per env step (h).
+        gamma: discount applied inside the chunk to the summed reward.
+        action_key, reward_key, success_key: the base env's keys.
+        executed_key: where the number of executed sub-steps is written (int64 ``[1]``).
+
+    Works on unbatched envs; for several envs, append it to each one before batching them
+    (``SerialEnv(n, lambda: make_env(...).append_transform(ExecuteChunk(4, 0.99)))``).
+
+    Example:
+        >>> from torchrl.envs import GymEnv, StepCounter, TransformedEnv
+        >>> env = TransformedEnv(GymEnv("Pendulum-v1"), StepCounter(max_steps=10))
+        >>> env.append_transform(ExecuteChunk(action_steps=4, gamma=0.9))
+        TransformedEnv(...)
+        >>> env.action_spec.shape
+        torch.Size([4])
+        >>> td = env.rollout(10)
+        >>> td["next", "executed_steps"].flatten().tolist(), td["next", "step_count"].flatten().tolist()
+        ([4, 4, 2], [4, 8, 10])
+    """
+
+    def __init__(
+        self,
+        action_steps: int,
+        gamma: float = 1.0,
+        *,
+        action_key=keys.ACTION,
+        reward_key=keys.REWARD,
+        success_key=keys.SUCCESS,
+        executed_key=keys.EXECUTED_STEPS,
+    ) -> None:
+        if action_steps < 1:
+            raise ValueError(f"action_steps must be >= 1, got {action_steps}")
+        if not 0.0 <= gamma <= 1.0:
+            raise ValueError(f"gamma must be in [0, 1], got {gamma}")
+        super().__init__(
+            in_keys=[], out_keys=[executed_key], in_keys_inv=[action_key], out_keys_inv=[action_key]
+        )
+        self.action_steps = int(action_steps)
+        self.gamma = float(gamma)
+        self.action_key, self.reward_key = action_key, reward_key
+        self.success_key, self.executed_key = success_key, executed_key
+        self._carry: tuple[torch.Tensor, torch.Tensor | None, int] | None = None
+
+    # ---- specs -------------------------------------------------------------------------------
+    def _base_action_spec(self):
+        return self.parent.full_action_spec[self.action_key]
+
+    def transform_input_spec(self, input_spec: Composite) -> Composite:
+        action_spec = input_spec["full_action_spec"]
+        leaf = action_spec[self.action_key]
+        if leaf.ndim != 1:
+            raise ValueError(f"ExecuteChunk needs a flat base action [A], got spec shape {tuple(leaf.shape)}")
+        shape = torch.Size([self.action_steps * leaf.shape[-1]])
+        if isinstance(leaf, Bounded):
+            low = leaf.space.low.repeat(self.action_steps)  # (h*A,) time-major, like flatten_chunk
+            high = leaf.space.high.repeat(self.action_steps)
+            action_spec[self.action_key] = Bounded(
+                low, high, shape=shape, dtype=leaf.dtype, device=leaf.device
+            )
+        else:
+            action_spec[self.action_key] = Unbounded(shape=shape, dtype=leaf.dtype, device=leaf.device)
+        input_spec["full_action_spec"] = action_spec
+        return input_spec
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        observation_spec[self.executed_key] = Unbounded(
+            shape=(1,), dtype=torch.int64, device=observation_spec.device
+        )
+        return observation_spec
+
+    # ---- stepping ----------------------------------------------------------------------------
+    def _has_success(self) -> bool:
+        return self.success_key in self.parent.full_observation_spec.keys()
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        parent = self.parent
+        if parent.batch_size != torch.Size([]):
+            raise RuntimeError(
+                f"ExecuteChunk runs on unbatched envs (got batch_size {tuple(parent.batch_size)}); "
+                "append it to each env before SerialEnv/ParallelEnv"
+            )
+        flat = tensordict.get(self.action_key)
+        base_dim = self._base_action_spec().shape[-1]
+        if flat.shape[-1] != self.action_steps * base_dim:
+            raise ValueError(
+                f"ExecuteChunk: action {self.action_key!r} has shape {tuple(flat.shape)}, "
+                f"expected [{self.action_steps} * {base_dim}]"
+            )
+        chunk = flat.unflatten(-1, (self.action_steps, base_dim))  # (h, A)
+        has_success = self._has_success()
+        reward_sum = None
+        success = None
+        td = tensordict
+        for k in range(self.action_steps - 1):
+            td = parent.step(td.set(self.action_key, chunk[k]))
+            reward = td.get((keys.NEXT, self.reward_key))
+            reward_sum = reward * self.gamma**k if reward_sum is None else reward_sum + reward * self.gamma**k
+            if has_success:
+                step_success = td.get((keys.NEXT, self.success_key))
+                success = step_success if success is None else success | step_success
+            td = parent.step_mdp(td)
+            if parent.any_done(td):
+                # the episode ended inside the chunk: report what ran and skip the final base step
+                td.set(self.reward_key, reward_sum)
+                if has_success:
+                    td.set(self.success_key, success)
+                td.set(self.executed_key, torch.full((1,), k + 1, dtype=torch.int64, device=flat.device))
+                td.set("_step", torch.zeros((), dtype=torch.bool, device=flat.device))
+                td.pop("_reset", None)
+                self._carry = None
+                return td
+        self._carry = (reward_sum, success, self.action_steps - 1)
+        return td.set(self.action_key, chunk[-1])
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        carry, self._carry = self._carry, None
+        if carry is None:  # a skipped step never reaches here; this is a plain one-step chunk
+            carry = (None, None, 0)
+        reward_sum, success, executed = carry
+        reward = next_tensordict.get(self.reward_key) * self.gamma**executed
+        next_tensordict.set(self.reward_key, reward if reward_sum is None else reward_sum + reward)
+        if success is not None:
+            next_tensordict.set(self.success_key, success | next_tensordict.get(self.success_key))
+        next_tensordict.set(
+            self.executed_key, torch.full((1,), executed + 1, dtype=torch.int64, device=reward.device)
+        )
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        self._carry = None
+        tensordict_reset.set(
+            self.executed_key, torch.zeros((1,), dtype=torch.int64, device=tensordict_reset.device)
+        )
+        return tensordict_reset
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return next_tensordict
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        raise RuntimeError("ExecuteChunk is an env transform; it has no meaning in a replay buffer")

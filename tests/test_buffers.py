@@ -1,0 +1,87 @@
+"""Chunks are exact at episode boundaries and every transition is a chunk start equally often."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from postbc.data.buffers import chunk_demos, demo_buffer
+
+LENGTHS = [3, 7, 1, 5]  # unequal on purpose, one episode shorter than the chunk
+
+
+def hand_built_demos():
+    episode = torch.cat([torch.full((n,), i) for i, n in enumerate(LENGTHS)])
+    step = torch.cat([torch.arange(n) for n in LENGTHS])
+    # action encodes (episode, step) so any leak across episodes is visible: 100 * episode + step
+    action = torch.stack([100.0 * episode + step, -(100.0 * episode + step)], -1)
+    obs = torch.stack([10.0 * episode + step, torch.ones_like(step, dtype=torch.float)], -1)
+    return TensorDict(
+        observation=obs, action=action, episode=episode, step_count=step.unsqueeze(-1), batch_size=[len(step)]
+    )
+
+
+@pytest.mark.parametrize("horizon", [1, 2, 4])
+def test_chunks_never_cross_an_episode_and_pads_are_exact(horizon):
+    demos = hand_built_demos()
+    rows = chunk_demos(demos, horizon)
+    assert rows["action"].shape == (sum(LENGTHS), horizon, 2)
+    for i in range(rows.shape[0]):
+        ep, t = int(demos["episode"][i]), int(demos["step_count"][i, 0])
+        n = LENGTHS[ep]
+        for k in range(horizon):
+            pad = t + k >= n
+            assert bool(rows["action_is_pad"][i, k]) == pad
+            expected = 100.0 * ep + min(t + k, n - 1)  # pads repeat the episode's last action
+            assert rows["action"][i, k, 0].item() == expected
+
+
+def test_observation_history_is_padded_at_episode_start():
+    demos = hand_built_demos()
+    rows = chunk_demos(demos, 1, obs_history=3)
+    assert rows["observation"].shape == (sum(LENGTHS), 3, 2)
+    for i in range(rows.shape[0]):
+        ep, t = int(demos["episode"][i]), int(demos["step_count"][i, 0])
+        expected = [10.0 * ep + max(t - j, 0) for j in (2, 1, 0)]  # oldest first
+        assert rows["observation"][i, :, 0].tolist() == expected
+
+
+def test_chunk_starts_are_uniform_over_transitions():
+    """Pearson chi-square over 16 rows x 32k draws: a sampler that favours short episodes or drops the
+    last H-1 starts (SliceSampler) fails by orders of magnitude (chi2 > 1000)."""
+    demos = hand_built_demos()
+    n = sum(LENGTHS)
+    rb = demo_buffer(demos, batch_size=4096, horizon=4, seed=0)
+    counts = torch.zeros(n)
+    for _ in range(8):
+        counts += torch.bincount(rb.sample()["index"], minlength=n)
+    expected = counts.sum() / n
+    chi2 = ((counts - expected) ** 2 / expected).sum().item()
+    # chi-square with 15 dof: the 99.9% quantile is 37.7
+    assert chi2 < 37.7, f"chi2={chi2:.1f}, counts={counts.tolist()}"
+    assert (counts > 0).all(), (
+        "every transition, the last H-1 of each episode included, must be a chunk start"
+    )
+
+
+def test_buffer_sampling_is_reproducible_from_its_seed():
+    demos = hand_built_demos()
+    a = demo_buffer(demos, batch_size=8, horizon=2, seed=3)
+    b = demo_buffer(demos, batch_size=8, horizon=2, seed=3)
+    torch.manual_seed(0)
+    ia = a.sample()["index"]
+    torch.manual_seed(1)
+    ib = b.sample()["index"]
+    assert torch.equal(ia, ib)
+
+
+def test_non_contiguous_episodes_are_rejected():
+    demos = hand_built_demos()
+    demos["episode"][0] = 3
+    with pytest.raises(ValueError, match="contiguous"):
+        chunk_demos(demos, 2)
+
+
+def test_missing_episode_column_names_the_key():
+    demos = hand_built_demos().exclude("episode")
+    with pytest.raises(KeyError, match="episode"):
+        demo_buffer(demos, batch_size=2)

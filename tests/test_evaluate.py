@@ -1,0 +1,51 @@
+import pytest
+import torch
+from tensordict.nn import TensorDictModule
+from torchrl.envs import StepCounter, TransformedEnv
+
+from postbc.evaluate import evaluate, wilson_interval
+from tests.toy_envs import CoinEnv, CountingEnv
+
+
+def test_wilson_interval_known_values():
+    lo, hi = wilson_interval(50, 100)
+    assert lo == pytest.approx(0.4038, abs=1e-3) and hi == pytest.approx(0.5962, abs=1e-3)
+    assert wilson_interval(10, 10)[1] == pytest.approx(1.0) and wilson_interval(10, 10)[0] == pytest.approx(
+        0.7225, abs=1e-3
+    )
+
+
+def test_single_step_policy_success_rate():
+    env = TransformedEnv(CoinEnv(length=1), StepCounter())
+    gen = torch.Generator().manual_seed(0)
+    coin = TensorDictModule(
+        lambda o: torch.randn(1, generator=gen), in_keys=["observation"], out_keys=["action"]
+    )
+    result = evaluate(coin, env, 400, progress=False)
+    assert result["success_rate"] == pytest.approx(0.5, abs=0.08)
+    lo, hi = result["success_ci"]
+    assert lo < result["success_rate"] < hi
+
+
+class CountingChunkPolicy(torch.nn.Module):
+    """Chunk [H, 1] whose k-th action is k + 1; counts its calls."""
+
+    def __init__(self, horizon):
+        super().__init__()
+        self.horizon, self.calls = horizon, 0
+
+    def forward(self, obs):
+        self.calls += 1
+        return torch.arange(1.0, self.horizon + 1).unsqueeze(-1) + 0 * obs  # (H, 1)
+
+
+def test_chunk_policy_is_executed_receding_horizon():
+    env = TransformedEnv(CountingEnv(), StepCounter(max_steps=12))
+    net = CountingChunkPolicy(horizon=4)
+    policy = TensorDictModule(net, in_keys=["observation"], out_keys=["action"])
+    result = evaluate(policy, env, 1, action_steps=3, progress=False)
+    assert result["lengths"] == [12]
+    # 4 replans of 3 executed actions (1 + 2 + 3 each); +1 call to read the policy's chunk shape
+    assert net.calls == 5
+    assert result["returns"] == [4 * 6.0]
+    assert env.action_spec.shape == (1,), "evaluate must not modify the caller's env"
