@@ -1,6 +1,22 @@
 """Demonstrations: collect from a policy, save/load memory-mapped, chunked replay buffers, normalization."""
 
+from postbc.data.buffers import chunk_demos, demo_buffer, episode_ends
 from postbc.data.chunks import flatten_chunk, flatten_pad_mask, unflatten_chunk
+from postbc.data.demos import DemoFileError, collect_demos, demo_summary, load_demos, read_header, save_demos
 from postbc.data.normalizer import Normalizer
 
-__all__ = ["Normalizer", "flatten_chunk", "flatten_pad_mask", "unflatten_chunk"]
+__all__ = [
+    "DemoFileError",
+    "Normalizer",
+    "chunk_demos",
+    "collect_demos",
+    "demo_buffer",
+    "demo_summary",
+    "episode_ends",
+    "flatten_chunk",
+    "flatten_pad_mask",
+    "load_demos",
+    "read_header",
+    "save_demos",
+    "unflatten_chunk",
+]
