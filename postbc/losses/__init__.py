@@ -1,0 +1,25 @@
+"""Pretraining and finetuning losses, all TorchRL ``LossModule``s with ``set_keys``.
+
+PostBC is a key remap on any pretraining loss: ``loss.set_keys(action="action_target")`` on a buffer
+whose transform is :class:`postbc.transforms.PosteriorNoise`.
+"""
+
+from postbc.losses.base import ChunkBCLoss, edge_pad, masked_mean
+from postbc.losses.bet import BeTLoss, focal_loss
+from postbc.losses.diffusion import DiffusionLoss
+from postbc.losses.flow import FlowMatchingLoss
+from postbc.losses.regression import GaussianNLLLoss, RegressionLoss
+from postbc.losses.tokens import TokenLoss
+
+__all__ = [
+    "BeTLoss",
+    "ChunkBCLoss",
+    "DiffusionLoss",
+    "FlowMatchingLoss",
+    "GaussianNLLLoss",
+    "RegressionLoss",
+    "TokenLoss",
+    "edge_pad",
+    "focal_loss",
+    "masked_mean",
+]

@@ -1,0 +1,45 @@
+"""GBC policies as TensorDict modules, their plain ``nn.Module`` backbones and noise schedules.
+
+Every policy follows one contract (``DESIGN.md``): ``Policy(obs_dim, action_dim, *, horizon=1,
+normalizer=None, ...)`` reads "observation" (and "noise" for the families with ``supports_noise``)
+and writes an "action" chunk ``[*B, H, A]`` in env units; ``sample(td, N)`` gives ``[N, *B, H, A]``.
+"""
+
+from postbc.modules.backbones import DenoisingMLP, ResidualMLP, SinusoidalTimeEmbedding
+from postbc.modules.base import GBCPolicy
+from postbc.modules.bet import BeTPolicy
+from postbc.modules.diffusion import DiffusionPolicy
+from postbc.modules.flow import FlowPolicy
+from postbc.modules.kmeans import kmeans
+from postbc.modules.regression import GaussianRegressionPolicy, RegressionPolicy
+from postbc.modules.schedules import DiffusionSchedule, squaredcos_cap_v2_betas
+from postbc.modules.tokens import TokenPolicy
+from postbc.modules.transformer import CausalTransformer
+
+POLICY_FAMILIES = {
+    "diffusion": DiffusionPolicy,
+    "flow": FlowPolicy,
+    "bet": BeTPolicy,
+    "tokens": TokenPolicy,
+    "regression": RegressionPolicy,
+    "gaussian_regression": GaussianRegressionPolicy,
+}
+"""Name -> policy class; the families with ``supports_noise`` are the ones DSRL and DPPO can steer."""
+
+__all__ = [
+    "POLICY_FAMILIES",
+    "BeTPolicy",
+    "CausalTransformer",
+    "DenoisingMLP",
+    "DiffusionPolicy",
+    "DiffusionSchedule",
+    "FlowPolicy",
+    "GBCPolicy",
+    "GaussianRegressionPolicy",
+    "RegressionPolicy",
+    "ResidualMLP",
+    "SinusoidalTimeEmbedding",
+    "TokenPolicy",
+    "kmeans",
+    "squaredcos_cap_v2_betas",
+]

@@ -1,0 +1,169 @@
+"""The base class every GBC policy family shares: keys, the normalizer, clipping and ``sample``.
+
+A subclass implements one method, :meth:`GBCPolicy.act_normalized`, which maps normalized
+observations (and, for noise families, a normalized initial noise) to a normalized action chunk.
+The base class turns that into a TensorDict module in env units:
+
+.. math::
+
+    a = \\operatorname{denorm}\\big(\\operatorname{clip}_{[-1, 1]}(f(\\operatorname{norm}(s), w))\\big)
+
+The normalizer maps the env action box to ``[-1, 1]``, so clipping in normalized space keeps every
+action inside the box.
+
+Example:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> class Zero(GBCPolicy):
+    ...     def act_normalized(self, obs_normalized, noise=None):
+    ...         return obs_normalized.new_zeros(*obs_normalized.shape[:-1], self.horizon, self.action_dim)
+    >>> policy = Zero(obs_dim=3, action_dim=2, horizon=4)
+    >>> policy(TensorDict(observation=torch.randn(5, 3), batch_size=[5]))["action"].shape
+    torch.Size([5, 4, 2])
+    >>> policy.sample(TensorDict(observation=torch.randn(5, 3), batch_size=[5]), num_samples=7).shape
+    torch.Size([7, 5, 4, 2])
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+
+from postbc import keys
+from postbc.data.normalizer import Normalizer
+
+
+class GBCPolicy(TensorDictModuleBase):
+    """Shared base of the GBC policies: observation (+ optional noise) -> action chunk in env units.
+
+    Args:
+        obs_dim: observation size D (last dim of "observation").
+        action_dim: action size A.
+        horizon: chunk length H; the policy writes ``[*B, H, A]``.
+        normalizer: a fitted :class:`~postbc.data.normalizer.Normalizer`; ``None`` means identity.
+        observation_key, action_key, noise_key: tensordict keys (defaults from :mod:`postbc.keys`).
+
+    Keys read: ``observation_key`` ``[*B, D]``; if :attr:`supports_noise` and present, ``noise_key``
+    ``[*B, H, A]`` (normalized-space initial noise). Keys written: ``action_key`` ``[*B, H, A]``.
+
+    Subclasses implement :meth:`act_normalized`. The class attribute :attr:`supports_noise` says
+    whether the action is a deterministic function of an explicit noise (DSRL's steering hook).
+    """
+
+    supports_noise: bool = False
+
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        *,
+        horizon: int = 1,
+        normalizer: Normalizer | None = None,
+        observation_key: NestedKey = keys.OBSERVATION,
+        action_key: NestedKey = keys.ACTION,
+        noise_key: NestedKey = keys.NOISE,
+    ) -> None:
+        super().__init__()
+        for name, value in (("obs_dim", obs_dim), ("action_dim", action_dim), ("horizon", horizon)):
+            if int(value) < 1:
+                raise ValueError(f"{type(self).__name__}: {name} must be >= 1, got {value}")
+        self.obs_dim, self.action_dim, self.horizon = int(obs_dim), int(action_dim), int(horizon)
+        if normalizer is None:
+            normalizer = Normalizer.identity(self.obs_dim, self.action_dim)
+        if normalizer.obs_dim != self.obs_dim or normalizer.action_dim != self.action_dim:
+            raise ValueError(
+                f"{type(self).__name__}: normalizer has obs_dim={normalizer.obs_dim}, "
+                f"action_dim={normalizer.action_dim}; the policy has obs_dim={self.obs_dim}, "
+                f"action_dim={self.action_dim}"
+            )
+        self.normalizer = normalizer
+        self.observation_key, self.action_key, self.noise_key = observation_key, action_key, noise_key
+        # "noise" is optional, so it is not an in_key (collectors and TensorDictSequential would require it).
+        self.in_keys = [observation_key]
+        self.out_keys = [action_key]
+
+    @property
+    def chunk_shape(self) -> tuple[int, int]:
+        """``(H, A)``: the shape of one action chunk, and of one "noise" sample for noise families."""
+        return (self.horizon, self.action_dim)
+
+    # ----------------------------------------------------------------------------- subclass hook
+    def act_normalized(self, obs_normalized: torch.Tensor, noise: torch.Tensor | None = None) -> torch.Tensor:
+        """Normalized observations ``[*B, D]`` (+ noise ``[*B, H, A]``) -> normalized chunk ``[*B, H, A]``.
+
+        The result need not be clipped; :meth:`to_env_action` clips it. Families without
+        :attr:`supports_noise` ignore ``noise``.
+        """
+        raise NotImplementedError(f"{type(self).__name__} must implement act_normalized")
+
+    # ----------------------------------------------------------------------------- unit helpers
+    def normalize_obs(self, observation: torch.Tensor) -> torch.Tensor:
+        """Env-unit observation -> normalized observation (same shape)."""
+        return self.normalizer.normalize_obs(observation)
+
+    def normalize_action(self, action: torch.Tensor) -> torch.Tensor:
+        """Env-unit action (or chunk ``[*B, H, A]``) -> normalized units (same shape)."""
+        return self.normalizer.normalize_action(action)
+
+    def to_env_action(self, action_normalized: torch.Tensor) -> torch.Tensor:
+        """Clip a normalized chunk to ``[-1, 1]``, denormalize, and clip to the env box (float safety)."""
+        action = self.normalizer.denormalize_action(action_normalized.clamp(-1.0, 1.0))
+        return self.normalizer.clip_action(action)
+
+    def _check_obs(self, observation: torch.Tensor) -> None:
+        if observation.shape[-1] != self.obs_dim:
+            raise ValueError(
+                f"{type(self).__name__}: {self.observation_key!r} has last dim {observation.shape[-1]}, "
+                f"expected obs_dim={self.obs_dim} (shape {tuple(observation.shape)})"
+            )
+
+    def _check_noise(self, noise: torch.Tensor, observation: torch.Tensor) -> None:
+        expected = (*observation.shape[:-1], *self.chunk_shape)
+        if tuple(noise.shape) != expected:
+            raise ValueError(
+                f"{type(self).__name__}: {self.noise_key!r} has shape {tuple(noise.shape)}, expected {expected} "
+                "([*B, H, A], normalized units)"
+            )
+
+    # ----------------------------------------------------------------------------- public API
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Write ``action_key`` ``[*B, H, A]`` (env units, inside the box) into ``tensordict``."""
+        if self.observation_key not in tensordict.keys(include_nested=True):
+            raise KeyError(f"{type(self).__name__}: the input has no {self.observation_key!r} entry")
+        observation = tensordict.get(self.observation_key)
+        self._check_obs(observation)
+        noise = tensordict.get(self.noise_key, None) if self.supports_noise else None
+        if noise is not None:
+            self._check_noise(noise, observation)
+        action = self.act_normalized(self.normalize_obs(observation), noise)
+        tensordict.set(self.action_key, self.to_env_action(action))
+        return tensordict
+
+    def sample(self, tensordict: TensorDictBase, num_samples: int) -> torch.Tensor:
+        """``num_samples`` chunks per observation in one batched call: ``[N, *B, H, A]`` in env units.
+
+        The observation is expanded to ``[N, *B, D]`` and every network pass runs on the whole
+        ``N * prod(B)`` batch (fresh noise per sample for noise families). ``tensordict`` is not modified.
+        """
+        if num_samples < 1:
+            raise ValueError(f"num_samples must be >= 1, got {num_samples}")
+        observation = tensordict.get(self.observation_key)
+        self._check_obs(observation)
+        obs = self.normalize_obs(observation).expand(num_samples, *observation.shape)  # (N, *B, D)
+        return self.to_env_action(self.act_normalized(obs, None))  # (N, *B, H, A)
+
+    def decode(self, observation: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """Deterministic map (env-unit observation ``[*B, D]``, normalized noise ``[*B, H, A]``) -> env action.
+
+        Only for families with :attr:`supports_noise`; it is what ``forward`` computes when "noise" is given.
+        """
+        if not self.supports_noise:
+            raise TypeError(f"{type(self).__name__} does not take noise (supports_noise is False)")
+        self._check_obs(observation)
+        self._check_noise(noise, observation)
+        return self.to_env_action(self.act_normalized(self.normalize_obs(observation), noise))
+
+    def extra_repr(self) -> str:
+        return f"obs_dim={self.obs_dim}, action_dim={self.action_dim}, horizon={self.horizon}"

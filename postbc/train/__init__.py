@@ -1,0 +1,14 @@
+"""Small, reusable training loops that take built objects (no config)."""
+
+from postbc.train.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from postbc.train.pretrain import ema_decay, pretrain, warmup_cosine
+
+__all__ = [
+    "ema_decay",
+    "load_checkpoint",
+    "pretrain",
+    "rng_state",
+    "save_checkpoint",
+    "set_rng_state",
+    "warmup_cosine",
+]
