@@ -7,6 +7,7 @@ whose transform is :class:`postbc.transforms.PosteriorNoise`.
 from postbc.losses.base import ChunkBCLoss, edge_pad, masked_mean
 from postbc.losses.bet import BeTLoss, focal_loss
 from postbc.losses.diffusion import DiffusionLoss
+from postbc.losses.dppo import DPPOLoss, clip_epsilon_schedule
 from postbc.losses.flow import FlowMatchingLoss
 from postbc.losses.regression import GaussianNLLLoss, RegressionLoss
 from postbc.losses.tokens import TokenLoss
@@ -14,11 +15,13 @@ from postbc.losses.tokens import TokenLoss
 __all__ = [
     "BeTLoss",
     "ChunkBCLoss",
+    "DPPOLoss",
     "DiffusionLoss",
     "FlowMatchingLoss",
     "GaussianNLLLoss",
     "RegressionLoss",
     "TokenLoss",
+    "clip_epsilon_schedule",
     "edge_pad",
     "focal_loss",
     "masked_mean",

@@ -7,8 +7,10 @@ and writes an "action" chunk ``[*B, H, A]`` in env units; ``sample(td, N)`` give
 
 from postbc.modules.backbones import DenoisingMLP, ResidualMLP, SinusoidalTimeEmbedding
 from postbc.modules.base import GBCPolicy
+from postbc.modules.best_of_n import BestOfNActor
 from postbc.modules.bet import BeTPolicy
 from postbc.modules.diffusion import DiffusionPolicy
+from postbc.modules.dppo import ChainDistribution, ChunkPolicy, DiffusionChainActor
 from postbc.modules.flow import FlowPolicy
 from postbc.modules.kmeans import kmeans
 from postbc.modules.regression import GaussianRegressionPolicy, RegressionPolicy
@@ -29,8 +31,12 @@ POLICY_FAMILIES = {
 __all__ = [
     "POLICY_FAMILIES",
     "BeTPolicy",
+    "BestOfNActor",
     "CausalTransformer",
+    "ChainDistribution",
+    "ChunkPolicy",
     "DenoisingMLP",
+    "DiffusionChainActor",
     "DiffusionPolicy",
     "DiffusionSchedule",
     "FlowPolicy",

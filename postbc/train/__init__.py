@@ -1,10 +1,14 @@
 """Small, reusable training loops that take built objects (no config)."""
 
 from postbc.train.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from postbc.train.finetune_best_of_n import finetune_best_of_n
+from postbc.train.finetune_dppo import finetune_dppo
 from postbc.train.pretrain import ema_decay, pretrain, warmup_cosine
 
 __all__ = [
     "ema_decay",
+    "finetune_best_of_n",
+    "finetune_dppo",
     "load_checkpoint",
     "pretrain",
     "rng_state",
