@@ -1,0 +1,147 @@
+"""Scripted experts as tensordict policies: Meta-World's built-in policies and the ``toy/fork`` waypoint expert.
+
+Both read "observation" and write "action" [*B, A]; with ``noise_std > 0`` they add Gaussian noise
+``a <- clip(a + N(0, noise_std^2 I), -1, 1)`` drawn from their own generator (seeded by ``seed``), so a
+rollout is a deterministic function of the env's seed and the expert's seed.
+
+>>> from postbc.envs import make_env, make_expert
+>>> env, expert = make_env("toy/fork", configs="eval"), make_expert("toy/fork", seed=0)
+>>> td = env.rollout(100, expert)
+>>> bool(td["next", "success"][-1])
+True
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from postbc import keys
+from postbc.envs import fork
+from postbc.envs.registry import METAWORLD_PREFIX, METAWORLD_TASKS, TOY_FORK, check_env_name
+
+IS_INIT = "is_init"
+
+
+class _NoisyExpert(TensorDictModuleBase):
+    """Shared noise/clip step; subclasses implement ``clean_action(td) -> Tensor [*B, A]``."""
+
+    def __init__(self, noise_std: float, seed: int):
+        super().__init__()
+        if noise_std < 0:
+            raise ValueError(f"noise_std must be >= 0, got {noise_std}")
+        self.noise_std = float(noise_std)
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def clean_action(self, td: TensorDictBase) -> torch.Tensor:
+        raise NotImplementedError
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        action = self.clean_action(td)
+        if self.noise_std > 0:
+            noise = torch.randn(action.shape, generator=self.generator, dtype=action.dtype)
+            action = action + self.noise_std * noise
+        return td.set(keys.ACTION, action.clamp(-1.0, 1.0))
+
+
+class MetaWorldExpert(_NoisyExpert):
+    """A Meta-World task's scripted policy (``metaworld.policies.ENV_POLICY_MAP``), batched by looping rows.
+
+    Args:
+        task: e.g. "push-v3".
+        noise_std: std of the Gaussian action noise (before clipping to ``[-1, 1]``).
+        seed: seed of the noise generator.
+
+    Keys: reads "observation" [*B, 39]; writes "action" [*B, 4] float32.
+
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> expert = MetaWorldExpert("reach-v3")
+    >>> expert(TensorDict({"observation": torch.zeros(3, 39)}, [3]))["action"].shape
+    torch.Size([3, 4])
+    """
+
+    def __init__(self, task: str, *, noise_std: float = 0.0, seed: int = 0):
+        super().__init__(noise_std, seed)
+        from metaworld.policies import ENV_POLICY_MAP
+
+        if task not in ENV_POLICY_MAP:
+            raise ValueError(f"no scripted Meta-World policy for {task!r}; known: {sorted(ENV_POLICY_MAP)}")
+        self.task = task
+        self.policy = ENV_POLICY_MAP[task]()
+        self.in_keys = [keys.OBSERVATION]
+        self.out_keys = [keys.ACTION]
+
+    def clean_action(self, td: TensorDictBase) -> torch.Tensor:
+        obs = td.get(keys.OBSERVATION)
+        flat = obs.reshape(-1, obs.shape[-1]).detach().cpu().double().numpy()  # (N, 39)
+        acts = np.stack([self.policy.get_action(o) for o in flat]).astype(np.float32)  # (N, 4)
+        return torch.from_numpy(acts).reshape(*obs.shape[:-1], acts.shape[-1])  # (*B, 4)
+
+
+class ForkExpert(_NoisyExpert):
+    """The ``toy/fork`` waypoint expert: one route per episode, left or right with probability 1/2.
+
+    A new route is drawn (from the expert's generator) for every row that starts an episode: where
+    "is_init" is True, else where "step_count" is 0; if neither key is present, routes are redrawn only
+    when the batch shape changes. The action is :func:`postbc.envs.fork.expert_action` on the row's route.
+
+    Args:
+        noise_std: std of the Gaussian action noise (before clipping to ``[-1, 1]``).
+        seed: seed of the route and noise generator.
+
+    Keys: reads "observation" [*B, 2] (and "is_init" or "step_count" [*B, 1] when present); writes
+    "action" [*B, 2].
+
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> td = TensorDict({"observation": torch.tensor([[0.0, -0.27]]), "is_init": torch.tensor([[True]])}, [1])
+    >>> ForkExpert(seed=0)(td)["action"].abs().round(decimals=4).tolist()
+    [[1.0, 1.0]]
+    """
+
+    def __init__(self, *, noise_std: float = 0.0, seed: int = 0):
+        super().__init__(noise_std, seed)
+        self.in_keys = [keys.OBSERVATION, IS_INIT]
+        self.out_keys = [keys.ACTION]
+        self.route: torch.Tensor | None = None  # (*B,) in {-1, +1}
+
+    def _draw(self, shape: torch.Size) -> torch.Tensor:
+        return torch.randint(0, 2, shape, generator=self.generator) * 2 - 1
+
+    def clean_action(self, td: TensorDictBase) -> torch.Tensor:
+        obs = td.get(keys.OBSERVATION)
+        batch = obs.shape[:-1]
+        if td.get(IS_INIT, None) is not None:
+            start = td.get(IS_INIT).reshape(batch)
+        elif td.get(keys.STEP_COUNT, None) is not None:
+            start = td.get(keys.STEP_COUNT).reshape(batch) == 0
+        else:
+            start = torch.zeros(batch, dtype=torch.bool)
+        if self.route is None or self.route.shape != batch:
+            self.route = self._draw(batch)
+            start = torch.zeros(batch, dtype=torch.bool)
+        if start.any():
+            self.route = torch.where(start, self._draw(batch), self.route)
+        return fork.expert_action(obs.float(), self.route)
+
+
+def make_expert(name: str, *, noise_std: float = 0.0, seed: int = 0) -> _NoisyExpert:
+    """The scripted expert of env ``name`` (see :data:`postbc.envs.ENV_NAMES`).
+
+    Args:
+        name: "toy/fork" or "metaworld/<task>-v3".
+        noise_std: std of Gaussian action noise added before clipping to ``[-1, 1]``.
+        seed: seed of the expert's own generator (route choice on toy/fork, noise).
+
+    >>> make_expert("toy/fork", noise_std=0.3).noise_std
+    0.3
+    """
+    check_env_name(name)
+    if name == TOY_FORK:
+        return ForkExpert(noise_std=noise_std, seed=seed)
+    task = name[len(METAWORLD_PREFIX) :]
+    assert task in METAWORLD_TASKS
+    return MetaWorldExpert(task, noise_std=noise_std, seed=seed)
