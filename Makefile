@@ -19,7 +19,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m postbc.demo
+	$(PY) -m recipes.demo
 
 lint: $(STAMP)
 	$(PY) -m ruff check postbc tests recipes benchmarks

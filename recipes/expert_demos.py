@@ -1,6 +1,6 @@
-"""``make demo``: collect noisy expert demos, save them, and evaluate the experts on held-out configurations.
+"""Collect noisy expert demos, save them, and evaluate the experts on held-out configurations.
 
-Run ``python -m postbc.demo --help`` for the options. Demos come from the "demo" configuration pool
+Run ``python -m recipes.expert_demos --help`` from the repo root for the options. Demos come from the "demo" configuration pool
 and the evaluation from the disjoint "eval" pool, so the table measures the expert, not a replay
 of its own demonstrations.
 """
@@ -27,7 +27,8 @@ def run(tasks: list[str], *, num_demos: int, demo_noise: float, eval_episodes: i
     for name in tasks:
         start = time.perf_counter()
         env = make_env(name, configs=config_pool(name, "demo", num_demos), seed=seed)
-        demos = collect_demos(env, make_expert(name, noise_std=demo_noise, seed=seed), num_demos, seed=seed)
+        expert = make_expert(name, noise_std=demo_noise, seed=seed)
+        demos = collect_demos(env, expert, num_demos, seed=seed, only_success=True, progress=False)
         path = save_demos(
             demos,
             out / name.replace("/", "_"),
@@ -39,12 +40,12 @@ def run(tasks: list[str], *, num_demos: int, demo_noise: float, eval_episodes: i
             "env": name,
             "demos": summary["num_episodes"],
             "transitions": summary["num_transitions"],
-            "demo_success": summary.get("num_successful_episodes", 0) / summary["num_episodes"],
             "path": str(path),
         }
         eval_env = make_env(name, configs="eval", seed=seed + 1)
         for noise in (0.0, demo_noise):
-            result = evaluate(make_expert(name, noise_std=noise, seed=seed + 7), eval_env, eval_episodes, seed=seed + 1)
+            expert = make_expert(name, noise_std=noise, seed=seed + 7)
+            result = evaluate(expert, eval_env, eval_episodes, seed=seed + 1, progress=False)
             row[f"eval_success@{noise:g}"] = result["success_rate"]
             row[f"eval_ci@{noise:g}"] = result["success_ci"]
             row[f"eval_length@{noise:g}"] = result["mean_length"]
@@ -55,7 +56,7 @@ def run(tasks: list[str], *, num_demos: int, demo_noise: float, eval_episodes: i
 
 def format_table(rows: list[dict], demo_noise: float, eval_episodes: int) -> str:
     head = (
-        f"{'env':<36} {'demos':>5} {'trans':>6} {'demo succ':>9}   "
+        f"{'env':<36} {'demos':>5} {'trans':>6}   "
         f"{'expert succ (noise 0) [95% CI]':>30}   {f'expert succ (noise {demo_noise:g}) [95% CI]':>32}"
     )
     lines = [head, "-" * len(head)]
@@ -65,10 +66,13 @@ def format_table(rows: list[dict], demo_noise: float, eval_episodes: int) -> str
             lo, hi = r[f"eval_ci@{noise:g}"]
             cells.append(f"{r[f'eval_success@{noise:g}']:.2f} [{lo:.2f}, {hi:.2f}]")
         lines.append(
-            f"{r['env']:<36} {r['demos']:>5} {r['transitions']:>6} {r['demo_success']:>9.2f}   "
+            f"{r['env']:<36} {r['demos']:>5} {r['transitions']:>6}   "
             f"{cells[0]:>30}   {cells[1]:>32}"
         )
-    lines.append(f"evaluation: {eval_episodes} episodes per cell on the held-out 'eval' configuration pool")
+    lines.append(
+        f"successful demos only, from the 'demo' pool; evaluation: {eval_episodes} episodes per cell "
+        "on the disjoint 'eval' pool"
+    )
     return "\n".join(lines)
 
 
@@ -76,7 +80,7 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tasks", nargs="+", default=["toy/fork", "metaworld/push-v3"])
     parser.add_argument("--num-demos", type=int, default=10)
-    parser.add_argument("--demo-noise", type=float, default=0.3, help="std of the Gaussian noise on expert actions")
+    parser.add_argument("--demo-noise", type=float, default=0.1, help="std of the Gaussian noise on expert actions")
     parser.add_argument("--eval-episodes", type=int, default=20)
     parser.add_argument("--out", type=Path, default=Path("runs/demo"))
     parser.add_argument("--seed", type=int, default=0)
