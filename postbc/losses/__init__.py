@@ -8,6 +8,7 @@ from postbc.losses.base import ChunkBCLoss, edge_pad, masked_mean
 from postbc.losses.bet import BeTLoss, focal_loss
 from postbc.losses.diffusion import DiffusionLoss
 from postbc.losses.dppo import DPPOLoss, clip_epsilon_schedule
+from postbc.losses.dsrl import DSRLNALoss, make_dsrl_na, make_dsrl_sac, make_noise_actor
 from postbc.losses.flow import FlowMatchingLoss
 from postbc.losses.regression import GaussianNLLLoss, RegressionLoss
 from postbc.losses.tokens import TokenLoss
@@ -16,6 +17,7 @@ __all__ = [
     "BeTLoss",
     "ChunkBCLoss",
     "DPPOLoss",
+    "DSRLNALoss",
     "DiffusionLoss",
     "FlowMatchingLoss",
     "GaussianNLLLoss",
@@ -24,5 +26,8 @@ __all__ = [
     "clip_epsilon_schedule",
     "edge_pad",
     "focal_loss",
+    "make_dsrl_na",
+    "make_dsrl_sac",
+    "make_noise_actor",
     "masked_mean",
 ]

@@ -3,12 +3,16 @@
 from postbc.train.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from postbc.train.finetune_best_of_n import finetune_best_of_n
 from postbc.train.finetune_dppo import finetune_dppo
+from postbc.train.finetune_dsrl import DSRLUpdater, GaussianNoisePolicy, finetune_dsrl
 from postbc.train.pretrain import ema_decay, pretrain, warmup_cosine
 
 __all__ = [
+    "DSRLUpdater",
+    "GaussianNoisePolicy",
     "ema_decay",
     "finetune_best_of_n",
     "finetune_dppo",
+    "finetune_dsrl",
     "load_checkpoint",
     "pretrain",
     "rng_state",

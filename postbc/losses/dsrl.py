@@ -1,0 +1,528 @@
+"""DSRL losses: noise-space SAC on a frozen diffusion/flow policy, and DSRL-NA (noise aliasing).
+
+Both run on the noise-action env of :class:`~postbc.transforms.noise_to_action.NoiseToAction`
+(Wagenmaker et al. 2025, "Steering Your Diffusion Policy with Latent Space RL"): the action ``w``
+is the frozen policy's initial noise in ``[-b, b]^{H A}``, decoded deterministically into the
+executed chunk ``a = pi_dp(s, w)_{0:h}``.
+
+* **DSRL-SAC** is stock TorchRL :class:`~torchrl.objectives.SACLoss` on that env (no new loss):
+  :func:`make_dsrl_sac` builds the TanhNormal noise actor, LayerNorm + Tanh MLP critics
+  ``Q(s, w)`` and the loss, with a TD(0) discount ``gamma^h`` per chunk decision.
+* **DSRL-NA** (:class:`DSRLNALoss`) uses that many noises alias the same action. An action-space
+  critic ensemble ``Q^A_j(s, a)`` (``j = 1..K``, ``K = 2``) is TD-trained on the executed chunks,
+
+  .. math::
+
+      y = R + \\gamma^{h'} (1 - \\text{term}) \\min_j \\bar Q^A_j\\big(s', \\pi_{dp}(s', w')_{0:h}\\big),
+      \\quad w' \\sim \\pi_W(\\cdot | s'),
+      \\qquad \\mathcal{L}_{Q^A} = \\sum_j \\mathbb{E}\\,(Q^A_j(s, a) - y)^2,
+
+  with ``R`` the chunk's discounted reward sum, ``h'`` its executed length (``("next",
+  "executed_steps")``) and ``bar Q^A`` a Polyak-averaged target (``SoftUpdate``). A noise-space
+  critic ``Q^W(s, w)`` is distilled from it on fresh noise ``w ~ N(0, I)`` (clipped to the box),
+
+  .. math::
+
+      \\mathcal{L}_{Q^W} = \\mathbb{E}_{w \\sim N(0, I)}\\big(Q^W(s, w) - \\operatorname{agg}_j
+      Q^A_j(s, \\pi_{dp}(s, w)_{0:h})\\big)^2 \\qquad (\\operatorname{agg} = \\min \\text{ or mean, no grad}),
+
+  so ``Q^W`` learns from every noise, not only the ones the agent tried. The actor ``pi_W`` (a
+  TanhNormal over the noise box) maximizes ``Q^W`` with a SAC temperature whose target entropy is 0:
+
+  .. math::
+
+      \\mathcal{L}_\\pi = \\mathbb{E}\\big[\\alpha \\log \\pi_W(w|s) - Q^W(s, w)\\big],\\ w \\sim \\pi_W
+      \\qquad \\mathcal{L}_\\alpha = -\\mathbb{E}\\big[\\log\\alpha\\,(\\log \\pi_W(w|s) + \\bar{\\mathcal H})\\big],
+      \\ \\bar{\\mathcal H} = 0.
+
+The action-space TD target carries no entropy bonus: ``Q^A`` values actions, and the noise entropy
+lives in the noise space, where the actor's loss accounts for it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.nn import NormalParamExtractor, TensorDictModule
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.modules.distributions.utils import rsample_and_log_prob
+from torchrl.objectives import LossModule, SACLoss, ValueEstimators
+from torchrl.objectives.utils import _vmap_func, distance_loss
+
+from postbc import keys
+from postbc.transforms.noise_to_action import NoiseToAction, check_noise_policy, decode_executed
+
+AGGREGATES = ("min", "mean")
+
+
+# ------------------------------------------------------------------------------------ builders
+class MLP(nn.Module):
+    """``num_layers`` x (Linear -> LayerNorm -> Tanh) then a Linear head (DSRL's critic architecture).
+
+    Several inputs are concatenated on the last dim first (so a ``ValueOperator`` can pass ``(s, a)``).
+
+    >>> MLP(3, 1, hidden=8, num_layers=2)(torch.zeros(5, 1), torch.zeros(5, 2)).shape
+    torch.Size([5, 1])
+    """
+
+    def __init__(self, in_dim: int, out_dim: int, *, hidden: int = 256, num_layers: int = 3, layer_norm: bool = True):
+        super().__init__()
+        layers: list[nn.Module] = []
+        dim = in_dim
+        for _ in range(num_layers):
+            layers += [nn.Linear(dim, hidden), nn.LayerNorm(hidden) if layer_norm else nn.Identity(), nn.Tanh()]
+            dim = hidden
+        layers.append(nn.Linear(dim, out_dim))
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        x = inputs[0] if len(inputs) == 1 else torch.cat(inputs, -1)  # (*B, sum of input dims)
+        return self.net(x)
+
+
+def find_noise_to_action(env) -> NoiseToAction:
+    """The :class:`NoiseToAction` transform of a transformed env (a ValueError if there is none).
+
+    >>> from postbc.envs.bandit import ContextualBandit
+    >>> find_noise_to_action(ContextualBandit())
+    Traceback (most recent call last):
+    ...
+    ValueError: env has no NoiseToAction transform (transforms: None); append NoiseToAction(policy)
+    """
+    transform = getattr(env, "transform", None)
+    candidates = list(transform) if hasattr(transform, "__iter__") else [transform]
+    for t in candidates:
+        if isinstance(t, NoiseToAction):
+            return t
+    raise ValueError(f"env has no NoiseToAction transform (transforms: {transform}); append NoiseToAction(policy)")
+
+
+def _obs_dim(env, observation_key) -> int:
+    return int(env.observation_spec[observation_key].shape[-1])
+
+
+def make_noise_actor(
+    env,
+    *,
+    hidden: int = 256,
+    num_layers: int = 3,
+    observation_key: NestedKey = keys.OBSERVATION,
+    action_key: NestedKey = keys.ACTION,
+) -> ProbabilisticActor:
+    """TanhNormal actor over the noise box of a :class:`NoiseToAction` env.
+
+    ``s -> (loc, scale)`` by a LayerNorm + Tanh MLP; ``w = b tanh(u)``, ``u ~ N(loc, scale)`` (TorchRL's
+    ``TanhNormal`` with ``low=-b, high=b``). Deterministic mode gives the tanh of the mean, ``b tanh(loc)``.
+    Writes ``action_key`` (the noise), ``"loc"``, ``"scale"`` and ``"action_log_prob"``.
+
+    >>> from torchrl.envs import TransformedEnv
+    >>> from postbc.envs.bandit import ContextualBandit
+    >>> from postbc.modules.diffusion import DiffusionPolicy
+    >>> from postbc.transforms.execute_chunk import ExecuteChunk
+    >>> env = TransformedEnv(ContextualBandit(), ExecuteChunk(1))
+    >>> _ = env.append_transform(NoiseToAction(DiffusionPolicy(2, 2, horizon=3, width=16, num_blocks=1)))
+    >>> actor = make_noise_actor(env, hidden=16, num_layers=1)
+    >>> actor(env.reset())["action"].shape
+    torch.Size([6])
+    """
+    n2a = find_noise_to_action(env)
+    b = n2a.noise_bound
+    net = nn.Sequential(
+        MLP(_obs_dim(env, observation_key), 2 * n2a.noise_dim, hidden=hidden, num_layers=num_layers),
+        NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=1e-4),
+    )
+    module = TensorDictModule(net, in_keys=[observation_key], out_keys=["loc", "scale"])
+    return ProbabilisticActor(
+        module,
+        in_keys=["loc", "scale"],
+        out_keys=[action_key],
+        spec=env.full_action_spec[action_key],
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": -b, "high": b},
+        return_log_prob=True,
+        default_interaction_type=ExplorationType.DETERMINISTIC,
+    )
+
+
+def make_dsrl_sac(
+    env,
+    *,
+    hidden: int = 256,
+    num_layers: int = 3,
+    gamma: float = 0.99,
+    alpha_init: float = 1.0,
+    target_entropy: float | str = "auto",
+    loss_function: str = "l2",
+    observation_key: NestedKey = keys.OBSERVATION,
+) -> tuple[ProbabilisticActor, ValueOperator, SACLoss]:
+    """DSRL-SAC: stock ``SACLoss`` on a :class:`NoiseToAction` env. Returns ``(actor, qvalue, loss)``.
+
+    The critic is ``Q(s, w)`` (LayerNorm + Tanh MLP, 2 copies inside ``SACLoss``); the TD(0) discount
+    of one decision is ``gamma ** h`` (``h = NoiseToAction.action_steps``; exact except for a chunk cut
+    short by a truncation, which the stock estimator cannot see). Pair it with ``SoftUpdate(loss, tau=...)``.
+
+    Example:
+        >>> from torchrl.envs import TransformedEnv
+        >>> from postbc.envs.bandit import ContextualBandit
+        >>> from postbc.modules.diffusion import DiffusionPolicy
+        >>> from postbc.transforms.execute_chunk import ExecuteChunk
+        >>> env = TransformedEnv(ContextualBandit(), ExecuteChunk(1))
+        >>> _ = env.append_transform(NoiseToAction(DiffusionPolicy(2, 2, width=16, num_blocks=1)))
+        >>> actor, qvalue, loss = make_dsrl_sac(env, hidden=16, num_layers=1)
+        >>> sorted(k for k in loss(env.rollout(4, actor)).keys() if k.startswith("loss_"))
+        ['loss_actor', 'loss_alpha', 'loss_qvalue']
+    """
+    n2a = find_noise_to_action(env)
+    actor = make_noise_actor(env, hidden=hidden, num_layers=num_layers, observation_key=observation_key)
+    qnet = MLP(_obs_dim(env, observation_key) + n2a.noise_dim, 1, hidden=hidden, num_layers=num_layers)
+    qvalue = ValueOperator(qnet, in_keys=[observation_key, keys.ACTION], out_keys=["state_action_value"])
+    loss = SACLoss(
+        actor,
+        qvalue,
+        num_qvalue_nets=2,
+        loss_function=loss_function,
+        alpha_init=alpha_init,
+        target_entropy=target_entropy,
+        action_spec=env.full_action_spec[keys.ACTION],
+    )
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma**n2a.action_steps)
+    return actor, qvalue, loss
+
+
+def make_dsrl_na(
+    env,
+    *,
+    hidden: int = 256,
+    num_layers: int = 3,
+    gamma: float = 0.99,
+    alpha_init: float = 1.0,
+    target_entropy: float = 0.0,
+    distill: str = "min",
+    observation_key: NestedKey = keys.OBSERVATION,
+) -> tuple[ProbabilisticActor, ValueOperator, ValueOperator, DSRLNALoss]:
+    """DSRL-NA on a :class:`NoiseToAction` env. Returns ``(actor, action_qvalue, noise_qvalue, loss)``.
+
+    ``Q^A(s, a)`` reads ``[observation, executed_chunk]`` (``[h * A]``), ``Q^W(s, w)`` reads
+    ``[observation, action]`` (``[H * A]``); both are LayerNorm + Tanh MLPs.
+
+    Example:
+        >>> from torchrl.envs import TransformedEnv
+        >>> from postbc.envs.bandit import ContextualBandit
+        >>> from postbc.modules.diffusion import DiffusionPolicy
+        >>> from postbc.transforms.execute_chunk import ExecuteChunk
+        >>> env = TransformedEnv(ContextualBandit(), ExecuteChunk(1))
+        >>> _ = env.append_transform(NoiseToAction(DiffusionPolicy(2, 2, width=16, num_blocks=1)))
+        >>> actor, qa, qw, loss = make_dsrl_na(env, hidden=16, num_layers=1)
+        >>> sorted(k for k in loss(env.rollout(4, actor)).keys() if k.startswith("loss_"))
+        ['loss_actor', 'loss_alpha', 'loss_qvalue_action', 'loss_qvalue_noise']
+    """
+    n2a = find_noise_to_action(env)
+    obs_dim = _obs_dim(env, observation_key)
+    exec_dim = n2a.action_steps * n2a.policy.action_dim
+    actor = make_noise_actor(env, hidden=hidden, num_layers=num_layers, observation_key=observation_key)
+    qa = ValueOperator(
+        MLP(obs_dim + exec_dim, 1, hidden=hidden, num_layers=num_layers),
+        in_keys=[observation_key, n2a.executed_key],
+        out_keys=["state_action_value"],
+    )
+    qw = ValueOperator(
+        MLP(obs_dim + n2a.noise_dim, 1, hidden=hidden, num_layers=num_layers),
+        in_keys=[observation_key, keys.ACTION],
+        out_keys=["state_action_value"],
+    )
+    loss = DSRLNALoss(
+        actor,
+        qa,
+        qw,
+        n2a.policy,
+        action_steps=n2a.action_steps,
+        noise_bound=n2a.noise_bound,
+        gamma=gamma,
+        alpha_init=alpha_init,
+        target_entropy=target_entropy,
+        distill=distill,
+    )
+    if n2a.executed_key != keys.EXECUTED_CHUNK:
+        loss.set_keys(executed_chunk=n2a.executed_key)
+    return actor, qa, qw, loss
+
+
+# ------------------------------------------------------------------------------------ DSRL-NA
+class DSRLNALoss(LossModule):
+    """DSRL with noise aliasing: action critics ``Q^A``, a distilled noise critic ``Q^W``, a noise actor.
+
+    See the module docstring for the four objectives.
+
+    Args:
+        actor_network: a probabilistic actor (TanhNormal over ``[-b, b]^{H A}``) reading the observation
+            and writing the noise under the ``action`` key (e.g. :func:`make_noise_actor`).
+        action_qvalue_network: ``Q^A``, reads ``[observation, executed_chunk]`` and writes
+            ``state_action_value`` ``[*B, 1]``; copied into an ensemble of ``num_qvalue_nets`` with
+            independently re-drawn parameters, plus a target copy (update it with ``SoftUpdate``).
+        noise_qvalue_network: ``Q^W``, reads ``[observation, action]`` and writes ``state_action_value``.
+        policy: the frozen noise policy (``supports_noise``), the same one :class:`NoiseToAction` decodes.
+        action_steps: ``h``, actions executed per decision.
+        noise_bound: ``b`` (the distillation noise is clipped to it).
+        num_qvalue_nets: size ``K`` of the ``Q^A`` ensemble (2).
+        gamma: per-base-step discount; the bootstrap is discounted by ``gamma ** executed_steps``.
+        alpha_init, fixed_alpha, target_entropy: SAC temperature (target entropy 0, as in DSRL-NA).
+        distill: ``"min"`` or ``"mean"`` over the ensemble for the ``Q^W`` target.
+        loss_function: ``"l2"`` (default), ``"smooth_l1"`` or ``"l1"``.
+
+    Keys (``set_keys``): ``observation``, ``action`` (the noise), ``executed_chunk`` (read at
+    ``("next", key)``, also ``Q^A``'s input key), ``executed_steps``, ``reward``, ``terminated`` (read
+    at ``("next", key)``), ``state_action_value``, ``priority`` (written: ``td_error`` of ``Q^A``).
+
+    Output: ``loss_qvalue_action``, ``loss_qvalue_noise``, ``loss_actor``, ``loss_alpha`` and the
+    detached diagnostics ``alpha``, ``entropy``, ``q_action``, ``q_noise``, ``td_target``,
+    ``distill_gap`` (mean |Q^W - target|).
+
+    Example:
+        >>> from postbc.modules.diffusion import DiffusionPolicy
+        >>> policy = DiffusionPolicy(2, 2, horizon=2, width=16, num_blocks=1)
+        >>> net = nn.Sequential(nn.Linear(2, 8), NormalParamExtractor())
+        >>> actor = ProbabilisticActor(
+        ...     TensorDictModule(net, ["observation"], ["loc", "scale"]),
+        ...     in_keys=["loc", "scale"], distribution_class=TanhNormal,
+        ...     distribution_kwargs={"low": -1.5, "high": 1.5}, return_log_prob=True)
+        >>> qa = ValueOperator(MLP(4, 1, hidden=8, num_layers=1), in_keys=["observation", "executed_chunk"],
+        ...                    out_keys=["state_action_value"])
+        >>> qw = ValueOperator(MLP(6, 1, hidden=8, num_layers=1), in_keys=["observation", "action"])
+        >>> loss = DSRLNALoss(actor, qa, qw, policy, action_steps=1)
+        >>> B = 8
+        >>> batch = TensorDict({"observation": torch.randn(B, 2), "action": torch.randn(B, 4).clamp(-1.5, 1.5),
+        ...     "next": {"observation": torch.randn(B, 2), "executed_chunk": torch.rand(B, 2),
+        ...              "reward": -torch.ones(B, 1), "terminated": torch.zeros(B, 1, dtype=torch.bool),
+        ...              "executed_steps": torch.ones(B, 1, dtype=torch.int64)}}, batch_size=[B])
+        >>> out = loss(batch)
+        >>> sum(out[k] for k in out.keys() if k.startswith("loss_")).backward()
+        >>> out["loss_qvalue_action"].shape
+        torch.Size([])
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Tensordict keys of :class:`DSRLNALoss` (change them with ``set_keys``).
+
+        Attributes:
+            observation: the state ``s`` (root and ``("next", ...)``).
+            action: the noise ``w`` the actor writes and the env took.
+            executed_chunk: the executed chunk ``a`` ``[h * A]`` (read at ``("next", key)``; ``Q^A`` input).
+            executed_steps: executed base steps ``h'`` (``("next", key)``), for ``gamma ** h'``.
+            reward, terminated: read at ``("next", key)``.
+            state_action_value: the critics' output key.
+            priority: where the ``Q^A`` TD error is written.
+        """
+
+        observation: NestedKey = keys.OBSERVATION
+        action: NestedKey = keys.ACTION
+        executed_chunk: NestedKey = keys.EXECUTED_CHUNK
+        executed_steps: NestedKey = keys.EXECUTED_STEPS
+        reward: NestedKey = keys.REWARD
+        terminated: NestedKey = keys.TERMINATED
+        state_action_value: NestedKey = "state_action_value"
+        priority: NestedKey = "td_error"
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+    actor_network: TensorDictModule
+    action_qvalue_network: TensorDictModule
+    noise_qvalue_network: TensorDictModule
+    actor_network_params: TensorDictParams
+    action_qvalue_network_params: TensorDictParams
+    noise_qvalue_network_params: TensorDictParams
+    target_actor_network_params: TensorDictParams
+    target_action_qvalue_network_params: TensorDictParams
+    target_noise_qvalue_network_params: TensorDictParams
+    out_keys = [
+        "loss_qvalue_action",
+        "loss_qvalue_noise",
+        "loss_actor",
+        "loss_alpha",
+        "alpha",
+        "entropy",
+        "q_action",
+        "q_noise",
+        "td_target",
+        "distill_gap",
+    ]
+
+    def __init__(
+        self,
+        actor_network: ProbabilisticActor,
+        action_qvalue_network: TensorDictModule,
+        noise_qvalue_network: TensorDictModule,
+        policy,
+        *,
+        action_steps: int,
+        noise_bound: float = 1.5,
+        num_qvalue_nets: int = 2,
+        gamma: float = 0.99,
+        alpha_init: float = 1.0,
+        fixed_alpha: bool = False,
+        target_entropy: float = 0.0,
+        distill: str = "min",
+        loss_function: str = "l2",
+    ) -> None:
+        check_noise_policy(policy)
+        if distill not in AGGREGATES:
+            raise ValueError(f"distill must be one of {AGGREGATES}, got {distill!r}")
+        if not 1 <= int(action_steps) <= policy.horizon:
+            raise ValueError(f"action_steps must be in [1, H={policy.horizon}], got {action_steps}")
+        if not 0.0 <= gamma <= 1.0:
+            raise ValueError(f"gamma must be in [0, 1], got {gamma}")
+        if num_qvalue_nets < 1:
+            raise ValueError(f"num_qvalue_nets must be >= 1, got {num_qvalue_nets}")
+        self._in_keys = None
+        super().__init__()
+        self.convert_to_functional(actor_network, "actor_network")
+        self.convert_to_functional(
+            action_qvalue_network, "action_qvalue_network", num_qvalue_nets, create_target_params=True
+        )
+        self.convert_to_functional(noise_qvalue_network, "noise_qvalue_network")
+        policy.requires_grad_(False)
+        policy.eval()
+        # the frozen decoder is kept out of the module tree: it is not trained, saved or moved with the loss
+        self.__dict__["policy"] = policy
+        self.action_steps, self.noise_bound = int(action_steps), float(noise_bound)
+        self.num_qvalue_nets, self.gamma = int(num_qvalue_nets), float(gamma)
+        self.distill, self.loss_function = distill, loss_function
+        self.fixed_alpha = fixed_alpha
+        log_alpha = torch.tensor(math.log(alpha_init))
+        if fixed_alpha:
+            self.register_buffer("log_alpha", log_alpha)
+        else:
+            self.register_parameter("log_alpha", nn.Parameter(log_alpha))
+        self.register_buffer("target_entropy", torch.tensor(float(target_entropy)))
+        self._vmap_qa = _vmap_func(self.action_qvalue_network, (None, 0), randomness=self.vmap_randomness)
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        self._in_keys = None
+
+    def make_value_estimator(self, value_type=None, **hyperparams):
+        raise NotImplementedError("DSRLNALoss computes its own TD target (gamma ** executed_steps); set gamma=")
+
+    @property
+    def in_keys(self):
+        if self._in_keys is None:
+            k = self.tensor_keys
+            nxt = keys.NEXT
+            self._in_keys = [
+                k.observation,
+                k.action,
+                (nxt, k.observation),
+                (nxt, k.executed_chunk),
+                (nxt, k.executed_steps),
+                (nxt, k.reward),
+                (nxt, k.terminated),
+            ]
+        return self._in_keys
+
+    @property
+    def _alpha(self) -> torch.Tensor:
+        with torch.no_grad():
+            return self.log_alpha.exp()
+
+    def _get(self, tensordict: TensorDictBase, key) -> torch.Tensor:
+        value = tensordict.get(key, None)
+        if value is None:
+            raise KeyError(f"DSRLNALoss: the batch has no {key!r} entry (keys: {list(tensordict.keys(True))})")
+        return value
+
+    def _q_action(self, observation: torch.Tensor, chunk: torch.Tensor, params) -> torch.Tensor:
+        """``Q^A_j(s, a)`` for every ensemble member: ``[K, *B]``."""
+        k = self.tensor_keys
+        td = TensorDict({k.observation: observation, k.executed_chunk: chunk}, batch_size=observation.shape[:-1])
+        return self._vmap_qa(td, params).get(k.state_action_value).squeeze(-1)  # (K, *B)
+
+    def _q_noise(self, observation: torch.Tensor, noise: torch.Tensor, params) -> torch.Tensor:
+        """``Q^W(s, w)``: ``[*B]``."""
+        k = self.tensor_keys
+        td = TensorDict({k.observation: observation, k.action: noise}, batch_size=observation.shape[:-1])
+        with params.to_module(self.noise_qvalue_network):
+            return self.noise_qvalue_network(td).get(k.state_action_value).squeeze(-1)  # (*B,)
+
+    def _actor_sample(self, observation: torch.Tensor, *, reparameterize: bool):
+        k = self.tensor_keys
+        td = TensorDict({k.observation: observation}, batch_size=observation.shape[:-1])
+        with set_exploration_type(ExplorationType.RANDOM), self.actor_network_params.to_module(self.actor_network):
+            dist = self.actor_network.get_dist(td)
+            if not reparameterize:
+                with torch.no_grad():
+                    return rsample_and_log_prob(dist)
+            return rsample_and_log_prob(dist)  # (*B, H*A), (*B,)
+
+    def td_target(self, tensordict: TensorDictBase, next_chunk: torch.Tensor | None = None) -> torch.Tensor:
+        """``y = R + gamma^{h'} (1 - term) min_j target-Q^A_j(s', a')`` ``[*B]`` (no grad).
+
+        ``a' = pi_dp(s', w')_{0:h}`` with ``w' ~ pi_W(.|s')``, unless ``next_chunk`` ``[*B, h*A]`` is given.
+        """
+        k, nxt = self.tensor_keys, keys.NEXT
+        reward = self._get(tensordict, (nxt, k.reward)).squeeze(-1)  # (*B,)
+        terminated = self._get(tensordict, (nxt, k.terminated)).squeeze(-1)
+        steps = self._get(tensordict, (nxt, k.executed_steps)).squeeze(-1)
+        next_obs = self._get(tensordict, (nxt, k.observation))
+        with torch.no_grad():
+            if next_chunk is None:
+                next_noise, _ = self._actor_sample(next_obs, reparameterize=False)
+                next_chunk = decode_executed(self.policy, next_obs, next_noise, self.action_steps)  # (*B, h*A)
+            next_q = self._q_action(next_obs, next_chunk, self.target_action_qvalue_network_params).min(0).values
+            discount = torch.pow(torch.as_tensor(self.gamma, dtype=next_q.dtype), steps.to(next_q.dtype))
+            return reward.to(next_q.dtype) + discount * (~terminated.bool()).to(next_q.dtype) * next_q
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        k, nxt = self.tensor_keys, keys.NEXT
+        observation = self._get(tensordict, k.observation)
+        noise = self._get(tensordict, k.action)
+        chunk = self._get(tensordict, (nxt, k.executed_chunk))
+        next_obs = self._get(tensordict, (nxt, k.observation))
+
+        # one batched decode (2B rows) for the TD target's next chunk and the distillation chunk
+        with torch.no_grad():
+            next_noise, _ = self._actor_sample(next_obs, reparameterize=False)  # (*B, H*A)
+            w = torch.randn_like(noise).clamp(-self.noise_bound, self.noise_bound)  # w ~ N(0, I) in the box
+            both = decode_executed(
+                self.policy, torch.cat([next_obs, observation], 0), torch.cat([next_noise, w], 0), self.action_steps
+            )  # (2B, h*A)
+            next_chunk, chunk_w = both.split(observation.shape[0], 0)  # (B, h*A) each
+
+        # Q^A: TD on the executed chunks
+        target = self.td_target(tensordict, next_chunk)  # (*B,)
+        q_pred = self._q_action(observation, chunk, self.action_qvalue_network_params)  # (K, *B)
+        loss_qa = distance_loss(q_pred, target.expand_as(q_pred), loss_function=self.loss_function).sum(0).mean()
+        tensordict.set(k.priority, (q_pred.detach() - target).abs().max(0).values)
+
+        # Q^W: distill Q^A over the fresh noise w
+        with torch.no_grad():
+            q_w_all = self._q_action(observation, chunk_w, self.action_qvalue_network_params)  # (K, *B)
+            distill_target = q_w_all.min(0).values if self.distill == "min" else q_w_all.mean(0)
+        q_noise = self._q_noise(observation, w, self.noise_qvalue_network_params)
+        loss_qw = distance_loss(q_noise, distill_target, loss_function=self.loss_function).mean()
+
+        # actor: maximize Q^W (its parameters detached) with a SAC temperature
+        w_pi, log_prob = self._actor_sample(observation, reparameterize=True)
+        q_pi = self._q_noise(observation, w_pi, self.noise_qvalue_network_params.detach())
+        loss_actor = (self._alpha * log_prob - q_pi).mean()
+        loss_alpha = -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean()
+
+        return TensorDict(
+            {
+                "loss_qvalue_action": loss_qa,
+                "loss_qvalue_noise": loss_qw,
+                "loss_actor": loss_actor,
+                "loss_alpha": loss_alpha,
+                "alpha": self._alpha,
+                "entropy": -log_prob.detach().mean(),
+                "q_action": q_pred.detach().mean(),
+                "q_noise": q_noise.detach().mean(),
+                "td_target": target.mean(),
+                "distill_gap": (q_noise.detach() - distill_target).abs().mean(),
+            },
+            batch_size=[],
+        )

@@ -1,0 +1,349 @@
+"""DSRL: the noise-action env, DSRL-NA's targets, the finetuning loop, exact resume, and that it learns."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torchrl.data import Bounded
+from torchrl.envs import SerialEnv, TransformedEnv
+from torchrl.envs.utils import check_env_specs
+from torchrl.record.loggers import CSVLogger
+
+from postbc.data import demo_buffer
+from postbc.envs.bandit import ContextualBandit
+from postbc.evaluate import evaluate
+from postbc.losses.diffusion import DiffusionLoss
+from postbc.losses.dsrl import DSRLNALoss, find_noise_to_action, make_dsrl_na, make_dsrl_sac
+from postbc.modules.diffusion import DiffusionPolicy
+from postbc.modules.flow import FlowPolicy
+from postbc.modules.regression import RegressionPolicy
+from postbc.train.finetune_dsrl import (
+    DSRLUpdater,
+    GaussianNoisePolicy,
+    finetune_dsrl,
+    load_dsrl_checkpoint,
+    make_replay_buffer,
+    save_dsrl_checkpoint,
+)
+from postbc.train.pretrain import pretrain
+from postbc.transforms.execute_chunk import ExecuteChunk
+from postbc.transforms.noise_to_action import NoiseToAction
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Tiny networks: one intra-op thread is faster and immune to oversubscription on a shared box."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def noise_env(policy, h, *, max_steps=4, radius=0.15, configs=None, seed=0, bound=1.5):
+    env = TransformedEnv(
+        ContextualBandit(max_steps=max_steps, radius=radius, configs=configs, seed=seed), ExecuteChunk(h)
+    )
+    env.append_transform(NoiseToAction(policy, noise_bound=bound))
+    return env
+
+
+# ------------------------------------------------------------------------------------ the env
+@pytest.mark.parametrize("family", [DiffusionPolicy, FlowPolicy])
+def test_noise_env_specs_and_same_noise_same_action(family):
+    torch.manual_seed(0)
+    policy = family(2, 2, horizon=3, width=16, num_blocks=1)
+    env = noise_env(policy, 2, max_steps=5)
+    check_env_specs(env)
+    spec = env.action_spec
+    assert isinstance(spec, Bounded) and spec.shape == (6,)
+    assert torch.all(spec.space.low == -1.5) and torch.all(spec.space.high == 1.5)
+    assert find_noise_to_action(env).action_steps == 2
+    td = env.reset()
+    td["action"] = torch.randn(6)
+    a = env.step(td.clone())["next", "executed_chunk"]
+    b = env.step(td.clone())["next", "executed_chunk"]
+    assert torch.equal(a, b)  # same state + same noise -> bit-identical executed chunk
+    ref = policy.decode(td["observation"], td["action"].reshape(3, 2))[:2].reshape(4)  # (h*A,)
+    assert torch.equal(a, ref)
+
+
+def test_rollout_executed_chunk_matches_decode_and_bounds():
+    torch.manual_seed(1)
+    policy = DiffusionPolicy(2, 2, horizon=3, width=16, num_blocks=1)
+    env = noise_env(policy, 2, max_steps=5)
+    env.set_seed(0)
+    # noise far outside the box: it is clipped to [-1.5, 1.5] before decoding
+    wide = TensorDictModule(lambda obs: 4 * torch.randn(6), in_keys=["observation"], out_keys=["action"])
+    td = env.rollout(20, wide, break_when_any_done=False)
+    noise = td["action"].clamp(-1.5, 1.5)
+    for i in range(td.shape[0]):
+        ref = policy.decode(td["observation"][i], noise[i].reshape(3, 2))[:2].reshape(4)
+        assert torch.equal(td["next", "executed_chunk"][i], ref)
+    assert td["next", "executed_chunk"].abs().max() <= 1.0  # inside the base action box
+    # a chunk cut short by the episode end still records its chunk
+    assert (td["next", "executed_steps"] == 1).any() and (td["next", "executed_steps"] == 2).any()
+
+
+def test_noise_to_action_outside_a_serial_env_decodes_all_envs_in_one_batch():
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(2, 2, horizon=3, width=16, num_blocks=1)
+    env = TransformedEnv(
+        SerialEnv(3, lambda: TransformedEnv(ContextualBandit(max_steps=3), ExecuteChunk(2))), NoiseToAction(policy)
+    )
+    check_env_specs(env)
+    assert env.action_spec.shape == (3, 6) and find_noise_to_action(env).action_steps == 2
+    td = env.rollout(4, break_when_any_done=False)  # (3, 4)
+    ref = policy.decode(td["observation"], td["action"].unflatten(-1, (3, 2)))[..., :2, :].flatten(-2)  # (3, 4, 4)
+    torch.testing.assert_close(td["next", "executed_chunk"], ref, rtol=0, atol=1e-6)
+
+
+def test_rejects_policies_without_noise_and_freezes_the_policy():
+    with pytest.raises(TypeError, match="supports_noise"):
+        NoiseToAction(RegressionPolicy(2, 2, width=8, num_blocks=1))
+    policy = DiffusionPolicy(2, 2, horizon=2, width=16, num_blocks=1)
+    env = noise_env(policy, 2)
+    env.train()
+    assert not policy.training and not any(p.requires_grad for p in policy.parameters())
+    with pytest.raises(ValueError, match="action_steps"):
+        NoiseToAction(policy, action_steps=3)
+
+
+# ------------------------------------------------------------------------------------ DSRL-NA
+def _na_batch(B=6, h=2, gamma_steps=(1, 2, 3, 1, 2, 3)):
+    g = torch.Generator().manual_seed(0)
+    return TensorDict(
+        {
+            "observation": torch.randn(B, 2, generator=g),
+            "action": torch.randn(B, 6, generator=g).clamp(-1.5, 1.5),
+            "next": {
+                "observation": torch.randn(B, 2, generator=g),
+                "executed_chunk": torch.rand(B, 2 * h, generator=g) * 2 - 1,
+                "reward": torch.tensor([[-1.0], [-2.0], [0.0], [-1.0], [-0.5], [-3.0]]),
+                "terminated": torch.tensor([[False], [False], [False], [True], [False], [True]]),
+                "executed_steps": torch.tensor(gamma_steps).reshape(B, 1),
+            },
+        },
+        batch_size=[B],
+    )
+
+
+def test_na_td_target_discounts_the_bootstrap_by_gamma_h():
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(2, 2, horizon=3, width=16, num_blocks=1)
+    env = noise_env(policy, 2)
+    _, _, _, loss = make_dsrl_na(env, hidden=8, num_layers=1, gamma=0.9)
+    # make every target critic output the constant c: zero last-layer weights, bias c
+    c = -5.0
+    with torch.no_grad():
+        last = loss.target_action_qvalue_network_params["module", "net", "3"]
+        last["weight"].zero_()
+        last["bias"].fill_(c)
+    batch = _na_batch()
+    y = loss.td_target(batch)
+    r = batch["next", "reward"].squeeze(-1)
+    steps = batch["next", "executed_steps"].squeeze(-1).float()
+    not_term = (~batch["next", "terminated"].squeeze(-1)).float()
+    expected = r + 0.9**steps * not_term * c
+    torch.testing.assert_close(y, expected, rtol=0, atol=1e-6)
+    # hand-checked rows: -1 + 0.9 * -5, -2 + 0.81 * -5, 0 + 0.729 * -5, terminated: -1
+    torch.testing.assert_close(y[:4], torch.tensor([-5.5, -6.05, -3.645, -1.0]), rtol=0, atol=1e-5)
+
+
+def test_na_losses_reach_only_their_parameters_and_keys():
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(2, 2, horizon=3, width=16, num_blocks=1)
+    env = noise_env(policy, 2)
+    _, _, _, loss = make_dsrl_na(env, hidden=8, num_layers=1)
+    batch = _na_batch()
+    before = batch.clone()
+    groups = {
+        "loss_actor": "actor_network_params",
+        "loss_qvalue_action": "action_qvalue_network_params",
+        "loss_qvalue_noise": "noise_qvalue_network_params",
+        "loss_alpha": "log_alpha",
+    }
+    for name, owner in groups.items():
+        loss.zero_grad(set_to_none=True)
+        loss(batch.clone())[name].backward()
+        for pname, p in loss.named_parameters():
+            has = p.grad is not None and p.grad.abs().sum() > 0
+            assert has == pname.startswith(owner), (name, pname)
+    out = loss(batch)
+    assert {"loss_qvalue_action", "loss_qvalue_noise", "loss_actor", "loss_alpha", "alpha", "entropy"} <= set(
+        out.keys()
+    )
+    for key in before.keys(True, True):
+        assert torch.equal(before[key], batch[key])  # only "td_error" is added
+    loss.set_keys(executed_chunk="chunk")
+    with pytest.raises(KeyError, match="chunk"):
+        loss(batch)
+    with pytest.raises(ValueError, match="distill"):
+        DSRLNALoss(
+            loss.actor_network,
+            loss.action_qvalue_network,
+            loss.noise_qvalue_network,
+            policy,
+            action_steps=1,
+            distill="max",
+        )
+
+
+def test_gaussian_warmup_policy_is_clipped_standard_normal():
+    td = TensorDict(observation=torch.zeros(20000, 2), batch_size=[20000])
+    w = GaussianNoisePolicy(3, noise_bound=1.5, generator=torch.Generator().manual_seed(0))(td)["action"]
+    assert w.shape == (20000, 3) and w.abs().max() <= 1.5
+    assert w.mean().abs() < 0.02 and 0.88 < w.std() < 0.93  # std of N(0,1) clipped at 1.5: 0.904
+    assert 0.12 < (w.abs() == 1.5).float().mean() < 0.15  # P(|z| > 1.5) = 0.134
+
+
+# ------------------------------------------------------------------------------------ exact resume
+@pytest.mark.parametrize("kind", ["sac", "na"])
+def test_checkpoint_reproduces_the_next_update_bit_exactly(tmp_path, kind):
+    def build(seed):
+        torch.manual_seed(0)  # the frozen pretrained policy is the same artifact (it is not in the checkpoint)
+        policy = DiffusionPolicy(2, 2, horizon=2, width=16, num_blocks=1)
+        torch.manual_seed(seed)
+        env = noise_env(policy, 2)
+        parts = (
+            make_dsrl_sac(env, hidden=16, num_layers=1) if kind == "sac" else make_dsrl_na(env, hidden=16, num_layers=1)
+        )
+        actor, loss = parts[0], parts[-1]
+        return env, actor, loss, DSRLUpdater(loss, lr=1e-3), make_replay_buffer(1000, 32, seed=seed)
+
+    env, actor, loss, updater, buffer = build(0)
+    with torch.no_grad():
+        buffer.extend(env.rollout(64, actor, break_when_any_done=False))
+    for _ in range(3):
+        updater.update(buffer.sample())
+    path = tmp_path / "dsrl.pt"
+    save_dsrl_checkpoint(path, loss=loss, updater=updater, buffer=buffer, counters={"env_steps": 7})
+    updater.update(buffer.sample())
+    expected = {k: v.clone() for k, v in loss.state_dict().items()}
+
+    env2, actor2, loss2, updater2, buffer2 = build(1)  # fresh objects, other weights
+    assert load_dsrl_checkpoint(path, loss=loss2, updater=updater2, buffer=buffer2) == {"env_steps": 7}
+    assert len(buffer2) == len(buffer)
+    updater2.update(buffer2.sample())
+    got = loss2.state_dict()
+    assert set(got) == set(expected)
+    for k, v in expected.items():
+        assert torch.equal(got[k], v), k
+    # the actor the collector runs shares the loss's parameters
+    td = TensorDict(observation=torch.zeros(2), batch_size=[])
+    assert torch.equal(actor2(td.clone())["loc"], actor(td.clone())["loc"])
+
+
+def test_finetune_loop_counts_steps_and_resumes(tmp_path):
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(2, 2, horizon=3, width=16, num_blocks=1)
+    make = lambda configs, seed: noise_env(policy, 2, max_steps=4, configs=configs, seed=seed)  # noqa: E731
+    env, eval_env = make(None, 0), make(list(range(1000, 1010)), 1)
+    actor, _, loss = make_dsrl_sac(env, hidden=16, num_layers=1)
+    path = tmp_path / "loop.pt"
+    kwargs = dict(
+        total_steps=64,
+        warmup_steps=16,
+        utd_ratio=0.5,
+        batch_size=16,
+        frames_per_batch=4,
+        eval_every=32,
+        eval_episodes=2,
+        checkpoint=path,
+        progress=False,
+    )
+    logger = CSVLogger("dsrl", log_dir=str(tmp_path))
+    first = finetune_dsrl(env, eval_env, actor, loss, stop_after=32, logger=logger, **kwargs)
+    assert (tmp_path / "dsrl" / "scalars" / "eval_success_rate.csv").exists() or any(
+        "success_rate" in p.name for p in (tmp_path / "dsrl").rglob("*")
+    )
+    assert first["stopped"] and 32 <= first["env_steps"] < 40 and first["decisions"] < first["env_steps"]
+    assert 0 < first["grad_steps"] <= 0.5 * (first["env_steps"] - 16) + 4
+    assert [c["env_steps"] for c in first["curve"]][0] == 0
+    torch.manual_seed(123)
+    actor2, _, loss2 = make_dsrl_sac(env, hidden=16, num_layers=1)
+    second = finetune_dsrl(env, eval_env, actor2, loss2, **kwargs)
+    assert second["resumed_from"] == first["env_steps"] and not second["stopped"]
+    assert second["env_steps"] >= 64 and second["grad_steps"] > first["grad_steps"]
+    steps = [c["env_steps"] for c in second["curve"]]
+    assert steps[: len(first["curve"])] == [c["env_steps"] for c in first["curve"]] and steps[-1] == second["env_steps"]
+
+
+# ------------------------------------------------------------------------------------ it learns
+RADIUS = 0.25
+
+
+def _bandit_demos(n=400, good_fraction=0.15, seed=0):
+    """Demos whose actions are 85% in a wrong mode (the disc mirrored through the origin), 15% in the disc."""
+    g = torch.Generator().manual_seed(seed)
+    theta = torch.rand(n, generator=g) * 2 * math.pi
+    obs = torch.stack([theta.cos(), theta.sin()], -1)  # (n, 2)
+    target = ContextualBandit(radius=RADIUS).target(obs)
+    good = torch.rand(n, generator=g) < good_fraction
+    centre = torch.where(good[:, None], target, -target)
+    r, phi = 0.5 * RADIUS * torch.rand(n, generator=g).sqrt(), torch.rand(n, generator=g) * 2 * math.pi
+    action = centre + torch.stack([r * phi.cos(), r * phi.sin()], -1)  # (n, 2)
+    return TensorDict(observation=obs, action=action, episode=torch.arange(n), batch_size=[n])
+
+
+@pytest.fixture(scope="module")
+def weak_policy(_one_thread):
+    torch.manual_seed(0)  # one thread (the module's _one_thread fixture): float sums differ across thread counts
+    policy = DiffusionPolicy(2, 2, horizon=1, width=64, num_blocks=1)
+    buffer = demo_buffer(_bandit_demos(), batch_size=128, horizon=1, seed=0)
+    pretrain(DiffusionLoss(policy), buffer, steps=1500, lr=1e-3, progress=False)
+    return policy
+
+
+EVAL_CONFIGS = list(range(10_000, 10_200))
+
+
+
+
+@pytest.mark.parametrize(
+    ("kind", "budget", "threshold"), [("sac", 600, 0.6), pytest.param("na", 800, 0.4, marks=pytest.mark.slow)]
+)
+def test_dsrl_improves_a_weak_pretrained_policy(weak_policy, kind, budget, threshold):
+    """1-step bandit, H = h = 1, disc radius 0.25; demos 85% in the mirrored (wrong) mode.
+
+    Measured here (seeds fixed, 1 thread): pretrained 0.03-0.065 (varies with the eval noise draw);
+    DSRL-SAC after 600 env steps (400 updates) 0.755-0.89; DSRL-NA after 800 env steps 0.47-0.55
+    (0.57 after 1200, 0.9 after 600 with a 0.14 pretrained policy). 200 eval episodes: binomial
+    sd <= 0.035: SAC's threshold 0.6 leaves >= 4 sd; NA's 0.4 only ~2 sd (NA learns slower on this
+    bandit, hence marked slow: `pytest -m slow`). Both also require +0.3 over the pretrained rate.
+    """
+    torch.manual_seed(0)  # evaluate draws the policy's noise from the global RNG
+    pretrained = evaluate(
+        weak_policy, ContextualBandit(radius=RADIUS, configs=EVAL_CONFIGS, seed=1), 200, progress=False
+    )
+    torch.manual_seed(0)
+    env = noise_env(weak_policy, 1, max_steps=1, radius=RADIUS, seed=0)
+    eval_env = noise_env(weak_policy, 1, max_steps=1, radius=RADIUS, configs=EVAL_CONFIGS, seed=1)
+    if kind == "sac":
+        actor, _, loss = make_dsrl_sac(env, hidden=64, num_layers=2, gamma=0.0, target_entropy=0.0, alpha_init=0.1)
+    else:
+        actor, _, _, loss = make_dsrl_na(env, hidden=64, num_layers=2, gamma=0.0, alpha_init=0.1)
+    out = finetune_dsrl(
+        env,
+        eval_env,
+        actor,
+        loss,
+        total_steps=budget,
+        warmup_steps=200,
+        utd_ratio=1.0,
+        batch_size=128,
+        frames_per_batch=16,
+        lr=1e-3,
+        eval_episodes=200,
+        progress=False,
+    )
+    finetuned = out["final"]["success_rate"]
+    print(f"DSRL-{kind}: pretrained {pretrained['success_rate']:.3f} -> finetuned {finetuned:.3f}")
+    assert pretrained["success_rate"] <= 0.25, pretrained["success_rate"]
+    assert finetuned >= threshold and finetuned >= pretrained["success_rate"] + 0.3, (
+        pretrained["success_rate"],
+        finetuned,
+    )
