@@ -23,8 +23,9 @@ Metrics on held-out contexts (never a demo context), per half of the circle:
   Best-of-N), and the Q-ranked Best-of-N policy is evaluated on the held-out contexts after each round
   (success vs env steps, and its area under the curve).
 
-Run ``python -m recipes.coverage_toy --help`` from the repo root. Results are written per seed (a stopped run resumes) and
-summarised as mean with a 95% bootstrap interval over seeds, plus the paired PostBC - BC difference.
+Run ``python -m recipes.coverage_toy --help`` from the repo root. Results are written per seed (a stopped
+run resumes) and summarised as mean with a 95% bootstrap interval over seeds, plus the paired
+PostBC - BC difference.
 """
 
 from __future__ import annotations

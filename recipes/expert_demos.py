@@ -1,8 +1,8 @@
 """Collect noisy expert demos, save them, and evaluate the experts on held-out configurations.
 
-Run ``python -m recipes.expert_demos --help`` from the repo root for the options. Demos come from the "demo" configuration pool
-and the evaluation from the disjoint "eval" pool, so the table measures the expert, not a replay
-of its own demonstrations.
+Run ``python -m recipes.expert_demos --help`` from the repo root for the options. Demos come from the
+"demo" configuration pool and the evaluation from the disjoint "eval" pool, so the table measures the
+expert, not a replay of its own demonstrations.
 """
 
 from __future__ import annotations
