@@ -267,7 +267,7 @@ def plot(summary: dict, best_of: int, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4), sharey=True)
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.8), sharey=True)
     width = 0.26
     for ax, metric, title in zip(
         axes, ("success", f"best_of_{best_of}"), ("pretrained success", f"best-of-{best_of} success (true reward)")
@@ -281,8 +281,9 @@ def plot(summary: dict, best_of: int, path: Path) -> None:
         ax.set_title(title)
         ax.set_ylim(0, 1)
     axes[0].set_ylabel(f"held-out contexts, {summary['num_seeds']} seeds")
-    axes[1].legend(loc="upper left")
-    fig.tight_layout()
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=len(METHODS), frameon=False)
+    fig.tight_layout(rect=(0, 0.08, 1, 1))
     fig.savefig(path, dpi=120)
 
 
