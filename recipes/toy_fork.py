@@ -1,0 +1,482 @@
+"""toy/fork: which policy families keep both routes around the obstacle, and which average into it?
+
+``toy/fork`` (:mod:`postbc.envs.fork`) has one decision point F = (0, -0.27) right below a diamond
+obstacle. The expert leaves F along (-1, 1) or (+1, 1), 50/50 per episode; the average of the two,
+(0, 1), hits the obstacle's lower apex in one step. A policy that models the action distribution
+keeps both routes; one that regresses the conditional mean averages them at F.
+
+Every family below is trained on the *same* demonstrations (``--demos`` expert episodes, noise 0,
+configurations from the "demo" pool), with the same normalizer, chunk length and update budget
+(``--steps``; tokens get ``--token-steps``, its updates being ~5x dearer):
+
+* diffusion (DDIM), flow matching (Euler), BeT (k-means bins + offsets), tokens (autoregressive
+  uniform bins) and MSE regression.
+
+Metrics, per family:
+
+* closed loop on held-out "eval" configurations (``--eval-episodes``, chunks executed receding-horizon:
+  ``--action-steps`` of every ``--horizon``-step chunk, then a new query): success with a Wilson 95%
+  interval, collision and timeout rates, and the route split among successes (left share, by
+  :func:`postbc.envs.fork.route_of`);
+* open loop at the fork state: ``--fork-samples`` first actions of sampled chunks at F, classified
+  left / averaged / right by :func:`postbc.envs.fork.fork_action_histogram` (|a_x| <= 0.5 is "averaged").
+
+Outputs in ``--out`` (default ``runs/toy_fork``): one ``<family>.json`` per finished family (a stopped
+run resumes and skips them), ``toy_fork.json`` (all results), ``toy_fork_histogram.png`` (fork-action
+histogram) and ``toy_fork_trajectories.png`` (sampled closed-loop trajectories, one panel per family).
+``--publish`` copies the JSON and both PNGs to ``recipes/results/``.
+
+Run::
+
+    RL_LOGGING_LEVEL=WARNING .venv/bin/python -m recipes.toy_fork --publish
+
+Measured wall time of the defaults: 20.5 minutes on 2 CPU cores shared with other jobs (load average
+~9): tokens 19 minutes in one worker (3000 updates at ~2.6/s), the other four families 18 minutes in the
+other (4000 updates each at 14-23/s). Measured on the same box at load ~5, one tokens update took 0.11 s
+and one diffusion update 0.027 s, so an idle 2-core machine should need roughly half that.
+
+Budget caveat (measured, seed 0, 100 eval episodes): 4000 updates do not fully converge diffusion. With
+``--steps 8000`` it reaches success 0.92 [0.85, 0.96] (collision 0.08, left share 0.41, fork actions
+0.34 / 0.28 / 0.39) against 0.72 [0.62, 0.80] at the default 4000, and its loss falls from 0.024 to 0.014.
+BeT likewise: 0.82 [0.73, 0.88] (collision 0.15, timeout 0.03, left share 0.51) at 8000 against 0.55 at
+4000. The default stays at 4000 to keep the run near 15 minutes on shared cores; raise it when time allows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import shutil
+import time
+from collections import deque
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import step_mdp
+from tqdm.auto import tqdm
+
+from postbc import keys
+from postbc.data import Normalizer, collect_demos, demo_buffer
+from postbc.data.buffers import chunk_demos
+from postbc.envs import config_pool, make_env, make_expert
+from postbc.envs import fork as F
+from postbc.evaluate import wilson_interval
+from postbc.losses import BeTLoss, DiffusionLoss, FlowMatchingLoss, RegressionLoss, TokenLoss
+from postbc.modules import BeTPolicy, DiffusionPolicy, FlowPolicy, RegressionPolicy, TokenPolicy
+from postbc.train import pretrain
+
+ENV = "toy/fork"
+FAMILIES = ("diffusion", "flow", "bet", "tokens", "regression")
+PUBLISH_DIR = Path(__file__).parent / "results"
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    # data
+    p.add_argument("--demos", type=int, default=100, help="expert demo episodes (noise 0, 'demo' configs)")
+    p.add_argument("--seed", type=int, default=0, help="seeds the demos, the training and the evaluation")
+    # shared policy / training settings
+    p.add_argument("--families", nargs="+", default=list(FAMILIES), choices=FAMILIES, help="families to run")
+    p.add_argument("--horizon", type=int, default=8, help="action chunk length H (ENVS_NOTES 6a: H=8)")
+    p.add_argument("--action-steps", type=int, default=4, help="actions executed per chunk before re-querying")
+    p.add_argument("--steps", type=int, default=4000, help="pretraining updates per family (to convergence)")
+    p.add_argument(
+        "--token-steps",
+        type=int,
+        default=3000,
+        help="updates of the tokens family (one of its steps costs ~5x an MLP step on CPU)",
+    )
+    p.add_argument("--batch-size", type=int, default=256, help="chunks per update")
+    p.add_argument("--width", type=int, default=256, help="hidden width of the MLP families (diffusion, flow, MSE)")
+    p.add_argument("--num-blocks", type=int, default=3, help="residual blocks of the MLP families")
+    p.add_argument("--lr-mlp", type=float, default=1e-3, help="AdamW lr of the MLP families")
+    # transformer families (BeT, tokens)
+    p.add_argument("--tf-width", type=int, default=64, help="transformer width (BeT, tokens)")
+    p.add_argument("--tf-depth", type=int, default=2, help="transformer layers (BeT, tokens)")
+    p.add_argument("--lr-tf", type=float, default=5e-4, help="AdamW lr of the transformer families")
+    p.add_argument("--bet-bins", type=int, default=16, help="BeT k-means bins over the flattened chunk")
+    p.add_argument("--bet-history", type=int, default=1, help="BeT observation history To")
+    p.add_argument("--token-bins", type=int, default=32, help="uniform bins per action entry (tokens)")
+    # samplers
+    p.add_argument("--ddim-steps", type=int, default=8, help="DDIM steps of the diffusion policy (eta 0)")
+    p.add_argument("--flow-steps", type=int, default=10, help="Euler steps of the flow policy")
+    # evaluation
+    p.add_argument("--eval-episodes", type=int, default=100, help="closed-loop episodes on 'eval' configs")
+    p.add_argument("--fork-samples", type=int, default=400, help="open-loop action samples at the fork state")
+    p.add_argument("--plot-trajectories", type=int, default=30, help="closed-loop trajectories drawn per family")
+    # running
+    p.add_argument("--workers", type=int, default=2, help="processes, one family each at a time, 1 torch thread")
+    p.add_argument("--out", type=Path, default=Path("runs/toy_fork"), help="output directory")
+    p.add_argument("--publish", action="store_true", help="copy the JSON and PNGs to recipes/results/")
+    p.add_argument("--no-progress", action="store_true", help="no tqdm bars")
+    return p.parse_args(argv)
+
+
+# ----------------------------------------------------------------------------------------------- data
+def make_demos(args) -> TensorDict:
+    """``args.demos`` noise-free expert episodes from the "demo" configuration pool (both routes, 50/50)."""
+    env = make_env(ENV, seed=args.seed, configs=config_pool(ENV, "demo", args.demos))
+    expert = make_expert(ENV, noise_std=0.0, seed=args.seed)
+    return collect_demos(env, expert, args.demos, seed=args.seed, progress=not args.no_progress)
+
+
+def fork_observations(demos: TensorDict, args, obs_history: int) -> torch.Tensor:
+    """Observations at the fork state F, one per demo that passes F: ``[M, D]`` or ``[M, To, D]``.
+
+    With a history, each is the expert's own approach to F (the trunk both routes share), so the
+    open-loop test asks the question the closed loop asks.
+    """
+    rows = chunk_demos(demos, args.horizon, obs_history=obs_history)
+    obs = rows[keys.OBSERVATION]  # (N, D) or (N, To, D)
+    last = obs if obs.ndim == 2 else obs[:, -1]  # (N, D)
+    at_fork = (last - torch.tensor(F.FORK_STATE)).norm(dim=-1) < 1e-6  # the expert lands exactly on F
+    if not at_fork.any():
+        raise RuntimeError("no demo transition lies at the fork state")
+    return obs[at_fork]
+
+
+# ----------------------------------------------------------------------------------------------- families
+def build(name: str, args, normalizer: Normalizer, demos: TensorDict):
+    """(policy, loss, lr, obs_history) of family ``name``; every policy gets the same H and normalizer."""
+    common = dict(horizon=args.horizon, normalizer=normalizer)
+    mlp = dict(width=args.width, num_blocks=args.num_blocks)
+    tf = dict(width=args.tf_width, depth=args.tf_depth)
+    if name == "diffusion":
+        policy = DiffusionPolicy(2, 2, num_inference_steps=args.ddim_steps, **common, **mlp)
+        return policy, DiffusionLoss(policy), args.lr_mlp, 1
+    if name == "flow":
+        policy = FlowPolicy(2, 2, num_steps=args.flow_steps, **common, **mlp)
+        return policy, FlowMatchingLoss(policy), args.lr_mlp, 1
+    if name == "regression":
+        policy = RegressionPolicy(2, 2, **common, **mlp)
+        return policy, RegressionLoss(policy), args.lr_mlp, 1
+    if name == "tokens":
+        policy = TokenPolicy(2, 2, num_bins=args.token_bins, **common, **tf)
+        return policy, TokenLoss(policy), args.lr_tf, 1
+    if name == "bet":
+        policy = BeTPolicy(2, 2, obs_history=args.bet_history, num_bins=args.bet_bins, **common, **tf)
+        rows = chunk_demos(demos, args.horizon)
+        policy.fit_bins(rows[keys.ACTION], rows[keys.ACTION_IS_PAD], seed=args.seed)  # k-means, explicitly, once
+        return policy, BeTLoss(policy), args.lr_tf, args.bet_history
+    raise ValueError(f"unknown family {name!r}; known: {FAMILIES}")
+
+
+# ----------------------------------------------------------------------------------------------- evaluation
+def rollout(env, policy, *, action_steps: int, obs_history: int) -> dict:
+    """One closed-loop episode, chunks executed receding-horizon (as :func:`postbc.evaluate` does).
+
+    Returns the positions visited (start included), success, collision and the route taken.
+    """
+    td = env.reset()
+    history = deque([td[keys.OBSERVATION]] * obs_history, maxlen=obs_history)  # padded by the first obs
+    path, success, collision, t = [td[keys.OBSERVATION]], False, False, 0
+    chunk = None
+    while True:
+        if t % action_steps == 0:
+            query = td.exclude(keys.ACTION)  # keeps "is_init" (the expert draws its route from it)
+            if obs_history > 1:
+                query.set(keys.OBSERVATION, torch.stack(list(history)))  # (To, D)
+            chunk = policy(query)[keys.ACTION]  # (H, A); (A,) for a one-step policy
+            chunk = chunk.unsqueeze(0) if chunk.ndim == 1 else chunk
+        td.set(keys.ACTION, chunk[t % action_steps])
+        td = env.step(td)
+        nxt = td[keys.NEXT]
+        path.append(nxt[keys.OBSERVATION])
+        history.append(nxt[keys.OBSERVATION])
+        success |= bool(nxt[keys.SUCCESS].any())
+        collision |= bool(nxt["collision"].any())
+        t += 1
+        if bool(nxt[keys.DONE].any()):
+            break
+        td = step_mdp(td)
+    path = torch.stack(path)  # (T+1, 2)
+    return {"path": path, "success": success, "collision": collision, "route": F.route_of(path)}
+
+
+def closed_loop(policy, args, *, obs_history: int, desc: str) -> dict:
+    """Success (Wilson 95%), collision / timeout rates and the route split over the eval configurations."""
+    env = make_env(ENV, seed=args.seed, configs=config_pool(ENV, "eval", args.eval_episodes))
+    env.set_seed(args.seed)
+    episodes = []
+    with torch.no_grad():
+        for _ in tqdm(range(args.eval_episodes), desc=f"{desc}: eval", disable=args.no_progress, leave=False):
+            episodes.append(rollout(env, policy, action_steps=args.action_steps, obs_history=obs_history))
+    n = len(episodes)
+    succ = [e for e in episodes if e["success"]]
+    coll = sum(e["collision"] for e in episodes)
+    left = sum(e["route"] == F.LEFT for e in succ)
+    return {
+        "episodes": n,
+        "success": len(succ) / n,
+        "success_ci": list(wilson_interval(len(succ), n)),
+        "collision": coll / n,
+        "timeout": (n - len(succ) - coll) / n,
+        # share of the successful episodes that went left (None: no success at all)
+        "left_share_of_successes": left / len(succ) if succ else None,
+        "left_share_ci": list(wilson_interval(left, len(succ))),
+        "mean_length": sum(len(e["path"]) - 1 for e in episodes) / n,
+        "paths": [
+            {"xy": e["path"].round(decimals=3).tolist(), "success": e["success"], "collision": e["collision"]}
+            for e in episodes[: args.plot_trajectories]
+        ],
+    }
+
+
+def fork_test(policy, fork_obs: torch.Tensor, num_samples: int) -> dict:
+    """Open loop: the first action of ``num_samples`` sampled chunks at F, classified left / averaged / right."""
+    reps = -(-num_samples // fork_obs.shape[0])  # ceil
+    obs = fork_obs.repeat_interleave(reps, 0)[:num_samples]  # (N, D) or (N, To, D)
+    with torch.no_grad():
+        actions = policy(TensorDict({keys.OBSERVATION: obs}, batch_size=[num_samples]))[keys.ACTION][:, 0]  # (N, A)
+    return {
+        "samples": num_samples,
+        **F.fork_action_histogram(actions),
+        "a_x": actions[:, 0].round(decimals=3).tolist(),
+    }
+
+
+# ----------------------------------------------------------------------------------------------- one family
+def run_family(job) -> dict:
+    """Train family ``name`` on the shared demos, evaluate it, write ``<out>/<name>.json``; returns the result."""
+    name, demos, args = job
+    torch.set_num_threads(1)  # small nets: one thread per process, two processes on two cores
+    torch.manual_seed(args.seed)
+    t0 = time.perf_counter()
+    env = make_env(ENV, seed=args.seed, configs="demo")
+    normalizer = Normalizer.fit(demos, action_spec=env.action_spec)
+    policy, loss, lr, obs_history = build(name, args, normalizer, demos)
+    buffer = demo_buffer(
+        demos, batch_size=args.batch_size, horizon=args.horizon, obs_history=obs_history, seed=args.seed
+    )
+    steps = args.token_steps if name == "tokens" else args.steps
+    stats = pretrain(loss, buffer, steps=steps, lr=lr, progress=not args.no_progress)
+    train_s = time.perf_counter() - t0
+    policy.eval()
+    torch.manual_seed(args.seed + 1)
+    result = {
+        "family": name,
+        "train": {
+            "steps": steps,
+            "lr": lr,
+            "final_loss": {k: v for k, v in stats.items() if k.startswith("loss_")},
+            "wall_s": round(train_s, 1),
+        },
+        "parameters": sum(p.numel() for p in policy.parameters()),
+        "fork": fork_test(policy, fork_observations(demos, args, obs_history), args.fork_samples),
+        "eval": closed_loop(policy, args, obs_history=obs_history, desc=name),
+    }
+    result["wall_s"] = round(time.perf_counter() - t0, 1)
+    write_json(args.out / f"{name}.json", result)
+    return result
+
+
+def run_expert(args, demos: TensorDict) -> dict:
+    """The expert itself on the same eval configurations, and its demonstrated actions at F."""
+    expert = make_expert(ENV, noise_std=0.0, seed=args.seed + 1000)
+    rows = chunk_demos(demos, 1)
+    at_fork = (rows[keys.OBSERVATION] - torch.tensor(F.FORK_STATE)).norm(dim=-1) < 1e-6
+    actions = rows[keys.ACTION][at_fork][:, 0]  # (M, A)
+    one_step_args = argparse.Namespace(**{**vars(args), "action_steps": 1})  # the expert acts every step
+
+    return {
+        "family": "expert",
+        "fork": {"samples": len(actions), **F.fork_action_histogram(actions), "a_x": actions[:, 0].tolist()},
+        "eval": closed_loop(expert, one_step_args, obs_history=1, desc="expert"),
+    }
+
+
+def write_json(path: Path, obj) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    tmp.replace(path)  # atomic: a killed run leaves no half-written result
+
+
+# ----------------------------------------------------------------------------------------------- reporting
+def summary_rows(results: dict) -> list[dict]:
+    rows = []
+    for name, r in results.items():
+        e, f = r["eval"], r["fork"]
+        rows.append(
+            {
+                "family": name,
+                "success": e["success"],
+                "success_ci": [round(x, 3) for x in e["success_ci"]],
+                "collision": e["collision"],
+                "timeout": e["timeout"],
+                "left_share_of_successes": e["left_share_of_successes"],
+                "fork_left": f["left"],
+                "fork_average": f["average"],
+                "fork_right": f["right"],
+                "train_s": r.get("train", {}).get("wall_s"),
+            }
+        )
+    return rows
+
+
+def _without_raw(result: dict) -> dict:
+    out = json.loads(json.dumps(result))
+    out["eval"].pop("paths", None)
+    out["fork"].pop("a_x", None)
+    return out
+
+
+def format_table(rows: list[dict]) -> str:
+    head = "| family | success [95% CI] | collision | timeout | left share of successes | fork L / avg / R | train s |"
+    lines = [head, "|" + "---|" * 7]
+    for r in rows:
+        left = "-" if r["left_share_of_successes"] is None else f"{r['left_share_of_successes']:.2f}"
+        lo, hi = r["success_ci"]
+        lines.append(
+            f"| {r['family']} | {r['success']:.2f} [{lo:.2f}, {hi:.2f}] | {r['collision']:.2f} | {r['timeout']:.2f} "
+            f"| {left} | {r['fork_left']:.2f} / {r['fork_average']:.2f} / {r['fork_right']:.2f} "
+            f"| {'-' if r['train_s'] is None else r['train_s']} |"
+        )
+    return "\n".join(lines)
+
+
+def _draw_scene(ax) -> None:
+    from matplotlib.patches import Circle, Polygon
+
+    cx, cy = F.OBSTACLE_CENTER
+    w, h = F.OBSTACLE_HALF_WIDTH, F.OBSTACLE_HALF_HEIGHT
+    ax.add_patch(Polygon([(cx, cy - h), (cx + w, cy), (cx, cy + h), (cx - w, cy)], color="0.55", zorder=1))
+    ax.add_patch(Circle(F.GOAL, F.GOAL_RADIUS, color="tab:green", alpha=0.3, zorder=1))
+    ax.plot(*F.FORK_STATE, "k+", ms=8, zorder=4)
+    ax.set_xlim(-0.75, 0.75)
+    ax.set_ylim(-1.1, 0.85)
+    ax.set_aspect("equal")
+    ax.set_xticks([])
+    ax.set_yticks([])
+
+
+def plot_trajectories(results: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(results)
+    cols = 3
+    rows = -(-len(names) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.3 * cols, 4.0 * rows), squeeze=False)
+    for ax, name in zip(axes.flat, names):
+        _draw_scene(ax)
+        e = results[name]["eval"]
+        for p in e["paths"]:
+            xy = torch.tensor(p["xy"])
+            color = "tab:red" if p["collision"] else ("tab:blue" if p["success"] else "tab:orange")
+            ax.plot(xy[:, 0], xy[:, 1], color=color, lw=0.8, alpha=0.6, zorder=2)
+            if p["collision"]:
+                ax.plot(xy[-1, 0], xy[-1, 1], "x", color="tab:red", ms=4, zorder=3)
+        left = e["left_share_of_successes"]
+        ax.set_title(
+            f"{name}\nsuccess {e['success']:.2f}, collision {e['collision']:.2f}\n"
+            f"left share {'-' if left is None else f'{left:.2f}'}",
+            fontsize=9,
+        )
+    for ax in list(axes.flat)[len(names) :]:
+        ax.axis("off")
+    from matplotlib.lines import Line2D
+
+    handles = [
+        Line2D([], [], color="tab:blue", label="success"),
+        Line2D([], [], color="tab:red", label="collision"),
+        Line2D([], [], color="tab:orange", label="timeout"),
+    ]
+    fig.legend(handles=handles, loc="lower center", ncol=3, frameon=False)
+    n = len(results[names[0]]["eval"]["paths"])
+    fig.suptitle(f"toy/fork: {n} closed-loop trajectories per policy (held-out eval starts)", fontsize=10)
+    fig.tight_layout(rect=(0, 0.04, 1, 0.97))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_histogram(results: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(results)
+    cats = [
+        ("left", "left\na_x < -0.5", "tab:blue"),
+        ("average", "averaged\n|a_x| <= 0.5", "tab:red"),
+        ("right", "right\na_x > 0.5", "tab:purple"),
+    ]
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(11, 3.8), gridspec_kw={"width_ratios": [1.1, 1]})
+    width = 0.8 / len(cats)
+    for i, (key, label, color) in enumerate(cats):
+        vals = [results[n]["fork"][key] for n in names]
+        ax.bar(
+            [j + (i - 1) * width for j in range(len(names))], vals, width, label=label.replace("\n", " "), color=color
+        )
+    ax.set_xticks(range(len(names)), names)
+    ax.set_ylim(0, 1.22)
+    ax.set_yticks([0, 0.25, 0.5, 0.75, 1.0])
+    ax.set_ylabel("share of actions at F")
+    ax.set_title("open-loop actions at the fork state F", fontsize=10)
+    ax.legend(fontsize=8, loc="upper center", ncol=3, frameon=False)
+    # the raw a_x distribution, one row per family
+    for j, n in enumerate(names):
+        ax_ = torch.tensor(results[n]["fork"]["a_x"])
+        jitter = (torch.rand(len(ax_)) - 0.5) * 0.5
+        ax2.scatter(ax_, j + jitter, s=3, alpha=0.4, color="k")
+    ax2.axvspan(-0.5, 0.5, color="tab:red", alpha=0.12, lw=0)
+    ax2.set_yticks(range(len(names)), names)
+    ax2.invert_yaxis()
+    ax2.set_xlim(-1.1, 1.1)
+    ax2.set_xlabel("a_x of the first action at F (shaded: averaged)")
+    ax2.set_title("every sample", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# ----------------------------------------------------------------------------------------------- main
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    torch.set_num_threads(1)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "config.json").write_text(json.dumps({k: str(v) for k, v in vars(args).items()}, indent=1))
+    start = time.perf_counter()
+    demos = make_demos(args)
+    todo = [n for n in args.families if not (args.out / f"{n}.json").exists()]
+    todo.sort(key=lambda n: n != "tokens")  # the slowest family (L = H*A tokens per chunk) starts first
+    jobs = [(n, demos, args) for n in todo]
+    if args.workers > 1 and len(jobs) > 1:
+        with mp.get_context("spawn").Pool(args.workers) as pool:
+            for r in pool.imap_unordered(run_family, jobs):
+                print(f"{r['family']} done in {r['wall_s']:.0f} s", flush=True)
+    else:
+        for job in jobs:
+            r = run_family(job)
+            print(f"{r['family']} done in {r['wall_s']:.0f} s", flush=True)
+    results = {"expert": run_expert(args, demos)}
+    results.update({n: json.loads((args.out / f"{n}.json").read_text()) for n in args.families})
+    rows = summary_rows(results)
+    summary = {
+        "env": ENV,
+        "demo_episodes": args.demos,
+        "demo_transitions": demos.shape[0],
+        "config": {k: str(v) for k, v in vars(args).items()},
+        "table": rows,
+        # the per-episode paths and per-sample a_x stay in <out>/<family>.json
+        "results": {n: _without_raw(r) for n, r in results.items()},
+        "wall_s_this_call": round(time.perf_counter() - start, 1),
+    }
+    write_json(args.out / "toy_fork.json", summary)
+    plot_histogram(results, args.out / "toy_fork_histogram.png")
+    plot_trajectories(results, args.out / "toy_fork_trajectories.png")
+    print(format_table(rows))
+    if args.publish:
+        PUBLISH_DIR.mkdir(parents=True, exist_ok=True)
+        for f in ("toy_fork.json", "toy_fork_histogram.png", "toy_fork_trajectories.png"):
+            shutil.copy(args.out / f, PUBLISH_DIR / f)
+    print(f"results: {args.out / 'toy_fork.json'}")
+    return summary
+
+
+if __name__ == "__main__":
+    main()
