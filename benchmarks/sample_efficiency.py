@@ -1,0 +1,264 @@
+"""Sample efficiency of finetuning after BC, sigma-BC and PostBC pretraining on Meta-World (run by hand).
+
+The design is pre-registered in ``recipes/README.md`` ("Sample-efficiency study"); this script only
+executes it. Two phases, both resumable (results are written after every unit of work):
+
+* ``pilot``: for one task and every cell (demos in {3, 5, 10}) x (expert noise in {0, 0.1}), seed 0:
+  collect successful demos, pretrain BC, evaluate it on the held-out "eval" pool, fit the ensemble and
+  log, at the demo states, the ratio of PostBC's noise std (``alpha * sqrt(diag Cov(s))``) and of
+  sigma-BC's (``sigma``) to the BC policy's own action std (N sampled chunks, normalized units). Cells
+  whose BC success lies in [0.10, 0.40] are kept for the main phase (if none, the one closest to the
+  band, stated as such). Wall times per stage give the cost model for sizing the main phase.
+* ``main``: for the kept cells, seeds 0..S-1 (each seed a new demo subset, shared by all methods):
+  BC, sigma-BC and PostBC, each finetuned with Best-of-N (``recipes/metaworld.py``'s own stages).
+  Metrics per run: normalized area under the success curve (AUC) and env steps to reach
+  ``threshold_frac`` x the expert's success (censored "> budget"); aggregates: IQM with stratified
+  bootstrap 95% CIs (strata = cells) and the PostBC / BC ratio of IQM AUC (paired bootstrap).
+
+Run (2 shared CPU cores, one thread per process; see recipes/README.md for the exact commands used)::
+
+    .venv/bin/python benchmarks/sample_efficiency.py pilot --task push-v3
+    .venv/bin/python benchmarks/sample_efficiency.py main --task push-v3 --seeds 0 1 2
+    .venv/bin/python benchmarks/sample_efficiency.py report --task push-v3
+
+Writes ``benchmarks/results/sample_efficiency/{pilot,main}_<task>.json``, the per-cell recipe runs
+under ``runs/sample_efficiency/`` and ``benchmarks/results/sample_efficiency/curves_<task>.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from hydra import compose, initialize_config_dir
+from tensordict import TensorDict
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != ROOT / "recipes"]
+sys.path.insert(0, str(ROOT))
+
+from postbc import keys  # noqa: E402
+from postbc.envs import make_expert  # noqa: E402
+from postbc.evaluate import evaluate  # noqa: E402
+from recipes import metaworld as recipe  # noqa: E402
+from recipes.common import (  # noqa: E402
+    StageCache,
+    atomic_write_json,
+    iqm,
+    markdown_table,
+    plot_curves,
+    ratio_ci,
+    steps_to_threshold,
+    stratified_bootstrap_ci,
+)
+
+OUT = ROOT / "benchmarks" / "results" / "sample_efficiency"
+RUNS = ROOT / "runs" / "sample_efficiency"
+DEMO_COUNTS = (3, 5, 10)  # pilot grid: number of successful demos
+NOISES = (0.0, 0.1)  # pilot grid: expert action-noise std
+BAND = (0.10, 0.40)  # keep cells whose pretrained BC success lies in this band
+METHODS = ("bc", "sigma_bc", "postbc")
+log = logging.getLogger("sample_efficiency")
+
+
+def config(task: str, overrides: list[str]):
+    """The recipe's own config, composed with Hydra's API (no run directory side effects)."""
+    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "configs"), version_base=None):
+        return compose(config_name="metaworld", overrides=[f"env.task={task}", f"cache_dir={RUNS / 'cache'}",
+                                                           "progress=false", *overrides])  # fmt: skip
+
+
+def load(path: Path) -> dict:
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
+@torch.no_grad()
+def noise_std_ratios(policy, annotated, alpha: float, sigma: float, num_samples: int = 16, max_states: int = 256):
+    """Median over demo states of (PostBC noise std) / (BC policy std) and (sigma) / (BC policy std).
+
+    Stds are per flattened chunk dimension in normalized units, averaged over dimensions.
+    """
+    g = torch.Generator().manual_seed(0)
+    n = annotated.shape[0]
+    idx = torch.randperm(n, generator=g)[: min(n, max_states)]
+    obs = annotated[keys.OBSERVATION][idx]
+    chunks = policy.sample(TensorDict(observation=obs, batch_size=[obs.shape[0]]), num_samples)  # (N, B, H, A)
+    pol_std = policy.normalize_action(chunks).flatten(-2).std(0).mean(-1)  # (B,)
+    chol = annotated[keys.ACTION_CHOL][idx]
+    post_std = chol.norm(dim=-1) if chol.dim() == 3 else chol  # (B, D): sqrt(diag L L^T)
+    post_std = alpha * post_std.mean(-1)  # (B,)
+    return {
+        "policy_std_median": float(pol_std.median()),
+        "postbc_std_median": float(post_std.median()),
+        "ratio_postbc_median": float((post_std / pol_std).median()),
+        "ratio_sigma_median": float((sigma / pol_std).median()),
+    }
+
+
+# ------------------------------------------------------------------------------ pilot
+
+
+def pilot(args) -> dict:
+    path = OUT / f"pilot_{args.task}.json"
+    res = load(path) or {"task": args.task, "cells": {}, "overrides": args.overrides}
+    cfg0 = config(args.task, args.overrides)
+    if "expert" not in res:
+        t0 = time.perf_counter()
+        env = recipe.make_base_env(cfg0, "eval", 10_000)
+        ex = evaluate(make_expert(recipe.task_name(cfg0), noise_std=0.0, seed=0), env, int(cfg0.eval.episodes),
+                      seed=10_000, progress=False)  # fmt: skip
+        res["expert"] = {"success_rate": ex["success_rate"], "success_ci": list(ex["success_ci"]),
+                         "mean_length": ex["mean_length"], "seconds": time.perf_counter() - t0}  # fmt: skip
+        atomic_write_json(path, res)
+    cells = [(n, s) for n in DEMO_COUNTS for s in NOISES]
+    if args.shard is not None:
+        k, m = args.shard
+        cells = cells[k::m]
+    for num, noise in cells:
+        key = f"d{num}_n{noise}"
+        if key in res["cells"]:
+            continue
+        cfg = config(args.task, [*args.overrides, f"demos.num={num}", f"demos.noise_std={noise}"])
+        torch.set_num_threads(1)
+        cache = StageCache(cfg.cache_dir)
+        row, t = {"num_demos": num, "noise": noise}, time.perf_counter()
+        demos = recipe.demo_stage(cfg, 0, cache)
+        normalizer = recipe.fit_normalizer(cfg, demos)
+        row["demo_transitions"], row["t_demos_s"] = int(demos.shape[0]), time.perf_counter() - t
+        t = time.perf_counter()
+        policy = recipe.pretrain_stage(cfg, "bc", 0, demos, normalizer, cache)
+        row["t_pretrain_s"] = time.perf_counter() - t
+        t = time.perf_counter()
+        point = recipe.eval_point(cfg, policy, 0)
+        row["bc_success"], row["bc_ci"], row["t_eval_s"] = (
+            point["success_rate"],
+            point["success_ci"],
+            time.perf_counter() - t,
+        )
+        t = time.perf_counter()
+        annotated = recipe.ensemble_stage(cfg, 0, demos, normalizer, cache)
+        row["t_ensemble_s"] = time.perf_counter() - t
+        row.update(noise_std_ratios(policy, annotated, float(cfg.posterior.alpha), float(cfg.pretrain.sigma)))
+        log.info("pilot %s: %s", key, row)
+        res = load(path) or res  # another shard may have written meanwhile
+        res["cells"][key] = row
+        atomic_write_json(path, res)
+    return res
+
+
+def kept_cells(pilot_res: dict) -> list[str]:
+    cells = pilot_res["cells"]
+    keep = [k for k, r in cells.items() if BAND[0] <= r["bc_success"] <= BAND[1]]
+    if keep or not cells:
+        return sorted(keep)
+    mid = sum(BAND) / 2
+    return [min(cells, key=lambda k: abs(cells[k]["bc_success"] - mid))]
+
+
+# ------------------------------------------------------------------------------ main
+
+
+def main_phase(args) -> None:
+    pilot_res = load(OUT / f"pilot_{args.task}.json")
+    cells = args.cells or kept_cells(pilot_res)
+    for seed in args.seeds:  # seeds outer: a stopped study holds complete paired seeds
+        for key in cells:
+            r = pilot_res["cells"][key]
+            cfg = config(args.task, [*args.overrides, f"demos.num={r['num_demos']}", f"demos.noise_std={r['noise']}",
+                                     f"run_dir={RUNS / args.task / key / f'seed{seed}'}", f"seeds=[{seed}]",
+                                     "resume=true",
+                                     f"pretrain.method=[{','.join(args.methods)}]"])  # fmt: skip
+            log.info("main: cell %s seed %d", key, seed)
+            recipe.run(cfg)
+
+
+def report(args) -> dict:
+    pilot_res = load(OUT / f"pilot_{args.task}.json")
+    expert = pilot_res.get("expert", {}).get("success_rate", 1.0)
+    threshold = args.threshold_frac * expert
+    auc, steps, curves, finals, pre, by_seed = {}, {}, {}, {}, {}, {}
+    budget = None
+    for res_path in sorted((RUNS / args.task).glob("d*_n*/seed*/results.json")):  # one run dir per (cell, seed)
+        cell_dir, res = res_path.parent.parent, load(res_path)
+        cfg_budget = int(res.get("budget", 0)) or None
+        for m, runs in res.get("runs", {}).items():
+            for seed, r in runs.items():
+                budget = cfg_budget or max(p["env_steps"] for p in r["curve"])
+                by_seed.setdefault(m, {}).setdefault(cell_dir.name, {})[seed] = r["auc"]
+                auc.setdefault(m, {}).setdefault(cell_dir.name, []).append(r["auc"])
+                steps.setdefault(m, {}).setdefault(cell_dir.name, []).append(steps_to_threshold(r["curve"], threshold))
+                finals.setdefault(m, {}).setdefault(cell_dir.name, []).append(r["final_success"])
+                pre.setdefault(m, {}).setdefault(cell_dir.name, []).append(r["pretrained_success"])
+                curves.setdefault(m, []).append(r["curve"])
+    rows = []
+    for m in [m for m in METHODS if m in auc]:
+        n = sum(len(v) for v in auc[m].values())
+        a = stratified_bootstrap_ci(auc[m], iqm)
+        f = stratified_bootstrap_ci(finals[m], iqm)
+        s_all = [x for v in steps[m].values() for x in v]
+        reached = [x for x in s_all if np.isfinite(x)]
+        row = {"method": m, "runs": n, "cells": len(auc[m]),
+               "pretrained (mean)": float(np.mean([x for v in pre[m].values() for x in v])),
+               "final IQM [95% CI]": f"{f[0]:.3f} [{f[1]:.3f}, {f[2]:.3f}]",
+               "AUC IQM [95% CI]": f"{a[0]:.3f} [{a[1]:.3f}, {a[2]:.3f}]",
+               f"steps to {threshold:.2f} (median)": (f"{np.median(s_all):.0f}" if np.isfinite(np.median(s_all))
+                                                       else f"> {budget}"),
+               "reached": f"{len(reached)}/{len(s_all)}"}  # fmt: skip
+        if m != "bc" and "bc" in auc:
+            # paired: only the (cell, seed) runs that both methods completed, in the same order
+            common = {c: sorted(set(v) & set(by_seed["bc"].get(c, {}))) for c, v in by_seed[m].items()}
+            num = {c: [by_seed[m][c][k] for k in ks] for c, ks in common.items() if ks}
+            den = {c: [by_seed["bc"][c][k] for k in ks] for c, ks in common.items() if ks}
+            r = ratio_ci(num, den)
+            n_pairs = sum(len(v) for v in num.values())
+            row["AUC ratio vs BC [95% CI]"] = f"{r[0]:.2f} [{r[1]:.2f}, {r[2]:.2f}] ({n_pairs} pairs)"
+        rows.append(row)
+    cols = ["method", "runs", "cells", "pretrained (mean)", "final IQM [95% CI]", "AUC IQM [95% CI]",
+            f"steps to {threshold:.2f} (median)", "reached", "AUC ratio vs BC [95% CI]"]  # fmt: skip
+    table = markdown_table(rows, cols)
+    pcols = ["cell", "demo_transitions", "bc_success", "bc_ci", "policy_std_median", "postbc_std_median",
+             "ratio_postbc_median", "ratio_sigma_median", "t_pretrain_s", "t_ensemble_s", "t_eval_s"]  # fmt: skip
+    prow = [{"cell": k, **{c: (f"[{v['bc_ci'][0]:.2f}, {v['bc_ci'][1]:.2f}]" if c == "bc_ci" else v.get(c, ""))
+                           for c in pcols[1:]}} for k, v in sorted(pilot_res.get("cells", {}).items())]  # fmt: skip
+    ptable = markdown_table(prow, pcols)
+    plot = plot_curves(
+        curves,
+        OUT / f"curves_{args.task}.png",
+        title=f"metaworld/{args.task}: Best-of-N after each pretraining, all kept cells x seeds",
+    )
+    out = {
+        "threshold": threshold,
+        "expert": pilot_res.get("expert"),
+        "rows": rows,
+        "budget": budget,
+        "auc": auc,
+        "steps_to_threshold": {m: {c: [str(x) for x in v] for c, v in d.items()} for m, d in steps.items()},
+    }
+    atomic_write_json(OUT / f"main_{args.task}.json", out)
+    print("pilot (seed 0):\n" + ptable + "\n\nmain:\n" + table + f"\n\nplot: {plot}")
+    return out
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("phase", choices=["pilot", "main", "report"])
+    parser.add_argument("--task", default="push-v3", help="Meta-World v3 task")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="main: seeds (demo subsets)")
+    parser.add_argument("--cells", nargs="*", default=None, help="main: cells to run (default: kept by the pilot)")
+    parser.add_argument("--methods", nargs="+", default=list(METHODS), help="main: pretraining methods")
+    parser.add_argument("--shard", type=int, nargs=2, default=None, help="pilot: K M runs cells K, K+M, ...")
+    parser.add_argument("--threshold-frac", type=float, default=0.5, help="threshold = frac x expert success")
+    parser.add_argument("overrides", nargs="*", default=[], help="recipe config overrides (key=value)")
+    args = parser.parse_intermixed_args()
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
+    os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
+    torch.set_num_threads(1)
+    OUT.mkdir(parents=True, exist_ok=True)
+    {"pilot": pilot, "main": main_phase, "report": report}[args.phase](args)

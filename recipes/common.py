@@ -1,0 +1,325 @@
+"""Shared recipe helpers: run directories, provenance, stage caching, atomic writes, statistics and plots.
+
+Recipes (and the benchmarks built on them) own configs; this module only takes plain Python values,
+so it is importable without Hydra.
+
+* :func:`make_run_dir` writes the resolved config, the git commit and the seeds of a run.
+* :class:`StageCache` keys a stage's output (demos, ensemble annotations, checkpoints) by a hash of the
+  inputs that determine it; a stage is recomputed only when those inputs change.
+* :func:`atomic_write_text` / :func:`atomic_save`: write to a temp file in the same folder, then
+  ``os.replace`` (a killed process never leaves a half-written file behind).
+* :func:`iqm`, :func:`stratified_bootstrap_ci`: interquartile mean and its stratified bootstrap CI
+  (Agarwal et al. 2021: resample runs with replacement within each task / cell).
+* :func:`plot_curves`: success vs env steps, mean and 95% CI over seeds, one line per method.
+* :class:`SparseSuccessReward`: the -1 / 0 success reward of DSRL and PostBC (per base-env step).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import subprocess
+import tempfile
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs.transforms import Transform
+
+from postbc import keys
+
+# ------------------------------------------------------------------------------ atomic files
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
+    """Write ``text`` to ``path`` atomically (temp file in the same folder + ``os.replace``)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def atomic_write_json(path: str | os.PathLike, obj: Any) -> Path:
+    return atomic_write_text(path, json.dumps(obj, indent=1, default=_json_default))
+
+
+def atomic_save(obj: Any, path: str | os.PathLike) -> Path:
+    """``torch.save`` atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def _json_default(x):
+    if isinstance(x, (np.integer, np.floating)):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if torch.is_tensor(x):
+        return x.tolist()
+    if isinstance(x, Path):
+        return str(x)
+    raise TypeError(f"not JSON serializable: {type(x).__name__}")
+
+
+# ------------------------------------------------------------------------------ provenance
+
+
+def git_commit(repo: str | os.PathLike | None = None) -> str:
+    """``git rev-parse HEAD`` of ``repo`` (default: this file's repository), or "unknown"."""
+    repo = Path(repo) if repo is not None else Path(__file__).resolve().parent
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True, timeout=10)
+        return out.stdout.strip() if out.returncode == 0 and out.stdout.strip() else "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def make_run_dir(
+    root: str | os.PathLike, *, config_yaml: str, seeds: Sequence[int], resume: bool, extra: Mapping | None = None
+) -> Path:
+    """Create (or, with ``resume``, reuse) ``root`` and record ``config.yaml``, ``commit.txt``, ``seeds.json``.
+
+    Raises FileExistsError if ``root`` already holds a ``results.json`` or ``config.yaml`` and ``resume`` is False
+    (a finished or started run is never silently overwritten).
+    """
+    root = Path(root)
+    if not resume and (root / "config.yaml").exists():
+        raise FileExistsError(f"{root} already holds a run; pass resume=true or choose another run_dir")
+    root.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(root / "config.yaml", config_yaml)
+    atomic_write_text(root / "commit.txt", git_commit() + "\n")
+    atomic_write_json(root / "seeds.json", {"seeds": list(seeds), **dict(extra or {})})
+    return root
+
+
+def stable_hash(inputs: Mapping[str, Any], length: int = 12) -> str:
+    """A short sha256 of the canonical JSON of ``inputs`` (sorted keys)."""
+    blob = json.dumps(inputs, sort_keys=True, default=_json_default).encode()
+    return hashlib.sha256(blob).hexdigest()[:length]
+
+
+class StageCache:
+    """Stage outputs on disk under ``root/<stage>/<hash of inputs>/``, reused when the inputs match.
+
+    ``get(stage, inputs, build, save, load)``: if ``<dir>/DONE`` exists, return ``load(dir)``; else
+    ``obj = build()``, ``save(obj, dir)``, write ``inputs.json`` and then ``DONE`` (the marker is written
+    last, so a stage killed half-way is rebuilt, never half-loaded).
+    """
+
+    def __init__(self, root: str | os.PathLike) -> None:
+        self.root = Path(root)
+
+    def dir(self, stage: str, inputs: Mapping[str, Any]) -> Path:
+        return self.root / stage / stable_hash(inputs)
+
+    def has(self, stage: str, inputs: Mapping[str, Any]) -> bool:
+        return (self.dir(stage, inputs) / "DONE").exists()
+
+    def get(
+        self,
+        stage: str,
+        inputs: Mapping[str, Any],
+        build: Callable[[], Any],
+        save: Callable[[Any, Path], None],
+        load: Callable[[Path], Any],
+    ) -> tuple[Any, bool]:
+        """Returns ``(obj, hit)``; ``hit`` is True when the stage was loaded from disk."""
+        d = self.dir(stage, inputs)
+        if (d / "DONE").exists():
+            return load(d), True
+        d.mkdir(parents=True, exist_ok=True)
+        obj = build()
+        save(obj, d)
+        atomic_write_json(d / "inputs.json", dict(inputs))
+        atomic_write_text(d / "DONE", "")
+        return obj, False
+
+
+# ------------------------------------------------------------------------------ env reward
+
+
+class SparseSuccessReward(Transform):
+    """Replace the env reward by ``success - 1`` (-1 per step until success, 0 at success), per base step.
+
+    Append it before :class:`~postbc.transforms.ExecuteChunk` so that it sees every sub-step.
+    Keys read: ("next", "success"); written: ("next", "reward") (dtype and shape kept).
+    """
+
+    def __init__(self, success_key=keys.SUCCESS, reward_key=keys.REWARD) -> None:
+        super().__init__(in_keys=[], out_keys=[])
+        self.success_key, self.reward_key = success_key, reward_key
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        reward = next_tensordict.get(self.reward_key)
+        success = next_tensordict.get(self.success_key).to(reward.dtype).reshape(reward.shape)
+        next_tensordict.set(self.reward_key, success - 1.0)
+        return next_tensordict
+
+
+# ------------------------------------------------------------------------------ statistics
+
+
+def iqm(x: Sequence[float] | np.ndarray) -> float:
+    """Interquartile mean: the mean of the middle 50% of the values (scipy's trim_mean(x, 0.25))."""
+    x = np.sort(np.asarray(x, dtype=float).ravel())
+    n = x.size
+    if n == 0:
+        return float("nan")
+    lo = int(np.floor(0.25 * n))
+    hi = n - lo
+    return float(x[lo:hi].mean())
+
+
+def stratified_bootstrap_ci(
+    scores: Mapping[str, Sequence[float]],
+    statistic: Callable[[np.ndarray], float] = iqm,
+    *,
+    reps: int = 2000,
+    level: float = 0.95,
+    seed: int = 0,
+) -> tuple[float, float, float]:
+    """``statistic`` over all runs pooled and its percentile CI, resampling runs within each stratum.
+
+    ``scores``: stratum (task / cell) -> the runs' scores (one per seed). Returns ``(point, lo, hi)``.
+    """
+    rng = np.random.default_rng(seed)
+    strata = [np.asarray(v, dtype=float) for v in scores.values() if len(v)]
+    if not strata:
+        return float("nan"), float("nan"), float("nan")
+    point = statistic(np.concatenate(strata))
+    boots = np.empty(reps)
+    for r in range(reps):
+        boots[r] = statistic(np.concatenate([s[rng.integers(0, s.size, s.size)] for s in strata]))
+    a = (1 - level) / 2
+    return point, float(np.quantile(boots, a)), float(np.quantile(boots, 1 - a))
+
+
+def ratio_ci(
+    num: Mapping[str, Sequence[float]], den: Mapping[str, Sequence[float]], *, reps: int = 2000, seed: int = 0
+) -> tuple[float, float, float]:
+    """IQM(num) / IQM(den) with a paired stratified bootstrap CI (same resampled seeds for both)."""
+    rng = np.random.default_rng(seed)
+    cells = [c for c in num if c in den and len(num[c])]
+    a = [np.asarray(num[c], dtype=float) for c in cells]
+    b = [np.asarray(den[c], dtype=float) for c in cells]
+    if not cells:
+        return float("nan"), float("nan"), float("nan")
+
+    def ratio(xs, ys):
+        d = iqm(np.concatenate(ys))
+        return iqm(np.concatenate(xs)) / d if d > 0 else float("nan")
+
+    point = ratio(a, b)
+    boots = []
+    for _ in range(reps):
+        idx = [rng.integers(0, x.size, x.size) for x in a]
+        boots.append(ratio([x[i] for x, i in zip(a, idx)], [y[i] for y, i in zip(b, idx)]))
+    boots = np.asarray(boots)
+    boots = boots[np.isfinite(boots)]
+    if boots.size == 0:
+        return point, float("nan"), float("nan")
+    return point, float(np.quantile(boots, 0.025)), float(np.quantile(boots, 0.975))
+
+
+def curve_auc(curve: Sequence[Mapping[str, float]], budget: int) -> float:
+    """Normalized area under success(env_steps) on [0, budget] (trapezoid; last value held to the budget)."""
+    xs = [float(p["env_steps"]) for p in curve]
+    ys = [float(p["success_rate"]) for p in curve]
+    if not xs:
+        return float("nan")
+    if xs[-1] < budget:
+        xs.append(float(budget))
+        ys.append(ys[-1])
+    xs_arr, ys_arr = np.clip(np.asarray(xs), 0, budget), np.asarray(ys)
+    return float(np.trapezoid(ys_arr, xs_arr) / budget) if budget > 0 else float(ys_arr[0])
+
+
+def steps_to_threshold(curve: Sequence[Mapping[str, float]], threshold: float) -> float:
+    """First evaluated env-step count with success >= ``threshold``; ``inf`` if never (censored)."""
+    for p in curve:
+        if p["success_rate"] >= threshold:
+            return float(p["env_steps"])
+    return float("inf")
+
+
+# ------------------------------------------------------------------------------ tables and plots
+
+
+def markdown_table(rows: Sequence[Mapping[str, Any]], columns: Sequence[str]) -> str:
+    """A GitHub markdown table of ``rows`` (floats with 3 digits)."""
+
+    def fmt(v):
+        if isinstance(v, float):
+            return f"{v:.3f}"
+        return str(v)
+
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(fmt(r.get(c, "")) for c in columns) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def plot_curves(
+    curves: Mapping[str, Sequence[Sequence[Mapping[str, float]]]], path: str | os.PathLike, *, title: str = ""
+) -> Path | None:
+    """Success vs env steps: mean and 95% CI (normal approx. over seeds), one line per method.
+
+    ``curves``: method -> one curve per seed (lists of {"env_steps", "success_rate"}); seeds are
+    interpolated onto the union of their x values. Returns the PNG path (None without matplotlib).
+    """
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:  # pragma: no cover
+        return None
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for method, runs in curves.items():
+        runs = [r for r in runs if r]
+        if not runs:
+            continue
+        grid = np.unique(np.concatenate([[p["env_steps"] for p in r] for r in runs]).astype(float))
+        ys = np.stack(
+            [np.interp(grid, [p["env_steps"] for p in r], [p["success_rate"] for p in r]) for r in runs]
+        )  # (seeds, T)
+        mean = ys.mean(0)
+        half = 1.96 * ys.std(0, ddof=1) / np.sqrt(len(runs)) if len(runs) > 1 else np.zeros_like(mean)
+        ax.plot(grid, mean, label=f"{method} (n={len(runs)})")
+        ax.fill_between(grid, np.clip(mean - half, 0, 1), np.clip(mean + half, 0, 1), alpha=0.2)
+    ax.set_xlabel("finetuning env steps")
+    ax.set_ylabel("success rate (held-out configs)")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title(title, fontsize=9)
+    ax.legend()
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp.png")
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path

@@ -1,0 +1,91 @@
+# BC vs sigma-BC vs PostBC on one Meta-World v3 task: demos -> (ensemble) -> pretrain -> finetune -> evaluate.
+# Run: .venv/bin/python recipes/metaworld.py [key=value ...]   (Hydra overrides, e.g. pretrain.method=[bc,postbc])
+run_dir: runs/metaworld/${env.task}_d${demos.num}_n${demos.noise_std}  # outputs of this run (config, commit, seeds, results)
+cache_dir: runs/metaworld/cache      # stage cache (demos, ensembles + annotations, pretrained checkpoints), shared by runs
+resume: false                        # true: continue a killed run in run_dir (cached stages + finetuning checkpoints)
+seeds: [0, 1, 2]                     # one run per seed; each seed draws its own demo subset, shared by all methods
+threads: 1                           # torch.set_num_threads per process (2 shared CPU cores: 1 thread, <= 2 processes)
+progress: true                       # tqdm bars
+
+env:
+  task: push-v3                      # Meta-World v3 task name (metaworld/<task>)
+  max_episode_steps: 150             # episode cut (Meta-World's own limit is 500; the push expert needs ~60-70 steps)
+  reward: sparse                     # finetuning reward: sparse (success - 1 per step, as in PostBC/DSRL) or dense (MW v2 / 10)
+  gamma: 0.99                        # per-base-step discount (a chunk of h steps is discounted by gamma**h)
+
+demos:
+  num: 5                             # successful expert demonstrations (from the "demo" config pool)
+  noise_std: 0.1                     # std of the Gaussian noise added to the scripted expert's actions
+  only_success: true                 # keep successful episodes only
+
+policy:
+  family: diffusion                  # diffusion (DDIM, epsilon prediction) or flow (rectified flow, Euler)
+  horizon: 4                         # action chunk length H
+  action_steps: 4                    # actions executed per chunk decision h (<= H)
+  width: 256                         # residual-MLP width
+  num_blocks: 3                      # residual blocks
+  num_inference_steps: 8             # DDIM steps (diffusion) / Euler steps (flow)
+
+posterior:
+  num_members: 16                    # ensemble size K (paper: 100 on Robomimic; scaled down)
+  hidden_sizes: [128, 128]           # hidden widths of each member
+  covariance: full                   # full or diag covariance over the flattened, normalized chunk
+  bootstrap: trajectory              # trajectory | transition | noise resampling of the demos
+  steps: 2000                        # Adam steps of the ensemble fit
+  batch_size: 256                    # minibatch per member
+  lr: 0.001                          # Adam learning rate
+  alpha: 1.0                         # PostBC noise scale (paper: 0.25-1 on Robomimic)
+
+pretrain:
+  method: [bc, sigma_bc, postbc]     # one of bc | sigma_bc | postbc, or a list (all on the same demos)
+  sigma: 0.1                         # sigma-BC isotropic noise std, normalized units (paper sweeps 0.025-0.1)
+  steps: 3000                        # optimizer updates (train every method to convergence on its data)
+  batch_size: 256                    # minibatch of chunks
+  lr: 0.0003                         # AdamW peak learning rate (warm-up + cosine)
+  checkpoint_every: 500              # pretraining checkpoint period (resume inside the stage)
+
+finetune:
+  method: best_of_n                  # dsrl | dsrl_na | dppo | best_of_n | none
+  env_steps: 4000                    # finetuning budget in base-env steps (all methods)
+  frames_per_batch: 250              # chunk decisions per collection round (best_of_n, dppo) / per SAC collection (dsrl)
+  best_of_n:
+    num_samples: 16                  # N chunks sampled per decision, the critic's argmax executed
+    expectile: 0.7                   # IQL expectile tau (PostBC: 0.5-0.9)
+    width: 256                       # Q and V MLP width (2 hidden layers)
+    utd_ratio: 1.0                   # critic gradient steps per collected chunk transition
+  dsrl:
+    hidden: 256                      # critic / actor width (paper: 2048; scaled down for 2 CPU cores)
+    num_layers: 3                    # hidden layers
+    warmup_steps: 1000               # env steps with w ~ N(0, I) before SAC starts
+    utd_ratio: 0.25                  # gradient steps per env step (paper: 1.25)
+    noise_bound: 1.5                 # DSRL action magnitude (noise box)
+  dppo:
+    finetune_steps: 4                # K' last denoising steps finetuned
+    num_epochs: 5                    # PPO epochs per batch
+    minibatch_size: 256              # PPO minibatch (chunk transitions)
+    critic_width: 256                # V(s) width (2 hidden layers)
+
+replay_buffer:
+  size: 100000                       # finetuning replay capacity (chunk transitions)
+  batch_size: 256                    # finetuning minibatch
+
+optim:
+  lr: 0.0003                         # finetuning learning rate (critics; DPPO actor uses lr / 3)
+
+loss:
+  tau_target: 0.005                  # Polyak rate of target networks
+
+collector:
+  num_envs: 1                        # envs in the finetuning collector (in-process; sync is faster on 2 cores)
+
+eval:
+  episodes: 20                       # held-out evaluation episodes per curve point ("eval" config pool)
+  points: 4                          # evaluation points over the finetuning budget (plus the pretrained policy)
+
+logger:
+  backend: csv                       # csv (torchrl CSVLogger) | wandb (WandbLogger, offline) | none
+  project: postbc                    # wandb project name
+
+hydra:
+  run:
+    dir: ${run_dir}/hydra            # Hydra's own output folder, inside the run directory

@@ -1,0 +1,454 @@
+"""BC vs sigma-BC vs PostBC on a Meta-World v3 task: demos -> ensemble -> pretrain -> finetune -> evaluate.
+
+Reads top to bottom: every stage is a function that takes the config and built objects and calls
+the library (postbc.data, postbc.posterior, postbc.train, postbc.evaluate). Hyperparameters are
+documented in ``recipes/configs/metaworld.yaml``.
+
+For each seed (a new demo subset per seed, shared by every pretraining method):
+
+1. demos: ``demos.num`` successful episodes of the noisy scripted expert on the "demo" config pool;
+2. (postbc) a bootstrapped :class:`~postbc.posterior.PosteriorEnsemble` and its per-state noise factors;
+3. pretrain each method in ``pretrain.method`` (bc: clean targets; sigma_bc: IsotropicNoise;
+   postbc: PosteriorNoise) with the identical normalizer, policy and optimizer;
+4. finetune with ``finetune.method`` on the "finetune" config pool, evaluating on the disjoint "eval"
+   pool (``eval.episodes`` per point); the pretrained policy is the curve's first point.
+
+Stages 1-3 are cached under ``cache_dir`` keyed by a hash of their inputs; finetuning loops checkpoint
+into ``run_dir``. ``resume=true`` continues a killed run. Outputs in ``run_dir``: ``config.yaml``,
+``commit.txt``, ``seeds.json``, ``results.json`` (written after every (method, seed)), ``curves.png``,
+``logs/`` (CSV or offline wandb) and the printed summary table.
+
+Run::
+
+    .venv/bin/python recipes/metaworld.py                                 # defaults (push-v3, 5 demos)
+    .venv/bin/python recipes/metaworld.py demos.num=3 pretrain.method=[bc,postbc] finetune.method=none
+    .venv/bin/python recipes/metaworld.py resume=true                     # continue a killed run
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import math
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+import hydra
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDict
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs import StepCounter
+from torchrl.modules import MLP, ValueOperator
+from torchrl.objectives import IQLLoss
+from torchrl.record.loggers import CSVLogger
+
+# run as a script: this file is named like the `metaworld` package, so drop its own folder from the
+# import path (else `import metaworld` inside postbc.envs would import this recipe) and add the repo root
+_HERE = Path(__file__).resolve().parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
+sys.path.insert(0, str(_HERE.parent))
+
+from postbc import keys  # noqa: E402
+from postbc.data import Normalizer, collect_demos, demo_buffer, load_demos, save_demos  # noqa: E402
+from postbc.envs import make_env, make_expert  # noqa: E402
+from postbc.evaluate import evaluate  # noqa: E402
+from postbc.losses.diffusion import DiffusionLoss  # noqa: E402
+from postbc.losses.flow import FlowMatchingLoss  # noqa: E402
+from postbc.modules.best_of_n import BestOfNActor  # noqa: E402
+from postbc.modules.diffusion import DiffusionPolicy  # noqa: E402
+from postbc.modules.flow import FlowPolicy  # noqa: E402
+from postbc.posterior import PosteriorEnsemble  # noqa: E402
+from postbc.train import finetune_best_of_n, pretrain  # noqa: E402
+from postbc.transforms import ExecuteChunk, IsotropicNoise, PosteriorNoise  # noqa: E402
+from recipes.common import (  # noqa: E402
+    SparseSuccessReward,
+    StageCache,
+    atomic_save,
+    atomic_write_json,
+    curve_auc,
+    iqm,
+    make_run_dir,
+    markdown_table,
+    plot_curves,
+    stratified_bootstrap_ci,
+)
+
+log = logging.getLogger("recipes.metaworld")
+PRETRAIN_METHODS = ("bc", "sigma_bc", "postbc")
+FINETUNE_METHODS = ("dsrl", "dsrl_na", "dppo", "best_of_n", "none")
+FAMILIES = ("diffusion", "flow")
+MW_EPISODE_LIMIT = 500
+
+
+def task_name(cfg) -> str:
+    return f"metaworld/{cfg.env.task}"
+
+
+def as_list(x) -> list:
+    return list(x) if isinstance(x, (list, tuple)) or OmegaConf.is_list(x) else [x]
+
+
+def check_config(cfg) -> None:
+    """Validate the switches up front, listing the allowed values."""
+    for m in as_list(cfg.pretrain.method):
+        if m not in PRETRAIN_METHODS:
+            raise ValueError(f"pretrain.method: {m!r} is not one of {PRETRAIN_METHODS}")
+    if cfg.finetune.method not in FINETUNE_METHODS:
+        raise ValueError(f"finetune.method: {cfg.finetune.method!r} is not one of {FINETUNE_METHODS}")
+    if cfg.policy.family not in FAMILIES:
+        raise ValueError(f"policy.family: {cfg.policy.family!r} is not one of {FAMILIES}")
+    if cfg.finetune.method == "dppo" and cfg.policy.family != "diffusion":
+        raise ValueError("finetune.method=dppo needs policy.family=diffusion (a denoising chain)")
+    if cfg.env.reward not in ("sparse", "dense"):
+        raise ValueError(f"env.reward: {cfg.env.reward!r} is not one of ('sparse', 'dense')")
+    if cfg.logger.backend not in ("csv", "wandb", "none"):
+        raise ValueError(f"logger.backend: {cfg.logger.backend!r} is not one of ('csv', 'wandb', 'none')")
+
+
+# ------------------------------------------------------------------------------ envs
+
+
+def make_base_env(cfg, split: str, seed: int, *, reward: bool = True):
+    """The task on one config pool, cut at ``env.max_episode_steps``, with the finetuning reward."""
+    env = make_env(task_name(cfg), seed=seed, configs=split)
+    if cfg.env.max_episode_steps < MW_EPISODE_LIMIT:
+        env.append_transform(StepCounter(max_steps=int(cfg.env.max_episode_steps), step_count_key="episode_steps"))
+    if reward and cfg.env.reward == "sparse":
+        env.append_transform(SparseSuccessReward())
+    return env
+
+
+def make_chunk_env(cfg, split: str, seed: int):
+    """The chunk-level MDP of the finetuning methods: one step executes ``policy.action_steps`` actions."""
+    env = make_base_env(cfg, split, seed)
+    env.append_transform(ExecuteChunk(int(cfg.policy.action_steps), gamma=float(cfg.env.gamma)))
+    return env
+
+
+# ------------------------------------------------------------------------------ stage 1: demos
+
+
+def demo_inputs(cfg, seed: int) -> dict:
+    d = cfg.demos
+    return {"task": cfg.env.task, "num": int(d.num), "noise_std": float(d.noise_std),
+            "only_success": bool(d.only_success), "max_episode_steps": int(cfg.env.max_episode_steps),
+            "seed": int(seed)}  # fmt: skip
+
+
+def demo_stage(cfg, seed: int, cache: StageCache):
+    """Successful noisy-expert demos on the "demo" pool; ``seed`` shuffles which configurations are drawn."""
+
+    def build():
+        env = make_base_env(cfg, "demo", seed, reward=False)
+        expert = make_expert(task_name(cfg), noise_std=float(cfg.demos.noise_std), seed=seed)
+        return collect_demos(env, expert, int(cfg.demos.num), seed=seed, only_success=bool(cfg.demos.only_success),
+                             progress=bool(cfg.progress))  # fmt: skip
+
+    def save(demos, d: Path):
+        save_demos(demos, d / "demos", metadata=demo_inputs(cfg, seed), overwrite=True)
+
+    demos, _ = cache.get("demos", demo_inputs(cfg, seed), build, save, lambda d: load_demos(d / "demos"))
+    return demos
+
+
+@functools.cache
+def action_spec(name: str):
+    """The task's action spec (building a Meta-World env costs ~1 s, so once per task and process)."""
+    return make_env(name, seed=0, configs="demo").action_spec
+
+
+def fit_normalizer(cfg, demos) -> Normalizer:
+    """One normalizer on the clean demos (action range from the env spec), shared by every method."""
+    return Normalizer.fit(demos, action_spec=action_spec(task_name(cfg)))
+
+
+# ------------------------------------------------------------------------------ stage 2: posterior
+
+
+def ensemble_inputs(cfg, seed: int) -> dict:
+    p = cfg.posterior
+    return {"demos": demo_inputs(cfg, seed), "horizon": int(cfg.policy.horizon), "num_members": int(p.num_members),
+            "hidden_sizes": list(p.hidden_sizes), "covariance": p.covariance, "bootstrap": p.bootstrap,
+            "steps": int(p.steps), "batch_size": int(p.batch_size), "lr": float(p.lr)}  # fmt: skip
+
+
+def ensemble_stage(cfg, seed: int, demos, normalizer, cache: StageCache):
+    """Fit the bootstrapped ensemble on the demos and annotate every demo row with its noise factor."""
+    p, horizon = cfg.posterior, int(cfg.policy.horizon)
+    obs_dim, act_dim = demos[keys.OBSERVATION].shape[-1], demos[keys.ACTION].shape[-1]
+
+    def build():
+        ens = PosteriorEnsemble(
+            obs_dim,
+            horizon * act_dim,
+            num_members=int(p.num_members),
+            hidden_sizes=tuple(p.hidden_sizes),
+            covariance=p.covariance,
+            normalizer=normalizer,
+        )
+        ens.fit(demos, horizon=horizon, bootstrap=p.bootstrap, steps=int(p.steps), batch_size=int(p.batch_size),
+                lr=float(p.lr), seed=seed, progress=bool(cfg.progress))  # fmt: skip
+        return ens.annotate(demos, horizon)
+
+    def save(annotated, d: Path):
+        atomic_save(annotated.to_dict(), d / "annotated.pt")
+
+    def load(d: Path):
+        return TensorDict.from_dict(torch.load(d / "annotated.pt", weights_only=False), batch_size=demos.batch_size)
+
+    annotated, _ = cache.get("ensemble", ensemble_inputs(cfg, seed), build, save, load)
+    return annotated
+
+
+# ------------------------------------------------------------------------------ stage 3: pretraining
+
+
+def make_policy(cfg, obs_dim: int, act_dim: int, normalizer: Normalizer):
+    p = cfg.policy
+    if p.family == "diffusion":
+        return DiffusionPolicy(obs_dim, act_dim, horizon=int(p.horizon), normalizer=normalizer,
+                               width=int(p.width), num_blocks=int(p.num_blocks),
+                               num_inference_steps=int(p.num_inference_steps))  # fmt: skip
+    return FlowPolicy(obs_dim, act_dim, horizon=int(p.horizon), normalizer=normalizer, width=int(p.width),
+                      num_blocks=int(p.num_blocks), num_steps=int(p.num_inference_steps))  # fmt: skip
+
+
+def pretrain_inputs(cfg, method: str, seed: int) -> dict:
+    t = cfg.pretrain
+    inputs = {"demos": demo_inputs(cfg, seed), "method": method, "policy": OmegaConf.to_container(cfg.policy),
+              "steps": int(t.steps), "batch_size": int(t.batch_size), "lr": float(t.lr), "seed": int(seed)}  # fmt: skip
+    inputs["policy"].pop("action_steps", None)  # execution only, not a pretraining input
+    if method == "sigma_bc":
+        inputs["sigma"] = float(t.sigma)
+    if method == "postbc":
+        inputs["posterior"] = ensemble_inputs(cfg, seed)
+        inputs["alpha"] = float(cfg.posterior.alpha)
+    return inputs
+
+
+def pretrain_stage(cfg, method: str, seed: int, demos, normalizer, cache: StageCache, annotated=None):
+    """Pretrain one method on the seed's demos; the only difference between methods is the buffer transform."""
+    obs_dim, act_dim = demos[keys.OBSERVATION].shape[-1], demos[keys.ACTION].shape[-1]
+    torch.manual_seed(seed)
+    policy = make_policy(cfg, obs_dim, act_dim, normalizer)
+    inputs = pretrain_inputs(cfg, method, seed)
+
+    def build():
+        data, transform = demos, None
+        if method == "sigma_bc":
+            transform = IsotropicNoise(float(cfg.pretrain.sigma), normalizer=normalizer, seed=seed)
+        elif method == "postbc":
+            data = annotated if annotated is not None else ensemble_stage(cfg, seed, demos, normalizer, cache)
+            transform = PosteriorNoise(float(cfg.posterior.alpha), normalizer=normalizer, seed=seed)
+        buffer = demo_buffer(data, batch_size=int(cfg.pretrain.batch_size), horizon=int(cfg.policy.horizon),
+                             transform=transform, seed=seed)  # fmt: skip
+        loss = DiffusionLoss(policy) if cfg.policy.family == "diffusion" else FlowMatchingLoss(policy)
+        if transform is not None:
+            loss.set_keys(action=keys.ACTION_TARGET)
+        stats = pretrain(loss, buffer, steps=int(cfg.pretrain.steps), lr=float(cfg.pretrain.lr),
+                         checkpoint=cache.dir("pretrain", inputs) / "pretrain_ckpt.pt",
+                         checkpoint_every=int(cfg.pretrain.checkpoint_every), progress=bool(cfg.progress))  # fmt: skip
+        return {"policy": policy.state_dict(), "stats": stats}
+
+    def save(obj, d: Path):
+        atomic_save(obj, d / "policy.pt")
+        (d / "pretrain_ckpt.pt").unlink(missing_ok=True)  # the final weights are in policy.pt
+
+    obj, _ = cache.get("pretrain", inputs, build, save, lambda d: torch.load(d / "policy.pt", weights_only=False))
+    policy.load_state_dict(obj["policy"])
+    policy.eval()
+    return policy
+
+
+# ------------------------------------------------------------------------------ stage 4: finetuning
+
+
+def make_logger(cfg, run_dir: Path, name: str):
+    if cfg.logger.backend == "csv":
+        return CSVLogger(exp_name=name, log_dir=str(run_dir / "logs"))
+    if cfg.logger.backend == "wandb":
+        from torchrl.record.loggers import WandbLogger
+
+        return WandbLogger(exp_name=name, offline=True, save_dir=str(run_dir / "logs"), project=cfg.logger.project)
+    return None
+
+
+def eval_point(cfg, policy, seed: int, env_steps: int = 0) -> dict:
+    """The pretrained policy on the held-out "eval" pool (the curve's first point)."""
+    torch.manual_seed(10_000 + seed)
+    res = evaluate(policy, make_base_env(cfg, "eval", 10_000 + seed), int(cfg.eval.episodes), seed=10_000 + seed,
+                   action_steps=int(cfg.policy.action_steps), progress=False)  # fmt: skip
+    return {"env_steps": env_steps, "success_rate": res["success_rate"], "success_ci": list(res["success_ci"])}
+
+
+def critics(cfg, obs_dim: int, chunk_dim: int, width: int):
+    q = ValueOperator(MLP(in_features=obs_dim + chunk_dim, out_features=1, num_cells=[width, width]),
+                      in_keys=[keys.OBSERVATION, keys.ACTION])  # fmt: skip
+    v = ValueOperator(MLP(in_features=obs_dim, out_features=1, num_cells=[width, width]), in_keys=[keys.OBSERVATION])
+    return q, v
+
+
+def finetune_stage(cfg, policy, seed: int, ckpt: Path, logger) -> dict:
+    """Run ``finetune.method`` for ``finetune.env_steps`` base-env steps; returns the loop's output with "curve"."""
+    f, h = cfg.finetune, int(cfg.policy.action_steps)
+    method, budget = f.method, int(f.env_steps)
+    eval_seed = 10_000 + seed
+    if method == "none" or budget <= 0:
+        return {"curve": [eval_point(cfg, policy, seed)]}
+    obs_dim, act_dim = policy.obs_dim, policy.action_dim
+    torch.manual_seed(seed)
+    if method == "best_of_n":
+        b = f.best_of_n
+        env = make_chunk_env(cfg, "finetune", 1000 + seed)
+        q, v = critics(cfg, obs_dim, h * act_dim, int(b.width))
+        actor = BestOfNActor(policy, q, int(b.num_samples), action_steps=h)
+        loss = IQLLoss(policy, q, v, num_qvalue_nets=1, expectile=float(b.expectile))
+        collector = Collector(env, actor, frames_per_batch=int(f.frames_per_batch), total_frames=-1,
+                              auto_register_policy_transforms=False)  # fmt: skip
+        rb = TensorDictReplayBuffer(storage=LazyTensorStorage(int(cfg.replay_buffer.size)),
+                                    batch_size=int(cfg.replay_buffer.batch_size))  # fmt: skip
+        num_rounds = max(1, math.ceil(budget / (int(f.frames_per_batch) * h)))
+        return finetune_best_of_n(
+            actor, loss, collector, rb, num_rounds=num_rounds, utd_ratio=float(b.utd_ratio), lr=float(cfg.optim.lr),
+            tau_target=float(cfg.loss.tau_target), gamma=float(cfg.env.gamma),
+            eval_env=make_base_env(cfg, "eval", eval_seed), eval_episodes=int(cfg.eval.episodes), eval_seed=eval_seed,
+            logger=logger, checkpoint=ckpt, resume=True, progress=bool(cfg.progress),
+        )  # fmt: skip
+    if method in ("dsrl", "dsrl_na"):
+        from postbc.losses.dsrl import make_dsrl_na, make_dsrl_sac
+        from postbc.train.finetune_dsrl import finetune_dsrl
+        from postbc.transforms.noise_to_action import NoiseToAction
+
+        d = f.dsrl
+
+        def noise_env(split, s):
+            env = make_chunk_env(cfg, split, s)
+            env.append_transform(NoiseToAction(policy, noise_bound=float(d.noise_bound), action_steps=h))
+            return env
+
+        env, eval_env = noise_env("finetune", 1000 + seed), noise_env("eval", eval_seed)
+        if method == "dsrl":
+            actor, _, loss = make_dsrl_sac(env, hidden=int(d.hidden), num_layers=int(d.num_layers),
+                                           gamma=float(cfg.env.gamma))  # fmt: skip
+        else:
+            actor, _, _, loss = make_dsrl_na(env, hidden=int(d.hidden), num_layers=int(d.num_layers),
+                                             gamma=float(cfg.env.gamma))  # fmt: skip
+        return finetune_dsrl(
+            env, eval_env, actor, loss, total_steps=budget, warmup_steps=int(d.warmup_steps),
+            utd_ratio=float(d.utd_ratio), batch_size=int(cfg.replay_buffer.batch_size),
+            buffer_size=int(cfg.replay_buffer.size), frames_per_batch=int(f.frames_per_batch),
+            lr=float(cfg.optim.lr), tau=float(cfg.loss.tau_target), eval_every=max(1, budget // int(cfg.eval.points)),
+            eval_episodes=int(cfg.eval.episodes), eval_seed=eval_seed, logger=logger, checkpoint=ckpt,
+            checkpoint_every=max(1, budget // int(cfg.eval.points)), resume=True, progress=bool(cfg.progress),
+            seed=seed,
+        )  # fmt: skip
+    # dppo
+    from postbc.losses.dppo import DPPOLoss
+    from postbc.modules.dppo import DiffusionChainActor
+    from postbc.train.finetune_dppo import finetune_dppo
+
+    p = f.dppo
+    actor = DiffusionChainActor(policy, finetune_steps=int(p.finetune_steps), action_steps=h)
+    critic = ValueOperator(MLP(in_features=obs_dim, out_features=1, num_cells=[int(p.critic_width)] * 2),
+                           in_keys=[keys.OBSERVATION])  # fmt: skip
+    collector = Collector(make_chunk_env(cfg, "finetune", 1000 + seed), actor, frames_per_batch=int(f.frames_per_batch),
+                          total_frames=-1, auto_register_policy_transforms=False)  # fmt: skip
+    return finetune_dppo(
+        DPPOLoss(actor, critic), collector, num_batches=max(1, math.ceil(budget / (int(f.frames_per_batch) * h))),
+        num_epochs=int(p.num_epochs), minibatch_size=int(p.minibatch_size), lr_actor=float(cfg.optim.lr) / 3,
+        lr_critic=float(cfg.optim.lr), gamma=float(cfg.env.gamma), eval_env=make_base_env(cfg, "eval", eval_seed),
+        eval_every=max(1, budget // int(cfg.eval.points)), eval_episodes=int(cfg.eval.episodes), eval_seed=eval_seed,
+        logger=logger, checkpoint=ckpt, resume=True, progress=bool(cfg.progress),
+    )  # fmt: skip
+
+
+# ------------------------------------------------------------------------------ the run
+
+
+def run_one(cfg, method: str, seed: int, cache: StageCache, run_dir: Path) -> dict:
+    """Demos -> (ensemble) -> pretrain -> finetune for one (method, seed); returns its result row."""
+    demos = demo_stage(cfg, seed, cache)
+    normalizer = fit_normalizer(cfg, demos)
+    policy = pretrain_stage(cfg, method, seed, demos, normalizer, cache)
+    ckpt = run_dir / "checkpoints" / f"{method}_seed{seed}.pt"
+    out = finetune_stage(cfg, policy, seed, ckpt, make_logger(cfg, run_dir, f"{method}_seed{seed}"))
+    curve = [{"env_steps": int(p["env_steps"]), "success_rate": float(p["success_rate"])} for p in out["curve"]]
+    budget = max(int(cfg.finetune.env_steps), curve[-1]["env_steps"])
+    return {"method": method, "seed": seed, "num_demos": int(demos[keys.EPISODE].max()) + 1,
+            "demo_transitions": int(demos.shape[0]), "pretrained_success": curve[0]["success_rate"],
+            "final_success": curve[-1]["success_rate"], "auc": curve_auc(curve, budget) if len(curve) > 1 else None,
+            "curve": curve}  # fmt: skip
+
+
+def summarize(results: dict[str, Any]) -> tuple[str, list[dict]]:
+    """One row per pretraining method: seeds, pretrained / final success (mean), AUC IQM [95% stratified CI]."""
+    rows = []
+    for method, runs in results["runs"].items():
+        done = list(runs.values())
+        if not done:
+            continue
+        row = {"method": method, "seeds": len(done),
+               "pretrained": float(np.mean([r["pretrained_success"] for r in done])),
+               "final": float(np.mean([r["final_success"] for r in done]))}  # fmt: skip
+        aucs = [r["auc"] for r in done if r["auc"] is not None]
+        if aucs:
+            point, lo, hi = stratified_bootstrap_ci({"cell": aucs}, iqm)
+            row["AUC IQM [95% CI]"] = f"{point:.3f} [{lo:.3f}, {hi:.3f}]"
+        rows.append(row)
+    return markdown_table(rows, ["method", "seeds", "pretrained", "final", "AUC IQM [95% CI]"]), rows
+
+
+def run(cfg: DictConfig) -> dict[str, Any]:
+    """The whole recipe for an already composed config; returns (and writes) ``results.json``."""
+    check_config(cfg)
+    torch.set_num_threads(int(cfg.threads))
+    methods, seeds = as_list(cfg.pretrain.method), [int(s) for s in as_list(cfg.seeds)]
+    run_dir = make_run_dir(cfg.run_dir, config_yaml=OmegaConf.to_yaml(cfg, resolve=True), seeds=seeds,
+                           resume=bool(cfg.resume), extra={"methods": methods})  # fmt: skip
+    cache = StageCache(cfg.cache_dir)
+    results_path = run_dir / "results.json"
+    results = {
+        "task": task_name(cfg),
+        "finetune": cfg.finetune.method,
+        "budget": int(cfg.finetune.env_steps),
+        "runs": {m: {} for m in methods},
+    }
+    if cfg.resume and results_path.exists():
+        import json
+
+        old = json.loads(results_path.read_text())
+        for m in methods:
+            results["runs"][m].update(old.get("runs", {}).get(m, {}))
+    for seed in seeds:  # paired: every method of a seed sees the same demos
+        for method in methods:
+            if str(seed) in results["runs"][method]:
+                continue  # done before a resume
+            log.info("seed %d, %s: pretrain + %s", seed, method, cfg.finetune.method)
+            results["runs"][method][str(seed)] = run_one(cfg, method, seed, cache, run_dir)
+            atomic_write_json(results_path, results)
+    curves = {m: [r["curve"] for r in runs.values()] for m, runs in results["runs"].items()}
+    plot_curves(curves, run_dir / "curves.png",
+                title=f"{task_name(cfg)}, {cfg.demos.num} demos (noise {cfg.demos.noise_std}), "
+                      f"{cfg.finetune.method}, {len(seeds)} seeds")  # fmt: skip
+    table, rows = summarize(results)
+    results["summary"] = rows
+    atomic_write_json(results_path, results)
+    print(table)
+    print(f"results: {results_path}; curves: {run_dir / 'curves.png'}")
+    return results
+
+
+@hydra.main(config_path="configs", config_name="metaworld", version_base=None)
+def main(cfg: DictConfig) -> None:
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
+    run(cfg)
+
+
+if __name__ == "__main__":
+    main()

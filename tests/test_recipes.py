@@ -1,0 +1,81 @@
+"""Recipe smoke tests with tiny budgets: outputs, provenance, stage caching, validation, statistics.
+
+The SIGKILL-and-resume check takes two recipe subprocesses (> 60 s on the shared 2-core machine), so it
+lives in ``benchmarks/recipe_kill_resume.py``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from recipes.common import curve_auc, iqm, ratio_ci, steps_to_threshold, stratified_bootstrap_ci
+
+ROOT = Path(__file__).resolve().parent.parent
+TINY = [
+    "seeds=[0]", "demos.num=2", "demos.noise_std=0.0", "env.max_episode_steps=80", "pretrain.steps=30",
+    "pretrain.checkpoint_every=10",
+    "posterior.steps=20", "posterior.num_members=4", "policy.width=32", "policy.num_blocks=1",
+    "policy.num_inference_steps=2", "eval.episodes=1", "finetune.frames_per_batch=8", "finetune.best_of_n.width=16",
+    "finetune.best_of_n.num_samples=2", "replay_buffer.batch_size=16", "progress=false",
+]  # fmt: skip
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
+def compose_cfg(overrides):
+    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "configs"), version_base=None):
+        return compose(config_name="metaworld", overrides=overrides)
+
+
+def cached_stages(cache: Path) -> dict[str, int]:
+    """Completed cache entries per stage."""
+    return {s.name: sum((d / "DONE").exists() for d in s.iterdir()) for s in cache.iterdir()}
+
+
+def test_statistics():
+    assert iqm([0, 1, 2, 3, 4, 5, 6, 100]) == pytest.approx(3.5)  # the middle half: 2, 3, 4, 5
+    point, lo, hi = stratified_bootstrap_ci({"a": [0.1, 0.2, 0.3], "b": [0.5, 0.6, 0.7]}, np.mean, reps=500)
+    assert lo <= point <= hi and point == pytest.approx(0.4)
+    r, rlo, rhi = ratio_ci({"a": [0.4, 0.4]}, {"a": [0.2, 0.2]}, reps=100)
+    assert r == pytest.approx(2.0) and rlo == pytest.approx(2.0) and rhi == pytest.approx(2.0)
+    curve = [{"env_steps": 0, "success_rate": 0.0}, {"env_steps": 100, "success_rate": 1.0}]
+    assert curve_auc(curve, 200) == pytest.approx(0.75)  # 50 under the ramp + 100 held to the budget
+    assert steps_to_threshold(curve, 0.5) == 100 and steps_to_threshold(curve, 1.1) == float("inf")
+
+
+def test_recipe_runs_caches_stages_and_validates(tmp_path):
+    from recipes import metaworld as recipe
+
+    with pytest.raises(ValueError, match="pretrain.method"):
+        recipe.check_config(compose_cfg(["pretrain.method=[bc,gail]"]))
+    with pytest.raises(ValueError, match="finetune.method"):
+        recipe.check_config(compose_cfg(["finetune.method=sac"]))
+    cache = tmp_path / "cache"
+    base = [*TINY, f"cache_dir={cache}", "pretrain.method=[bc,postbc]", "finetune.method=none"]
+    out = recipe.run(compose_cfg([*base, f"run_dir={tmp_path / 'a'}"]))
+    run_dir = tmp_path / "a"
+    for name in ("config.yaml", "commit.txt", "seeds.json", "results.json", "curves.png"):
+        assert (run_dir / name).exists(), name
+    assert json.loads((run_dir / "seeds.json").read_text())["seeds"] == [0]
+    assert {r["method"] for r in out["summary"]} == {"bc", "postbc"}
+    stages = cached_stages(cache)
+    assert stages == {"demos": 1, "ensemble": 1, "pretrain": 2}
+    # a second run: bc's inputs are unchanged (demos, ensemble and bc weights reused: the same pretrained
+    # success), postbc's alpha changed (re-pretrained on the cached ensemble annotations)
+    out2 = recipe.run(compose_cfg([*base, f"run_dir={tmp_path / 'b'}", "posterior.alpha=0.5"]))
+    assert cached_stages(cache) == {"demos": 1, "ensemble": 1, "pretrain": 3}
+    assert out2["runs"]["bc"]["0"]["pretrained_success"] == out["runs"]["bc"]["0"]["pretrained_success"]
+    with pytest.raises(FileExistsError):
+        recipe.run(compose_cfg([*base, f"run_dir={run_dir}"]))
