@@ -17,14 +17,6 @@ from postbc.train.finetune_best_of_n import finetune_best_of_n
 from tests.test_dppo import bandit_eval_env, bandit_train_env, weak_bandit_policy
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
-
-
 def distance_q(center: torch.Tensor) -> TensorDictModule:
     """Known critic ``Q(s, a) = -||a - c||`` on the flat executed chunk."""
     return TensorDictModule(

@@ -28,15 +28,6 @@ from postbc.transforms.execute_chunk import ExecuteChunk
 BANDIT_RADIUS = 0.15
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """The box has 2 shared cores: intra-op threads oversubscribe them (15x slower updates measured)."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
-
-
 # ------------------------------------------------------------------ shared helpers (also used by test_best_of_n)
 def weak_bandit_demos(n: int = 2000, good_fraction: float = 0.15, seed: int = 0) -> TensorDict:
     """Contextual-bandit demos: ``good_fraction`` inside the rewarding disc, the rest in a wrong mode at -target."""

@@ -34,15 +34,6 @@ from postbc.transforms.execute_chunk import ExecuteChunk
 from postbc.transforms.noise_to_action import NoiseToAction
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny networks: one intra-op thread is faster and immune to oversubscription on a shared box."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def noise_env(policy, h, *, max_steps=4, radius=0.15, configs=None, seed=0, bound=1.5):
     env = TransformedEnv(
         ContextualBandit(max_steps=max_steps, radius=radius, configs=configs, seed=seed), ExecuteChunk(h)
@@ -290,8 +281,8 @@ def _bandit_demos(n=400, good_fraction=0.15, seed=0):
 
 
 @pytest.fixture(scope="module")
-def weak_policy(_one_thread):
-    torch.manual_seed(0)  # one thread (the module's _one_thread fixture): float sums differ across thread counts
+def weak_policy():
+    torch.manual_seed(0)  # one thread (the root conftest): float sums differ across thread counts
     policy = DiffusionPolicy(2, 2, horizon=1, width=64, num_blocks=1)
     buffer = demo_buffer(_bandit_demos(), batch_size=128, horizon=1, seed=0)
     pretrain(DiffusionLoss(policy), buffer, steps=1500, lr=1e-3, progress=False)

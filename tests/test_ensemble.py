@@ -44,15 +44,6 @@ MIN_RATIO = 10.0
 MIN_SPARSE_STD = 0.05
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny matmuls: one intra-op thread is faster, and far faster on a loaded shared box."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def fit_small(demos, bootstrap="trajectory", seed=0, steps=1500, **kw):
     ens = PosteriorEnsemble(1, 1, num_members=16, hidden_sizes=(64, 64), **kw)
     return ens.fit(demos, bootstrap=bootstrap, steps=steps, batch_size=128, lr=3e-3, seed=seed, progress=False)

@@ -19,14 +19,6 @@ H, A, D = 2, 2, 4
 SCALE = 5.0  # action box [0, 10] -> half range 5
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def box(obs_dim: int = 3) -> Normalizer:
     return Normalizer(torch.full((obs_dim,), -3.0), torch.full((obs_dim,), 5.0), torch.zeros(A), torch.full((A,), 10.0))
 

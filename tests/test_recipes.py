@@ -11,7 +11,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 from hydra import compose, initialize_config_dir
 
 from recipes.common import curve_auc, iqm, ratio_ci, steps_to_threshold, stratified_bootstrap_ci
@@ -24,14 +23,6 @@ TINY = [
     "policy.num_inference_steps=2", "eval.episodes=1", "finetune.frames_per_batch=8", "finetune.best_of_n.width=16",
     "finetune.best_of_n.num_samples=2", "replay_buffer.batch_size=16", "progress=false",
 ]  # fmt: skip
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
 
 
 def compose_cfg(overrides):

@@ -16,16 +16,6 @@ from tests.contract import box_normalizer, check_policy_contract
 from tests.loss_contract import check_loss_contract
 from tests.test_bet import bimodal_data, chunk_batch, mode_shares, synthetic_demos
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Tiny models: one intra-op thread is ~20x faster than two on a loaded 2-core box (measured)."""
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(prev)
-
-
 TINY = dict(num_bins=8, width=16, depth=1, num_heads=2, dropout=0.0)
 
 
