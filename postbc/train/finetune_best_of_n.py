@@ -64,7 +64,7 @@ from tqdm.auto import tqdm
 
 from postbc import keys
 from postbc.train.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
-from postbc.train.finetune_dppo import batch_success, env_steps_of, log_scalars, run_evaluation
+from postbc.train.loop_utils import batch_success, env_steps_of, log_scalars, per_second, run_evaluation
 
 log = logging.getLogger(__name__)
 
@@ -235,8 +235,8 @@ def finetune_best_of_n(
         "updates": state["updates"],
         "history": state["history"],
         "wall_time_s": elapsed,
-        "env_steps_per_s": (state["env_steps"] - start_steps) / elapsed if elapsed > 0 else float("nan"),
-        "updates_per_s": (state["updates"] - start_updates) / elapsed if elapsed > 0 else float("nan"),
+        "env_steps_per_s": per_second(state["env_steps"] - start_steps, elapsed),
+        "updates_per_s": per_second(state["updates"] - start_updates, elapsed),
         "resumed_from": resumed_from,
         "stopped": stopped,
     }

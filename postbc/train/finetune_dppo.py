@@ -43,51 +43,14 @@ import time
 from typing import Any
 
 import torch
-from tensordict import TensorDictBase
 from torchrl.objectives.utils import ValueEstimators
 from tqdm.auto import tqdm
 
 from postbc import keys
-from postbc.evaluate import evaluate
 from postbc.train.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from postbc.train.loop_utils import batch_success, env_steps_of, log_scalars, per_second, run_evaluation
 
 log = logging.getLogger(__name__)
-
-
-# ------------------------------------------------------------------------------ shared helpers
-def env_steps_of(batch: TensorDictBase, executed_key=(keys.NEXT, keys.EXECUTED_STEPS)) -> int:
-    """Base-env steps in a batch of chunk transitions: ``sum(executed_steps)`` (1 per row without the key)."""
-    executed = batch.get(executed_key, None)
-    return int(batch.numel()) if executed is None else int(executed.sum())
-
-
-def batch_success(batch: TensorDictBase) -> float | None:
-    """Fraction of the episodes that ended in this batch which succeeded (``None``: no episode ended)."""
-    nxt = batch.get(keys.NEXT)
-    done = nxt.get(keys.DONE).reshape(-1)  # (N,)
-    if not bool(done.any()) or keys.SUCCESS not in nxt.keys():
-        return None
-    return float(nxt.get(keys.SUCCESS).reshape(-1)[done].float().mean())
-
-
-def run_evaluation(policy, env, num_episodes: int, *, seed: int, action_steps: int | None, env_steps: int) -> dict:
-    """One point of the success curve: :func:`postbc.evaluate.evaluate` plus the env-step count."""
-    result = evaluate(policy, env, num_episodes, seed=seed, action_steps=action_steps, progress=False)
-    return {
-        "env_steps": int(env_steps),
-        "success_rate": result["success_rate"],
-        "success_ci": tuple(result["success_ci"]),
-        "mean_return": result["mean_return"],
-        "num_episodes": num_episodes,
-    }
-
-
-def log_scalars(logger, scalars: dict[str, float], step: int) -> None:
-    if logger is None:
-        return
-    for name, value in scalars.items():
-        if value is not None:
-            logger.log_scalar(name, float(value), step=step)
 
 
 # ------------------------------------------------------------------------------ the loop
@@ -259,8 +222,8 @@ def finetune_dppo(
         "updates": state["updates"],
         "history": state["history"],
         "wall_time_s": elapsed,
-        "env_steps_per_s": (state["env_steps"] - start_steps) / elapsed if elapsed > 0 else float("nan"),
-        "updates_per_s": (state["updates"] - start_updates) / elapsed if elapsed > 0 else float("nan"),
+        "env_steps_per_s": per_second(state["env_steps"] - start_steps, elapsed),
+        "updates_per_s": per_second(state["updates"] - start_updates, elapsed),
         "resumed_from": resumed_from,
         "stopped": stopped,
     }

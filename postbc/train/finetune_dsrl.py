@@ -42,7 +42,6 @@ Example:
 from __future__ import annotations
 
 import logging
-import math
 import os
 import time
 from typing import Any
@@ -62,6 +61,7 @@ from postbc import keys
 from postbc.evaluate import evaluate
 from postbc.losses.dsrl import find_noise_to_action
 from postbc.train.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from postbc.train.loop_utils import per_second
 
 log = logging.getLogger(__name__)
 
@@ -454,8 +454,8 @@ def _summary(counters, curve, elapsed, start_env, start_grad, last_stats, resume
         "decisions": counters["decisions"],
         "grad_steps": counters["grad_steps"],
         "wall_time_s": elapsed,
-        "env_steps_per_s": (counters["env_steps"] - start_env) / elapsed if elapsed > 0 else math.nan,
-        "grad_steps_per_s": (counters["grad_steps"] - start_grad) / elapsed if elapsed > 0 else math.nan,
+        "env_steps_per_s": per_second(counters["env_steps"] - start_env, elapsed),
+        "grad_steps_per_s": per_second(counters["grad_steps"] - start_grad, elapsed),
         "final": curve[-1] if curve else None,
         "last_stats": last_stats,
         "resumed_from": resumed_from,
