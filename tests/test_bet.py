@@ -185,31 +185,18 @@ def test_bet_samples_both_modes():
 
 
 # ----------------------------------------------------------------------------------------- loss
-def test_loss_decreases_on_fixed_batch_and_grads_reach_only_policy_parameters():
+def test_bins_stay_fixed_buffers_while_the_loss_trains_the_network():
+    """BeT-specific, on an observation history; the generic loss checks are in test_shared_loss_contract."""
     policy, batch = fitted_policy(obs_history=2)
-    loss = BeTLoss(policy)
-    assert {id(p) for p in loss.parameters()} == {id(p) for p in policy.parameters()}
-    names = [n for n, _ in policy.named_parameters()]
-    assert not any("normalizer" in n or "bin_centers" in n for n in names), names
-    before = batch.clone()
+    centers = policy.bin_centers.clone()
+    assert not any("bin_centers" in n for n, _ in policy.named_parameters())
     opt = torch.optim.Adam(policy.parameters(), lr=1e-2)
-    first = None
-    for _ in range(40):
+    for _ in range(5):
         opt.zero_grad()
-        out = loss(batch)
-        out["loss_bet"].backward()
-        first = out["loss_bet"].item() if first is None else first
+        BeTLoss(policy)(batch)["loss_bet"].backward()
         opt.step()
-    assert out["loss_bet"].item() < 0.7 * first, (first, out["loss_bet"].item())
-    assert (batch == before).all(), "the loss must not modify its input"
-    for name, p in policy.named_parameters():
-        assert p.grad is not None and torch.isfinite(p.grad).all(), name
     assert policy.head.weight.grad.abs().sum() > 0
-    assert not policy.bin_centers.requires_grad and policy.bin_centers.grad is None
-    for name, b in policy.normalizer.named_buffers():
-        assert not b.requires_grad and b.grad is None, name
-    for key in ("focal", "offset_mse", "bin_accuracy"):
-        assert not out[key].requires_grad
+    assert policy.bin_centers.grad is None and torch.equal(policy.bin_centers, centers)
 
 
 @pytest.mark.parametrize("normalizer", [None, "box"])

@@ -116,31 +116,6 @@ def test_token_policy_samples_both_modes_with_coupled_dimensions():
 
 
 # ----------------------------------------------------------------------------------------- loss
-def test_loss_decreases_on_fixed_batch_and_grads_reach_only_policy_parameters():
-    policy = tiny_policy()
-    batch = chunk_batch(32, horizon=3)
-    loss = TokenLoss(policy)
-    assert {id(p) for p in loss.parameters()} == {id(p) for p in policy.parameters()}
-    assert not any("normalizer" in n for n, _ in policy.named_parameters())
-    before = batch.clone()
-    opt = torch.optim.Adam(policy.parameters(), lr=1e-2)
-    first = None
-    for _ in range(40):
-        opt.zero_grad()
-        out = loss(batch)
-        out["loss_tokens"].backward()
-        first = out["loss_tokens"].item() if first is None else first
-        opt.step()
-    assert out["loss_tokens"].item() < 0.7 * first, (first, out["loss_tokens"].item())
-    assert (batch == before).all(), "the loss must not modify its input"
-    for name, p in policy.named_parameters():
-        assert p.grad is not None and torch.isfinite(p.grad).all(), name
-    assert policy.head.weight.grad.abs().sum() > 0
-    for name, b in policy.normalizer.named_buffers():
-        assert not b.requires_grad and b.grad is None, name
-    assert not out["token_accuracy"].requires_grad
-
-
 @pytest.mark.parametrize("normalizer", [None, "box"])
 def test_shared_loss_contract(normalizer):
     torch.manual_seed(0)
