@@ -79,8 +79,8 @@ from recipes.common import (  # noqa: E402
 )
 
 log = logging.getLogger("recipes.metaworld")
-PRETRAIN_METHODS = ("bc", "sigma_bc", "postbc")
-FINETUNE_METHODS = ("dsrl", "dsrl_na", "dppo", "best_of_n", "none")
+PRETRAIN_METHODS = ("bc", "sigma_bc", "postbc", "scratch")  # scratch: no pretraining (only with finetune.method=sac)
+FINETUNE_METHODS = ("dsrl", "dsrl_na", "dppo", "best_of_n", "sac", "none")  # sac: from scratch, no policy
 FAMILIES = ("diffusion", "flow")
 MW_EPISODE_LIMIT = 500
 
@@ -95,11 +95,15 @@ def as_list(x) -> list:
 
 def check_config(cfg) -> None:
     """Validate the switches up front, listing the allowed values."""
-    for m in as_list(cfg.pretrain.method):
+    methods = as_list(cfg.pretrain.method)
+    for m in methods:
         if m not in PRETRAIN_METHODS:
             raise ValueError(f"pretrain.method: {m!r} is not one of {PRETRAIN_METHODS}")
     if cfg.finetune.method not in FINETUNE_METHODS:
         raise ValueError(f"finetune.method: {cfg.finetune.method!r} is not one of {FINETUNE_METHODS}")
+    if (cfg.finetune.method == "sac") != (methods == ["scratch"]):
+        raise ValueError(f"finetune.method=sac (SAC from scratch) goes with pretrain.method=scratch and only with it; "
+                         f"got finetune.method={cfg.finetune.method!r}, pretrain.method={methods}")  # fmt: skip
     if cfg.policy.family not in FAMILIES:
         raise ValueError(f"policy.family: {cfg.policy.family!r} is not one of {FAMILIES}")
     if cfg.finetune.method == "dppo" and cfg.policy.family != "diffusion":
@@ -293,6 +297,25 @@ def critics(cfg, obs_dim: int, chunk_dim: int, width: int):
     return q, v
 
 
+def sac_from_scratch(cfg, seed: int, ckpt: Path, logger) -> dict:
+    """The baseline without demos: stock SAC on the chunk env (same critics, UTD and budget as DSRL-SAC)."""
+    from postbc.losses.dsrl import make_chunk_sac
+    from postbc.train.finetune_dsrl import finetune_dsrl
+
+    f, d = cfg.finetune, cfg.finetune.dsrl
+    budget, eval_seed = int(f.env_steps), 10_000 + seed
+    env = make_chunk_env(cfg, "finetune", 1000 + seed)
+    actor, _, loss = make_chunk_sac(env, hidden=int(d.hidden), num_layers=int(d.num_layers), gamma=float(cfg.env.gamma))
+    return finetune_dsrl(
+        env, make_chunk_env(cfg, "eval", eval_seed), actor, loss, total_steps=budget, warmup_steps=int(d.warmup_steps),
+        utd_ratio=float(d.utd_ratio), batch_size=int(cfg.replay_buffer.batch_size),
+        buffer_size=int(cfg.replay_buffer.size), frames_per_batch=int(f.frames_per_batch), lr=float(cfg.optim.lr),
+        tau=float(cfg.loss.tau_target), eval_every=max(1, budget // int(cfg.eval.points)),
+        eval_episodes=int(cfg.eval.episodes), eval_seed=eval_seed, logger=logger, checkpoint=ckpt,
+        checkpoint_every=max(1, budget // int(cfg.eval.points)), resume=True, progress=bool(cfg.progress), seed=seed,
+    )  # fmt: skip
+
+
 def finetune_stage(cfg, policy, seed: int, ckpt: Path, logger) -> dict:
     """Run ``finetune.method`` for ``finetune.env_steps`` base-env steps; returns the loop's output with "curve"."""
     f, h = cfg.finetune, int(cfg.policy.action_steps)
@@ -300,8 +323,10 @@ def finetune_stage(cfg, policy, seed: int, ckpt: Path, logger) -> dict:
     eval_seed = 10_000 + seed
     if method == "none" or budget <= 0:
         return {"curve": [eval_point(cfg, policy, seed)]}
-    obs_dim, act_dim = policy.obs_dim, policy.action_dim
     torch.manual_seed(seed)
+    if method == "sac":
+        return sac_from_scratch(cfg, seed, ckpt, logger)
+    obs_dim, act_dim = policy.obs_dim, policy.action_dim
     if method == "best_of_n":
         b = f.best_of_n
         env = make_chunk_env(cfg, "finetune", 1000 + seed)
@@ -372,15 +397,20 @@ def finetune_stage(cfg, policy, seed: int, ckpt: Path, logger) -> dict:
 
 def run_one(cfg, method: str, seed: int, cache: StageCache, run_dir: Path) -> dict:
     """Demos -> (ensemble) -> pretrain -> finetune for one (method, seed); returns its result row."""
-    demos = demo_stage(cfg, seed, cache)
-    normalizer = fit_normalizer(cfg, demos)
-    policy = pretrain_stage(cfg, method, seed, demos, normalizer, cache)
+    if method == "scratch":  # SAC from scratch: no demos, no policy
+        demos, policy = None, None
+    else:
+        demos = demo_stage(cfg, seed, cache)
+        normalizer = fit_normalizer(cfg, demos)
+        policy = pretrain_stage(cfg, method, seed, demos, normalizer, cache)
     ckpt = run_dir / "checkpoints" / f"{method}_seed{seed}.pt"
     out = finetune_stage(cfg, policy, seed, ckpt, make_logger(cfg, run_dir, f"{method}_seed{seed}"))
     curve = [{"env_steps": int(p["env_steps"]), "success_rate": float(p["success_rate"])} for p in out["curve"]]
     budget = max(int(cfg.finetune.env_steps), curve[-1]["env_steps"])
-    return {"method": method, "seed": seed, "num_demos": int(demos[keys.EPISODE].max()) + 1,
-            "demo_transitions": int(demos.shape[0]), "pretrained_success": curve[0]["success_rate"],
+    num_demos = 0 if demos is None else int(demos[keys.EPISODE].max()) + 1
+    return {"method": method, "seed": seed, "num_demos": num_demos,
+            "demo_transitions": 0 if demos is None else int(demos.shape[0]),
+            "pretrained_success": curve[0]["success_rate"],
             "final_success": curve[-1]["success_rate"], "auc": curve_auc(curve, budget) if len(curve) > 1 else None,
             "curve": curve}  # fmt: skip
 

@@ -52,7 +52,11 @@ def test_recipe_runs_caches_stages_and_validates(tmp_path):
     with pytest.raises(ValueError, match="pretrain.method"):
         recipe.check_config(compose_cfg(["pretrain.method=[bc,gail]"]))
     with pytest.raises(ValueError, match="finetune.method"):
-        recipe.check_config(compose_cfg(["finetune.method=sac"]))
+        recipe.check_config(compose_cfg(["finetune.method=td3"]))
+    with pytest.raises(ValueError, match="pretrain.method=scratch"):
+        recipe.check_config(compose_cfg(["finetune.method=sac", "pretrain.method=[bc,scratch]"]))
+    with pytest.raises(ValueError, match="pretrain.method=scratch"):
+        recipe.check_config(compose_cfg(["finetune.method=best_of_n", "pretrain.method=scratch"]))
     cache = tmp_path / "cache"
     base = [*TINY, f"cache_dir={cache}", "pretrain.method=[bc,postbc]", "finetune.method=none"]
     out = recipe.run(compose_cfg([*base, f"run_dir={tmp_path / 'a'}"]))
@@ -70,3 +74,17 @@ def test_recipe_runs_caches_stages_and_validates(tmp_path):
     assert out2["runs"]["bc"]["0"]["pretrained_success"] == out["runs"]["bc"]["0"]["pretrained_success"]
     with pytest.raises(FileExistsError):
         recipe.run(compose_cfg([*base, f"run_dir={run_dir}"]))
+
+
+def test_sac_from_scratch_needs_no_demos(tmp_path):
+    from recipes import metaworld as recipe
+
+    cache = tmp_path / "cache"
+    cfg = compose_cfg([*TINY, f"cache_dir={cache}", f"run_dir={tmp_path / 'sac'}", "pretrain.method=scratch",
+                       "finetune.method=sac", "finetune.env_steps=48", "finetune.dsrl.warmup_steps=16",
+                       "finetune.dsrl.hidden=16", "finetune.dsrl.num_layers=1", "finetune.dsrl.utd_ratio=0.5",
+                       "eval.points=2"])  # fmt: skip
+    row = recipe.run(cfg)["runs"]["scratch"]["0"]
+    assert row["num_demos"] == 0 and not cache.exists()  # no demo, ensemble or pretraining stage ran
+    assert [p["env_steps"] for p in row["curve"]][0] == 0 and row["curve"][-1]["env_steps"] >= 48
+    assert len(row["curve"]) >= 3 and row["auc"] is not None

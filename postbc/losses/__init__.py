@@ -8,7 +8,7 @@ from postbc.losses.base import ChunkBCLoss, edge_pad, masked_mean
 from postbc.losses.bet import BeTLoss, focal_loss
 from postbc.losses.diffusion import DiffusionLoss
 from postbc.losses.dppo import DPPOLoss, clip_epsilon_schedule
-from postbc.losses.dsrl import DSRLNALoss, make_dsrl_na, make_dsrl_sac, make_noise_actor
+from postbc.losses.dsrl import DSRLNALoss, make_chunk_sac, make_dsrl_na, make_dsrl_sac, make_noise_actor
 from postbc.losses.flow import FlowMatchingLoss
 from postbc.losses.regression import GaussianNLLLoss, RegressionLoss
 from postbc.losses.tokens import TokenLoss
@@ -28,6 +28,7 @@ __all__ = [
     "focal_loss",
     "make_dsrl_na",
     "make_dsrl_sac",
+    "make_chunk_sac",
     "make_noise_actor",
     "masked_mean",
 ]

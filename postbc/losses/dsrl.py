@@ -56,6 +56,7 @@ from torchrl.objectives import LossModule, SACLoss, ValueEstimators
 from torchrl.objectives.utils import _vmap_func, distance_loss
 
 from postbc import keys
+from postbc.transforms.execute_chunk import ExecuteChunk
 from postbc.transforms.noise_to_action import NoiseToAction, check_noise_policy, decode_executed
 
 AGGREGATES = ("min", "mean")
@@ -86,6 +87,18 @@ class MLP(nn.Module):
         return self.net(x)
 
 
+def find_transform(env, cls):
+    """The first transform of type ``cls`` on a transformed env, or None.
+
+    >>> from postbc.envs.bandit import ContextualBandit
+    >>> find_transform(ContextualBandit(), NoiseToAction) is None
+    True
+    """
+    transform = getattr(env, "transform", None)
+    candidates = list(transform) if hasattr(transform, "__iter__") else [transform]
+    return next((t for t in candidates if isinstance(t, cls)), None)
+
+
 def find_noise_to_action(env) -> NoiseToAction:
     """The :class:`NoiseToAction` transform of a transformed env (a ValueError if there is none).
 
@@ -95,12 +108,13 @@ def find_noise_to_action(env) -> NoiseToAction:
     ...
     ValueError: env has no NoiseToAction transform (transforms: None); append NoiseToAction(policy)
     """
-    transform = getattr(env, "transform", None)
-    candidates = list(transform) if hasattr(transform, "__iter__") else [transform]
-    for t in candidates:
-        if isinstance(t, NoiseToAction):
-            return t
-    raise ValueError(f"env has no NoiseToAction transform (transforms: {transform}); append NoiseToAction(policy)")
+    n2a = find_transform(env, NoiseToAction)
+    if n2a is None:
+        raise ValueError(
+            f"env has no NoiseToAction transform (transforms: {getattr(env, 'transform', None)}); "
+            "append NoiseToAction(policy)"
+        )
+    return n2a
 
 
 def _obs_dim(env, observation_key) -> int:
@@ -133,8 +147,15 @@ def make_noise_actor(
     """
     n2a = find_noise_to_action(env)
     b = n2a.noise_bound
+    return _tanh_actor(env, -b, b, hidden=hidden, num_layers=num_layers, observation_key=observation_key,
+                       action_key=action_key)  # fmt: skip
+
+
+def _tanh_actor(env, low, high, *, hidden, num_layers, observation_key, action_key) -> ProbabilisticActor:
+    """``s -> (loc, scale)`` (LayerNorm + Tanh MLP) -> TanhNormal on ``[low, high]`` of the env's action."""
+    spec = env.full_action_spec[action_key]
     net = nn.Sequential(
-        MLP(_obs_dim(env, observation_key), 2 * n2a.noise_dim, hidden=hidden, num_layers=num_layers),
+        MLP(_obs_dim(env, observation_key), 2 * int(spec.shape[-1]), hidden=hidden, num_layers=num_layers),
         NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=1e-4),
     )
     module = TensorDictModule(net, in_keys=[observation_key], out_keys=["loc", "scale"])
@@ -142,9 +163,9 @@ def make_noise_actor(
         module,
         in_keys=["loc", "scale"],
         out_keys=[action_key],
-        spec=env.full_action_spec[action_key],
+        spec=spec,
         distribution_class=TanhNormal,
-        distribution_kwargs={"low": -b, "high": b},
+        distribution_kwargs={"low": low, "high": high},
         return_log_prob=True,
         default_interaction_type=ExplorationType.DETERMINISTIC,
     )
@@ -192,6 +213,53 @@ def make_dsrl_sac(
         action_spec=env.full_action_spec[keys.ACTION],
     )
     loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma**n2a.action_steps)
+    return actor, qvalue, loss
+
+
+def make_chunk_sac(
+    env,
+    *,
+    hidden: int = 256,
+    num_layers: int = 3,
+    gamma: float = 0.99,
+    alpha_init: float = 1.0,
+    target_entropy: float | str = "auto",
+    loss_function: str = "l2",
+    observation_key: NestedKey = keys.OBSERVATION,
+) -> tuple[ProbabilisticActor, ValueOperator, SACLoss]:
+    """Stock SAC on a chunk env's own action box, no pretrained policy: the from-scratch baseline.
+
+    The same actor and critic architecture as :func:`make_dsrl_sac`, but the action is the executed
+    chunk itself (``[h * A]`` in the bounds :class:`~postbc.transforms.ExecuteChunk` declares), so the
+    only difference from DSRL-SAC is the missing pretrained policy. The TD(0) discount per decision is
+    ``gamma ** h``. Train it with :func:`~postbc.train.finetune_dsrl.finetune_dsrl`, which warms up
+    with uniform actions on an env without :class:`NoiseToAction`.
+
+    Example:
+        >>> from torchrl.envs import TransformedEnv
+        >>> from postbc.envs.bandit import ContextualBandit
+        >>> from postbc.transforms.execute_chunk import ExecuteChunk
+        >>> env = TransformedEnv(ContextualBandit(), ExecuteChunk(2))
+        >>> actor, qvalue, loss = make_chunk_sac(env, hidden=16, num_layers=1)
+        >>> actor(env.reset())["action"].shape, round(float(loss.value_estimator.gamma), 4)
+        (torch.Size([4]), 0.9801)
+    """
+    chunk = find_transform(env, ExecuteChunk)
+    if chunk is None:
+        transforms = getattr(env, "transform", None)
+        raise ValueError(f"make_chunk_sac: env has no ExecuteChunk transform (transforms: {transforms})")
+    if find_transform(env, NoiseToAction) is not None:
+        raise ValueError("make_chunk_sac: env has a NoiseToAction transform; use make_dsrl_sac for DSRL-SAC")
+    spec = env.full_action_spec[keys.ACTION]
+    if not hasattr(spec, "space") or not hasattr(spec.space, "low"):
+        raise ValueError(f"make_chunk_sac: the action spec must be bounded, got {type(spec).__name__}")
+    actor = _tanh_actor(env, spec.space.low, spec.space.high, hidden=hidden, num_layers=num_layers,
+                        observation_key=observation_key, action_key=keys.ACTION)  # fmt: skip
+    qnet = MLP(_obs_dim(env, observation_key) + int(spec.shape[-1]), 1, hidden=hidden, num_layers=num_layers)
+    qvalue = ValueOperator(qnet, in_keys=[observation_key, keys.ACTION], out_keys=["state_action_value"])
+    loss = SACLoss(actor, qvalue, num_qvalue_nets=2, loss_function=loss_function, alpha_init=alpha_init,
+                   target_entropy=target_entropy, action_spec=spec)  # fmt: skip
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma**chunk.action_steps)
     return actor, qvalue, loss
 
 

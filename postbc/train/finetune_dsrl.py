@@ -6,7 +6,9 @@ as ``base + ExecuteChunk(h) + NoiseToAction(policy)`` with either loss of :mod:`
 
 1. warm-up: for the first ``warmup_steps`` env steps the behaviour policy is
    :class:`GaussianNoisePolicy` (``w ~ N(0, I)`` clipped to the noise box: the pretrained policy's own
-   action distribution, DSRL's warm-up), not the collector's uniform random actions;
+   action distribution, DSRL's warm-up), not the collector's uniform random actions; on an env
+   without ``NoiseToAction`` (plain SAC on the chunk env, :func:`~postbc.losses.dsrl.make_chunk_sac`)
+   the warm-up is uniform over the action box;
 2. then the actor samples ``w ~ pi_W(.|s)``; every collected batch of decisions goes to a
    ``TensorDictReplayBuffer``, and ``utd_ratio`` gradient steps are taken per *env step*;
 3. every ``eval_every`` env steps the deterministic actor (``w = b tanh(loc)``) is evaluated on
@@ -54,14 +56,16 @@ from torch import nn
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
 from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import RandomPolicy
 from torchrl.objectives import SoftUpdate
 from tqdm.auto import tqdm
 
 from postbc import keys
 from postbc.evaluate import evaluate
-from postbc.losses.dsrl import find_noise_to_action
+from postbc.losses.dsrl import find_transform
 from postbc.train.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from postbc.train.loop_utils import per_second
+from postbc.transforms.noise_to_action import NoiseToAction
 
 log = logging.getLogger(__name__)
 
@@ -294,7 +298,8 @@ def finetune_dsrl(
 
     Args:
         env: the noise-action training env (``base + ExecuteChunk + NoiseToAction``), or a callable
-            returning it (what ``Collector`` accepts); unbatched or batched.
+            returning it (what ``Collector`` accepts); unbatched or batched. A chunk env without
+            ``NoiseToAction`` trains plain SAC (:func:`~postbc.losses.dsrl.make_chunk_sac`).
         eval_env: the same construction on held-out configurations (``configs="eval"``), or None.
         actor: the noise actor (e.g. from :func:`~postbc.losses.dsrl.make_dsrl_sac`); its parameters are
             the ones ``loss`` trains.
@@ -328,11 +333,14 @@ def finetune_dsrl(
     if eval_every is not None and eval_every < 1:
         raise ValueError(f"finetune_dsrl: eval_every must be >= 1 or None, got {eval_every}")
     env = env() if callable(env) and not isinstance(env, nn.Module) else env
-    n2a = find_noise_to_action(env)
     torch.manual_seed(seed)
     buffer = make_replay_buffer(buffer_size, batch_size, seed=seed)
     updater = DSRLUpdater(loss, lr=lr, tau=tau, grad_clip=grad_clip)
-    warmup_policy = GaussianNoisePolicy(n2a.noise_dim, noise_bound=n2a.noise_bound)
+    n2a = find_transform(env, NoiseToAction)
+    if n2a is not None:
+        warmup_policy = GaussianNoisePolicy(n2a.noise_dim, noise_bound=n2a.noise_bound)
+    else:  # plain SAC (e.g. from scratch on the chunk env): uniform over the action box
+        warmup_policy = RandomPolicy(env.full_action_spec)
     behaviour = _BehaviourPolicy(actor, warmup_policy)
     checkpoint_every = checkpoint_every if checkpoint_every is not None else eval_every
 

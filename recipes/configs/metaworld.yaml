@@ -37,7 +37,7 @@ posterior:
   alpha: 1.0                         # PostBC noise scale (paper: 0.25-1 on Robomimic)
 
 pretrain:
-  method: [bc, sigma_bc, postbc]     # one of bc | sigma_bc | postbc, or a list (all on the same demos)
+  method: [bc, sigma_bc, postbc]     # one of bc | sigma_bc | postbc, or a list (all on the same demos); scratch: none (finetune.method=sac)
   sigma: 0.1                         # sigma-BC isotropic noise std, normalized units (paper sweeps 0.025-0.1)
   steps: 3000                        # optimizer updates (train every method to convergence on its data)
   batch_size: 256                    # minibatch of chunks
@@ -45,7 +45,7 @@ pretrain:
   checkpoint_every: 500              # pretraining checkpoint period (resume inside the stage)
 
 finetune:
-  method: best_of_n                  # dsrl | dsrl_na | dppo | best_of_n | none
+  method: best_of_n                  # dsrl | dsrl_na | dppo | best_of_n | none | sac (from scratch, pretrain.method=scratch; finetune.dsrl's settings)
   env_steps: 4000                    # finetuning budget in base-env steps (all methods)
   frames_per_batch: 250              # chunk decisions per collection round (best_of_n, dppo) / per SAC collection (dsrl)
   best_of_n:
