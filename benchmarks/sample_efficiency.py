@@ -53,7 +53,7 @@ from recipes.common import (  # noqa: E402
     atomic_write_json,
     iqm,
     markdown_table,
-    plot_curves,
+    plot_curve_panels,
     ratio_ci,
     steps_to_threshold,
     stratified_bootstrap_ci,
@@ -65,6 +65,9 @@ DEMO_COUNTS = (3, 5, 10)  # pilot grid: number of successful demos
 NOISES = (0.0, 0.1)  # pilot grid: expert action-noise std
 BAND = (0.10, 0.40)  # keep cells whose pretrained BC success lies in this band
 METHODS = ("bc", "sigma_bc", "postbc")
+ALPHAS = (0.25, 0.5, 1.0)  # tuning grid of PostBC's noise scale (paper: 0.25-1 on Robomimic)
+SIGMAS = (0.025, 0.05, 0.1)  # tuning grid of sigma-BC's noise std (paper sweeps 0.025-0.1)
+FINETUNERS = ("best_of_n", "dsrl")
 log = logging.getLogger("sample_efficiency")
 
 
@@ -117,7 +120,7 @@ def pilot(args) -> dict:
         res["expert"] = {"success_rate": ex["success_rate"], "success_ci": list(ex["success_ci"]),
                          "mean_length": ex["mean_length"], "seconds": time.perf_counter() - t0}  # fmt: skip
         atomic_write_json(path, res)
-    cells = [(n, s) for n in DEMO_COUNTS for s in NOISES]
+    cells = [(n, s) for n in args.demos for s in args.noises]
     if args.shard is not None:
         k, m = args.shard
         cells = cells[k::m]
@@ -162,97 +165,185 @@ def kept_cells(pilot_res: dict) -> list[str]:
     return [min(cells, key=lambda k: abs(cells[k]["bc_success"] - mid))]
 
 
+# ------------------------------------------------------------------------------ tuning
+
+
+def cell_overrides(pilot_res: dict, key: str) -> list[str]:
+    r = pilot_res["cells"][key]
+    return [f"demos.num={r['num_demos']}", f"demos.noise_std={r['noise']}"]
+
+
+def tune(args) -> dict:
+    """alpha (PostBC) and sigma (sigma-BC) on their grids, on tuning seeds disjoint from the main seeds.
+
+    Every grid value is pretrained on the tuning seeds' demos and finetuned with the study's first
+    finetuner; the value with the highest mean AUC is kept (ties: the smaller noise).
+    """
+    pilot_res = load(OUT / f"pilot_{args.task}.json")
+    path = OUT / f"tune_{args.task}.json"
+    res = load(path) or {"task": args.task, "finetune": args.finetuners[0], "runs": {}}
+    cells = args.cells or kept_cells(pilot_res)
+    grid = [("bc", None)] + [("postbc", a) for a in ALPHAS] + [("sigma_bc", s) for s in SIGMAS]
+    for seed in args.tune_seeds:
+        for key in cells:
+            for method, value in grid:
+                name = method if value is None else f"{method}_{value}"
+                if str(seed) in res["runs"].get(key, {}).get(name, {}):
+                    continue
+                param = {"postbc": [f"posterior.alpha={value}"], "sigma_bc": [f"pretrain.sigma={value}"]}
+                param = param.get(method, [])
+                cfg = config(args.task, [*args.overrides, *cell_overrides(pilot_res, key), *param,
+                                         f"run_dir={RUNS / args.task / 'tune' / key / name / f'seed{seed}'}",
+                                         f"seeds=[{seed}]", "resume=true", f"pretrain.method=[{method}]",
+                                         f"finetune.method={args.finetuners[0]}"])  # fmt: skip
+                log.info("tune: cell %s seed %d %s", key, seed, name)
+                row = recipe.run(cfg)["runs"][method][str(seed)]
+                res = load(path) or res
+                res["runs"].setdefault(key, {}).setdefault(name, {})[str(seed)] = row["auc"]
+                atomic_write_json(path, res)
+    res["selected"] = select(res)
+    atomic_write_json(path, res)
+    log.info("tune: selected %s", res["selected"])
+    return res
+
+
+def select(res: dict) -> dict:
+    """The grid value of each method with the highest mean AUC over all tuned (cell, seed) runs."""
+
+    def mean_auc(name):
+        aucs = [a for cell in res["runs"].values() for a in cell.get(name, {}).values()]
+        return float(np.mean(aucs)) if aucs else -1.0
+
+    alpha = max(sorted(ALPHAS), key=lambda a: mean_auc(f"postbc_{a}"))  # max keeps the first (smaller) on ties
+    sigma = max(sorted(SIGMAS), key=lambda v: mean_auc(f"sigma_bc_{v}"))
+    return {"alpha": alpha, "sigma": sigma, "mean_auc": {n: mean_auc(n) for c in res["runs"].values() for n in c}}
+
+
 # ------------------------------------------------------------------------------ main
 
 
 def main_phase(args) -> None:
+    """Seeds outer (a stopped study holds complete paired seeds), then cells, then finetuners."""
     pilot_res = load(OUT / f"pilot_{args.task}.json")
+    selected = load(OUT / f"tune_{args.task}.json").get("selected", {})
+    tuned = [f"posterior.alpha={selected['alpha']}"] if "alpha" in selected else []
+    tuned += [f"pretrain.sigma={selected['sigma']}"] if "sigma" in selected else []
     cells = args.cells or kept_cells(pilot_res)
-    for seed in args.seeds:  # seeds outer: a stopped study holds complete paired seeds
+    for seed in args.seeds:
         for key in cells:
-            r = pilot_res["cells"][key]
-            cfg = config(args.task, [*args.overrides, f"demos.num={r['num_demos']}", f"demos.noise_std={r['noise']}",
-                                     f"run_dir={RUNS / args.task / key / f'seed{seed}'}", f"seeds=[{seed}]",
-                                     "resume=true",
-                                     f"pretrain.method=[{','.join(args.methods)}]"])  # fmt: skip
-            log.info("main: cell %s seed %d", key, seed)
-            recipe.run(cfg)
+            runs = [(ft, args.methods) for ft in args.finetuners] + ([("sac", ["scratch"])] if args.scratch else [])
+            for finetuner, methods in runs:
+                cfg = config(args.task, [*args.overrides, *cell_overrides(pilot_res, key), *tuned,
+                                         f"run_dir={RUNS / args.task / finetuner / key / f'seed{seed}'}",
+                                         f"seeds=[{seed}]", "resume=true", f"finetune.method={finetuner}",
+                                         f"pretrain.method=[{','.join(methods)}]"])  # fmt: skip
+                log.info("main: cell %s seed %d %s %s", key, seed, finetuner, methods)
+                recipe.run(cfg)
+
+
+def collect(task: str, finetuner: str) -> dict:
+    """method -> cell -> seed -> result row, from the run directories of one finetuner."""
+    out: dict = {}
+    for res_path in sorted((RUNS / task / finetuner).glob("d*_n*/seed*/results.json")):  # one dir per (cell, seed)
+        res = load(res_path)
+        for m, runs in res.get("runs", {}).items():
+            for seed, r in runs.items():
+                out.setdefault(m, {}).setdefault(res_path.parent.parent.name, {})[seed] = {**r, "budget": res["budget"]}
+    return out
+
+
+def summary_rows(by: dict, threshold: float) -> list[dict]:
+    """IQM of AUC / final success with stratified bootstrap CIs, steps to threshold, paired ratio vs BC."""
+    rows = []
+    for m in [m for m in (*METHODS, "scratch") if m in by]:
+        cells = by[m]
+        auc = {c: [r["auc"] for r in v.values()] for c, v in cells.items()}
+        final = {c: [r["final_success"] for r in v.values()] for c, v in cells.items()}
+        steps = [steps_to_threshold(r["curve"], threshold) for v in cells.values() for r in v.values()]
+        budget = max(r["budget"] for v in cells.values() for r in v.values())
+        a, f = stratified_bootstrap_ci(auc, iqm), stratified_bootstrap_ci(final, iqm)
+        reached = [x for x in steps if np.isfinite(x)]
+        med = np.median(steps)
+        pre = [r["pretrained_success"] for v in cells.values() for r in v.values()]
+        row = {"method": "SAC from scratch" if m == "scratch" else m, "runs": len(steps), "cells": len(cells),
+               "pretrained (mean)": float(np.mean(pre)),
+               "final IQM [95% CI]": f"{f[0]:.3f} [{f[1]:.3f}, {f[2]:.3f}]",
+               "AUC IQM [95% CI]": f"{a[0]:.3f} [{a[1]:.3f}, {a[2]:.3f}]",
+               f"steps to {threshold:.2f} (median)": f"{med:.0f}" if np.isfinite(med) else f"> {budget}",
+               "reached": f"{len(reached)}/{len(steps)}"}  # fmt: skip
+        if m != "bc" and "bc" in by:  # paired: the (cell, seed) runs both methods completed
+            common = {c: sorted(set(v) & set(by["bc"].get(c, {}))) for c, v in cells.items()}
+            num = {c: [cells[c][k]["auc"] for k in ks] for c, ks in common.items() if ks}
+            den = {c: [by["bc"][c][k]["auc"] for k in ks] for c, ks in common.items() if ks}
+            if num:
+                r = ratio_ci(num, den)
+                n_pairs = sum(len(v) for v in num.values())
+                row["AUC ratio vs BC [95% CI]"] = f"{r[0]:.2f} [{r[1]:.2f}, {r[2]:.2f}] ({n_pairs} pairs)"
+        rows.append(row)
+    return rows
 
 
 def report(args) -> dict:
     pilot_res = load(OUT / f"pilot_{args.task}.json")
     expert = pilot_res.get("expert", {}).get("success_rate", 1.0)
     threshold = args.threshold_frac * expert
-    auc, steps, curves, finals, pre, by_seed = {}, {}, {}, {}, {}, {}
-    budget = None
-    for res_path in sorted((RUNS / args.task).glob("d*_n*/seed*/results.json")):  # one run dir per (cell, seed)
-        cell_dir, res = res_path.parent.parent, load(res_path)
-        cfg_budget = int(res.get("budget", 0)) or None
-        for m, runs in res.get("runs", {}).items():
-            for seed, r in runs.items():
-                budget = cfg_budget or max(p["env_steps"] for p in r["curve"])
-                by_seed.setdefault(m, {}).setdefault(cell_dir.name, {})[seed] = r["auc"]
-                auc.setdefault(m, {}).setdefault(cell_dir.name, []).append(r["auc"])
-                steps.setdefault(m, {}).setdefault(cell_dir.name, []).append(steps_to_threshold(r["curve"], threshold))
-                finals.setdefault(m, {}).setdefault(cell_dir.name, []).append(r["final_success"])
-                pre.setdefault(m, {}).setdefault(cell_dir.name, []).append(r["pretrained_success"])
-                curves.setdefault(m, []).append(r["curve"])
-    rows = []
-    for m in [m for m in METHODS if m in auc]:
-        n = sum(len(v) for v in auc[m].values())
-        a = stratified_bootstrap_ci(auc[m], iqm)
-        f = stratified_bootstrap_ci(finals[m], iqm)
-        s_all = [x for v in steps[m].values() for x in v]
-        reached = [x for x in s_all if np.isfinite(x)]
-        row = {"method": m, "runs": n, "cells": len(auc[m]),
-               "pretrained (mean)": float(np.mean([x for v in pre[m].values() for x in v])),
-               "final IQM [95% CI]": f"{f[0]:.3f} [{f[1]:.3f}, {f[2]:.3f}]",
-               "AUC IQM [95% CI]": f"{a[0]:.3f} [{a[1]:.3f}, {a[2]:.3f}]",
-               f"steps to {threshold:.2f} (median)": (f"{np.median(s_all):.0f}" if np.isfinite(np.median(s_all))
-                                                       else f"> {budget}"),
-               "reached": f"{len(reached)}/{len(s_all)}"}  # fmt: skip
-        if m != "bc" and "bc" in auc:
-            # paired: only the (cell, seed) runs that both methods completed, in the same order
-            common = {c: sorted(set(v) & set(by_seed["bc"].get(c, {}))) for c, v in by_seed[m].items()}
-            num = {c: [by_seed[m][c][k] for k in ks] for c, ks in common.items() if ks}
-            den = {c: [by_seed["bc"][c][k] for k in ks] for c, ks in common.items() if ks}
-            r = ratio_ci(num, den)
-            n_pairs = sum(len(v) for v in num.values())
-            row["AUC ratio vs BC [95% CI]"] = f"{r[0]:.2f} [{r[1]:.2f}, {r[2]:.2f}] ({n_pairs} pairs)"
-        rows.append(row)
-    cols = ["method", "runs", "cells", "pretrained (mean)", "final IQM [95% CI]", "AUC IQM [95% CI]",
-            f"steps to {threshold:.2f} (median)", "reached", "AUC ratio vs BC [95% CI]"]  # fmt: skip
-    table = markdown_table(rows, cols)
+    tables, panels, out = {}, {}, {"threshold": threshold, "expert": pilot_res.get("expert"), "finetuners": {}}
+    scratch = collect(args.task, "sac").get("scratch", {})
+    for ft in args.finetuners:
+        by = collect(args.task, ft)
+        if scratch and ft.startswith("dsrl"):
+            by["scratch"] = scratch  # the same SAC and budget, without a pretrained policy
+        if not by:
+            continue
+        rows = summary_rows(by, threshold)
+        cols = ["method", "runs", "cells", "pretrained (mean)", "final IQM [95% CI]", "AUC IQM [95% CI]",
+                f"steps to {threshold:.2f} (median)", "reached", "AUC ratio vs BC [95% CI]"]  # fmt: skip
+        tables[ft] = markdown_table(rows, cols)
+        per_seed = [{"cell": c, "seed": k, "method": m, "AUC": f"{r['auc']:.3f}",
+                     "success curve": " -> ".join(f"{p['success_rate']:.2f}" for p in r["curve"])}
+                    for m, cells in by.items() for c, v in sorted(cells.items())
+                    for k, r in sorted(v.items())]  # fmt: skip
+        tables[f"{ft} per seed"] = markdown_table(sorted(per_seed, key=lambda r: (r["cell"], int(r["seed"]))),
+                                                  ["cell", "seed", "method", "AUC", "success curve"])  # fmt: skip
+        label = {"scratch": "SAC from scratch"}
+        panels[f"metaworld/{args.task}: {ft} ({', '.join(sorted({c for v in by.values() for c in v}))})"] = {
+            label.get(m, m): [r["curve"] for v in cells.values() for r in v.values()] for m, cells in by.items()
+        }
+        aucs = {m: {c: {k: r["auc"] for k, r in v.items()} for c, v in cells.items()} for m, cells in by.items()}
+        out["finetuners"][ft] = {"rows": rows, "auc": aucs}
     pcols = ["cell", "demo_transitions", "bc_success", "bc_ci", "policy_std_median", "postbc_std_median",
              "ratio_postbc_median", "ratio_sigma_median", "t_pretrain_s", "t_ensemble_s", "t_eval_s"]  # fmt: skip
     prow = [{"cell": k, **{c: (f"[{v['bc_ci'][0]:.2f}, {v['bc_ci'][1]:.2f}]" if c == "bc_ci" else v.get(c, ""))
                            for c in pcols[1:]}} for k, v in sorted(pilot_res.get("cells", {}).items())]  # fmt: skip
-    ptable = markdown_table(prow, pcols)
-    plot = plot_curves(
-        curves,
-        OUT / f"curves_{args.task}.png",
-        title=f"metaworld/{args.task}: Best-of-N after each pretraining, all kept cells x seeds",
-    )
-    out = {
-        "threshold": threshold,
-        "expert": pilot_res.get("expert"),
-        "rows": rows,
-        "budget": budget,
-        "auc": auc,
-        "steps_to_threshold": {m: {c: [str(x) for x in v] for c, v in d.items()} for m, d in steps.items()},
-    }
+    text = "pilot (seed 0):\n" + markdown_table(prow, pcols)
+    tuned = load(OUT / f"tune_{args.task}.json")
+    if tuned.get("selected"):
+        trow = [{"value": n, "mean AUC": f"{a:.3f}"} for n, a in sorted(tuned["selected"]["mean_auc"].items())]
+        text += f"\n\ntuning ({tuned['finetune']}, AUC per grid value; selected {tuned['selected']}):\n"
+        text += markdown_table(trow, ["value", "mean AUC"])
+        out["tuning"] = tuned["selected"]
+    for name, t in tables.items():
+        text += f"\n\n{name}:\n{t}"
+    if panels:
+        out["plot"] = str(plot_curve_panels(panels, OUT / f"curves_{args.task}.png"))
+        text += f"\n\nplot: {out['plot']}"
     atomic_write_json(OUT / f"main_{args.task}.json", out)
-    print("pilot (seed 0):\n" + ptable + "\n\nmain:\n" + table + f"\n\nplot: {plot}")
+    print(text)
     return out
 
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("phase", choices=["pilot", "main", "report"])
+    parser.add_argument("phase", choices=["pilot", "tune", "main", "report"])
     parser.add_argument("--task", default="push-v3", help="Meta-World v3 task")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="main: seeds (demo subsets)")
     parser.add_argument("--cells", nargs="*", default=None, help="main: cells to run (default: kept by the pilot)")
     parser.add_argument("--methods", nargs="+", default=list(METHODS), help="main: pretraining methods")
+    parser.add_argument("--finetuners", nargs="+", default=list(FINETUNERS), help="tune (first) / main / report")
+    parser.add_argument("--scratch", action="store_true", help="main: also SAC from scratch per (cell, seed)")
+    parser.add_argument("--tune-seeds", type=int, nargs="+", default=[100], help="tune: seeds (disjoint from main)")
+    parser.add_argument("--demos", type=int, nargs="+", default=list(DEMO_COUNTS), help="pilot: demo counts")
+    parser.add_argument("--noises", type=float, nargs="+", default=list(NOISES), help="pilot: expert noise stds")
     parser.add_argument("--shard", type=int, nargs=2, default=None, help="pilot: K M runs cells K, K+M, ...")
     parser.add_argument("--threshold-frac", type=float, default=0.5, help="threshold = frac x expert success")
     parser.add_argument("overrides", nargs="*", default=[], help="recipe config overrides (key=value)")
@@ -261,4 +352,4 @@ if __name__ == "__main__":
     os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
     torch.set_num_threads(1)
     OUT.mkdir(parents=True, exist_ok=True)
-    {"pilot": pilot, "main": main_phase, "report": report}[args.phase](args)
+    {"pilot": pilot, "tune": tune, "main": main_phase, "report": report}[args.phase](args)

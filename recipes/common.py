@@ -282,22 +282,8 @@ def markdown_table(rows: Sequence[Mapping[str, Any]], columns: Sequence[str]) ->
     return "\n".join(lines)
 
 
-def plot_curves(
-    curves: Mapping[str, Sequence[Sequence[Mapping[str, float]]]], path: str | os.PathLike, *, title: str = ""
-) -> Path | None:
-    """Success vs env steps: mean and 95% CI (normal approx. over seeds), one line per method.
-
-    ``curves``: method -> one curve per seed (lists of {"env_steps", "success_rate"}); seeds are
-    interpolated onto the union of their x values. Returns the PNG path (None without matplotlib).
-    """
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:  # pragma: no cover
-        return None
-    fig, ax = plt.subplots(figsize=(6, 4))
+def _draw_curves(ax, curves: Mapping[str, Sequence[Sequence[Mapping[str, float]]]], title: str) -> None:
+    """One line per method on ``ax``: mean over seeds and a 95% band (normal approx.)."""
     for method, runs in curves.items():
         runs = [r for r in runs if r]
         if not runs:
@@ -314,7 +300,34 @@ def plot_curves(
     ax.set_ylabel("success rate (held-out configs)")
     ax.set_ylim(-0.02, 1.02)
     ax.set_title(title, fontsize=9)
-    ax.legend()
+    ax.legend(fontsize=8)
+
+
+def plot_curves(
+    curves: Mapping[str, Sequence[Sequence[Mapping[str, float]]]], path: str | os.PathLike, *, title: str = ""
+) -> Path | None:
+    """Success vs env steps: mean and 95% CI (normal approx. over seeds), one line per method.
+
+    ``curves``: method -> one curve per seed (lists of {"env_steps", "success_rate"}); seeds are
+    interpolated onto the union of their x values. Returns the PNG path (None without matplotlib).
+    """
+    return plot_curve_panels({title: curves}, path)
+
+
+def plot_curve_panels(
+    panels: Mapping[str, Mapping[str, Sequence[Sequence[Mapping[str, float]]]]], path: str | os.PathLike
+) -> Path | None:
+    """Several :func:`plot_curves` panels side by side in one PNG: ``{panel title: curves}``."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:  # pragma: no cover
+        return None
+    fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 4), squeeze=False)
+    for ax, (title, curves) in zip(axes[0], panels.items(), strict=True):
+        _draw_curves(ax, curves, title)
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
