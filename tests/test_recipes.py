@@ -1,7 +1,6 @@
 """Recipe smoke tests with tiny budgets: outputs, provenance, stage caching, validation, statistics.
 
-The SIGKILL-and-resume check takes two recipe subprocesses (> 60 s on the shared 2-core machine), so it
-lives in ``benchmarks/recipe_kill_resume.py``.
+The SIGKILL-and-resume check is in ``tests/test_recipe_kill_resume.py``.
 """
 
 from __future__ import annotations
