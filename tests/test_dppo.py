@@ -152,6 +152,9 @@ def test_actor_state_dict_is_complete_and_original_frozen():
     assert any(n.startswith("policy.normalizer.") for n in names)
     assert not any(p.requires_grad for p in actor.policy.parameters())
     assert all(p.requires_grad for p in actor.finetuned.parameters())
+    caller = DiffusionPolicy(3, 2, horizon=4, width=16, num_blocks=1, num_inference_steps=4)
+    DiffusionChainActor(caller, finetune_steps=2)
+    assert all(p.requires_grad for p in caller.parameters())  # the caller's policy is not frozen
 
 
 def test_actor_errors():

@@ -118,10 +118,10 @@ class ChainDistribution:
 class DiffusionChainActor(TensorDictModuleBase):
     """A :class:`~postbc.modules.diffusion.DiffusionPolicy`'s stochastic chain as a PPO actor (DPPO).
 
-    The wrapped ``policy`` stays registered (``actor.state_dict()`` is complete) and is frozen
-    (``requires_grad_(False)``); ``actor.finetuned`` is a deep copy of ``policy.backbone`` (the only
-    trainable parameters) and runs the last ``finetune_steps`` reverse steps. See the module
-    docstring for the math.
+    ``actor.policy`` is a frozen deep copy of ``policy`` (registered, so ``actor.state_dict()`` is
+    complete; the caller's policy is left untouched and trainable); ``actor.finetuned`` is a deep copy
+    of ``policy.backbone`` (the only trainable parameters) and runs the last ``finetune_steps`` reverse
+    steps. See the module docstring for the math.
 
     Args:
         policy: a :class:`~postbc.modules.diffusion.DiffusionPolicy` (``schedule``, ``backbone``,
@@ -182,7 +182,7 @@ class DiffusionChainActor(TensorDictModuleBase):
             raise ValueError(f"action_steps must be in [1, horizon={horizon}], got {action_steps}")
         if min_std <= 0:
             raise ValueError(f"min_std must be > 0 (the last reverse step has std 0 otherwise), got {min_std}")
-        self.policy = policy.requires_grad_(False)
+        self.policy = copy.deepcopy(policy).requires_grad_(False)
         self.finetuned = copy.deepcopy(policy.backbone).requires_grad_(True)
         self.sampler, self.eta, self.min_std = sampler, float(eta), float(min_std)
         self.log_prob_clamp = (float(log_prob_clamp[0]), float(log_prob_clamp[1]))
