@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import os
 import sys
 import time
@@ -45,7 +46,7 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != ROOT / "recipe
 sys.path.insert(0, str(ROOT))
 
 from postbc import keys  # noqa: E402
-from postbc.envs import make_expert  # noqa: E402
+from postbc.envs import config_pool, make_expert  # noqa: E402
 from postbc.evaluate import evaluate  # noqa: E402
 from recipes import metaworld as recipe  # noqa: E402
 from recipes.common import (  # noqa: E402
@@ -222,12 +223,17 @@ def select(res: dict) -> dict:
 # ------------------------------------------------------------------------------ main
 
 
+def tuned_overrides(task: str) -> list[str]:
+    """The tuning phase's selected alpha and sigma as recipe overrides (none before tuning)."""
+    selected = load(OUT / f"tune_{task}.json").get("selected", {})
+    tuned = [f"posterior.alpha={selected['alpha']}"] if "alpha" in selected else []
+    return tuned + ([f"pretrain.sigma={selected['sigma']}"] if "sigma" in selected else [])
+
+
 def main_phase(args) -> None:
     """Seeds outer (a stopped study holds complete paired seeds), then cells, then finetuners."""
     pilot_res = load(OUT / f"pilot_{args.task}.json")
-    selected = load(OUT / f"tune_{args.task}.json").get("selected", {})
-    tuned = [f"posterior.alpha={selected['alpha']}"] if "alpha" in selected else []
-    tuned += [f"pretrain.sigma={selected['sigma']}"] if "sigma" in selected else []
+    tuned = tuned_overrides(args.task)
     cells = args.cells or kept_cells(pilot_res)
     for seed in args.seeds:
         for key in cells:
@@ -239,6 +245,55 @@ def main_phase(args) -> None:
                                          f"pretrain.method=[{','.join(methods)}]"])  # fmt: skip
                 log.info("main: cell %s seed %d %s %s", key, seed, finetuner, methods)
                 recipe.run(cfg)
+
+
+def pass_at(n: int, c: int, j: int) -> float:
+    """Unbiased P(at least one success in j of n rollouts with c successes), 1 - C(n-c, j) / C(n, j)."""
+    return 1.0 - math.comb(n - c, j) / math.comb(n, j) if j <= n else float("nan")
+
+
+def coverage(args) -> dict:
+    """Critic-free view of what pretraining changed: k rollouts of each pretrained policy per held-out config.
+
+    success@1 is the mean over all rollouts; pass@j the chance that j rollouts of a config hold at least
+    one success (unbiased estimate from the k). PostBC is meant to widen the policy where demos are thin,
+    which shows as a higher pass@j at equal success@1. Uses the main run's cached pretrained weights.
+    """
+    pilot_res = load(OUT / f"pilot_{args.task}.json")
+    path = OUT / f"coverage_{args.task}.json"
+    res = load(path) or {"task": args.task, "configs": args.configs, "rollouts": args.rollouts, "runs": {}}
+    cells = args.cells or kept_cells(pilot_res)
+    for seed in args.seeds:
+        for key in cells:
+            for method in args.methods:
+                if str(seed) in res["runs"].get(key, {}).get(method, {}):
+                    continue
+                cfg = config(args.task, [*args.overrides, *cell_overrides(pilot_res, key), *tuned_overrides(args.task)])
+                torch.set_num_threads(1)
+                cache = StageCache(cfg.cache_dir)
+                demos = recipe.demo_stage(cfg, seed, cache)
+                policy = recipe.pretrain_stage(cfg, method, seed, demos, recipe.fit_normalizer(cfg, demos), cache)
+                ids = config_pool(recipe.task_name(cfg), "eval", args.configs)
+                env = recipe.make_base_env(cfg, ids, 20_000 + seed)  # every id visited once per cycle
+                torch.manual_seed(20_000 + seed)
+                out = evaluate(policy, env, args.configs * args.rollouts, seed=20_000 + seed,
+                               action_steps=int(cfg.policy.action_steps), progress=False)  # fmt: skip
+                per_config: dict[int, list[bool]] = {}
+                for c, ok in zip(out["config_ids"], out["successes"], strict=True):
+                    per_config.setdefault(c, []).append(bool(ok))
+                # env.set_seed's own reset uses up one id of the first cycle, so one config gets k - 1
+                # rollouts and another k + 1; the pass@j estimate is unbiased for any n >= j per config
+                counts = [len(v) for v in per_config.values()]
+                if len(per_config) != args.configs or min(counts) < args.rollouts - 1:
+                    raise RuntimeError(f"coverage: configs visited {sorted(counts)} times, expected ~{args.rollouts}")
+                row = {"success@1": out["success_rate"], "solved_configs": sum(any(v) for v in per_config.values())}
+                for j in sorted({1, 2, args.rollouts - 1}):
+                    row[f"pass@{j}"] = float(np.mean([pass_at(len(v), sum(v), j) for v in per_config.values()]))
+                log.info("coverage: %s seed %d %s %s", key, seed, method, row)
+                res = load(path) or res
+                res["runs"].setdefault(key, {}).setdefault(method, {})[str(seed)] = row
+                atomic_write_json(path, res)
+    return res
 
 
 def collect(task: str, finetuner: str) -> dict:
@@ -283,6 +338,29 @@ def summary_rows(by: dict, threshold: float) -> list[dict]:
     return rows
 
 
+def coverage_table(cov: dict) -> str:
+    """Mean over (cell, seed) per method, and the paired difference to BC with a stratified bootstrap CI."""
+    runs = cov["runs"]  # cell -> method -> seed -> row
+    metrics = list(next(r for c in runs.values() for by_seed in c.values() for r in by_seed.values()))
+    rows = []
+    for method in [m for m in METHODS if any(m in c for c in runs.values())]:
+        row = {"method": method, "runs": sum(len(c.get(method, {})) for c in runs.values())}
+        for metric in metrics:
+            vals = [r[metric] for c in runs.values() for r in c.get(method, {}).values()]
+            row[metric] = f"{np.mean(vals):.3f}"
+            if method != "bc":
+                diffs = {}  # cell -> paired differences over the seeds both methods have
+                for k, c in runs.items():
+                    paired = [sd for sd in c.get(method, {}) if sd in c.get("bc", {})]
+                    if paired:
+                        diffs[k] = [c[method][sd][metric] - c["bc"][sd][metric] for sd in paired]
+                if diffs:
+                    d, lo, hi = stratified_bootstrap_ci(diffs, np.mean)
+                    row[metric] += f" ({d:+.3f} [{lo:+.3f}, {hi:+.3f}])"
+        rows.append(row)
+    return markdown_table(rows, ["method", "runs", *metrics]) + "\n(in parentheses: paired difference to BC, 95% CI)"
+
+
 def report(args) -> dict:
     pilot_res = load(OUT / f"pilot_{args.task}.json")
     expert = pilot_res.get("expert", {}).get("success_rate", 1.0)
@@ -322,6 +400,12 @@ def report(args) -> dict:
         text += f"\n\ntuning ({tuned['finetune']}, AUC per grid value; selected {tuned['selected']}):\n"
         text += markdown_table(trow, ["value", "mean AUC"])
         out["tuning"] = tuned["selected"]
+    cov = load(OUT / f"coverage_{args.task}.json")
+    if cov.get("runs"):
+        text += f"\n\ncoverage ({cov['configs']} held-out configs x {cov['rollouts']} rollouts per pretrained policy):"
+        text += "\n"
+        text += coverage_table(cov)
+        out["coverage"] = cov
     for name, t in tables.items():
         text += f"\n\n{name}:\n{t}"
     if panels:
@@ -334,13 +418,15 @@ def report(args) -> dict:
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("phase", choices=["pilot", "tune", "main", "report"])
+    parser.add_argument("phase", choices=["pilot", "tune", "main", "coverage", "report"])
     parser.add_argument("--task", default="push-v3", help="Meta-World v3 task")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="main: seeds (demo subsets)")
     parser.add_argument("--cells", nargs="*", default=None, help="main: cells to run (default: kept by the pilot)")
     parser.add_argument("--methods", nargs="+", default=list(METHODS), help="main: pretraining methods")
     parser.add_argument("--finetuners", nargs="+", default=list(FINETUNERS), help="tune (first) / main / report")
     parser.add_argument("--scratch", action="store_true", help="main: also SAC from scratch per (cell, seed)")
+    parser.add_argument("--configs", type=int, default=20, help="coverage: held-out configs")
+    parser.add_argument("--rollouts", type=int, default=5, help="coverage: rollouts per config (pass@k-1 reported)")
     parser.add_argument("--tune-seeds", type=int, nargs="+", default=[100], help="tune: seeds (disjoint from main)")
     parser.add_argument("--demos", type=int, nargs="+", default=list(DEMO_COUNTS), help="pilot: demo counts")
     parser.add_argument("--noises", type=float, nargs="+", default=list(NOISES), help="pilot: expert noise stds")
@@ -352,4 +438,5 @@ if __name__ == "__main__":
     os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
     torch.set_num_threads(1)
     OUT.mkdir(parents=True, exist_ok=True)
-    {"pilot": pilot, "tune": tune, "main": main_phase, "report": report}[args.phase](args)
+    phases = {"pilot": pilot, "tune": tune, "main": main_phase, "coverage": coverage, "report": report}
+    phases[args.phase](args)
