@@ -201,18 +201,17 @@ def make_dsrl_sac(
     """
     n2a = find_noise_to_action(env)
     actor = make_noise_actor(env, hidden=hidden, num_layers=num_layers, observation_key=observation_key)
-    qnet = MLP(_obs_dim(env, observation_key) + n2a.noise_dim, 1, hidden=hidden, num_layers=num_layers)
+    sac = {"alpha_init": alpha_init, "target_entropy": target_entropy, "loss_function": loss_function}
+    return _sac_with_critic(env, actor, n2a.action_steps, hidden, num_layers, gamma, sac, observation_key)
+
+
+def _sac_with_critic(env, actor, action_steps, hidden, num_layers, gamma, sac_kwargs, observation_key):
+    """``(actor, Q(s, action), SACLoss)`` with 2 LayerNorm-Tanh critics and a ``gamma ** h`` TD(0) target."""
+    spec = env.full_action_spec[keys.ACTION]
+    qnet = MLP(_obs_dim(env, observation_key) + int(spec.shape[-1]), 1, hidden=hidden, num_layers=num_layers)
     qvalue = ValueOperator(qnet, in_keys=[observation_key, keys.ACTION], out_keys=["state_action_value"])
-    loss = SACLoss(
-        actor,
-        qvalue,
-        num_qvalue_nets=2,
-        loss_function=loss_function,
-        alpha_init=alpha_init,
-        target_entropy=target_entropy,
-        action_spec=env.full_action_spec[keys.ACTION],
-    )
-    loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma**n2a.action_steps)
+    loss = SACLoss(actor, qvalue, num_qvalue_nets=2, action_spec=spec, **sac_kwargs)
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma**action_steps)
     return actor, qvalue, loss
 
 
@@ -255,12 +254,8 @@ def make_chunk_sac(
         raise ValueError(f"make_chunk_sac: the action spec must be bounded, got {type(spec).__name__}")
     actor = _tanh_actor(env, spec.space.low, spec.space.high, hidden=hidden, num_layers=num_layers,
                         observation_key=observation_key, action_key=keys.ACTION)  # fmt: skip
-    qnet = MLP(_obs_dim(env, observation_key) + int(spec.shape[-1]), 1, hidden=hidden, num_layers=num_layers)
-    qvalue = ValueOperator(qnet, in_keys=[observation_key, keys.ACTION], out_keys=["state_action_value"])
-    loss = SACLoss(actor, qvalue, num_qvalue_nets=2, loss_function=loss_function, alpha_init=alpha_init,
-                   target_entropy=target_entropy, action_spec=spec)  # fmt: skip
-    loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma**chunk.action_steps)
-    return actor, qvalue, loss
+    sac = {"alpha_init": alpha_init, "target_entropy": target_entropy, "loss_function": loss_function}
+    return _sac_with_critic(env, actor, chunk.action_steps, hidden, num_layers, gamma, sac, observation_key)
 
 
 def make_dsrl_na(
