@@ -1,28 +1,39 @@
 """Sample efficiency of finetuning after BC, sigma-BC and PostBC pretraining on Meta-World (run by hand).
 
 The design is pre-registered in ``recipes/README.md`` ("Sample-efficiency study"); this script only
-executes it. Two phases, both resumable (results are written after every unit of work):
+executes it. Five phases, all resumable (results are written after every unit of work):
 
-* ``pilot``: for one task and every cell (demos in {3, 5, 10}) x (expert noise in {0, 0.1}), seed 0:
+* ``pilot``: for one task and every cell (``--demos``, default {3, 5, 10}) x (``--noises``, default
+  {0, 0.1}), seed 0:
   collect successful demos, pretrain BC, evaluate it on the held-out "eval" pool, fit the ensemble and
   log, at the demo states, the ratio of PostBC's noise std (``alpha * sqrt(diag Cov(s))``) and of
   sigma-BC's (``sigma``) to the BC policy's own action std (N sampled chunks, normalized units). Cells
   whose BC success lies in [0.10, 0.40] are kept for the main phase (if none, the one closest to the
   band, stated as such). Wall times per stage give the cost model for sizing the main phase.
-* ``main``: for the kept cells, seeds 0..S-1 (each seed a new demo subset, shared by all methods):
-  BC, sigma-BC and PostBC, each finetuned with Best-of-N (``recipes/metaworld.py``'s own stages).
-  Metrics per run: normalized area under the success curve (AUC) and env steps to reach
-  ``threshold_frac`` x the expert's success (censored "> budget"); aggregates: IQM with stratified
-  bootstrap 95% CIs (strata = cells) and the PostBC / BC ratio of IQM AUC (paired bootstrap).
+* ``tune``: alpha (PostBC) and sigma (sigma-BC) on their small grids (:data:`ALPHAS`, :data:`SIGMAS`),
+  on tuning seeds disjoint from the main seeds, each pretrained and finetuned with the first finetuner;
+  the value with the highest AUC is written to ``tune_<task>.json`` and used by ``main`` and ``coverage``.
+* ``main``: for the kept cells (or ``--cells``), seeds outer (each seed a new demo subset, shared by
+  all methods): BC, sigma-BC and PostBC finetuned with each of ``--finetuners`` (Best-of-N, DSRL-SAC),
+  plus SAC from scratch with ``--scratch`` (``recipes/metaworld.py``'s own stages, cached).
+* ``coverage``: k rollouts of each main-run pretrained policy per held-out config: success@1 and the
+  unbiased pass@j (does the policy's distribution hold a success for a config at all?).
+* ``report``: per finetuner, the normalized area under the success curve (AUC) and env steps to reach
+  ``threshold_frac`` x the expert's success (censored "> budget"); IQM with stratified bootstrap 95% CIs
+  (strata = cells) and the PostBC / BC ratio of IQM AUC (paired bootstrap); the pilot, tuning and
+  coverage tables; one learning-curve panel per finetuner.
 
-Run (2 shared CPU cores, one thread per process; see recipes/README.md for the exact commands used)::
+Run (2 CPU cores, one thread per process; ``recipes/README.md`` has the exact commands of each study)::
 
     .venv/bin/python benchmarks/sample_efficiency.py pilot --task push-v3
-    .venv/bin/python benchmarks/sample_efficiency.py main --task push-v3 --seeds 0 1 2
+    .venv/bin/python benchmarks/sample_efficiency.py tune finetune.env_steps=4000 --task push-v3 --cells d5_n0.3
+    .venv/bin/python benchmarks/sample_efficiency.py main finetune.env_steps=4000 --task push-v3 --seeds 0 1 2 --scratch
+    .venv/bin/python benchmarks/sample_efficiency.py coverage --task push-v3 --seeds 0 1 2
     .venv/bin/python benchmarks/sample_efficiency.py report --task push-v3
 
-Writes ``benchmarks/results/sample_efficiency/{pilot,main}_<task>.json``, the per-cell recipe runs
-under ``runs/sample_efficiency/`` and ``benchmarks/results/sample_efficiency/curves_<task>.png``.
+Recipe overrides (``key=value``) go right after the phase name (the list options would swallow them).
+Writes ``benchmarks/results/sample_efficiency/{pilot,tune,coverage,main}_<task>.json``, the recipe runs
+under ``runs/sample_efficiency/<task>/<finetuner>/<cell>/seed<k>/`` and ``curves_<task>.png``.
 """
 
 from __future__ import annotations
