@@ -408,7 +408,9 @@ def report(args) -> dict:
     tuned = load(OUT / f"tune_{args.task}.json")
     if tuned.get("selected"):
         trow = [{"value": n, "mean AUC": f"{a:.3f}"} for n, a in sorted(tuned["selected"]["mean_auc"].items())]
-        text += f"\n\ntuning ({tuned['finetune']}, AUC per grid value; selected {tuned['selected']}):\n"
+        sel = tuned["selected"]
+        text += f"\n\ntuning ({tuned['finetune']}, AUC per grid value; selected alpha {sel['alpha']}, "
+        text += f"sigma {sel['sigma']}):\n"
         text += markdown_table(trow, ["value", "mean AUC"])
         out["tuning"] = tuned["selected"]
     cov = load(OUT / f"coverage_{args.task}.json")
