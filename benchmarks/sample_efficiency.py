@@ -326,7 +326,7 @@ def summary_rows(by: dict, threshold: float) -> list[dict]:
         auc = {c: [r["auc"] for r in v.values()] for c, v in cells.items()}
         final = {c: [r["final_success"] for r in v.values()] for c, v in cells.items()}
         steps = [steps_to_threshold(r["curve"], threshold) for v in cells.values() for r in v.values()]
-        budget = max(r["budget"] for v in cells.values() for r in v.values())
+        budget = max(r["curve"][-1]["env_steps"] for v in cells.values() for r in v.values())  # steps run
         a, f = stratified_bootstrap_ci(auc, iqm), stratified_bootstrap_ci(final, iqm)
         reached = [x for x in steps if np.isfinite(x)]
         med = np.median(steps)
