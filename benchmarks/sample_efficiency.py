@@ -307,14 +307,19 @@ def coverage(args) -> dict:
     return res
 
 
-def collect(task: str, finetuner: str) -> dict:
-    """method -> cell -> seed -> result row, from the run directories of one finetuner."""
+def collect(tasks: list[str], finetuner: str) -> dict:
+    """method -> cell -> seed -> result row, from the run directories of one finetuner.
+
+    With several tasks the cells are named "<task>/<cell>" (each one a stratum of the bootstrap).
+    """
     out: dict = {}
-    for res_path in sorted((RUNS / task / finetuner).glob("d*_n*/seed*/results.json")):  # one dir per (cell, seed)
-        res = load(res_path)
-        for m, runs in res.get("runs", {}).items():
-            for seed, r in runs.items():
-                out.setdefault(m, {}).setdefault(res_path.parent.parent.name, {})[seed] = {**r, "budget": res["budget"]}
+    for task in tasks:
+        for res_path in sorted((RUNS / task / finetuner).glob("d*_n*/seed*/results.json")):  # one per (cell, seed)
+            res, cell = load(res_path), res_path.parent.parent.name
+            cell = cell if len(tasks) == 1 else f"{task}/{cell}"
+            for m, runs in res.get("runs", {}).items():
+                for seed, r in runs.items():
+                    out.setdefault(m, {}).setdefault(cell, {})[seed] = {**r, "budget": res["budget"]}
     return out
 
 
@@ -376,10 +381,13 @@ def report(args) -> dict:
     pilot_res = load(OUT / f"pilot_{args.task}.json")
     expert = pilot_res.get("expert", {}).get("success_rate", 1.0)
     threshold = args.threshold_frac * expert
-    tables, panels, out = {}, {}, {"threshold": threshold, "expert": pilot_res.get("expert"), "finetuners": {}}
-    scratch = collect(args.task, "sac").get("scratch", {})
+    tasks = [args.task, *args.pool]
+    name = args.task if not args.pool else "pooled"  # pooled: the tasks' cells are the strata
+    tables, panels = {}, {}
+    out = {"tasks": tasks, "threshold": threshold, "expert": pilot_res.get("expert"), "finetuners": {}}
+    scratch = collect(tasks, "sac").get("scratch", {})
     for ft in args.finetuners:
-        by = collect(args.task, ft)
+        by = collect(tasks, ft)
         if scratch and ft.startswith("dsrl"):
             by["scratch"] = scratch  # the same SAC and budget, without a pretrained policy
         if not by:
@@ -395,7 +403,7 @@ def report(args) -> dict:
         tables[f"{ft} per seed"] = markdown_table(sorted(per_seed, key=lambda r: (r["cell"], int(r["seed"]))),
                                                   ["cell", "seed", "method", "AUC", "success curve"])  # fmt: skip
         label = {"scratch": "SAC from scratch"}
-        panels[f"metaworld/{args.task}: {ft} ({', '.join(sorted({c for v in by.values() for c in v}))})"] = {
+        panels[f"metaworld/{' + '.join(tasks)}: {ft} ({', '.join(sorted({c for v in by.values() for c in v}))})"] = {
             label.get(m, m): [r["curve"] for v in cells.values() for r in v.values()] for m, cells in by.items()
         }
         aucs = {m: {c: {k: r["auc"] for k, r in v.items()} for c, v in cells.items()} for m, cells in by.items()}
@@ -404,8 +412,8 @@ def report(args) -> dict:
              "ratio_postbc_median", "ratio_sigma_median", "t_pretrain_s", "t_ensemble_s", "t_eval_s"]  # fmt: skip
     prow = [{"cell": k, **{c: (f"[{v['bc_ci'][0]:.2f}, {v['bc_ci'][1]:.2f}]" if c == "bc_ci" else v.get(c, ""))
                            for c in pcols[1:]}} for k, v in sorted(pilot_res.get("cells", {}).items())]  # fmt: skip
-    text = "pilot (seed 0):\n" + markdown_table(prow, pcols)
-    tuned = load(OUT / f"tune_{args.task}.json")
+    text = "" if args.pool else "pilot (seed 0):\n" + markdown_table(prow, pcols)
+    tuned = {} if args.pool else load(OUT / f"tune_{args.task}.json")
     if tuned.get("selected"):
         trow = [{"value": n, "mean AUC": f"{a:.3f}"} for n, a in sorted(tuned["selected"]["mean_auc"].items())]
         sel = tuned["selected"]
@@ -413,18 +421,20 @@ def report(args) -> dict:
         text += f"sigma {sel['sigma']}):\n"
         text += markdown_table(trow, ["value", "mean AUC"])
         out["tuning"] = tuned["selected"]
-    cov = load(OUT / f"coverage_{args.task}.json")
-    if cov.get("runs"):
+    covs = {t: load(OUT / f"coverage_{t}.json") for t in tasks}
+    covs = {t: c for t, c in covs.items() if c.get("runs")}
+    if covs:
+        cov = next(iter(covs.values()))
+        runs = {(c if len(tasks) == 1 else f"{t}/{c}"): v for t, cv in covs.items() for c, v in cv["runs"].items()}
         text += f"\n\ncoverage ({cov['configs']} held-out configs x {cov['rollouts']} rollouts per pretrained policy):"
-        text += "\n"
-        text += coverage_table(cov)
-        out["coverage"] = cov
-    for name, t in tables.items():
-        text += f"\n\n{name}:\n{t}"
+        text += "\n" + coverage_table({"runs": runs})
+        out["coverage"] = runs
+    for title, t in tables.items():
+        text += f"\n\n{title}:\n{t}"
     if panels:
-        out["plot"] = str(plot_curve_panels(panels, OUT / f"curves_{args.task}.png"))
+        out["plot"] = str(plot_curve_panels(panels, OUT / f"curves_{name}.png"))
         text += f"\n\nplot: {out['plot']}"
-    atomic_write_json(OUT / f"main_{args.task}.json", out)
+    atomic_write_json(OUT / f"main_{name}.json", out)
     print(text)
     return out
 
@@ -438,6 +448,7 @@ if __name__ == "__main__":
     parser.add_argument("--methods", nargs="+", default=list(METHODS), help="main: pretraining methods")
     parser.add_argument("--finetuners", nargs="+", default=list(FINETUNERS), help="tune (first) / main / report")
     parser.add_argument("--scratch", action="store_true", help="main: also SAC from scratch per (cell, seed)")
+    parser.add_argument("--pool", nargs="*", default=[], help="report: more tasks, pooled with --task (cells = strata)")
     parser.add_argument("--configs", type=int, default=20, help="coverage: held-out configs")
     parser.add_argument("--rollouts", type=int, default=5, help="coverage: rollouts per config (pass@k-1 reported)")
     parser.add_argument("--tune-seeds", type=int, nargs="+", default=[100], help="tune: seeds (disjoint from main)")
