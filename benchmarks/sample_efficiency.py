@@ -407,7 +407,8 @@ def report(args) -> dict:
             label.get(m, m): [r["curve"] for v in cells.values() for r in v.values()] for m, cells in by.items()
         }
         aucs = {m: {c: {k: r["auc"] for k, r in v.items()} for c, v in cells.items()} for m, cells in by.items()}
-        out["finetuners"][ft] = {"rows": rows, "auc": aucs}
+        curves = {m: {c: {k: r["curve"] for k, r in v.items()} for c, v in cells.items()} for m, cells in by.items()}
+        out["finetuners"][ft] = {"rows": rows, "auc": aucs, "curves": curves}
     pcols = ["cell", "demo_transitions", "bc_success", "bc_ci", "policy_std_median", "postbc_std_median",
              "ratio_postbc_median", "ratio_sigma_median", "t_pretrain_s", "t_ensemble_s", "t_eval_s"]  # fmt: skip
     prow = [{"cell": k, **{c: (f"[{v['bc_ci'][0]:.2f}, {v['bc_ci'][1]:.2f}]" if c == "bc_ci" else v.get(c, ""))
