@@ -64,7 +64,7 @@ from tqdm.auto import tqdm
 
 from postbc import keys
 from postbc.train.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
-from postbc.train.loop_utils import batch_success, env_steps_of, log_scalars, per_second, run_evaluation
+from postbc.train.loop_utils import batch_success, env_steps_of, log_scalars, loop_summary, run_evaluation
 
 log = logging.getLogger(__name__)
 
@@ -227,16 +227,5 @@ def finetune_best_of_n(
         if shutdown_collector:
             collector.shutdown()
             torch.set_num_threads(num_threads)  # closing a batched env raises the thread count
-    elapsed = time.perf_counter() - t0
-    return {
-        "curve": state["curve"],
-        "env_steps": state["env_steps"],
-        "rounds": state["rounds"],
-        "updates": state["updates"],
-        "history": state["history"],
-        "wall_time_s": elapsed,
-        "env_steps_per_s": per_second(state["env_steps"] - start_steps, elapsed),
-        "updates_per_s": per_second(state["updates"] - start_updates, elapsed),
-        "resumed_from": resumed_from,
-        "stopped": stopped,
-    }
+    return loop_summary(state, "rounds", elapsed=time.perf_counter() - t0, start_steps=start_steps,
+                        start_updates=start_updates, resumed_from=resumed_from, stopped=stopped)  # fmt: skip

@@ -52,3 +52,30 @@ def per_second(count: float, elapsed: float) -> float:
     (5.0, True)
     """
     return count / elapsed if elapsed > 0 else math.nan
+
+
+def loop_summary(
+    state: dict, count_key: str, *, elapsed: float, start_steps: int, start_updates: int, resumed_from, stopped: bool
+) -> dict:
+    """What an on-line finetuning loop returns: curve, counters, history, rates and resume info.
+
+    ``count_key`` names the loop's own iteration counter ("rounds" for Best-of-N, "batches" for DPPO).
+
+    >>> state = {"curve": [], "env_steps": 40, "rounds": 2, "updates": 10, "history": []}
+    >>> out = loop_summary(state, "rounds", elapsed=2.0, start_steps=20, start_updates=0, resumed_from=20,
+    ...                    stopped=False)
+    >>> out["env_steps_per_s"], out["updates_per_s"], out["rounds"]
+    (10.0, 5.0, 2)
+    """
+    return {
+        "curve": state["curve"],
+        "env_steps": state["env_steps"],
+        count_key: state[count_key],
+        "updates": state["updates"],
+        "history": state["history"],
+        "wall_time_s": elapsed,
+        "env_steps_per_s": per_second(state["env_steps"] - start_steps, elapsed),
+        "updates_per_s": per_second(state["updates"] - start_updates, elapsed),
+        "resumed_from": resumed_from,
+        "stopped": stopped,
+    }
