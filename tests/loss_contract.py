@@ -22,6 +22,19 @@ def chunk_batch(policy, batch: int = 16, seed: int = 0, pad_last: bool = True) -
     return TensorDict({keys.OBSERVATION: obs, keys.ACTION: action, keys.ACTION_IS_PAD: is_pad}, batch_size=[batch])
 
 
+def optimize(loss, batch, loss_key: str, *, steps: int, lr: float) -> list[float]:
+    """``steps`` Adam steps of ``loss(batch)[loss_key]`` on the loss's parameters; the loss values, in order."""
+    opt = torch.optim.Adam(loss.parameters(), lr=lr)
+    values = []
+    for _ in range(steps):
+        opt.zero_grad()
+        value = loss(batch)[loss_key]
+        value.backward()
+        opt.step()
+        values.append(value.item())
+    return values
+
+
 def seeded(loss, batch, seed=0):
     torch.manual_seed(seed)
     return loss(batch)
@@ -83,12 +96,8 @@ def check_loss_contract(loss, *, loss_key: str, train_steps: int = 150, lr: floa
             return sum(float(seeded(loss, batch, s)[loss_key]) for s in range(4)) / 4
 
     start = evaluate()
-    opt = torch.optim.Adam(loss.parameters(), lr=lr)
     torch.manual_seed(123)
-    for _ in range(train_steps):
-        opt.zero_grad()
-        loss(batch)[loss_key].backward()
-        opt.step()
+    optimize(loss, batch, loss_key, steps=train_steps, lr=lr)
     end = evaluate()
     assert end < decrease * start, f"{loss_key}: {start:.4f} -> {end:.4f} after {train_steps} steps"
     return start, end

@@ -13,7 +13,7 @@ from postbc.losses.bet import BeTLoss, focal_loss
 from postbc.modules.bet import BeTPolicy
 from postbc.modules.kmeans import kmeans
 from tests.contract import box_normalizer, check_policy_contract
-from tests.loss_contract import check_loss_contract
+from tests.loss_contract import check_loss_contract, optimize
 
 TINY = dict(num_bins=6, width=16, depth=1, num_heads=2, dropout=0.0)
 
@@ -160,12 +160,7 @@ def test_bet_samples_both_modes():
     torch.manual_seed(0)
     data = bimodal_data()
     policy = BeTPolicy(2, 2, num_bins=8, width=32, depth=1, num_heads=2, dropout=0.0).fit_bins(data[keys.ACTION])
-    loss = BeTLoss(policy)
-    opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
-    for _ in range(150):
-        opt.zero_grad()
-        loss(data)["loss_bet"].backward()
-        opt.step()
+    optimize(BeTLoss(policy), data, "loss_bet", steps=150, lr=3e-3)
     policy.eval()
     obs = TensorDict({keys.OBSERVATION: torch.tensor([[-1.0, 0.0], [1.0, 0.0]])}, batch_size=[2])
     with torch.no_grad():
@@ -190,11 +185,7 @@ def test_bins_stay_fixed_buffers_while_the_loss_trains_the_network():
     policy, batch = fitted_policy(obs_history=2)
     centers = policy.bin_centers.clone()
     assert not any("bin_centers" in n for n, _ in policy.named_parameters())
-    opt = torch.optim.Adam(policy.parameters(), lr=1e-2)
-    for _ in range(5):
-        opt.zero_grad()
-        BeTLoss(policy)(batch)["loss_bet"].backward()
-        opt.step()
+    optimize(BeTLoss(policy), batch, "loss_bet", steps=5, lr=1e-2)
     assert policy.head.weight.grad.abs().sum() > 0
     assert policy.bin_centers.grad is None and torch.equal(policy.bin_centers, centers)
 
@@ -278,15 +269,7 @@ def test_end_to_end_with_demo_buffer_history_and_normalizer():
     rows = chunk_demos(demos, horizon=2, obs_history=3)
     policy.fit_bins(rows[keys.ACTION], rows[keys.ACTION_IS_PAD])
     batch = demo_buffer(demos, batch_size=16, horizon=2, obs_history=3, seed=0).sample()
-    loss = BeTLoss(policy)
-    opt = torch.optim.Adam(policy.parameters(), lr=1e-2)
-    values = []
-    for _ in range(10):
-        opt.zero_grad()
-        out = loss(batch)
-        out["loss_bet"].backward()
-        opt.step()
-        values.append(out["loss_bet"].item())
+    values = optimize(BeTLoss(policy), batch, "loss_bet", steps=10, lr=1e-2)
     assert values[-1] < values[0]
     action = policy(batch.select(keys.OBSERVATION))[keys.ACTION]
     assert action.shape == (16, 2, 2) and (action.abs() <= 2.0).all()

@@ -13,7 +13,7 @@ from postbc.data.normalizer import Normalizer
 from postbc.losses.tokens import TokenLoss
 from postbc.modules.tokens import TokenPolicy
 from tests.contract import box_normalizer, check_policy_contract
-from tests.loss_contract import check_loss_contract
+from tests.loss_contract import check_loss_contract, optimize
 from tests.test_bet import bimodal_data, chunk_batch, mode_shares, synthetic_demos
 
 TINY = dict(num_bins=8, width=16, depth=1, num_heads=2, dropout=0.0)
@@ -95,12 +95,7 @@ def test_token_policy_samples_both_modes_with_coupled_dimensions():
     torch.manual_seed(0)
     data = bimodal_data()
     policy = TokenPolicy(2, 2, num_bins=16, width=32, depth=1, num_heads=2, dropout=0.0)
-    loss = TokenLoss(policy)
-    opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
-    for _ in range(150):
-        opt.zero_grad()
-        loss(data)["loss_tokens"].backward()
-        opt.step()
+    optimize(TokenLoss(policy), data, "loss_tokens", steps=150, lr=3e-3)
     policy.eval()
     obs = TensorDict({keys.OBSERVATION: torch.tensor([[-1.0, 0.0], [1.0, 0.0]])}, batch_size=[2])
     samples = policy.sample(obs, num_samples=1000)  # (1000, 2, 1, 2)
@@ -170,15 +165,7 @@ def test_end_to_end_with_demo_buffer_and_normalizer():
     norm = Normalizer.fit(demos, action_low=torch.full((2,), -2.0), action_high=torch.full((2,), 2.0))
     policy = TokenPolicy(3, 2, horizon=2, normalizer=norm, **TINY)
     batch = demo_buffer(demos, batch_size=16, horizon=2, seed=0).sample()
-    loss = TokenLoss(policy)
-    opt = torch.optim.Adam(policy.parameters(), lr=1e-2)
-    values = []
-    for _ in range(10):
-        opt.zero_grad()
-        out = loss(batch)
-        out["loss_tokens"].backward()
-        opt.step()
-        values.append(out["loss_tokens"].item())
+    values = optimize(TokenLoss(policy), batch, "loss_tokens", steps=10, lr=1e-2)
     assert values[-1] < values[0]
     action = policy(batch.select(keys.OBSERVATION))[keys.ACTION]
     assert action.shape == (16, 2, 2) and (action.abs() <= 2.0).all()
