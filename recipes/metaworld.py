@@ -297,23 +297,30 @@ def critics(cfg, obs_dim: int, chunk_dim: int, width: int):
     return q, v
 
 
-def sac_from_scratch(cfg, seed: int, ckpt: Path, logger) -> dict:
-    """The baseline without demos: stock SAC on the chunk env (same critics, UTD and budget as DSRL-SAC)."""
-    from postbc.losses.dsrl import make_chunk_sac
+def sac_loop(cfg, env, eval_env, actor, loss, seed: int, ckpt: Path, logger) -> dict:
+    """The off-policy loop shared by DSRL-SAC, DSRL-NA and SAC from scratch (``finetune.dsrl``'s settings)."""
     from postbc.train.finetune_dsrl import finetune_dsrl
 
     f, d = cfg.finetune, cfg.finetune.dsrl
-    budget, eval_seed = int(f.env_steps), 10_000 + seed
-    env = make_chunk_env(cfg, "finetune", 1000 + seed)
-    actor, _, loss = make_chunk_sac(env, hidden=int(d.hidden), num_layers=int(d.num_layers), gamma=float(cfg.env.gamma))
+    budget, every = int(f.env_steps), max(1, int(f.env_steps) // int(cfg.eval.points))
     return finetune_dsrl(
-        env, make_chunk_env(cfg, "eval", eval_seed), actor, loss, total_steps=budget, warmup_steps=int(d.warmup_steps),
+        env, eval_env, actor, loss, total_steps=budget, warmup_steps=int(d.warmup_steps),
         utd_ratio=float(d.utd_ratio), batch_size=int(cfg.replay_buffer.batch_size),
         buffer_size=int(cfg.replay_buffer.size), frames_per_batch=int(f.frames_per_batch), lr=float(cfg.optim.lr),
-        tau=float(cfg.loss.tau_target), eval_every=max(1, budget // int(cfg.eval.points)),
-        eval_episodes=int(cfg.eval.episodes), eval_seed=eval_seed, logger=logger, checkpoint=ckpt,
-        checkpoint_every=max(1, budget // int(cfg.eval.points)), resume=True, progress=bool(cfg.progress), seed=seed,
+        tau=float(cfg.loss.tau_target), eval_every=every, eval_episodes=int(cfg.eval.episodes),
+        eval_seed=10_000 + seed, logger=logger, checkpoint=ckpt, checkpoint_every=every, resume=True,
+        progress=bool(cfg.progress), seed=seed,
     )  # fmt: skip
+
+
+def sac_from_scratch(cfg, seed: int, ckpt: Path, logger) -> dict:
+    """The baseline without demos: stock SAC on the chunk env (same critics, UTD and budget as DSRL-SAC)."""
+    from postbc.losses.dsrl import make_chunk_sac
+
+    d = cfg.finetune.dsrl
+    env = make_chunk_env(cfg, "finetune", 1000 + seed)
+    actor, _, loss = make_chunk_sac(env, hidden=int(d.hidden), num_layers=int(d.num_layers), gamma=float(cfg.env.gamma))
+    return sac_loop(cfg, env, make_chunk_env(cfg, "eval", 10_000 + seed), actor, loss, seed, ckpt, logger)
 
 
 def finetune_stage(cfg, policy, seed: int, ckpt: Path, logger) -> dict:
@@ -346,7 +353,6 @@ def finetune_stage(cfg, policy, seed: int, ckpt: Path, logger) -> dict:
         )  # fmt: skip
     if method in ("dsrl", "dsrl_na"):
         from postbc.losses.dsrl import make_dsrl_na, make_dsrl_sac
-        from postbc.train.finetune_dsrl import finetune_dsrl
         from postbc.transforms.noise_to_action import NoiseToAction
 
         d = f.dsrl
@@ -363,15 +369,7 @@ def finetune_stage(cfg, policy, seed: int, ckpt: Path, logger) -> dict:
         else:
             actor, _, _, loss = make_dsrl_na(env, hidden=int(d.hidden), num_layers=int(d.num_layers),
                                              gamma=float(cfg.env.gamma))  # fmt: skip
-        return finetune_dsrl(
-            env, eval_env, actor, loss, total_steps=budget, warmup_steps=int(d.warmup_steps),
-            utd_ratio=float(d.utd_ratio), batch_size=int(cfg.replay_buffer.batch_size),
-            buffer_size=int(cfg.replay_buffer.size), frames_per_batch=int(f.frames_per_batch),
-            lr=float(cfg.optim.lr), tau=float(cfg.loss.tau_target), eval_every=max(1, budget // int(cfg.eval.points)),
-            eval_episodes=int(cfg.eval.episodes), eval_seed=eval_seed, logger=logger, checkpoint=ckpt,
-            checkpoint_every=max(1, budget // int(cfg.eval.points)), resume=True, progress=bool(cfg.progress),
-            seed=seed,
-        )  # fmt: skip
+        return sac_loop(cfg, env, eval_env, actor, loss, seed, ckpt, logger)
     # dppo
     from postbc.losses.dppo import DPPOLoss
     from postbc.modules.dppo import DiffusionChainActor
