@@ -42,7 +42,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.envs import StepCounter
+from torchrl.envs import ObservationNorm, RewardScaling, StepCounter
 from torchrl.modules import MLP, ValueOperator
 from torchrl.objectives import IQLLoss
 from torchrl.record.loggers import CSVLogger
@@ -285,9 +285,24 @@ def make_logger(cfg, run_dir: Path, name: str):
 def eval_point(cfg, policy, seed: int, env_steps: int = 0) -> dict:
     """The pretrained policy on the held-out "eval" pool (the curve's first point)."""
     torch.manual_seed(10_000 + seed)
-    res = evaluate(policy, make_base_env(cfg, "eval", 10_000 + seed), int(cfg.eval.episodes), seed=10_000 + seed,
-                   action_steps=int(cfg.policy.action_steps), progress=False)  # fmt: skip
+    env = make_base_env(cfg, cfg.eval.split, 10_000 + seed)
+    res = evaluate(policy, env, int(cfg.eval.episodes), seed=10_000 + seed, action_steps=int(cfg.policy.action_steps),
+                   progress=False)  # fmt: skip
     return {"env_steps": env_steps, "success_rate": res["success_rate"], "success_ci": list(res["success_ci"])}
+
+
+NORMALIZED_OBSERVATION = "observation_normalized"
+
+
+def normalized_observation(normalizer: Normalizer) -> ObservationNorm:
+    """Env transform writing the observation in the demos' [-1, 1] units (the policy's normalizer) under its own key.
+
+    Meta-World observations are positions in metres; the configurations of one task differ by a few
+    centimetres, which the finetuning critics resolve far better after this affine map.
+    """
+    loc, scale = normalizer.obs_center.clone(), normalizer.obs_scale.clone()
+    return ObservationNorm(loc=loc, scale=scale, in_keys=[keys.OBSERVATION], out_keys=[NORMALIZED_OBSERVATION],
+                           standard_normal=True)  # fmt: skip
 
 
 def critics(cfg, obs_dim: int, chunk_dim: int, width: int):
@@ -306,8 +321,8 @@ def sac_loop(cfg, env, eval_env, actor, loss, seed: int, ckpt: Path, logger) -> 
     return finetune_dsrl(
         env, eval_env, actor, loss, total_steps=budget, warmup_steps=int(d.warmup_steps),
         utd_ratio=float(d.utd_ratio), batch_size=int(cfg.replay_buffer.batch_size),
-        buffer_size=int(cfg.replay_buffer.size), frames_per_batch=int(f.frames_per_batch), lr=float(cfg.optim.lr),
-        tau=float(cfg.loss.tau_target), eval_every=every, eval_episodes=int(cfg.eval.episodes),
+        buffer_size=int(cfg.replay_buffer.size), frames_per_batch=int(d.frames_per_batch), lr=float(cfg.optim.lr),
+        alpha_lr=float(d.alpha_lr), tau=float(d.tau), eval_every=every, eval_episodes=int(cfg.eval.episodes),
         eval_seed=10_000 + seed, logger=logger, checkpoint=ckpt, checkpoint_every=every, resume=True,
         progress=bool(cfg.progress), seed=seed,
     )  # fmt: skip
@@ -319,8 +334,11 @@ def sac_from_scratch(cfg, seed: int, ckpt: Path, logger) -> dict:
 
     d = cfg.finetune.dsrl
     env = make_chunk_env(cfg, "finetune", 1000 + seed)
-    actor, _, loss = make_chunk_sac(env, hidden=int(d.hidden), num_layers=int(d.num_layers), gamma=float(cfg.env.gamma))
-    return sac_loop(cfg, env, make_chunk_env(cfg, "eval", 10_000 + seed), actor, loss, seed, ckpt, logger)
+    if float(d.reward_scale) != 1.0:
+        env.append_transform(RewardScaling(loc=0.0, scale=float(d.reward_scale)))
+    actor, _, loss = make_chunk_sac(env, hidden=int(d.hidden), num_layers=int(d.num_layers), gamma=float(cfg.env.gamma),
+                                    alpha_init=float(d.alpha_init), max_alpha=float(d.max_alpha))  # fmt: skip
+    return sac_loop(cfg, env, make_chunk_env(cfg, cfg.eval.split, 10_000 + seed), actor, loss, seed, ckpt, logger)
 
 
 def finetune_stage(cfg, policy, seed: int, ckpt: Path, logger) -> dict:
@@ -348,7 +366,8 @@ def finetune_stage(cfg, policy, seed: int, ckpt: Path, logger) -> dict:
         return finetune_best_of_n(
             actor, loss, collector, rb, num_rounds=num_rounds, utd_ratio=float(b.utd_ratio), lr=float(cfg.optim.lr),
             tau_target=float(cfg.loss.tau_target), gamma=float(cfg.env.gamma),
-            eval_env=make_base_env(cfg, "eval", eval_seed), eval_episodes=int(cfg.eval.episodes), eval_seed=eval_seed,
+            eval_env=make_base_env(cfg, cfg.eval.split, eval_seed), eval_episodes=int(cfg.eval.episodes),
+            eval_seed=eval_seed,
             logger=logger, checkpoint=ckpt, resume=True, progress=bool(cfg.progress),
         )  # fmt: skip
     if method in ("dsrl", "dsrl_na"):
@@ -357,18 +376,29 @@ def finetune_stage(cfg, policy, seed: int, ckpt: Path, logger) -> dict:
 
         d = f.dsrl
 
+        normalize = bool(d.normalize_obs) and method == "dsrl"  # DSRL-NA's loss feeds its observation to the policy
+        obs_key = NORMALIZED_OBSERVATION if normalize else keys.OBSERVATION
+
         def noise_env(split, s):
             env = make_chunk_env(cfg, split, s)
             env.append_transform(NoiseToAction(policy, noise_bound=float(d.noise_bound), action_steps=h))
+            if normalize:
+                env.append_transform(normalized_observation(policy.normalizer))
+            if float(d.reward_scale) != 1.0:
+                env.append_transform(RewardScaling(loc=0.0, scale=float(d.reward_scale)))
             return env
 
-        env, eval_env = noise_env("finetune", 1000 + seed), noise_env("eval", eval_seed)
+        env, eval_env = noise_env("finetune", 1000 + seed), noise_env(cfg.eval.split, eval_seed)
+        target = None if d.target_entropy is None else float(d.target_entropy)
         if method == "dsrl":
             actor, _, loss = make_dsrl_sac(env, hidden=int(d.hidden), num_layers=int(d.num_layers),
-                                           gamma=float(cfg.env.gamma))  # fmt: skip
+                                           gamma=float(cfg.env.gamma), alpha_init=float(d.alpha_init),
+                                           max_alpha=float(d.max_alpha), target_entropy=target,
+                                           observation_key=obs_key)  # fmt: skip
         else:
             actor, _, _, loss = make_dsrl_na(env, hidden=int(d.hidden), num_layers=int(d.num_layers),
-                                             gamma=float(cfg.env.gamma))  # fmt: skip
+                                             gamma=float(cfg.env.gamma), alpha_init=float(d.alpha_init),
+                                             target_entropy=target)  # fmt: skip
         return sac_loop(cfg, env, eval_env, actor, loss, seed, ckpt, logger)
     # dppo
     from postbc.losses.dppo import DPPOLoss
@@ -384,7 +414,8 @@ def finetune_stage(cfg, policy, seed: int, ckpt: Path, logger) -> dict:
     return finetune_dppo(
         DPPOLoss(actor, critic), collector, num_batches=max(1, math.ceil(budget / (int(f.frames_per_batch) * h))),
         num_epochs=int(p.num_epochs), minibatch_size=int(p.minibatch_size), lr_actor=float(cfg.optim.lr) / 3,
-        lr_critic=float(cfg.optim.lr), gamma=float(cfg.env.gamma), eval_env=make_base_env(cfg, "eval", eval_seed),
+        lr_critic=float(cfg.optim.lr), gamma=float(cfg.env.gamma),
+        eval_env=make_base_env(cfg, cfg.eval.split, eval_seed),
         eval_every=max(1, budget // int(cfg.eval.points)), eval_episodes=int(cfg.eval.episodes), eval_seed=eval_seed,
         logger=logger, checkpoint=ckpt, resume=True, progress=bool(cfg.progress),
     )  # fmt: skip

@@ -133,6 +133,9 @@ def make_noise_actor(
 
     ``s -> (loc, scale)`` by a LayerNorm + Tanh MLP; ``w = b tanh(u)``, ``u ~ N(loc, scale)`` (TorchRL's
     ``TanhNormal`` with ``low=-b, high=b``). Deterministic mode gives the tanh of the mean, ``b tanh(loc)``.
+    The MLP's ``loc`` outputs start at zero, so the untrained actor is ``u ~ N(0, ~1)`` in every state and its
+    deterministic action ``w = 0`` decodes to the pretrained policy's central chunk, not to a random
+    state-dependent noise (measured on push-v3: that random start scored 0.10 against the policy's 0.35).
     Writes ``action_key`` (the noise), ``"loc"``, ``"scale"`` and ``"action_log_prob"``.
 
     >>> from torchrl.envs import TransformedEnv
@@ -154,10 +157,12 @@ def make_noise_actor(
 def _tanh_actor(env, low, high, *, hidden, num_layers, observation_key, action_key) -> ProbabilisticActor:
     """``s -> (loc, scale)`` (LayerNorm + Tanh MLP) -> TanhNormal on ``[low, high]`` of the env's action."""
     spec = env.full_action_spec[action_key]
-    net = nn.Sequential(
-        MLP(_obs_dim(env, observation_key), 2 * int(spec.shape[-1]), hidden=hidden, num_layers=num_layers),
-        NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=1e-4),
-    )
+    mlp = MLP(_obs_dim(env, observation_key), 2 * int(spec.shape[-1]), hidden=hidden, num_layers=num_layers)
+    dim = int(spec.shape[-1])
+    with torch.no_grad():  # start at loc = 0 in every state (NormalParamExtractor: loc is the first half)
+        mlp.net[-1].weight[:dim].zero_()
+        mlp.net[-1].bias[:dim].zero_()
+    net = nn.Sequential(mlp, NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=1e-4))
     module = TensorDictModule(net, in_keys=[observation_key], out_keys=["loc", "scale"])
     return ProbabilisticActor(
         module,
@@ -171,14 +176,24 @@ def _tanh_actor(env, low, high, *, hidden, num_layers, observation_key, action_k
     )
 
 
+def dsrl_target_entropy(noise_dim: int, noise_bound: float) -> float:
+    """DSRL's SAC target entropy (0 for a TanhNormal on ``[-1, 1]^D``) in TorchRL's ``[-b, b]`` units: ``D log b``.
+
+    >>> round(dsrl_target_entropy(16, 1.5), 3)
+    6.487
+    """
+    return float(noise_dim) * math.log(float(noise_bound))
+
+
 def make_dsrl_sac(
     env,
     *,
     hidden: int = 256,
     num_layers: int = 3,
     gamma: float = 0.99,
-    alpha_init: float = 1.0,
-    target_entropy: float | str = "auto",
+    alpha_init: float = 0.02,
+    target_entropy: float | str | None = None,
+    max_alpha: float | None = None,
     loss_function: str = "l2",
     observation_key: NestedKey = keys.OBSERVATION,
 ) -> tuple[ProbabilisticActor, ValueOperator, SACLoss]:
@@ -187,6 +202,20 @@ def make_dsrl_sac(
     The critic is ``Q(s, w)`` (LayerNorm + Tanh MLP, 2 copies inside ``SACLoss``); the TD(0) discount
     of one decision is ``gamma ** h`` (``h = NoiseToAction.action_steps``; exact except for a chunk cut
     short by a truncation, which the stock estimator cannot see). Pair it with ``SoftUpdate(loss, tau=...)``.
+
+    The temperature defaults are chosen for a sparse ``success - 1`` reward:
+
+    * ``target_entropy=None`` is DSRL's target 0 on the unit box (ajwagen/dsrl, ``target_ent: 0.0``),
+      written in TorchRL's units: ``TanhNormal(low=-b, high=b)`` counts ``log b`` per dimension, so
+      the target is :func:`dsrl_target_entropy` ``= H A log b`` (+6.5 nats for ``H A = 16``, ``b = 1.5``).
+      SAC's usual ``"auto"`` (``-H A``) lets the noise actor collapse onto whatever a young critic overrates.
+    * ``alpha_init=0.02`` keeps the entropy bonus per decision (``alpha * H[pi]``, about 0.4 at the
+      initial ~19 nats) well below the reward of one decision (``-h``), so a chunk that ends in success is
+      worth more than one that goes on from the first update. With DSRL's ``alpha_init=1`` and our
+      ~20x fewer updates per env step the bonus (~+16 per decision) inverted that order for thousands
+      of updates (measured on push-v3: Q of success-ending transitions -1.5 vs +45 for the others).
+    * ``max_alpha`` (SACLoss's cap) keeps that order while the temperature rises to hold the target
+      entropy: the bonus is at most ``max_alpha * H[pi]``.
 
     Example:
         >>> from torchrl.envs import TransformedEnv
@@ -201,7 +230,10 @@ def make_dsrl_sac(
     """
     n2a = find_noise_to_action(env)
     actor = make_noise_actor(env, hidden=hidden, num_layers=num_layers, observation_key=observation_key)
-    sac = {"alpha_init": alpha_init, "target_entropy": target_entropy, "loss_function": loss_function}
+    if target_entropy is None:
+        target_entropy = dsrl_target_entropy(n2a.noise_dim, n2a.noise_bound)
+    sac = {"alpha_init": alpha_init, "max_alpha": max_alpha, "target_entropy": target_entropy,
+           "loss_function": loss_function}
     return _sac_with_critic(env, actor, n2a.action_steps, hidden, num_layers, gamma, sac, observation_key)
 
 
@@ -221,8 +253,9 @@ def make_chunk_sac(
     hidden: int = 256,
     num_layers: int = 3,
     gamma: float = 0.99,
-    alpha_init: float = 1.0,
+    alpha_init: float = 0.02,
     target_entropy: float | str = "auto",
+    max_alpha: float | None = None,
     loss_function: str = "l2",
     observation_key: NestedKey = keys.OBSERVATION,
 ) -> tuple[ProbabilisticActor, ValueOperator, SACLoss]:
@@ -232,7 +265,8 @@ def make_chunk_sac(
     chunk itself (``[h * A]`` in the bounds :class:`~postbc.transforms.ExecuteChunk` declares), so the
     only difference from DSRL-SAC is the missing pretrained policy. The TD(0) discount per decision is
     ``gamma ** h``. Train it with :func:`~postbc.train.finetune_dsrl.finetune_dsrl`, which warms up
-    with uniform actions on an env without :class:`NoiseToAction`.
+    with uniform actions on an env without :class:`NoiseToAction`. ``alpha_init`` is small for the
+    reason :func:`make_dsrl_sac` gives; the target entropy is SAC's usual ``"auto"`` (``-h A``).
 
     Example:
         >>> from torchrl.envs import TransformedEnv
@@ -254,7 +288,8 @@ def make_chunk_sac(
         raise ValueError(f"make_chunk_sac: the action spec must be bounded, got {type(spec).__name__}")
     actor = _tanh_actor(env, spec.space.low, spec.space.high, hidden=hidden, num_layers=num_layers,
                         observation_key=observation_key, action_key=keys.ACTION)  # fmt: skip
-    sac = {"alpha_init": alpha_init, "target_entropy": target_entropy, "loss_function": loss_function}
+    sac = {"alpha_init": alpha_init, "max_alpha": max_alpha, "target_entropy": target_entropy,
+           "loss_function": loss_function}
     return _sac_with_critic(env, actor, chunk.action_steps, hidden, num_layers, gamma, sac, observation_key)
 
 
@@ -264,15 +299,16 @@ def make_dsrl_na(
     hidden: int = 256,
     num_layers: int = 3,
     gamma: float = 0.99,
-    alpha_init: float = 1.0,
-    target_entropy: float = 0.0,
+    alpha_init: float = 0.02,
+    target_entropy: float | None = None,
     distill: str = "min",
     observation_key: NestedKey = keys.OBSERVATION,
 ) -> tuple[ProbabilisticActor, ValueOperator, ValueOperator, DSRLNALoss]:
     """DSRL-NA on a :class:`NoiseToAction` env. Returns ``(actor, action_qvalue, noise_qvalue, loss)``.
 
     ``Q^A(s, a)`` reads ``[observation, executed_chunk]`` (``[h * A]``), ``Q^W(s, w)`` reads
-    ``[observation, action]`` (``[H * A]``); both are LayerNorm + Tanh MLPs.
+    ``[observation, action]`` (``[H * A]``); both are LayerNorm + Tanh MLPs. The temperature defaults
+    are :func:`make_dsrl_sac`'s (``target_entropy=None`` is DSRL's 0 on the unit box, ``H A log b`` here).
 
     Example:
         >>> from torchrl.envs import TransformedEnv
@@ -286,6 +322,8 @@ def make_dsrl_na(
         ['loss_actor', 'loss_alpha', 'loss_qvalue_action', 'loss_qvalue_noise']
     """
     n2a = find_noise_to_action(env)
+    if target_entropy is None:
+        target_entropy = dsrl_target_entropy(n2a.noise_dim, n2a.noise_bound)
     obs_dim = _obs_dim(env, observation_key)
     exec_dim = n2a.action_steps * n2a.policy.action_dim
     actor = make_noise_actor(env, hidden=hidden, num_layers=num_layers, observation_key=observation_key)

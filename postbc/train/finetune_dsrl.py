@@ -8,10 +8,13 @@ as ``base + ExecuteChunk(h) + NoiseToAction(policy)`` with either loss of :mod:`
    :class:`GaussianNoisePolicy` (``w ~ N(0, I)`` clipped to the noise box: the pretrained policy's own
    action distribution, DSRL's warm-up), not the collector's uniform random actions; on an env
    without ``NoiseToAction`` (plain SAC on the chunk env, :func:`~postbc.losses.dsrl.make_chunk_sac`)
-   the warm-up is uniform over the action box;
+   the warm-up is uniform over the action box. When it ends, its ``utd_ratio * warmup_steps``
+   updates run at once and train the critics only (the actor and temperature stay put), so the
+   actor's first step follows a critic fit to the pretrained policy's own returns;
 2. then the actor samples ``w ~ pi_W(.|s)``; every collected batch of decisions goes to a
    ``TensorDictReplayBuffer``, and ``utd_ratio`` gradient steps are taken per *env step*;
-3. every ``eval_every`` env steps the deterministic actor (``w = b tanh(loc)``) is evaluated on
+3. the curve's first point is the pretrained policy (the warm-up policy, sampled); then every
+   ``eval_every`` env steps the deterministic actor (``w = b tanh(loc)``) is evaluated on
    ``eval_env`` (held-out configurations) with :func:`postbc.evaluate.evaluate`.
 
 Env steps are base-env steps (the sum of ``("next", "executed_steps")``); decisions (chunks) are
@@ -115,7 +118,7 @@ class _BehaviourPolicy(TensorDictModuleBase):
     def __init__(self, actor, warmup_policy, action_key: NestedKey = keys.ACTION) -> None:
         super().__init__()
         self.actor, self.warmup_policy, self.action_key = actor, warmup_policy, action_key
-        self.in_keys = list(actor.in_keys)
+        self.in_keys = list(dict.fromkeys([*actor.in_keys, *getattr(warmup_policy, "in_keys", [])]))
         self.out_keys = [action_key]
         self.warmup = True
 
@@ -191,8 +194,12 @@ class DSRLUpdater:
         self.grad_clip = grad_clip
         self.num_updates = 0
 
-    def update(self, batch: TensorDictBase) -> dict[str, float]:
-        """One gradient step on ``batch``; returns the scalar outputs of the loss (floats) and grad norms."""
+    def update(self, batch: TensorDictBase, *, critic_only: bool = False) -> dict[str, float]:
+        """One gradient step on ``batch``; returns the scalar outputs of the loss (floats) and grad norms.
+
+        With ``critic_only`` the actor and the temperature keep their values (their gradients are
+        computed and dropped): the critic pre-fit on warm-up data, which evaluates the behaviour policy.
+        """
         out = self.loss(batch)
         total = sum(v for k, v in out.items() if k.startswith("loss_"))
         for opt in self.optimizers.values():
@@ -204,8 +211,9 @@ class DSRLUpdater:
                 self.groups[name], self.grad_clip if self.grad_clip is not None else float("inf")
             )
             stats[f"grad_norm_{name}"] = float(norm)
-        for opt in self.optimizers.values():
-            opt.step()
+        for name, opt in self.optimizers.items():
+            if not critic_only or name == "critic":
+                opt.step()
         self.target_updater.step()
         self.num_updates += 1
         return stats
@@ -262,8 +270,12 @@ def _env_keys(env) -> list:
     return list(env.fake_tensordict().keys(include_nested=True, leaves_only=True))
 
 
-def _evaluate(actor, eval_env, episodes: int, seed: int) -> dict[str, Any]:
-    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+# training statistics copied into each curve point (window means), to read a run without its logs
+_CURVE_DIAGNOSTICS = ("alpha", "entropy", "loss_qvalue", "loss_actor", "q_action", "q_noise")
+
+
+def _evaluate(actor, eval_env, episodes: int, seed: int, mode=ExplorationType.DETERMINISTIC) -> dict[str, Any]:
+    with set_exploration_type(mode), torch.no_grad():
         return evaluate(actor, eval_env, episodes, seed=seed, progress=False)
 
 
@@ -280,6 +292,7 @@ def finetune_dsrl(
     buffer_size: int = 1_000_000,
     frames_per_batch: int = 1,
     lr: float = 3e-4,
+    alpha_lr: float | None = None,
     tau: float = 0.005,
     grad_clip: float | None = None,
     eval_every: int | None = None,
@@ -309,7 +322,7 @@ def finetune_dsrl(
         utd_ratio: gradient steps per env step (DSRL on Robomimic: 20 per 16 env steps = 1.25).
         batch_size, buffer_size: replay-buffer sample size and capacity (transitions = decisions).
         frames_per_batch: decisions per collector batch (per env for a batched env).
-        lr, tau, grad_clip: see :class:`DSRLUpdater`.
+        lr, alpha_lr, tau, grad_clip: see :class:`DSRLUpdater` (``alpha_lr`` defaults to ``lr``).
         eval_every: evaluate every this many env steps (and at 0 and at the end); None: only at the end.
         eval_episodes, eval_seed: episodes per evaluation, and the eval env's seed (the same each time).
         logger: a TorchRL logger; ``log_scalar(name, value, step=env_steps)`` for losses (window means
@@ -335,7 +348,7 @@ def finetune_dsrl(
     env = env() if callable(env) and not isinstance(env, nn.Module) else env
     torch.manual_seed(seed)
     buffer = make_replay_buffer(buffer_size, batch_size, seed=seed)
-    updater = DSRLUpdater(loss, lr=lr, tau=tau, grad_clip=grad_clip)
+    updater = DSRLUpdater(loss, lr=lr, alpha_lr=alpha_lr, tau=tau, grad_clip=grad_clip)
     n2a = find_transform(env, NoiseToAction)
     if n2a is not None:
         warmup_policy = GaussianNoisePolicy(n2a.noise_dim, noise_bound=n2a.noise_bound)
@@ -362,7 +375,11 @@ def finetune_dsrl(
     def run_eval() -> None:
         if eval_env is None:
             return
-        res = _evaluate(actor, eval_env, eval_episodes, eval_seed)
+        if counters["env_steps"] == 0 and n2a is not None:
+            # the curve's first point is the pretrained policy itself (w ~ N(0, I), clipped), sampled
+            res = _evaluate(warmup_policy, eval_env, eval_episodes, eval_seed, ExplorationType.RANDOM)
+        else:
+            res = _evaluate(actor, eval_env, eval_episodes, eval_seed)
         entry = {
             "env_steps": counters["env_steps"],
             "decisions": counters["decisions"],
@@ -372,6 +389,8 @@ def finetune_dsrl(
             "mean_return": res["mean_return"],
             "wall_time_s": elapsed0 + time.perf_counter() - t0,
         }
+        recent = {k: sum(v) / len(v) for k, v in window.items() if v} or last_stats  # since the last log point
+        entry.update({k: v for k, v in recent.items() if k in _CURVE_DIAGNOSTICS})
         curve.append(entry)
         if logger is not None:
             for k in ("success_rate", "mean_return"):
@@ -380,6 +399,8 @@ def finetune_dsrl(
 
     end = total_steps if stop_after is None else min(total_steps, int(stop_after))
     bar = tqdm(total=total_steps, initial=counters["env_steps"], disable=not progress, desc="dsrl", dynamic_ncols=True)
+    window: dict[str, list[float]] = {}
+    last_stats: dict[str, float] = {}
     if not curve and eval_every is not None:
         run_eval()
     next_eval = _next_multiple(counters["env_steps"], eval_every)
@@ -400,8 +421,6 @@ def finetune_dsrl(
         auto_register_policy_transforms=False,
     )
     collector.set_seed(seed + counters["decisions"])
-    window: dict[str, list[float]] = {}
-    last_stats: dict[str, float] = {}
     start_env, start_grad = counters["env_steps"], counters["grad_steps"]
     try:
         for batch in collector:
@@ -417,11 +436,14 @@ def finetune_dsrl(
             counters["env_steps"] += new_steps
             counters["decisions"] += batch.numel()
             bar.update(new_steps)
+            counters["owed"] += utd_ratio * new_steps  # warm-up steps too: paid at once when warm-up ends
             if counters["env_steps"] >= warmup_steps:
                 behaviour.warmup = False
-                counters["owed"] += utd_ratio * new_steps
                 while counters["owed"] >= 1.0 and len(buffer) >= 1:
-                    stats = updater.update(buffer.sample())
+                    # the warm-up's own updates fit the critic alone (to the pretrained policy's values)
+                    prefit_updates = counters.setdefault("prefit_updates", int(utd_ratio * warmup_steps))
+                    prefit = counters["grad_steps"] < prefit_updates
+                    stats = updater.update(buffer.sample(), critic_only=prefit)
                     counters["owed"] -= 1.0
                     counters["grad_steps"] += 1
                     for k, v in stats.items():

@@ -11,7 +11,7 @@ env:
   task: push-v3                      # Meta-World v3 task name (metaworld/<task>)
   max_episode_steps: 150             # episode cut (Meta-World's own limit is 500; the push expert needs ~60-70 steps)
   reward: sparse                     # finetuning reward: sparse (success - 1 per step, as in PostBC/DSRL) or dense (MW v2 / 10)
-  gamma: 0.99                        # per-base-step discount (a chunk of h steps is discounted by gamma**h)
+  gamma: 0.9975                      # per-base-step discount: 0.9975**4 = 0.99 per 4-step chunk decision, DSRL's discount per decision (ajwagen/dsrl)
 
 demos:
   num: 5                             # successful expert demonstrations (from the "demo" config pool)
@@ -56,8 +56,16 @@ finetune:
   dsrl:
     hidden: 256                      # critic / actor width (paper: 2048; scaled down for 2 CPU cores)
     num_layers: 3                    # hidden layers
-    warmup_steps: 1000               # env steps with w ~ N(0, I) before SAC starts
-    utd_ratio: 0.25                  # gradient steps per env step (paper: 1.25)
+    warmup_steps: 5000               # env steps with w ~ N(0, I) (the pretrained policy) before the actor acts; their utd_ratio x warmup_steps updates run when it ends (DSRL: ~24k on Robomimic)
+    utd_ratio: 0.25                  # gradient steps per env step = 1 per 4-step decision (DSRL: 1.25 at width 2048; one SACLoss update costs 60-120 ms here, so 50k env steps at 1.25 would take ~2 h)
+    frames_per_batch: 1              # chunk decisions per collection: collect one, then update (DSRL: train_freq 1)
+    reward_scale: 0.1                # DSRL-SAC's reward multiplier: chunk rewards -0.4, values in [-40, 0] instead of [-400, 0], which 256-wide critics reach in ~10x fewer updates
+    alpha_init: 0.005                # SAC temperature at start, in scaled-reward units (make_dsrl_sac: the entropy bonus, ~0.08 per decision, stays below one decision's reward, 0.4)
+    alpha_lr: 0.003                  # temperature learning rate, 10x the networks' (DSRL's 3e-4 at ~5x our updates per env step let the actor collapse to ~0 nats before alpha moved)
+    max_alpha: 0.03                  # temperature cap (scaled-reward units): bonus <= 0.03 x 6.5 nats ~ 0.2 per decision, half of one decision's reward
+    tau: 0.01                        # Polyak rate of the target critics (2x the default: the critics' value level lagged the returns 3-4x after 5000 updates)
+    target_entropy: null             # null: DSRL's 0 on the unit box = H*A*log(noise_bound) nats in TorchRL's units
+    normalize_obs: true              # actor and critics read the observation in the demos' [-1, 1] units (the policy's normalizer)
     noise_bound: 1.5                 # DSRL action magnitude (noise box)
   dppo:
     finetune_steps: 4                # K' last denoising steps finetuned
@@ -79,7 +87,8 @@ collector:
   num_envs: 1                        # envs in the finetuning collector (in-process; sync is faster on 2 cores)
 
 eval:
-  episodes: 20                       # held-out evaluation episodes per curve point ("eval" config pool)
+  episodes: 20                       # held-out evaluation episodes per curve point
+  split: eval                        # config pool of the evaluations: eval (reported runs) or finetune (tuning seeds)
   points: 4                          # evaluation points over the finetuning budget (plus the pretrained policy)
 
 logger:

@@ -1,0 +1,143 @@
+"""Does DSRL-SAC lift a weak pretrained BC policy on Meta-World? (run by hand; one run per call).
+
+The protocol (fixed before the reported seeds ran) is in ``recipes/README.md``, "DSRL finetuning
+that finetunes": the BC policies of the sample-efficiency study's cells (push-v3 5 demos with expert
+noise 0.3, pick-place-v3 5 demos with noise 0.1), rebuilt by the recipe's deterministic stages;
+sparse ``success - 1`` reward; 150-step episodes; 40 evaluation episodes per point with fixed seeds;
+the budget counts every env step (warm-up included); the diffusion weights stay frozen. Tuning seeds
+(>= 100) evaluate on the "finetune" pool, reported seeds (0-2) on the held-out "eval" pool.
+
+``run`` trains one (task, cell, seed) with ``recipes/metaworld.py``'s own DSRL stage and writes
+``benchmarks/results/dsrl_lift/<task>_<cell>_seed<k>[_<tag>].json`` (the curve with its training
+diagnostics, wall time, env steps and gradient steps per second). A killed run resumes from its
+checkpoint under ``runs/dsrl_lift/``. ``report`` tabulates every result file and plots the curves.
+
+Run (2 CPU cores: one run per core)::
+
+    .venv/bin/python benchmarks/dsrl_lift.py run --task push-v3 --demos 5 --noise 0.3 --seed 100 --split finetune
+    .venv/bin/python benchmarks/dsrl_lift.py run --task pick-place-v3 --demos 5 --noise 0.1 --seed 0
+    .venv/bin/python benchmarks/dsrl_lift.py report
+
+Recipe overrides (``key=value``, e.g. ``finetune.dsrl.utd_ratio=0.5``) go after the options.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != ROOT / "recipes"]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from sample_efficiency import RUNS as STUDY_RUNS  # noqa: E402
+from sample_efficiency import config  # noqa: E402
+
+from recipes import metaworld as recipe  # noqa: E402
+from recipes.common import StageCache, atomic_write_json, markdown_table, plot_curve_panels  # noqa: E402
+
+OUT = ROOT / "benchmarks" / "results" / "dsrl_lift"
+RUNS = ROOT / "runs" / "dsrl_lift"
+log = logging.getLogger("dsrl_lift")
+
+
+def result_path(task: str, cell: str, seed: int, tag: str) -> Path:
+    return OUT / f"{task}_{cell}_seed{seed}{'_' + tag if tag else ''}.json"
+
+
+def run(args) -> dict:
+    cell = f"d{args.demos}_n{args.noise}"
+    path = result_path(args.task, cell, args.seed, args.tag)
+    if path.exists():
+        log.info("%s exists; nothing to do", path)
+        return json.loads(path.read_text())
+    overrides = [f"demos.num={args.demos}", f"demos.noise_std={args.noise}", "finetune.method=dsrl",
+                 f"finetune.env_steps={args.env_steps}", f"eval.episodes={args.episodes}",
+                 f"eval.points={args.points}", f"eval.split={args.split}", *args.overrides]  # fmt: skip
+    cfg = config(args.task, overrides)
+    torch.set_num_threads(1)
+    cache = StageCache(STUDY_RUNS / "cache")  # the study's cache: the same BC policies as its main runs
+    t0 = time.perf_counter()
+    demos = recipe.demo_stage(cfg, args.seed, cache)
+    policy = recipe.pretrain_stage(cfg, "bc", args.seed, demos, recipe.fit_normalizer(cfg, demos), cache)
+    build_s = time.perf_counter() - t0
+    ckpt = RUNS / path.stem / "checkpoint.pt"
+    ckpt.parent.mkdir(parents=True, exist_ok=True)
+    cfg.progress = bool(args.progress)
+    out = recipe.finetune_stage(cfg, policy, args.seed, ckpt, logger=None)
+    d = cfg.finetune.dsrl
+    result = {
+        "task": args.task, "cell": cell, "seed": args.seed, "split": args.split, "tag": args.tag,
+        "overrides": list(args.overrides), "budget": args.env_steps, "episodes_per_point": args.episodes,
+        "settings": {"utd_ratio": float(d.utd_ratio), "hidden": int(d.hidden), "num_layers": int(d.num_layers),
+                     "batch_size": int(cfg.replay_buffer.batch_size), "warmup_steps": int(d.warmup_steps),
+                     "alpha_init": float(d.alpha_init), "target_entropy": d.target_entropy,
+                     "normalize_obs": bool(d.normalize_obs), "gamma_per_step": float(cfg.env.gamma),
+                     "action_steps": int(cfg.policy.action_steps), "frames_per_batch": int(d.frames_per_batch)},
+        "curve": out["curve"], "env_steps": out["env_steps"], "grad_steps": out["grad_steps"],
+        "finetune_wall_s": out["wall_time_s"], "build_wall_s": build_s, "resumed_from": out["resumed_from"],
+        "env_steps_per_s": out["env_steps_per_s"], "grad_steps_per_s": out["grad_steps_per_s"],
+    }  # fmt: skip
+    if not out["stopped"]:
+        atomic_write_json(path, result)
+    return result
+
+
+def final_success(curve: list[dict]) -> float:
+    """Mean success of the last two evaluation points (the issue's 'final')."""
+    return float(np.mean([p["success_rate"] for p in curve[-2:]]))
+
+
+def report(args) -> None:
+    rows, panels = [], {}
+    for path in sorted(OUT.glob("*.json")):
+        r = json.loads(path.read_text())
+        pre, fin = r["curve"][0]["success_rate"], final_success(r["curve"])
+        target = max(0.80, pre + 0.30)
+        rows.append({"run": path.stem, "split": r["split"], "pretrained": f"{pre:.2f}",
+                     "final (last 2)": f"{fin:.2f}", "target": f"{target:.2f}", "met": "yes" if fin >= target else "no",
+                     "env steps": r["env_steps"], "grad steps": r["grad_steps"],
+                     "wall min": f"{r['finetune_wall_s'] / 60:.1f}",
+                     "curve": " ".join(f"{p['success_rate']:.2f}" for p in r["curve"])})  # fmt: skip
+        label = "tuning (finetune pool)" if r["split"] == "finetune" else "reported (eval pool)"
+        panels.setdefault(f"{r['task']} {r['cell']}", {}).setdefault(f"{label}{' ' + r['tag'] if r['tag'] else ''}",
+                                                                   []).append(r["curve"])  # fmt: skip
+    table = markdown_table(rows, ["run", "split", "pretrained", "final (last 2)", "target", "met", "env steps",
+                                  "grad steps", "wall min", "curve"])  # fmt: skip
+    print(table)
+    if panels:
+        plot_curve_panels(panels, OUT / "curves.png")
+        print(f"plot: {OUT / 'curves.png'}")
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="phase", required=True)
+    r = sub.add_parser("run")
+    r.add_argument("--task", default="push-v3")
+    r.add_argument("--demos", type=int, default=5)
+    r.add_argument("--noise", type=float, default=0.3)
+    r.add_argument("--seed", type=int, default=100)
+    r.add_argument("--split", choices=("finetune", "eval"), default="finetune")
+    r.add_argument("--env-steps", type=int, default=50_000)
+    r.add_argument("--episodes", type=int, default=40)
+    r.add_argument("--points", type=int, default=10)
+    r.add_argument("--tag", default="")
+    r.add_argument("--progress", action="store_true")
+    r.add_argument("overrides", nargs="*")
+    sub.add_parser("report")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
+    run(args) if args.phase == "run" else report(args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,125 @@
+"""Where a DSRL-SAC env step's wall time goes: the loop against its parts, measured side by side in one run.
+
+Builds the recipe's DSRL-SAC pieces on Meta-World push-v3 (a DDIM-8 residual-MLP diffusion policy
+256 x 3, H = h = 4; LayerNorm-Tanh actor and critics ``--hidden`` x 3, batch 256) and times, in this
+order and in one process:
+
+* ``update``: one ``DSRLUpdater.update`` (TorchRL ``SACLoss`` forward + backward + Adam + Polyak) on a
+  filled replay buffer;
+* ``decode``: one ``NoiseToAction`` decode (DDIM-8 of the frozen policy, batch 1);
+* ``env_step``: one base Meta-World step (sparse reward, step counter), random actions;
+* ``loop``: :func:`~postbc.train.finetune_dsrl.finetune_dsrl` for ``--decisions`` decisions after its
+  warm-up, i.e. what the benchmark runs cost per env step.
+
+It prints ``wall per env step / (UTD x update + env step + decode / h)``; 1 means the loop adds
+nothing to its parts. The policy is untrained (timings do not depend on its weights).
+
+Run::
+
+    .venv/bin/python benchmarks/dsrl_loop_overhead.py --out benchmarks/results/dsrl_loop_overhead.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != ROOT / "recipes"]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from postbc.data import Normalizer  # noqa: E402
+from postbc.losses.dsrl import make_dsrl_sac  # noqa: E402
+from postbc.modules.diffusion import DiffusionPolicy  # noqa: E402
+from postbc.train.finetune_dsrl import DSRLUpdater, finetune_dsrl, make_replay_buffer  # noqa: E402
+from postbc.transforms.noise_to_action import NoiseToAction  # noqa: E402
+from recipes import metaworld as recipe  # noqa: E402
+from sample_efficiency import config  # noqa: E402
+
+
+def per_call(fn, n: int) -> float:
+    """Seconds per call of ``fn`` over ``n`` calls (after 3 untimed ones)."""
+    for _ in range(3):
+        fn()
+    t = time.perf_counter()
+    for _ in range(n):
+        fn()
+    return (time.perf_counter() - t) / n
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--hidden", type=int, default=256)
+    parser.add_argument("--decisions", type=int, default=300)
+    parser.add_argument("--utd", type=float, default=0.25, help="updates per env step")
+    parser.add_argument("--out", type=Path, default=None)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    cfg = config("push-v3", ["finetune.method=dsrl"])
+    h = int(cfg.policy.action_steps)
+    base = recipe.make_base_env(cfg, "finetune", 0)
+    obs_dim, act_dim = base.observation_spec["observation"].shape[-1], base.action_spec.shape[-1]
+    normalizer = Normalizer(-torch.ones(obs_dim), torch.ones(obs_dim), base.action_spec.space.low,
+                            base.action_spec.space.high)  # fmt: skip
+    policy = recipe.make_policy(cfg, obs_dim, act_dim, normalizer).eval()
+    assert isinstance(policy, DiffusionPolicy)
+
+    def noise_env(split, seed):
+        env = recipe.make_chunk_env(cfg, split, seed)
+        env.append_transform(NoiseToAction(policy, noise_bound=1.5, action_steps=h))
+        return env
+
+    env = noise_env("finetune", 0)
+    actor, _, loss = make_dsrl_sac(env, hidden=args.hidden, num_layers=3, gamma=float(cfg.env.gamma))
+    updater = DSRLUpdater(loss)
+    buffer = make_replay_buffer(10_000, 256)
+    with torch.no_grad():
+        buffer.extend(env.rollout(600, actor, break_when_any_done=False).reshape(-1))
+    update_s = per_call(lambda: updater.update(buffer.sample()), 40)
+
+    n2a = env.transform[-1]
+    obs, w = torch.randn(1, obs_dim), torch.randn(1, n2a.noise_dim)
+    decode_s = per_call(lambda: n2a.decode(obs, w), 100)
+
+    td = base.reset()
+
+    def step():
+        nonlocal td
+        td["action"] = base.action_spec.rand()
+        td = base.step_and_maybe_reset(td)[1]
+
+    env_step_s = per_call(step, 400)
+
+    warmup = 200
+    loop_env = noise_env("finetune", 1)
+    actor, _, loss = make_dsrl_sac(loop_env, hidden=args.hidden, num_layers=3, gamma=float(cfg.env.gamma))
+    t = time.perf_counter()
+    out = finetune_dsrl(loop_env, None, actor, loss, total_steps=warmup + args.decisions * h, warmup_steps=warmup,
+                        utd_ratio=args.utd, batch_size=256, frames_per_batch=1, progress=False)  # fmt: skip
+    loop_s = time.perf_counter() - t
+    parts_per_env_step = args.utd * update_s + env_step_s + decode_s / h
+    # the loop's wall per env step, the warm-up's updates (paid at its end) included in the UTD term
+    loop_per_env_step = loop_s / out["env_steps"]
+    res = {
+        "hidden": args.hidden, "utd_per_env_step": args.utd, "action_steps": h,
+        "update_ms": 1e3 * update_s, "decode_ms": 1e3 * decode_s, "env_step_ms": 1e3 * env_step_s,
+        "loop_ms_per_env_step": 1e3 * loop_per_env_step, "parts_ms_per_env_step": 1e3 * parts_per_env_step,
+        "overhead_ratio": loop_per_env_step / parts_per_env_step,
+        "loop_env_steps": out["env_steps"], "loop_grad_steps": out["grad_steps"],
+    }  # fmt: skip
+    for k, v in res.items():
+        print(f"{k:24s} {v:.3f}" if isinstance(v, float) else f"{k:24s} {v}")
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(res, indent=1))
+
+
+if __name__ == "__main__":
+    main()
