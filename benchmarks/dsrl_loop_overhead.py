@@ -34,13 +34,14 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != ROOT / "recipe
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
+from sample_efficiency import config  # noqa: E402
+
 from postbc.data import Normalizer  # noqa: E402
 from postbc.losses.dsrl import make_dsrl_sac  # noqa: E402
 from postbc.modules.diffusion import DiffusionPolicy  # noqa: E402
 from postbc.train.finetune_dsrl import DSRLUpdater, finetune_dsrl, make_replay_buffer  # noqa: E402
 from postbc.transforms.noise_to_action import NoiseToAction  # noqa: E402
 from recipes import metaworld as recipe  # noqa: E402
-from sample_efficiency import config  # noqa: E402
 
 
 def per_call(fn, n: int) -> float:
