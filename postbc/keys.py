@@ -1,7 +1,7 @@
 """Every default tensordict key used by postbc, in one place.
 
 Classes take these as defaults and let you override them (``set_keys`` on losses, keyword
-arguments elsewhere). See ``DESIGN.md`` for who writes and who reads each key.
+arguments elsewhere). See ``docs/design.md`` for who writes and who reads each key.
 
 >>> from postbc import keys
 >>> keys.ACTION_TARGET

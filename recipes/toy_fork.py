@@ -79,7 +79,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=0, help="seeds the demos, the training and the evaluation")
     # shared policy / training settings
     p.add_argument("--families", nargs="+", default=list(FAMILIES), choices=FAMILIES, help="families to run")
-    p.add_argument("--horizon", type=int, default=8, help="action chunk length H (ENVS_NOTES 6a: H=8)")
+    p.add_argument("--horizon", type=int, default=8, help="action chunk length H (docs/references.md, toy/fork)")
     p.add_argument("--action-steps", type=int, default=4, help="actions executed per chunk before re-querying")
     p.add_argument("--steps", type=int, default=4000, help="pretraining updates per family (to convergence)")
     p.add_argument(

@@ -1,4 +1,4 @@
-"""Shared contract checks for every GBC policy family (DESIGN.md, contract 1).
+"""Shared contract checks for every GBC policy family (docs/design.md, contract 1).
 
 Each family's test file builds a small policy and calls :func:`check_policy_contract`; a policy that
 fails here cannot be finetuned by DSRL, DPPO or Best-of-N.

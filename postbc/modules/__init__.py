@@ -1,8 +1,8 @@
 """GBC policies as TensorDict modules, their plain ``nn.Module`` backbones and noise schedules.
 
-Every policy follows one contract (``DESIGN.md``): ``Policy(obs_dim, action_dim, *, horizon=1,
-normalizer=None, ...)`` reads "observation" (and "noise" for the families with ``supports_noise``)
-and writes an "action" chunk ``[*B, H, A]`` in env units; ``sample(td, N)`` gives ``[N, *B, H, A]``.
+Every policy follows one contract (``docs/design.md``, contract 1):
+``Policy(obs_dim, action_dim, *, horizon=1, normalizer=None, ...)`` reads "observation" (and "noise"
+for the families with ``supports_noise``) and writes an "action" chunk ``[*B, H, A]`` in env units; ``sample(td, N)`` gives ``[N, *B, H, A]``.
 """
 
 from postbc.modules.backbones import DenoisingMLP, ResidualMLP, SinusoidalTimeEmbedding

@@ -61,7 +61,7 @@ class BeTPolicy(GBCPolicy):
 
     Keys: reads ``"observation"``; writes ``"action"`` ``[*B, H, A]`` (env units, inside the box).
 
-    BeT's own settings (ANCHORS.md): K = 24 (BlockPush) / 64 (Kitchen), history 10, focal gamma 2,
+    BeT's own settings (docs/references.md): K = 24 (BlockPush) / 64 (Kitchen), history 10, focal gamma 2,
     Adam lr 1e-4, weight decay 0.1, grad-norm clip 1; the optimizer belongs to the training loop.
     """
 
