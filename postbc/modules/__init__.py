@@ -2,7 +2,8 @@
 
 Every policy follows one contract (``docs/design.md``, contract 1):
 ``Policy(obs_dim, action_dim, *, horizon=1, normalizer=None, ...)`` reads "observation" (and "noise"
-for the families with ``supports_noise``) and writes an "action" chunk ``[*B, H, A]`` in env units; ``sample(td, N)`` gives ``[N, *B, H, A]``.
+for the families with ``supports_noise``) and writes an "action" chunk ``[*B, H, A]`` in env units;
+``sample(td, N)`` gives ``[N, *B, H, A]``.
 """
 
 from postbc.modules.backbones import DenoisingMLP, ResidualMLP, SinusoidalTimeEmbedding
