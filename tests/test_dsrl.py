@@ -391,3 +391,20 @@ def test_dsrl_target_entropy_is_dsrl_zero_in_torchrl_units():
     _, _, loss = make_dsrl_sac(env, hidden=16, num_layers=1)
     assert float(loss.target_entropy) == pytest.approx(16 * math.log(1.5))
     assert float(loss.log_alpha.detach().exp()) == pytest.approx(0.02)
+
+
+def test_critic_only_update_moves_the_critics_and_nothing_else():
+    """The warm-up pre-fit: ``critic_only=True`` changes every critic weight, no actor weight, not alpha."""
+    torch.manual_seed(0)
+    env = noise_env(DiffusionPolicy(2, 2, horizon=2, width=16, num_blocks=1), 2)
+    actor, _, loss = make_dsrl_sac(env, hidden=16, num_layers=1)
+    updater = DSRLUpdater(loss, lr=1e-2)
+    with torch.no_grad():
+        batch = env.rollout(16, actor, break_when_any_done=False)
+    before = {k: v.detach().clone() for k, v in loss.named_parameters()}
+    updater.update(batch, critic_only=True)
+    for name, p in loss.named_parameters():
+        moved = not torch.equal(before[name], p.detach())
+        assert moved == name.startswith("qvalue_network_params"), name
+    updater.update(batch)  # a normal step then moves the actor and the temperature too
+    assert not torch.equal(before["log_alpha"], loss.log_alpha.detach())

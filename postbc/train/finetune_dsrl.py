@@ -197,11 +197,13 @@ class DSRLUpdater:
     def update(self, batch: TensorDictBase, *, critic_only: bool = False) -> dict[str, float]:
         """One gradient step on ``batch``; returns the scalar outputs of the loss (floats) and grad norms.
 
-        With ``critic_only`` the actor and the temperature keep their values (their gradients are
-        computed and dropped): the critic pre-fit on warm-up data, which evaluates the behaviour policy.
+        With ``critic_only`` only the critic losses are minimized, so the actor and the temperature get
+        no gradient and keep their values: the critic pre-fit on warm-up data, which evaluates the
+        behaviour policy.
         """
         out = self.loss(batch)
-        total = sum(v for k, v in out.items() if k.startswith("loss_"))
+        skipped = ("loss_actor", "loss_alpha") if critic_only else ()
+        total = sum(v for k, v in out.items() if k.startswith("loss_") and k not in skipped)
         for opt in self.optimizers.values():
             opt.zero_grad(set_to_none=True)
         total.backward()
@@ -211,9 +213,8 @@ class DSRLUpdater:
                 self.groups[name], self.grad_clip if self.grad_clip is not None else float("inf")
             )
             stats[f"grad_norm_{name}"] = float(norm)
-        for name, opt in self.optimizers.items():
-            if not critic_only or name == "critic":
-                opt.step()
+        for opt in self.optimizers.values():
+            opt.step()  # parameters without a gradient (the actor's during a pre-fit) are skipped
         self.target_updater.step()
         self.num_updates += 1
         return stats
@@ -422,6 +423,7 @@ def finetune_dsrl(
     )
     collector.set_seed(seed + counters["decisions"])
     start_env, start_grad = counters["env_steps"], counters["grad_steps"]
+    prefit_updates = int(utd_ratio * warmup_steps)
     try:
         for batch in collector:
             if counters["env_steps"] >= end:
@@ -441,9 +443,7 @@ def finetune_dsrl(
                 behaviour.warmup = False
                 while counters["owed"] >= 1.0 and len(buffer) >= 1:
                     # the warm-up's own updates fit the critic alone (to the pretrained policy's values)
-                    prefit_updates = counters.setdefault("prefit_updates", int(utd_ratio * warmup_steps))
-                    prefit = counters["grad_steps"] < prefit_updates
-                    stats = updater.update(buffer.sample(), critic_only=prefit)
+                    stats = updater.update(buffer.sample(), critic_only=counters["grad_steps"] < prefit_updates)
                     counters["owed"] -= 1.0
                     counters["grad_steps"] += 1
                     for k, v in stats.items():
