@@ -42,7 +42,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.envs import ObservationNorm, RewardScaling, StepCounter
+from torchrl.envs import CatTensors, ObservationNorm, RewardScaling, StepCounter, UnaryTransform
 from torchrl.modules import MLP, ValueOperator
 from torchrl.objectives import IQLLoss
 from torchrl.record.loggers import CSVLogger
@@ -112,6 +112,12 @@ def check_config(cfg) -> None:
         raise ValueError(f"env.reward: {cfg.env.reward!r} is not one of ('sparse', 'dense')")
     if cfg.logger.backend not in ("csv", "wandb", "none"):
         raise ValueError(f"logger.backend: {cfg.logger.backend!r} is not one of ('csv', 'wandb', 'none')")
+    if cfg.finetune.dsrl.time_limit not in ("terminal", "bootstrap"):
+        raise ValueError(f"finetune.dsrl.time_limit: {cfg.finetune.dsrl.time_limit!r} is not one of "
+                         f"('terminal', 'bootstrap')")  # fmt: skip
+    if cfg.finetune.dsrl.time_limit == "terminal" and cfg.env.max_episode_steps >= MW_EPISODE_LIMIT:
+        raise ValueError(f"finetune.dsrl.time_limit=terminal needs the recipe's step counter, i.e. "
+                         f"env.max_episode_steps < {MW_EPISODE_LIMIT}; got {cfg.env.max_episode_steps}")  # fmt: skip
 
 
 # ------------------------------------------------------------------------------ envs
@@ -305,6 +311,23 @@ def normalized_observation(normalizer: Normalizer) -> ObservationNorm:
                            standard_normal=True)  # fmt: skip
 
 
+TIMED_OBSERVATION = "observation_timed"
+
+
+def with_time_feature(env, observation_key, max_steps: int):
+    """Append the elapsed share of the episode (``episode_steps / max_steps``) to ``observation_key``.
+
+    Writes ``observation_timed`` (``[obs_dim + 1]``), the input of the finetuning actor and critics when a
+    time-limit cut is terminal in their TD target: with the time in the state that target is Markov
+    (two identical observations at steps 10 and 140 have different values).
+    """
+    env.append_transform(UnaryTransform(in_keys=["episode_steps"], out_keys=["time_fraction"],
+                                        fn=lambda t: t.to(torch.float32) / max_steps))  # fmt: skip
+    env.append_transform(CatTensors(in_keys=[observation_key, "time_fraction"], out_key=TIMED_OBSERVATION,
+                                    del_keys=False))  # fmt: skip
+    return env
+
+
 def critics(cfg, obs_dim: int, chunk_dim: int, width: int):
     q = ValueOperator(MLP(in_features=obs_dim + chunk_dim, out_features=1, num_cells=[width, width]),
                       in_keys=[keys.OBSERVATION, keys.ACTION])  # fmt: skip
@@ -378,23 +401,28 @@ def finetune_stage(cfg, policy, seed: int, ckpt: Path, logger) -> dict:
 
         normalize = bool(d.normalize_obs) and method == "dsrl"  # DSRL-NA's loss feeds its observation to the policy
         obs_key = NORMALIZED_OBSERVATION if normalize else keys.OBSERVATION
+        # a cut at the time limit ends the TD target (DSRL); the actor and critics then see the time
+        timed = d.time_limit == "terminal" and method == "dsrl"
 
         def noise_env(split, s):
             env = make_chunk_env(cfg, split, s)
             env.append_transform(NoiseToAction(policy, noise_bound=float(d.noise_bound), action_steps=h))
             if normalize:
                 env.append_transform(normalized_observation(policy.normalizer))
+            if timed:
+                with_time_feature(env, obs_key if normalize else keys.OBSERVATION, int(cfg.env.max_episode_steps))
             if float(d.reward_scale) != 1.0:
                 env.append_transform(RewardScaling(loc=0.0, scale=float(d.reward_scale)))
             return env
 
         env, eval_env = noise_env("finetune", 1000 + seed), noise_env(cfg.eval.split, eval_seed)
+        obs_key = TIMED_OBSERVATION if timed else obs_key
         target = None if d.target_entropy is None else float(d.target_entropy)
         if method == "dsrl":
             actor, _, loss = make_dsrl_sac(env, hidden=int(d.hidden), num_layers=int(d.num_layers),
                                            gamma=float(cfg.env.gamma), alpha_init=float(d.alpha_init),
                                            max_alpha=float(d.max_alpha), target_entropy=target,
-                                           observation_key=obs_key)  # fmt: skip
+                                           bootstrap_truncated=not timed, observation_key=obs_key)  # fmt: skip
         else:
             actor, _, _, loss = make_dsrl_na(env, hidden=int(d.hidden), num_layers=int(d.num_layers),
                                              gamma=float(cfg.env.gamma), alpha_init=float(d.alpha_init),

@@ -342,29 +342,33 @@ def test_dsrl_improves_a_weak_pretrained_policy(weak_policy, kind, budget, thres
 
 
 # ------------------------------------------------------------------------------------ temperature defaults
-def _first_update_targets(alpha_init, target_entropy=None, seed=0):
+def _first_update_targets(alpha_init, target_entropy=None, seed=0, *, truncated=(False, False),
+                          bootstrap_truncated=True, target_q=0.0):
     """SAC targets at the first update for a chunk that ends in success and one that goes on.
 
-    Meta-World-like sizes (H = h = 4, A = 4: a 16-dim noise box), sparse ``success - 1`` reward: the
+    Sizes H = h = 4 on the bandit's 2-dim actions (an 8-dim noise box), sparse ``success - 1`` reward: the
     success chunk earns -3 (three failing steps, then success, terminated); the other -4 and goes
     on. Critics start at 0 (their last layer zeroed), so the targets differ only by reward, terminal
     flag and the entropy bonus ``alpha * E[-log pi(w'|s')]`` of the fresh actor.
     """
     torch.manual_seed(seed)
-    policy = DiffusionPolicy(2, 4, horizon=4, width=16, num_blocks=1)
+    policy = DiffusionPolicy(2, 2, horizon=4, width=16, num_blocks=1)  # the bandit's 2-dim actions, h = H = 4
     base = ContextualBandit(max_steps=8, seed=0)
     env = TransformedEnv(base, ExecuteChunk(4, gamma=0.9975))
     env.append_transform(NoiseToAction(policy))
     _, qvalue, loss = make_dsrl_sac(env, hidden=32, num_layers=2, gamma=0.9975, alpha_init=alpha_init,
-                                    target_entropy=target_entropy)  # fmt: skip
+                                    target_entropy=target_entropy, bootstrap_truncated=bootstrap_truncated)  # fmt: skip
     with torch.no_grad():
-        for p in loss.target_qvalue_network_params.flatten_keys().values():
+        params = loss.target_qvalue_network_params.flatten_keys()
+        for p in params.values():
             p.zero_()
+        last_bias = max((k for k in params.keys() if k.endswith("bias")), key=lambda k: int(k.split(".")[-2]))
+        params[last_bias].fill_(target_q)  # every target critic outputs target_q
     batch = env.rollout(2, break_when_any_done=False)  # two decisions; rewards and flags set by hand below
     batch["next", "reward"] = torch.tensor([[-3.0], [-4.0]])
-    for key in ("done", "terminated"):
-        batch["next", key] = torch.tensor([[True], [False]])
-    batch["next", "truncated"] = torch.zeros(2, 1, dtype=torch.bool)
+    batch["next", "terminated"] = torch.tensor([[True], [False]])
+    batch["next", "truncated"] = torch.tensor(truncated).reshape(2, 1)  # (2, 1)
+    batch["next", "done"] = batch["next", "terminated"] | batch["next", "truncated"]
     y = loss._compute_target_v2(batch)  # (2,) the TD(0) targets SACLoss regresses Q onto
     return y[0].item(), y[1].item()
 
@@ -373,15 +377,38 @@ def test_success_ending_chunk_is_worth_more_from_the_first_update():
     """Default temperature (alpha_init 0.02, DSRL's target entropy): success > going on, for every seed.
 
     The old defaults (alpha_init 1, target "auto") give the going-on chunk a target of about
-    -4 + 0.99 * 1 * 13 = +9: the critic would learn that success is bad (measured on push-v3 before the
-    fix). The test asserts that inversion too, so it fails if the entropy sign flips.
+    -4 + 0.99 * 1 * 6.8 = +2.8 on this 8-dim box (about +12 on Meta-World's 16): the critic would learn
+    that success is bad (measured on push-v3 before the fix). The test asserts that inversion too, so it
+    fails if the entropy sign flips.
     """
     for seed in range(5):
         success, going_on = _first_update_targets(alpha_init=0.02, seed=seed)
         assert success == pytest.approx(-3.0)  # terminal: no bootstrap, no entropy bonus
-        assert going_on < success - 0.5, (seed, success, going_on)  # -4 + 0.99 * 0.02 * E[-log pi] ~ -3.6
+        assert going_on < success - 0.5, (seed, success, going_on)  # -4 + 0.99 * 0.02 * E[-log pi] ~ -3.86
         old_success, old_going_on = _first_update_targets(alpha_init=1.0, target_entropy="auto", seed=seed)
         assert old_going_on > old_success + 5.0, (seed, old_success, old_going_on)  # the inversion
+
+
+def test_sac_target_discounts_a_chunk_by_gamma_to_the_h():
+    """With target critics at -10 and a negligible temperature, a going-on chunk's target is -4 + 0.9975^4 (-10)."""
+    _, going_on = _first_update_targets(alpha_init=1e-8, target_q=-10.0)
+    assert going_on == pytest.approx(-4.0 + 0.9975**4 * -10.0, abs=1e-4)  # gamma, not gamma^h: -13.975
+
+
+def test_time_limit_cut_ends_the_target_only_when_not_bootstrapped():
+    """``bootstrap_truncated=False``: a chunk cut by the time limit gets its reward only (DSRL's timeouts).
+
+    The going-on chunk of ``_first_update_targets`` is cut here; by default it still bootstraps (its target
+    carries the entropy bonus, so it differs from the reward), with the flag its target is the reward, -4.
+    """
+    for seed in range(3):
+        _, bootstrapped = _first_update_targets(alpha_init=0.02, seed=seed, truncated=(False, True))
+        assert abs(bootstrapped - (-4.0)) > 0.05, (seed, bootstrapped)  # -4 + 0.99 * 0.02 * E[-log pi]
+        success, cut = _first_update_targets(alpha_init=0.02, seed=seed, truncated=(False, True),
+                                             bootstrap_truncated=False)  # fmt: skip
+        assert cut == pytest.approx(-4.0) and success == pytest.approx(-3.0), (seed, success, cut)
+        _, going_on = _first_update_targets(alpha_init=0.02, seed=seed, bootstrap_truncated=False)
+        assert going_on == pytest.approx(bootstrapped)  # an uncut chunk bootstraps either way
 
 
 def test_dsrl_target_entropy_is_dsrl_zero_in_torchrl_units():

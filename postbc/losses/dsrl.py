@@ -195,6 +195,7 @@ def make_dsrl_sac(
     target_entropy: float | str | None = None,
     max_alpha: float | None = None,
     loss_function: str = "l2",
+    bootstrap_truncated: bool = True,
     observation_key: NestedKey = keys.OBSERVATION,
 ) -> tuple[ProbabilisticActor, ValueOperator, SACLoss]:
     """DSRL-SAC: stock ``SACLoss`` on a :class:`NoiseToAction` env. Returns ``(actor, qvalue, loss)``.
@@ -217,6 +218,13 @@ def make_dsrl_sac(
     * ``max_alpha`` (SACLoss's cap) keeps that order while the temperature rises to hold the target
       entropy: the bonus is at most ``max_alpha * H[pi]``.
 
+    ``bootstrap_truncated=False`` makes a time-limit cut terminal in the TD target (the loss reads
+    ``("next", "done")`` as its ``terminated`` key), as DSRL's code does. Give the actor and critic the
+    time left (e.g. the recipe's ``time_feature``) so that this target stays Markov. With a discount of
+    0.99 per decision and bootstrapped cuts, the critic's horizon (100 decisions) is 2.6x a 150-step
+    episode's 38, and the per-decision biases of the max over noise compound over it: on push-v3 the
+    critic's Q(s, w) ended at +8.7 against returns of -7.5, uncorrelated with them (Pearson -0.17).
+
     Example:
         >>> from torchrl.envs import TransformedEnv
         >>> from postbc.envs.bandit import ContextualBandit
@@ -234,16 +242,24 @@ def make_dsrl_sac(
         target_entropy = dsrl_target_entropy(n2a.noise_dim, n2a.noise_bound)
     sac = {"alpha_init": alpha_init, "max_alpha": max_alpha, "target_entropy": target_entropy,
            "loss_function": loss_function}
-    return _sac_with_critic(env, actor, n2a.action_steps, hidden, num_layers, gamma, sac, observation_key)
+    return _sac_with_critic(env, actor, n2a.action_steps, hidden, num_layers, gamma, sac, observation_key,
+                            bootstrap_truncated)
 
 
-def _sac_with_critic(env, actor, action_steps, hidden, num_layers, gamma, sac_kwargs, observation_key):
-    """``(actor, Q(s, action), SACLoss)`` with 2 LayerNorm-Tanh critics and a ``gamma ** h`` TD(0) target."""
+def _sac_with_critic(env, actor, action_steps, hidden, num_layers, gamma, sac_kwargs, observation_key,
+                     bootstrap_truncated=True):
+    """``(actor, Q(s, action), SACLoss)`` with 2 LayerNorm-Tanh critics and a ``gamma ** h`` TD(0) target.
+
+    ``bootstrap_truncated=False`` points the loss's ``terminated`` key at ``done``: a time-limit cut then
+    ends the TD target like a success does (DSRL's semantics).
+    """
     spec = env.full_action_spec[keys.ACTION]
     qnet = MLP(_obs_dim(env, observation_key) + int(spec.shape[-1]), 1, hidden=hidden, num_layers=num_layers)
     qvalue = ValueOperator(qnet, in_keys=[observation_key, keys.ACTION], out_keys=["state_action_value"])
     loss = SACLoss(actor, qvalue, num_qvalue_nets=2, action_spec=spec, **sac_kwargs)
     loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma**action_steps)
+    if not bootstrap_truncated:
+        loss.set_keys(terminated=keys.DONE)
     return actor, qvalue, loss
 
 
@@ -257,6 +273,7 @@ def make_chunk_sac(
     target_entropy: float | str = "auto",
     max_alpha: float | None = None,
     loss_function: str = "l2",
+    bootstrap_truncated: bool = True,
     observation_key: NestedKey = keys.OBSERVATION,
 ) -> tuple[ProbabilisticActor, ValueOperator, SACLoss]:
     """Stock SAC on a chunk env's own action box, no pretrained policy: the from-scratch baseline.
@@ -290,7 +307,8 @@ def make_chunk_sac(
                         observation_key=observation_key, action_key=keys.ACTION)  # fmt: skip
     sac = {"alpha_init": alpha_init, "max_alpha": max_alpha, "target_entropy": target_entropy,
            "loss_function": loss_function}
-    return _sac_with_critic(env, actor, chunk.action_steps, hidden, num_layers, gamma, sac, observation_key)
+    return _sac_with_critic(env, actor, chunk.action_steps, hidden, num_layers, gamma, sac, observation_key,
+                            bootstrap_truncated)
 
 
 def make_dsrl_na(
