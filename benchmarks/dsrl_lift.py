@@ -11,12 +11,14 @@ the budget counts every env step (warm-up included); the diffusion weights stay 
 ``benchmarks/results/dsrl_lift/<task>_<cell>_seed<k>[_<tag>].json`` (the curve with its training
 diagnostics, wall time, env steps and gradient steps per second). A killed run resumes from its
 checkpoint under ``runs/dsrl_lift/``. ``report`` tabulates every result file and plots the curves.
+``critic <run>`` measures the run's final critic against the returns in its replay buffer.
 
 Run (2 CPU cores: one run per core)::
 
     .venv/bin/python benchmarks/dsrl_lift.py run --task push-v3 --demos 5 --noise 0.3 --seed 100 --split finetune
     .venv/bin/python benchmarks/dsrl_lift.py run --task pick-place-v3 --demos 5 --noise 0.1 --seed 0
     .venv/bin/python benchmarks/dsrl_lift.py report
+    .venv/bin/python benchmarks/dsrl_lift.py critic push-v3_d5_n0.3_seed100_D
 
 Recipe overrides (``key=value``, e.g. ``finetune.dsrl.utd_ratio=0.5``) go after the options.
 """
@@ -99,7 +101,7 @@ def final_success(curve: list[dict]) -> float:
 
 def report(args) -> None:
     rows, panels = [], {}
-    for path in sorted(OUT.glob("*.json")):
+    for path in sorted(p for p in OUT.glob("*.json") if p.name != "critic_diagnostics.json"):
         r = json.loads(path.read_text())
         pre, fin = r["curve"][0]["success_rate"], final_success(r["curve"])
         target = max(0.80, pre + 0.30)
@@ -119,6 +121,78 @@ def report(args) -> None:
         print(f"plot: {OUT / 'curves.png'}")
 
 
+def mc_returns(reward: torch.Tensor, done: torch.Tensor, steps: torch.Tensor, gamma: float) -> torch.Tensor:
+    """Discounted return-to-go of each chunk transition in insertion order (an episode ends at ``done``).
+
+    ``reward``, ``done``, ``steps`` ``[N]``; a chunk of ``k`` executed steps is discounted by ``gamma ** k``.
+    A cut episode's tail counts 0: the return the TD target regresses onto when time-limit cuts are terminal.
+    """
+    out, acc = torch.zeros_like(reward), 0.0
+    for i in range(reward.shape[0] - 1, -1, -1):
+        acc = reward[i] + gamma ** float(steps[i]) * (0.0 if done[i] else acc)
+        out[i] = acc
+    return out
+
+
+def critic(args) -> dict:
+    """How well the final critic of a run predicts the returns in its own replay buffer.
+
+    Loads ``runs/dsrl_lift/<run>/checkpoint.pt`` (the last one of the run) and reports, over every
+    stored chunk transition: mean ``min_j Q_j(s, w)`` against the mean return-to-go (scaled units), their
+    Pearson and Spearman correlations, Q on transitions of successful vs failing episodes, and Q at
+    ``w = 0`` / uniform ``w`` / the stored ``w`` (how much the critic's value depends on the noise).
+    """
+    from scipy.stats import spearmanr
+    from torch.func import functional_call
+
+    from postbc.losses.dsrl import MLP
+
+    res = json.loads((OUT / f"{args.run}.json").read_text())
+    state = torch.load(RUNS / args.run / "checkpoint.pt", weights_only=False)
+    storage = state["buffer"]["_storage"]
+    n, data = int(storage["_len"]), dict(storage["_storage"])
+    timed = res["settings"].get("time_limit") == "terminal"
+    obs_key = "observation_timed" if timed else "observation_normalized"
+    obs, noise = data[obs_key][:n], data["action"][:n]  # (N, obs_dim), (N, H*A)
+    reward, done = data["next.reward"][:n].squeeze(-1), data["next.done"][:n].squeeze(-1)  # (N,)
+    terminated, steps = data["next.terminated"][:n].squeeze(-1), data["next.executed_steps"][:n].squeeze(-1)
+    G = mc_returns(reward, done, steps, float(res["settings"]["gamma_per_step"]))
+    success = torch.zeros(n, dtype=torch.bool)  # the transition belongs to an episode that ends in success
+    flag = False
+    for i in range(n - 1, -1, -1):
+        flag = bool(terminated[i]) if done[i] else flag
+        success[i] = flag
+    params = {k.removeprefix("qvalue_network_params.module."): v for k, v in state["loss"].items()
+              if k.startswith("qvalue_network_params.")}  # fmt: skip
+    net = MLP(obs.shape[-1] + noise.shape[-1], 1, hidden=int(res["settings"]["hidden"]),
+              num_layers=int(res["settings"]["num_layers"]))  # fmt: skip
+
+    def q(w: torch.Tensor) -> torch.Tensor:  # min over the critics, (N,)
+        with torch.no_grad():
+            return torch.stack([functional_call(net, {k: v[j] for k, v in params.items()}, (obs, w)).squeeze(-1)
+                                for j in range(next(iter(params.values())).shape[0])]).min(0).values  # fmt: skip
+
+    Q = q(noise)
+    gen = torch.Generator().manual_seed(0)
+    bound = float(noise.abs().max())
+    out = {
+        "run": args.run, "transitions": n, "episodes": int(done.sum()), "successes": int(terminated.sum()),
+        "mean_q": float(Q.mean()), "mean_return": float(G.mean()),
+        "pearson": float(np.corrcoef(Q.numpy(), G.numpy())[0, 1]), "spearman": float(spearmanr(Q, G).correlation),
+        "q_success_episodes": float(Q[success].mean()), "return_success_episodes": float(G[success].mean()),
+        "q_failing_episodes": float(Q[~success].mean()), "return_failing_episodes": float(G[~success].mean()),
+        "q_at_zero_noise": float(q(torch.zeros_like(noise)).mean()),
+        "q_at_uniform_noise": float(q((torch.rand(noise.shape, generator=gen) * 2 - 1) * bound).mean()),
+        "q_at_stored_noise": float(Q.mean()),
+    }  # fmt: skip
+    print(json.dumps(out, indent=1))
+    path = OUT / "critic_diagnostics.json"
+    table = json.loads(path.read_text()) if path.exists() else {}
+    table[args.run] = out
+    atomic_write_json(path, table)
+    return out
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="phase", required=True)
@@ -135,9 +209,11 @@ def main(argv=None) -> None:
     r.add_argument("--progress", action="store_true")
     r.add_argument("overrides", nargs="*")
     sub.add_parser("report")
+    c = sub.add_parser("critic")
+    c.add_argument("run", help="a result name, e.g. push-v3_d5_n0.3_seed100_D")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
-    run(args) if args.phase == "run" else report(args)
+    {"run": run, "report": report, "critic": critic}[args.phase](args)
 
 
 if __name__ == "__main__":

@@ -356,12 +356,22 @@ def sac_from_scratch(cfg, seed: int, ckpt: Path, logger) -> dict:
     from postbc.losses.dsrl import make_chunk_sac
 
     d = cfg.finetune.dsrl
-    env = make_chunk_env(cfg, "finetune", 1000 + seed)
-    if float(d.reward_scale) != 1.0:
-        env.append_transform(RewardScaling(loc=0.0, scale=float(d.reward_scale)))
+    timed = d.time_limit == "terminal"  # the same time-limit semantics as DSRL-SAC
+
+    def chunk_env(split, s):
+        env = make_chunk_env(cfg, split, s)
+        if timed:
+            with_time_feature(env, keys.OBSERVATION, int(cfg.env.max_episode_steps))
+        if float(d.reward_scale) != 1.0:
+            env.append_transform(RewardScaling(loc=0.0, scale=float(d.reward_scale)))
+        return env
+
+    env = chunk_env("finetune", 1000 + seed)
     actor, _, loss = make_chunk_sac(env, hidden=int(d.hidden), num_layers=int(d.num_layers), gamma=float(cfg.env.gamma),
-                                    alpha_init=float(d.alpha_init), max_alpha=float(d.max_alpha))  # fmt: skip
-    return sac_loop(cfg, env, make_chunk_env(cfg, cfg.eval.split, 10_000 + seed), actor, loss, seed, ckpt, logger)
+                                    alpha_init=float(d.alpha_init), max_alpha=float(d.max_alpha),
+                                    bootstrap_truncated=not timed,
+                                    observation_key=TIMED_OBSERVATION if timed else keys.OBSERVATION)  # fmt: skip
+    return sac_loop(cfg, env, chunk_env(cfg.eval.split, 10_000 + seed), actor, loss, seed, ckpt, logger)
 
 
 def finetune_stage(cfg, policy, seed: int, ckpt: Path, logger) -> dict:

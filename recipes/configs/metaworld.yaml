@@ -67,7 +67,7 @@ finetune:
     target_entropy: null             # null: DSRL's 0 on the unit box = H*A*log(noise_bound) nats in TorchRL's units
     normalize_obs: true              # actor and critics read the observation in the demos' [-1, 1] units (the policy's normalizer)
     noise_bound: 1.5                 # DSRL action magnitude (noise box)
-    time_limit: terminal             # DSRL-SAC: a 150-step cut ends the TD target (DSRL's code treats timeouts as terminal) and the actor/critics read the elapsed share of the episode; bootstrap: cuts bootstrap (config C's critic then drifted to Q +8.7 vs returns -7.5, uncorrelated)
+    time_limit: terminal             # DSRL-SAC and SAC from scratch: a 150-step cut ends the TD target (DSRL's code treats timeouts as terminal) and the actor/critics read the elapsed share of the episode; bootstrap: cuts bootstrap (config C's critic then drifted to Q +8.7 vs returns -7.5, uncorrelated)
   dppo:
     finetune_steps: 4                # K' last denoising steps finetuned
     num_epochs: 5                    # PPO epochs per batch
