@@ -435,3 +435,30 @@ def test_critic_only_update_moves_the_critics_and_nothing_else():
         assert moved == name.startswith("qvalue_network_params"), name
     updater.update(batch)  # a normal step then moves the actor and the temperature too
     assert not torch.equal(before["log_alpha"], loss.log_alpha.detach())
+
+
+def test_na_actor_step_raises_entropy_when_the_noise_critic_is_flat():
+    """With ``Q^W`` flat (its head zeroed), the actor loss is ``alpha E[log pi]``: one step on it must raise
+    the actor's entropy (common random numbers before and after). A flipped bonus sign lowers it."""
+    torch.manual_seed(0)
+    env = noise_env(DiffusionPolicy(2, 2, horizon=2, width=16, num_blocks=1), 2)
+    _, _, _, loss = make_dsrl_na(env, hidden=16, num_layers=1, alpha_init=1.0)
+    with torch.no_grad():
+        params = loss.noise_qvalue_network_params.flatten_keys()
+        head = max((k for k in params.keys() if k.endswith("weight")), key=lambda k: int(k.split(".")[-2]))
+        params[head].zero_()  # Q^W(s, w) = its bias: no gradient reaches the noise
+        batch = env.rollout(32, break_when_any_done=False)
+
+    def entropy_and_loss():
+        torch.manual_seed(1)
+        out = loss(batch)
+        return float(out["entropy"]), out["loss_actor"]
+
+    before, loss_actor = entropy_and_loss()
+    actor_params = [p for n, p in loss.named_parameters() if n.startswith("actor_network_params")]
+    grads = torch.autograd.grad(loss_actor, actor_params)
+    with torch.no_grad():
+        for p, g in zip(actor_params, grads, strict=True):
+            p -= 0.05 * g
+    after, _ = entropy_and_loss()
+    assert after > before + 0.05, (before, after)

@@ -1,0 +1,125 @@
+"""Does the finetuning ladder catch the bugs it is meant to catch? Mutation tests, run by hand.
+
+Each mutant is one textual change to a copy of the source tree (the working tree's tracked and
+untracked files, without ``.venv``, ``runs`` and caches): the entropy sign flipped, Best-of-N's argmax
+over a critic that never trained, ``gamma`` used where a chunk needs ``gamma ** h``, the terminal flag
+ignored. For each, the finetuning tests of ``make test`` run on the mutated copy with ``pytest -x``;
+a mutant is *caught* when some test fails. The unmutated copy runs first and must pass.
+
+Writes ``benchmarks/results/ladder_mutants.json`` (per mutant: caught, the first failing test, wall).
+
+Run::
+
+    .venv/bin/python benchmarks/ladder_mutants.py              # every mutant
+    .venv/bin/python benchmarks/ladder_mutants.py --only sac_gamma_not_gamma_h --no-baseline
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+OUT = ROOT / "benchmarks" / "results" / "ladder_mutants.json"
+TESTS = ["tests/test_dsrl.py", "tests/test_best_of_n.py", "postbc/losses/dsrl.py", "postbc/train/finetune_best_of_n.py"]
+IGNORED = {".venv", "runs", ".git", ".pytest_cache", ".ruff_cache", "__pycache__", "wandb"}
+
+
+@dataclass(frozen=True)
+class Mutant:
+    name: str
+    bug: str  # the issue's name for the bug class
+    path: str
+    old: str
+    new: str
+
+
+MUTANTS = [
+    Mutant("na_entropy_bonus_sign", "entropy sign flip", "postbc/losses/dsrl.py",
+           "loss_actor = (self._alpha * log_prob - q_pi).mean()",
+           "loss_actor = (-self._alpha * log_prob - q_pi).mean()"),
+    Mutant("sac_target_entropy_sign", "entropy sign flip", "postbc/losses/dsrl.py",
+           "return float(noise_dim) * math.log(float(noise_bound))",
+           "return -float(noise_dim) * math.log(float(noise_bound))"),
+    Mutant("best_of_n_untrained_critic", "argmax over an untrained critic", "postbc/train/finetune_best_of_n.py",
+           'num_updates = int(round(utd_ratio * state["last_batch_frames"]))', "num_updates = 0"),
+    Mutant("sac_gamma_not_gamma_h", "gamma instead of gamma^h", "postbc/losses/dsrl.py",
+           "loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma**action_steps)",
+           "loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)"),
+    Mutant("na_gamma_not_gamma_h", "gamma instead of gamma^h", "postbc/losses/dsrl.py",
+           "discount = torch.pow(torch.as_tensor(self.gamma, dtype=next_q.dtype), steps.to(next_q.dtype))",
+           "discount = torch.as_tensor(self.gamma, dtype=next_q.dtype)"),
+    Mutant("best_of_n_gamma_not_gamma_h", "gamma instead of gamma^h", "postbc/train/finetune_best_of_n.py",
+           "loss.value_estimator.set_keys(steps_to_next_obs=(keys.NEXT, keys.EXECUTED_STEPS))", "pass"),
+    Mutant("na_terminal_ignored", "terminal flag ignored", "postbc/losses/dsrl.py",
+           "discount * (~terminated.bool()).to(next_q.dtype) * next_q", "discount * next_q"),
+    Mutant("sac_terminal_ignored", "terminal flag ignored", "postbc/losses/dsrl.py",
+           "    if not bootstrap_truncated:\n        loss.set_keys(terminated=keys.DONE)",
+           "    loss.set_keys(terminated=keys.TRUNCATED if bootstrap_truncated else keys.DONE)"),
+]  # fmt: skip
+
+
+def copy_tree(dst: Path) -> None:
+    shutil.copytree(ROOT, dst, ignore=lambda d, names: [n for n in names if n in IGNORED or n.endswith(".pt")])
+
+
+def run_tests(tree: Path) -> tuple[bool, str, float]:
+    """(passed, first failing test or "", wall seconds) of ``pytest -x`` on ``TESTS`` in ``tree``."""
+    env = {**os.environ, "PYTHONPATH": str(tree), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    t = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "pytest", "-x", "-p", "no:cacheprovider", "-p", "no:warnings", *TESTS],
+                          cwd=tree, env=env, capture_output=True, text=True)  # fmt: skip
+    failed = re.findall(r"^FAILED (\S+)", proc.stdout, flags=re.M)
+    return proc.returncode == 0, (failed[0] if failed else proc.stdout[-300:] if proc.returncode else ""), \
+        time.perf_counter() - t
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--only", nargs="*", default=None, help="mutant names")
+    parser.add_argument("--no-baseline", action="store_true", help="skip the unmutated run (re-running mutants)")
+    args = parser.parse_args(argv)
+    mutants = [m for m in MUTANTS if args.only is None or m.name in args.only]
+    res = json.loads(OUT.read_text()) if OUT.exists() else {"tests": TESTS, "mutants": {}}
+    with tempfile.TemporaryDirectory() as tmp:
+        tree = Path(tmp) / "postbc"
+        copy_tree(tree)
+        probe = subprocess.run([sys.executable, "-c", "import postbc; print(postbc.__file__)"], cwd=tree,
+                               env={**os.environ, "PYTHONPATH": str(tree)}, capture_output=True, text=True)  # fmt: skip
+        if not probe.stdout.strip().startswith(str(tree)):
+            raise RuntimeError(f"the copy's postbc is not the one imported: {probe.stdout!r} {probe.stderr[-300:]!r}")
+        if not args.no_baseline:
+            passed, first, wall = run_tests(tree)
+            print(f"unmutated: {'pass' if passed else 'FAIL ' + first} ({wall:.0f} s)", flush=True)
+            if not passed:
+                raise SystemExit("the unmutated tree fails its tests; fix that first")
+            res["unmutated_wall_s"] = wall
+        for m in mutants:
+            path = tree / m.path
+            source = path.read_text()
+            if source.count(m.old) != 1:
+                raise ValueError(f"mutant {m.name}: {m.old!r} occurs {source.count(m.old)} times in {m.path}")
+            path.write_text(source.replace(m.old, m.new))
+            try:
+                passed, first, wall = run_tests(tree)
+            finally:
+                path.write_text(source)
+            res["mutants"][m.name] = {"bug": m.bug, "file": m.path, "caught": not passed, "failing_test": first,
+                                      "wall_s": wall}  # fmt: skip
+            print(f"{m.name:30s} {m.bug:34s} {'caught by ' + first if not passed else 'NOT CAUGHT'} ({wall:.0f} s)",
+                  flush=True)  # fmt: skip
+            OUT.parent.mkdir(parents=True, exist_ok=True)
+            OUT.write_text(json.dumps(res, indent=1))
+
+
+if __name__ == "__main__":
+    main()

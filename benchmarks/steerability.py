@@ -1,0 +1,123 @@
+"""How much a noise-space finetuner could lift a frozen policy: its steerability ceiling (run by hand).
+
+For each of ``--configs`` held-out configurations, roll the frozen pretrained policy out with the
+diffusion noise of every chunk drawn uniformly in DSRL's box ``[-b, b]^(H x A)`` (the actions a
+noise-space actor can choose), until one rollout succeeds or ``--rollouts`` have failed. The ceiling is
+the share of configurations solved within ``--rollouts`` tries: an upper estimate of what a DSRL actor
+could reach if it found the right noise (a state-dependent actor can do better than any open-loop
+random draw only by chance combinations that 64 draws would also hit). A finetuner whose target is
+above the ceiling misses it for lack of coverage, not for a defect of its own. The policy is the
+one the DSRL lift benchmark finetunes (the sample-efficiency study's BC policy of that cell and seed,
+from its cache).
+
+Writes ``benchmarks/results/steerability/<task>_<cell>_seed<k>_<split>.json``: per configuration the
+index of the first successful rollout (None if none), the ceiling, and ``solved@k`` for k = 1 ... the
+rollout budget (``solved@1`` is one uniform-noise rollout's success rate, per configuration). The
+pretrained policy's own distribution (w ~ N(0, I)) is measured the same way with ``--noise normal``.
+
+Run (one per core)::
+
+    .venv/bin/python benchmarks/steerability.py --task push-v3 --demos 5 --noise 0.3 --seed 100 --split finetune
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != ROOT / "recipes"]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from sample_efficiency import RUNS as STUDY_RUNS  # noqa: E402
+from sample_efficiency import config  # noqa: E402
+
+from postbc import keys  # noqa: E402
+from postbc.envs.configs import config_pool  # noqa: E402
+from postbc.transforms.noise_to_action import NoiseToAction  # noqa: E402
+from recipes import metaworld as recipe  # noqa: E402
+from recipes.common import StageCache, atomic_write_json  # noqa: E402
+
+OUT = ROOT / "benchmarks" / "results" / "steerability"
+log = logging.getLogger("steerability")
+
+
+def first_success(env, noise_dim: int, bound: float, tries: int, sampler: str, max_decisions: int) -> int | None:
+    """Index of the first successful rollout among ``tries`` with random noise per chunk (None: none)."""
+    for i in range(tries):
+        td = env.reset()
+        for _ in range(max_decisions):
+            if sampler == "uniform":
+                w = (torch.rand(noise_dim) * 2 - 1) * bound
+            else:  # the pretrained policy's own noise, clipped to the box as NoiseToAction does
+                w = torch.randn(noise_dim).clamp(-bound, bound)
+            td[keys.ACTION] = w
+            td = env.step(td)
+            nxt = td.get(keys.NEXT)
+            if bool(nxt.get(keys.SUCCESS).any()):
+                return i
+            if bool(nxt.get(keys.DONE).any()):
+                break
+            td = nxt
+    return None
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--task", default="push-v3")
+    parser.add_argument("--demos", type=int, default=5)
+    parser.add_argument("--noise", type=float, default=0.3, help="the expert noise of the demos (the cell)")
+    parser.add_argument("--seed", type=int, default=100)
+    parser.add_argument("--split", choices=("finetune", "eval"), default="finetune")
+    parser.add_argument("--configs", type=int, default=20)
+    parser.add_argument("--rollouts", type=int, default=64)
+    parser.add_argument("--sampler", choices=("uniform", "normal"), default="uniform")
+    parser.add_argument("--bound", type=float, default=1.5, help="DSRL's noise box")
+    parser.add_argument("overrides", nargs="*")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
+    torch.set_num_threads(1)
+    cell = f"d{args.demos}_n{args.noise}"
+    path = OUT / f"{args.task}_{cell}_seed{args.seed}_{args.split}{'' if args.sampler == 'uniform' else '_normal'}.json"
+    cfg = config(args.task, [f"demos.num={args.demos}", f"demos.noise_std={args.noise}", *args.overrides])
+    cache = StageCache(STUDY_RUNS / "cache")
+    demos = recipe.demo_stage(cfg, args.seed, cache)
+    policy = recipe.pretrain_stage(cfg, "bc", args.seed, demos, recipe.fit_normalizer(cfg, demos), cache).eval()
+    h = int(cfg.policy.action_steps)
+    ids = config_pool(recipe.task_name(cfg), args.split, args.configs)
+    max_decisions = -(-int(cfg.env.max_episode_steps) // h)  # ceil: a cut chunk still counts as a decision
+    res = json.loads(path.read_text()) if path.exists() else {
+        "task": args.task, "cell": cell, "seed": args.seed, "split": args.split, "sampler": args.sampler,
+        "bound": args.bound, "rollouts": args.rollouts, "action_steps": h, "first_success": {}}  # fmt: skip
+    t0 = time.perf_counter()
+    torch.manual_seed(30_000 + args.seed)
+    for cid in tqdm(ids, desc=f"{args.task} {cell} seed {args.seed}"):
+        if str(cid) in res["first_success"]:
+            continue  # resumed
+        env = recipe.make_chunk_env(cfg, [cid], 30_000 + args.seed)
+        n2a = NoiseToAction(policy, noise_bound=args.bound, action_steps=h)
+        env.append_transform(n2a)
+        with torch.no_grad():
+            res["first_success"][str(cid)] = first_success(env, n2a.noise_dim, args.bound, args.rollouts, args.sampler,
+                                                           max_decisions)  # fmt: skip
+        log.info("config %d: first success at rollout %s", cid, res["first_success"][str(cid)])
+        atomic_write_json(path, res)
+    firsts = list(res["first_success"].values())
+    res["ceiling"] = sum(f is not None for f in firsts) / len(firsts)
+    res["solved_at"] = {k: sum(f is not None and f < k for f in firsts) / len(firsts) for k in (1, 2, 4, 8, 16, 32, 64)
+                        if k <= args.rollouts}  # fmt: skip
+    res["wall_s"] = res.get("wall_s", 0.0) + time.perf_counter() - t0
+    atomic_write_json(path, res)
+    print(json.dumps({k: res[k] for k in ("task", "cell", "seed", "split", "sampler", "ceiling", "solved_at")}))
+
+
+if __name__ == "__main__":
+    main()
