@@ -73,14 +73,20 @@ def copy_tree(dst: Path) -> None:
 
 
 def run_tests(tree: Path) -> tuple[bool, str, float]:
-    """(passed, first failing test or "", wall seconds) of ``pytest -x`` on ``TESTS`` in ``tree``."""
+    """(passed, first failing test or "", wall seconds) of ``pytest -x`` on ``TESTS`` in ``tree``.
+
+    The unit tests and doctests run first, the slow improvement tests (``improves_a_weak``) after them,
+    so a mutant that a unit test catches costs seconds; together they are exactly ``TESTS``.
+    """
     env = {**os.environ, "PYTHONPATH": str(tree), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     t = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "pytest", "-x", "-p", "no:cacheprovider", "-p", "no:warnings", *TESTS],
-                          cwd=tree, env=env, capture_output=True, text=True)  # fmt: skip
-    failed = re.findall(r"^FAILED (\S+)", proc.stdout, flags=re.M)
-    return proc.returncode == 0, (failed[0] if failed else proc.stdout[-300:] if proc.returncode else ""), \
-        time.perf_counter() - t
+    for selection in ("not improves_a_weak", "improves_a_weak"):
+        proc = subprocess.run([sys.executable, "-m", "pytest", "-x", "-p", "no:cacheprovider", "-p", "no:warnings",
+                               "-k", selection, *TESTS], cwd=tree, env=env, capture_output=True, text=True)  # fmt: skip
+        if proc.returncode not in (0, 5):  # 5: nothing selected
+            failed = re.findall(r"^FAILED (\S+)", proc.stdout, flags=re.M)
+            return False, failed[0] if failed else proc.stdout[-300:], time.perf_counter() - t
+    return True, "", time.perf_counter() - t
 
 
 def main(argv=None) -> None:

@@ -152,3 +152,27 @@ def test_best_of_n_improves_a_weak_pretrained_policy():
     assert curve[0]["success_rate"] <= 0.2, curve
     assert curve[-1]["success_rate"] >= 0.5, curve
     assert actor.num_samples == 16
+
+
+def test_loop_discounts_a_chunk_by_gamma_to_its_executed_steps():
+    """The loop's TD(0) target bootstraps ``V(s')`` by ``gamma ** executed_steps`` (h steps of a chunk), not gamma."""
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(2, 2, horizon=1, width=16, num_blocks=1, num_inference_steps=2)
+    q, v = _critics(0)
+    loss = IQLLoss(policy, q, v, num_qvalue_nets=1)
+    actor = BestOfNActor(policy, q, num_samples=2)
+    collector = Collector(bandit_train_env(), actor, frames_per_batch=8, total_frames=-1,
+                          auto_register_policy_transforms=False)  # fmt: skip
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100), batch_size=4)
+    finetune_best_of_n(actor, loss, collector, rb, num_rounds=1, utd_ratio=0.0, gamma=0.9, progress=False)
+    with torch.no_grad():
+        head = v.module[-1]
+        head.weight.zero_()
+        head.bias.fill_(-10.0)  # V(s') = -10 everywhere
+    td = TensorDict({"observation": torch.zeros(2, 2), "action": torch.zeros(2, 2),
+                     "next": {"observation": torch.zeros(2, 2), "reward": torch.zeros(2, 1),
+                              "done": torch.zeros(2, 1, dtype=torch.bool),
+                              "terminated": torch.zeros(2, 1, dtype=torch.bool),
+                              "executed_steps": torch.tensor([[1], [3]])}}, batch_size=[2])  # fmt: skip
+    target = loss.value_estimator.value_estimate(td).squeeze(-1)  # (2,)
+    assert torch.allclose(target, torch.tensor([0.9 * -10.0, 0.9**3 * -10.0]), atol=1e-5), target
