@@ -12,7 +12,8 @@ order and in one process:
   warm-up, i.e. what the benchmark runs cost per env step.
 
 It prints ``wall per env step / (UTD x update + env step + decode / h)``; 1 means the loop adds
-nothing to its parts. The policy is untrained (timings do not depend on its weights).
+nothing to its parts. The policy is untrained (timings do not depend on its weights). With ``--compile``
+it also times the same update (loss, backward, Adam) under ``torch.compile``, between two eager timings.
 
 Run::
 
@@ -22,6 +23,7 @@ Run::
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 import time
@@ -54,12 +56,26 @@ def per_call(fn, n: int) -> float:
     return (time.perf_counter() - t) / n
 
 
+def sac_step(updater: DSRLUpdater, batch):
+    """``DSRLUpdater.update`` without gradient clipping and statistics: loss, backward, Adam (compilable)."""
+    out = updater.loss(batch)
+    total = sum(v for k, v in out.items() if k.startswith("loss_"))
+    for opt in updater.optimizers.values():
+        opt.zero_grad(set_to_none=True)
+    total.backward()
+    for opt in updater.optimizers.values():
+        opt.step()
+    return out.detach()
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--hidden", type=int, default=256)
     parser.add_argument("--decisions", type=int, default=300)
     parser.add_argument("--utd", type=float, default=0.25, help="updates per env step")
     parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument("--compile", action="store_true",
+                        help="also time the same update under torch.compile (loss, backward and Adam in one graph)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     torch.manual_seed(0)
@@ -84,6 +100,16 @@ def main(argv=None) -> None:
     with torch.no_grad():
         buffer.extend(env.rollout(600, actor, break_when_any_done=False).reshape(-1))
     update_s = per_call(lambda: updater.update(buffer.sample()), 40)
+    compiled = {}
+    if args.compile:
+        step = torch.compile(functools.partial(sac_step, updater))
+        t = time.perf_counter()
+        step(buffer.sample())
+        compiled["compile_s"] = time.perf_counter() - t
+        compiled_s = per_call(lambda: (step(buffer.sample()), updater.target_updater.step()), 40)
+        eager_again_s = per_call(lambda: updater.update(buffer.sample()), 40)
+        compiled.update(update_compiled_ms=1e3 * compiled_s, update_eager_again_ms=1e3 * eager_again_s,
+                        compiled_speedup=0.5 * (update_s + eager_again_s) / compiled_s)  # fmt: skip
 
     n2a = env.transform[-1]
     obs, w = torch.randn(1, obs_dim), torch.randn(1, n2a.noise_dim)
@@ -113,7 +139,7 @@ def main(argv=None) -> None:
         "update_ms": 1e3 * update_s, "decode_ms": 1e3 * decode_s, "env_step_ms": 1e3 * env_step_s,
         "loop_ms_per_env_step": 1e3 * loop_per_env_step, "parts_ms_per_env_step": 1e3 * parts_per_env_step,
         "overhead_ratio": loop_per_env_step / parts_per_env_step,
-        "loop_env_steps": out["env_steps"], "loop_grad_steps": out["grad_steps"],
+        "loop_env_steps": out["env_steps"], "loop_grad_steps": out["grad_steps"], **compiled,
     }  # fmt: skip
     for k, v in res.items():
         print(f"{k:24s} {v:.3f}" if isinstance(v, float) else f"{k:24s} {v}")
