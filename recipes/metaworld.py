@@ -409,10 +409,10 @@ def finetune_stage(cfg, policy, seed: int, ckpt: Path, logger) -> dict:
 
         d = f.dsrl
 
-        normalize = bool(d.normalize_obs) and method == "dsrl"  # DSRL-NA's loss feeds its observation to the policy
+        normalize = bool(d.normalize_obs)
         obs_key = NORMALIZED_OBSERVATION if normalize else keys.OBSERVATION
         # a cut at the time limit ends the TD target (DSRL); the actor and critics then see the time
-        timed = d.time_limit == "terminal" and method == "dsrl"
+        timed = d.time_limit == "terminal"
 
         def noise_env(split, s):
             env = make_chunk_env(cfg, split, s)
@@ -436,7 +436,8 @@ def finetune_stage(cfg, policy, seed: int, ckpt: Path, logger) -> dict:
         else:
             actor, _, _, loss = make_dsrl_na(env, hidden=int(d.hidden), num_layers=int(d.num_layers),
                                              gamma=float(cfg.env.gamma), alpha_init=float(d.alpha_init),
-                                             target_entropy=target)  # fmt: skip
+                                             target_entropy=target, bootstrap_truncated=not timed,
+                                             observation_key=obs_key)  # fmt: skip
         return sac_loop(cfg, env, eval_env, actor, loss, seed, ckpt, logger)
     # dppo
     from postbc.losses.dppo import DPPOLoss

@@ -462,3 +462,25 @@ def test_na_actor_step_raises_entropy_when_the_noise_critic_is_flat():
             p -= 0.05 * g
     after, _ = entropy_and_loss()
     assert after > before + 0.05, (before, after)
+
+
+def test_na_networks_read_their_key_and_the_policy_decodes_from_its_own():
+    """``make_dsrl_na(observation_key=...)``: Q^A, Q^W and the actor read that key, the frozen policy decodes
+    from "observation". Perturbing only "observation" changes the decoded chunks (the TD target), not Q^A."""
+    from torchrl.envs import CatTensors
+
+    torch.manual_seed(0)
+    env = noise_env(DiffusionPolicy(2, 2, horizon=2, width=16, num_blocks=1), 2)
+    env.append_transform(CatTensors(in_keys=["observation"], out_key="net_observation", del_keys=False))
+    actor, _, _, loss = make_dsrl_na(env, hidden=16, num_layers=1, observation_key="net_observation")
+    assert {"observation", "net_observation"} <= set(loss.in_keys)
+    with torch.no_grad():
+        batch = env.rollout(8, actor, break_when_any_done=False)
+        shifted = batch.clone()
+        shifted["next", "observation"] = shifted["next", "observation"] + 1.0
+        torch.manual_seed(1)
+        out = loss(batch)
+        torch.manual_seed(1)
+        out_shifted = loss(shifted)
+    assert torch.equal(out["q_action"], out_shifted["q_action"])  # the critics never read "observation"
+    assert not torch.equal(out["td_target"], out_shifted["td_target"])  # the next chunk is decoded from it

@@ -320,13 +320,16 @@ def make_dsrl_na(
     alpha_init: float = 0.02,
     target_entropy: float | None = None,
     distill: str = "min",
+    bootstrap_truncated: bool = True,
     observation_key: NestedKey = keys.OBSERVATION,
 ) -> tuple[ProbabilisticActor, ValueOperator, ValueOperator, DSRLNALoss]:
     """DSRL-NA on a :class:`NoiseToAction` env. Returns ``(actor, action_qvalue, noise_qvalue, loss)``.
 
     ``Q^A(s, a)`` reads ``[observation, executed_chunk]`` (``[h * A]``), ``Q^W(s, w)`` reads
     ``[observation, action]`` (``[H * A]``); both are LayerNorm + Tanh MLPs. The temperature defaults
-    are :func:`make_dsrl_sac`'s (``target_entropy=None`` is DSRL's 0 on the unit box, ``H A log b`` here).
+    are :func:`make_dsrl_sac`'s (``target_entropy=None`` is DSRL's 0 on the unit box, ``H A log b`` here), and
+    so is ``bootstrap_truncated``. The networks read ``observation_key``; the frozen policy always decodes
+    from ``"observation"`` (the loss's ``policy_observation`` key).
 
     Example:
         >>> from torchrl.envs import TransformedEnv
@@ -369,6 +372,10 @@ def make_dsrl_na(
     )
     if n2a.executed_key != keys.EXECUTED_CHUNK:
         loss.set_keys(executed_chunk=n2a.executed_key)
+    if observation_key != keys.OBSERVATION:  # the networks read observation_key, the frozen policy "observation"
+        loss.set_keys(observation=observation_key, policy_observation=keys.OBSERVATION)
+    if not bootstrap_truncated:
+        loss.set_keys(terminated=keys.DONE)
     return actor, qa, qw, loss
 
 
@@ -430,7 +437,9 @@ class DSRLNALoss(LossModule):
         """Tensordict keys of :class:`DSRLNALoss` (change them with ``set_keys``).
 
         Attributes:
-            observation: the state ``s`` (root and ``("next", ...)``).
+            observation: the state ``s`` the actor and critics read (root and ``("next", ...)``).
+            policy_observation: the state the frozen policy decodes from (default: the same key; set it
+                when the networks read a transformed observation, e.g. normalized or with the time).
             action: the noise ``w`` the actor writes and the env took.
             executed_chunk: the executed chunk ``a`` ``[h * A]`` (read at ``("next", key)``; ``Q^A`` input).
             executed_steps: executed base steps ``h'`` (``("next", key)``), for ``gamma ** h'``.
@@ -440,6 +449,7 @@ class DSRLNALoss(LossModule):
         """
 
         observation: NestedKey = keys.OBSERVATION
+        policy_observation: NestedKey | None = None
         action: NestedKey = keys.ACTION
         executed_chunk: NestedKey = keys.EXECUTED_CHUNK
         executed_steps: NestedKey = keys.EXECUTED_STEPS
@@ -534,6 +544,7 @@ class DSRLNALoss(LossModule):
             nxt = keys.NEXT
             self._in_keys = [
                 k.observation,
+                *([k.policy_observation, (nxt, k.policy_observation)] if self._policy_obs_key != k.observation else []),
                 k.action,
                 (nxt, k.observation),
                 (nxt, k.executed_chunk),
@@ -547,6 +558,11 @@ class DSRLNALoss(LossModule):
     def _alpha(self) -> torch.Tensor:
         with torch.no_grad():
             return self.log_alpha.exp()
+
+    @property
+    def _policy_obs_key(self) -> NestedKey:
+        k = self.tensor_keys
+        return k.observation if k.policy_observation is None else k.policy_observation
 
     def _get(self, tensordict: TensorDictBase, key) -> torch.Tensor:
         value = tensordict.get(key, None)
@@ -590,7 +606,8 @@ class DSRLNALoss(LossModule):
         with torch.no_grad():
             if next_chunk is None:
                 next_noise, _ = self._actor_sample(next_obs, reparameterize=False)
-                next_chunk = decode_executed(self.policy, next_obs, next_noise, self.action_steps)  # (*B, h*A)
+                next_policy_obs = self._get(tensordict, (nxt, self._policy_obs_key))
+                next_chunk = decode_executed(self.policy, next_policy_obs, next_noise, self.action_steps)  # (*B, h*A)
             next_q = self._q_action(next_obs, next_chunk, self.target_action_qvalue_network_params).min(0).values
             discount = torch.pow(torch.as_tensor(self.gamma, dtype=next_q.dtype), steps.to(next_q.dtype))
             return reward.to(next_q.dtype) + discount * (~terminated.bool()).to(next_q.dtype) * next_q
@@ -606,8 +623,10 @@ class DSRLNALoss(LossModule):
         with torch.no_grad():
             next_noise, _ = self._actor_sample(next_obs, reparameterize=False)  # (*B, H*A)
             w = torch.randn_like(noise).clamp(-self.noise_bound, self.noise_bound)  # w ~ N(0, I) in the box
+            policy_obs = torch.cat([self._get(tensordict, (nxt, self._policy_obs_key)),
+                                    self._get(tensordict, self._policy_obs_key)], 0)  # (2B, obs_dim) fmt: skip
             both = decode_executed(
-                self.policy, torch.cat([next_obs, observation], 0), torch.cat([next_noise, w], 0), self.action_steps
+                self.policy, policy_obs, torch.cat([next_noise, w], 0), self.action_steps
             )  # (2B, h*A)
             next_chunk, chunk_w = both.split(observation.shape[0], 0)  # (B, h*A) each
 

@@ -65,7 +65,7 @@ finetune:
     max_alpha: 0.03                  # temperature cap (scaled-reward units): bonus <= 0.03 x 6.5 nats ~ 0.2 per decision, half of one decision's reward
     tau: 0.01                        # Polyak rate of the target critics (2x the default: the critics' value level lagged the returns 3-4x after 5000 updates)
     target_entropy: null             # null: DSRL's 0 on the unit box = H*A*log(noise_bound) nats in TorchRL's units
-    normalize_obs: true              # actor and critics read the observation in the demos' [-1, 1] units (the policy's normalizer)
+    normalize_obs: true              # DSRL-SAC and DSRL-NA: actor and critics read the observation in the demos' [-1, 1] units (the policy's normalizer)
     noise_bound: 1.5                 # DSRL action magnitude (noise box)
     time_limit: terminal             # DSRL-SAC and SAC from scratch: a 150-step cut ends the TD target (DSRL's code treats timeouts as terminal) and the actor/critics read the elapsed share of the episode; bootstrap: cuts bootstrap (config C's critic then drifted to Q +8.7 vs returns -7.5, uncorrelated)
   dppo:
