@@ -61,7 +61,7 @@ def run(args) -> dict:
     if path.exists():
         log.info("%s exists; nothing to do", path)
         return json.loads(path.read_text())
-    overrides = [f"demos.num={args.demos}", f"demos.noise_std={args.noise}", "finetune.method=dsrl",
+    overrides = [f"demos.num={args.demos}", f"demos.noise_std={args.noise}", f"finetune.method={args.method}",
                  f"finetune.env_steps={args.env_steps}", f"eval.episodes={args.episodes}",
                  f"eval.points={args.points}", f"eval.split={args.split}", *args.overrides]  # fmt: skip
     cfg = config(args.task, overrides)
@@ -77,7 +77,7 @@ def run(args) -> dict:
     out = recipe.finetune_stage(cfg, policy, args.seed, ckpt, logger=None)
     d = cfg.finetune.dsrl
     result = {
-        "task": args.task, "cell": cell, "seed": args.seed, "split": args.split, "tag": args.tag,
+        "task": args.task, "cell": cell, "seed": args.seed, "split": args.split, "tag": args.tag, "method": args.method,
         "overrides": list(args.overrides), "budget": args.env_steps, "episodes_per_point": args.episodes,
         "settings": {"utd_ratio": float(d.utd_ratio), "hidden": int(d.hidden), "num_layers": int(d.num_layers),
                      "batch_size": int(cfg.replay_buffer.batch_size), "warmup_steps": int(d.warmup_steps),
@@ -206,6 +206,7 @@ def main(argv=None) -> None:
     r.add_argument("--episodes", type=int, default=40)
     r.add_argument("--points", type=int, default=10)
     r.add_argument("--tag", default="")
+    r.add_argument("--method", choices=("dsrl", "dsrl_na"), default="dsrl", help="DSRL-SAC or DSRL-NA")
     r.add_argument("--progress", action="store_true")
     r.add_argument("overrides", nargs="*")
     sub.add_parser("report")
