@@ -101,7 +101,7 @@ def final_success(curve: list[dict]) -> float:
 
 def report(args) -> None:
     rows, panels = [], {}
-    for path in sorted(p for p in OUT.glob("*.json") if p.name != "critic_diagnostics.json"):
+    for path in sorted(OUT.glob("*.json")):
         r = json.loads(path.read_text())
         pre, fin = r["curve"][0]["success_rate"], final_success(r["curve"])
         target = max(0.80, pre + 0.30)
@@ -137,7 +137,8 @@ def mc_returns(reward: torch.Tensor, done: torch.Tensor, steps: torch.Tensor, ga
 def critic(args) -> dict:
     """How well the final critic of a run predicts the returns in its own replay buffer.
 
-    Loads ``runs/dsrl_lift/<run>/checkpoint.pt`` (the last one of the run) and reports, over every
+    Loads ``runs/dsrl_lift/<run>/checkpoint.pt`` (the last one of the run) and writes
+    ``benchmarks/results/dsrl_lift/critic/<run>.json``, over every
     stored chunk transition: mean ``min_j Q_j(s, w)`` against the mean return-to-go (scaled units), their
     Pearson and Spearman correlations, Q on transitions of successful vs failing episodes, and Q at
     ``w = 0`` / uniform ``w`` / the stored ``w`` (how much the critic's value depends on the noise).
@@ -186,10 +187,7 @@ def critic(args) -> dict:
         "q_at_stored_noise": float(Q.mean()),
     }  # fmt: skip
     print(json.dumps(out, indent=1))
-    path = OUT / "critic_diagnostics.json"
-    table = json.loads(path.read_text()) if path.exists() else {}
-    table[args.run] = out
-    atomic_write_json(path, table)
+    atomic_write_json(OUT / "critic" / f"{args.run}.json", out)
     return out
 
 

@@ -30,6 +30,7 @@ import time
 from pathlib import Path
 
 import torch
+from torchrl.envs.utils import RandomPolicy
 from tqdm import tqdm
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -42,6 +43,7 @@ from sample_efficiency import config  # noqa: E402
 
 from postbc import keys  # noqa: E402
 from postbc.envs.configs import config_pool  # noqa: E402
+from postbc.train.finetune_dsrl import GaussianNoisePolicy  # noqa: E402
 from postbc.transforms.noise_to_action import NoiseToAction  # noqa: E402
 from recipes import metaworld as recipe  # noqa: E402
 from recipes.common import StageCache, atomic_write_json  # noqa: E402
@@ -50,23 +52,12 @@ OUT = ROOT / "benchmarks" / "results" / "steerability"
 log = logging.getLogger("steerability")
 
 
-def first_success(env, noise_dim: int, bound: float, tries: int, sampler: str, max_decisions: int) -> int | None:
-    """Index of the first successful rollout among ``tries`` with random noise per chunk (None: none)."""
+def first_success(env, noise_policy, tries: int, max_decisions: int) -> int | None:
+    """Index of the first successful rollout among ``tries`` of ``noise_policy`` (None: none)."""
     for i in range(tries):
-        td = env.reset()
-        for _ in range(max_decisions):
-            if sampler == "uniform":
-                w = (torch.rand(noise_dim) * 2 - 1) * bound
-            else:  # the pretrained policy's own noise, clipped to the box as NoiseToAction does
-                w = torch.randn(noise_dim).clamp(-bound, bound)
-            td[keys.ACTION] = w
-            td = env.step(td)
-            nxt = td.get(keys.NEXT)
-            if bool(nxt.get(keys.SUCCESS).any()):
-                return i
-            if bool(nxt.get(keys.DONE).any()):
-                break
-            td = nxt
+        rollout = env.rollout(max_decisions, noise_policy, break_when_any_done=True)
+        if bool(rollout.get((keys.NEXT, keys.SUCCESS)).any()):
+            return i
     return None
 
 
@@ -105,9 +96,11 @@ def main(argv=None) -> None:
         env = recipe.make_chunk_env(cfg, [cid], 30_000 + args.seed)
         n2a = NoiseToAction(policy, noise_bound=args.bound, action_steps=h)
         env.append_transform(n2a)
+        # uniform in the box (the noise env's bounded action spec), or the pretrained policy's own w ~ N(0, I)
+        noise_policy = RandomPolicy(env.action_spec) if args.sampler == "uniform" else \
+            GaussianNoisePolicy(n2a.noise_dim, noise_bound=args.bound)
         with torch.no_grad():
-            res["first_success"][str(cid)] = first_success(env, n2a.noise_dim, args.bound, args.rollouts, args.sampler,
-                                                           max_decisions)  # fmt: skip
+            res["first_success"][str(cid)] = first_success(env, noise_policy, args.rollouts, max_decisions)
         log.info("config %d: first success at rollout %s", cid, res["first_success"][str(cid)])
         atomic_write_json(path, res)
     firsts = list(res["first_success"].values())

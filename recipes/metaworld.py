@@ -328,6 +328,21 @@ def with_time_feature(env, observation_key, max_steps: int):
     return env
 
 
+def append_finetune_tail(cfg, env, observation_key):
+    """The off-policy finetuning env's last transforms; returns the key its actor and critics read.
+
+    With ``finetune.dsrl.time_limit=terminal`` the time feature (key ``observation_timed``), then the
+    reward scale (``finetune.dsrl.reward_scale``). Shared by DSRL-SAC, DSRL-NA and SAC from scratch.
+    """
+    d = cfg.finetune.dsrl
+    if d.time_limit == "terminal":
+        with_time_feature(env, observation_key, int(cfg.env.max_episode_steps))
+        observation_key = TIMED_OBSERVATION
+    if float(d.reward_scale) != 1.0:
+        env.append_transform(RewardScaling(loc=0.0, scale=float(d.reward_scale)))
+    return observation_key
+
+
 def critics(cfg, obs_dim: int, chunk_dim: int, width: int):
     q = ValueOperator(MLP(in_features=obs_dim + chunk_dim, out_features=1, num_cells=[width, width]),
                       in_keys=[keys.OBSERVATION, keys.ACTION])  # fmt: skip
@@ -356,22 +371,14 @@ def sac_from_scratch(cfg, seed: int, ckpt: Path, logger) -> dict:
     from postbc.losses.dsrl import make_chunk_sac
 
     d = cfg.finetune.dsrl
-    timed = d.time_limit == "terminal"  # the same time-limit semantics as DSRL-SAC
-
-    def chunk_env(split, s):
-        env = make_chunk_env(cfg, split, s)
-        if timed:
-            with_time_feature(env, keys.OBSERVATION, int(cfg.env.max_episode_steps))
-        if float(d.reward_scale) != 1.0:
-            env.append_transform(RewardScaling(loc=0.0, scale=float(d.reward_scale)))
-        return env
-
-    env = chunk_env("finetune", 1000 + seed)
+    env, eval_env = make_chunk_env(cfg, "finetune", 1000 + seed), make_chunk_env(cfg, cfg.eval.split, 10_000 + seed)
+    obs_key = append_finetune_tail(cfg, env, keys.OBSERVATION)  # the same time-limit semantics as DSRL-SAC
+    append_finetune_tail(cfg, eval_env, keys.OBSERVATION)
     actor, _, loss = make_chunk_sac(env, hidden=int(d.hidden), num_layers=int(d.num_layers), gamma=float(cfg.env.gamma),
                                     alpha_init=float(d.alpha_init), max_alpha=float(d.max_alpha),
-                                    bootstrap_truncated=not timed,
-                                    observation_key=TIMED_OBSERVATION if timed else keys.OBSERVATION)  # fmt: skip
-    return sac_loop(cfg, env, chunk_env(cfg.eval.split, 10_000 + seed), actor, loss, seed, ckpt, logger)
+                                    bootstrap_truncated=d.time_limit != "terminal",
+                                    observation_key=obs_key)  # fmt: skip
+    return sac_loop(cfg, env, eval_env, actor, loss, seed, ckpt, logger)
 
 
 def finetune_stage(cfg, policy, seed: int, ckpt: Path, logger) -> dict:
@@ -409,34 +416,28 @@ def finetune_stage(cfg, policy, seed: int, ckpt: Path, logger) -> dict:
 
         d = f.dsrl
 
-        normalize = bool(d.normalize_obs)
-        obs_key = NORMALIZED_OBSERVATION if normalize else keys.OBSERVATION
         # a cut at the time limit ends the TD target (DSRL); the actor and critics then see the time
-        timed = d.time_limit == "terminal"
+        bootstrap = d.time_limit != "terminal"
 
         def noise_env(split, s):
+            """(env, the key the actor and critics read)."""
             env = make_chunk_env(cfg, split, s)
             env.append_transform(NoiseToAction(policy, noise_bound=float(d.noise_bound), action_steps=h))
-            if normalize:
+            if d.normalize_obs:
                 env.append_transform(normalized_observation(policy.normalizer))
-            if timed:
-                with_time_feature(env, obs_key if normalize else keys.OBSERVATION, int(cfg.env.max_episode_steps))
-            if float(d.reward_scale) != 1.0:
-                env.append_transform(RewardScaling(loc=0.0, scale=float(d.reward_scale)))
-            return env
+            return env, append_finetune_tail(cfg, env, NORMALIZED_OBSERVATION if d.normalize_obs else keys.OBSERVATION)
 
-        env, eval_env = noise_env("finetune", 1000 + seed), noise_env(cfg.eval.split, eval_seed)
-        obs_key = TIMED_OBSERVATION if timed else obs_key
+        (env, obs_key), (eval_env, _) = noise_env("finetune", 1000 + seed), noise_env(cfg.eval.split, eval_seed)
         target = None if d.target_entropy is None else float(d.target_entropy)
         if method == "dsrl":
             actor, _, loss = make_dsrl_sac(env, hidden=int(d.hidden), num_layers=int(d.num_layers),
                                            gamma=float(cfg.env.gamma), alpha_init=float(d.alpha_init),
                                            max_alpha=float(d.max_alpha), target_entropy=target,
-                                           bootstrap_truncated=not timed, observation_key=obs_key)  # fmt: skip
+                                           bootstrap_truncated=bootstrap, observation_key=obs_key)  # fmt: skip
         else:
             actor, _, _, loss = make_dsrl_na(env, hidden=int(d.hidden), num_layers=int(d.num_layers),
                                              gamma=float(cfg.env.gamma), alpha_init=float(d.alpha_init),
-                                             target_entropy=target, bootstrap_truncated=not timed,
+                                             target_entropy=target, bootstrap_truncated=bootstrap,
                                              observation_key=obs_key)  # fmt: skip
         return sac_loop(cfg, env, eval_env, actor, loss, seed, ckpt, logger)
     # dppo

@@ -373,7 +373,7 @@ def make_dsrl_na(
     if n2a.executed_key != keys.EXECUTED_CHUNK:
         loss.set_keys(executed_chunk=n2a.executed_key)
     if observation_key != keys.OBSERVATION:  # the networks read observation_key, the frozen policy "observation"
-        loss.set_keys(observation=observation_key, policy_observation=keys.OBSERVATION)
+        loss.set_keys(observation=observation_key)
     if not bootstrap_truncated:
         loss.set_keys(terminated=keys.DONE)
     return actor, qa, qw, loss
@@ -438,8 +438,8 @@ class DSRLNALoss(LossModule):
 
         Attributes:
             observation: the state ``s`` the actor and critics read (root and ``("next", ...)``).
-            policy_observation: the state the frozen policy decodes from (default: the same key; set it
-                when the networks read a transformed observation, e.g. normalized or with the time).
+            policy_observation: the state the frozen policy decodes from (the policy's own "observation",
+                also when the networks read a transformed one, e.g. normalized or with the time).
             action: the noise ``w`` the actor writes and the env took.
             executed_chunk: the executed chunk ``a`` ``[h * A]`` (read at ``("next", key)``; ``Q^A`` input).
             executed_steps: executed base steps ``h'`` (``("next", key)``), for ``gamma ** h'``.
@@ -449,7 +449,7 @@ class DSRLNALoss(LossModule):
         """
 
         observation: NestedKey = keys.OBSERVATION
-        policy_observation: NestedKey | None = None
+        policy_observation: NestedKey = keys.OBSERVATION
         action: NestedKey = keys.ACTION
         executed_chunk: NestedKey = keys.EXECUTED_CHUNK
         executed_steps: NestedKey = keys.EXECUTED_STEPS
@@ -544,7 +544,7 @@ class DSRLNALoss(LossModule):
             nxt = keys.NEXT
             self._in_keys = [
                 k.observation,
-                *([k.policy_observation, (nxt, k.policy_observation)] if self._policy_obs_key != k.observation else []),
+                *([k.policy_observation, (nxt, k.policy_observation)] if k.policy_observation != k.observation else []),
                 k.action,
                 (nxt, k.observation),
                 (nxt, k.executed_chunk),
@@ -558,11 +558,6 @@ class DSRLNALoss(LossModule):
     def _alpha(self) -> torch.Tensor:
         with torch.no_grad():
             return self.log_alpha.exp()
-
-    @property
-    def _policy_obs_key(self) -> NestedKey:
-        k = self.tensor_keys
-        return k.observation if k.policy_observation is None else k.policy_observation
 
     def _get(self, tensordict: TensorDictBase, key) -> torch.Tensor:
         value = tensordict.get(key, None)
@@ -606,7 +601,7 @@ class DSRLNALoss(LossModule):
         with torch.no_grad():
             if next_chunk is None:
                 next_noise, _ = self._actor_sample(next_obs, reparameterize=False)
-                next_policy_obs = self._get(tensordict, (nxt, self._policy_obs_key))
+                next_policy_obs = self._get(tensordict, (nxt, k.policy_observation))
                 next_chunk = decode_executed(self.policy, next_policy_obs, next_noise, self.action_steps)  # (*B, h*A)
             next_q = self._q_action(next_obs, next_chunk, self.target_action_qvalue_network_params).min(0).values
             discount = torch.pow(torch.as_tensor(self.gamma, dtype=next_q.dtype), steps.to(next_q.dtype))
@@ -623,8 +618,8 @@ class DSRLNALoss(LossModule):
         with torch.no_grad():
             next_noise, _ = self._actor_sample(next_obs, reparameterize=False)  # (*B, H*A)
             w = torch.randn_like(noise).clamp(-self.noise_bound, self.noise_bound)  # w ~ N(0, I) in the box
-            policy_obs = torch.cat([self._get(tensordict, (nxt, self._policy_obs_key)),
-                                    self._get(tensordict, self._policy_obs_key)], 0)  # (2B, obs_dim) fmt: skip
+            policy_obs = torch.cat([self._get(tensordict, (nxt, k.policy_observation)),
+                                    self._get(tensordict, k.policy_observation)], 0)  # (2B, obs_dim) fmt: skip
             both = decode_executed(
                 self.policy, policy_obs, torch.cat([next_noise, w], 0), self.action_steps
             )  # (2B, h*A)
