@@ -1,4 +1,4 @@
-"""Does DSRL-SAC lift a weak pretrained BC policy on Meta-World? (run by hand; one run per call).
+"""Does finetuning (DSRL-SAC, DSRL-NA, Best-of-N) lift a weak BC policy on Meta-World? (by hand; one run per call).
 
 The protocol (fixed before the reported seeds ran) is in ``recipes/README.md``, "DSRL finetuning
 that finetunes": the BC policies of the sample-efficiency study's cells (push-v3 5 demos with expert
@@ -7,11 +7,14 @@ sparse ``success - 1`` reward; 150-step episodes; 40 evaluation episodes per poi
 the budget counts every env step (warm-up included); the diffusion weights stay frozen. Tuning seeds
 (>= 100) evaluate on the "finetune" pool, reported seeds (0-2) on the held-out "eval" pool.
 
-``run`` trains one (task, cell, seed) with ``recipes/metaworld.py``'s own DSRL stage and writes
-``benchmarks/results/dsrl_lift/<task>_<cell>_seed<k>[_<tag>].json`` (the curve with its training
-diagnostics, wall time, env steps and gradient steps per second). A killed run resumes from its
-checkpoint under ``runs/dsrl_lift/``. ``report`` tabulates every result file and plots the curves.
-``critic <run>`` measures the run's final critic against the returns in its replay buffer.
+``run`` trains one (task, cell, seed) with ``recipes/metaworld.py``'s own finetuning stage and writes
+``benchmarks/results/dsrl_lift/<task>_<cell>_seed<k>[_<tag>].json`` (``best_of_n_lift/`` for
+``--method best_of_n``): the curve with its training diagnostics and per-episode successes, wall
+time, env steps and gradient steps per second. A killed run resumes from its checkpoint under
+``runs/dsrl_lift/`` (``runs/best_of_n_lift/``). ``report`` tabulates every result file and plots the
+curves; ``report --method best_of_n`` adds the seed-averaged, config-paired statistics of the
+Best-of-N protocol. ``critic <run>`` measures a DSRL run's final critic against the returns in its
+replay buffer.
 
 Run (2 CPU cores: one run per core)::
 
@@ -48,16 +51,41 @@ from recipes.common import StageCache, atomic_write_json, markdown_table, plot_c
 
 OUT = ROOT / "benchmarks" / "results" / "dsrl_lift"
 RUNS = ROOT / "runs" / "dsrl_lift"
+BON_OUT = ROOT / "benchmarks" / "results" / "best_of_n_lift"
+BON_RUNS = ROOT / "runs" / "best_of_n_lift"
 log = logging.getLogger("dsrl_lift")
 
 
-def result_path(task: str, cell: str, seed: int, tag: str) -> Path:
-    return OUT / f"{task}_{cell}_seed{seed}{'_' + tag if tag else ''}.json"
+def out_dirs(method: str) -> tuple[Path, Path]:
+    """(results, run checkpoints) of a method."""
+    return (BON_OUT, BON_RUNS) if method == "best_of_n" else (OUT, RUNS)
+
+
+def result_path(task: str, cell: str, seed: int, tag: str, method: str = "dsrl") -> Path:
+    return out_dirs(method)[0] / f"{task}_{cell}_seed{seed}{'_' + tag if tag else ''}.json"
+
+
+def settings(cfg, method: str) -> dict:
+    """The finetuner's settings a result records (UTD, width, batch, ...)."""
+    common = {"batch_size": int(cfg.replay_buffer.batch_size), "gamma_per_step": float(cfg.env.gamma),
+              "action_steps": int(cfg.policy.action_steps)}  # fmt: skip
+    if method == "best_of_n":
+        b = cfg.finetune.best_of_n
+        return {**common, "num_samples": int(b.num_samples), "expectile": float(b.expectile), "width": int(b.width),
+                "utd_ratio": float(b.utd_ratio), "num_qvalue_nets": int(b.num_qvalue_nets),
+                "aggregate": str(b.aggregate), "demo_fraction": float(b.demo_fraction),
+                "base_rounds": int(b.base_rounds), "prefit_updates": int(b.prefit_updates),
+                "frames_per_batch": int(cfg.finetune.frames_per_batch)}  # fmt: skip
+    d = cfg.finetune.dsrl
+    return {**common, "utd_ratio": float(d.utd_ratio), "hidden": int(d.hidden), "num_layers": int(d.num_layers),
+            "warmup_steps": int(d.warmup_steps), "alpha_init": float(d.alpha_init),
+            "target_entropy": d.target_entropy, "normalize_obs": bool(d.normalize_obs),
+            "time_limit": str(d.time_limit), "frames_per_batch": int(d.frames_per_batch)}  # fmt: skip
 
 
 def run(args) -> dict:
     cell = f"d{args.demos}_n{args.noise}"
-    path = result_path(args.task, cell, args.seed, args.tag)
+    path = result_path(args.task, cell, args.seed, args.tag, args.method)
     if path.exists():
         log.info("%s exists; nothing to do", path)
         return json.loads(path.read_text())
@@ -71,23 +99,18 @@ def run(args) -> dict:
     demos = recipe.demo_stage(cfg, args.seed, cache)
     policy = recipe.pretrain_stage(cfg, "bc", args.seed, demos, recipe.fit_normalizer(cfg, demos), cache)
     build_s = time.perf_counter() - t0
-    ckpt = RUNS / path.stem / "checkpoint.pt"
+    ckpt = out_dirs(args.method)[1] / path.stem / "checkpoint.pt"
     ckpt.parent.mkdir(parents=True, exist_ok=True)
     cfg.progress = bool(args.progress)
-    out = recipe.finetune_stage(cfg, policy, args.seed, ckpt, logger=None)
-    d = cfg.finetune.dsrl
+    out = recipe.finetune_stage(cfg, policy, args.seed, ckpt, logger=None, demos=demos)
+    grad_steps, grad_rate = ("updates", "updates_per_s") if "updates" in out else ("grad_steps", "grad_steps_per_s")
     result = {
         "task": args.task, "cell": cell, "seed": args.seed, "split": args.split, "tag": args.tag, "method": args.method,
         "overrides": list(args.overrides), "budget": args.env_steps, "episodes_per_point": args.episodes,
-        "settings": {"utd_ratio": float(d.utd_ratio), "hidden": int(d.hidden), "num_layers": int(d.num_layers),
-                     "batch_size": int(cfg.replay_buffer.batch_size), "warmup_steps": int(d.warmup_steps),
-                     "alpha_init": float(d.alpha_init), "target_entropy": d.target_entropy,
-                     "normalize_obs": bool(d.normalize_obs), "time_limit": str(d.time_limit),
-                     "gamma_per_step": float(cfg.env.gamma),
-                     "action_steps": int(cfg.policy.action_steps), "frames_per_batch": int(d.frames_per_batch)},
-        "curve": out["curve"], "env_steps": out["env_steps"], "grad_steps": out["grad_steps"],
+        "settings": settings(cfg, args.method),
+        "curve": out["curve"], "env_steps": out["env_steps"], "grad_steps": out[grad_steps],
         "finetune_wall_s": out["wall_time_s"], "build_wall_s": build_s, "resumed_from": out["resumed_from"],
-        "env_steps_per_s": out["env_steps_per_s"], "grad_steps_per_s": out["grad_steps_per_s"],
+        "env_steps_per_s": out["env_steps_per_s"], "grad_steps_per_s": out[grad_rate],
     }  # fmt: skip
     if not out["stopped"]:
         atomic_write_json(path, result)
@@ -99,9 +122,56 @@ def final_success(curve: list[dict]) -> float:
     return float(np.mean([p["success_rate"] for p in curve[-2:]]))
 
 
+def paired_gain(first: dict, last: dict) -> np.ndarray:
+    """Per-episode success differences ``last - first`` of two points evaluated on the same configs."""
+    if first.get("config_ids") and first["config_ids"] != last["config_ids"]:
+        raise ValueError("paired_gain: the two points were evaluated on different configs")
+    return np.asarray(last["successes"], dtype=float) - np.asarray(first["successes"], dtype=float)
+
+
+def t_interval(x: np.ndarray) -> tuple[float, float]:
+    """95% t-interval of the mean of ``x``."""
+    from scipy.stats import t
+
+    half = t.ppf(0.975, x.size - 1) * x.std(ddof=1) / np.sqrt(x.size) if x.size > 1 else float("nan")
+    return float(x.mean() - half), float(x.mean() + half)
+
+
+def report_best_of_n() -> dict:
+    """The Best-of-N protocol's statistics per task over the reported seeds (eval pool, untagged runs).
+
+    Seed-averaged curve (120 episodes per point), the largest drop below the pretrained point, and the
+    gain at the last point over the pretrained one, paired by episode (same eval seed, same configs),
+    with a 95% t-interval over the pooled episode pairs.
+    """
+    runs: dict[str, list[dict]] = {}
+    for path in sorted(BON_OUT.glob("*.json")):
+        r = json.loads(path.read_text())
+        if r["split"] == "eval" and not r["tag"]:
+            runs.setdefault(f"{r['task']} {r['cell']}", []).append(r)
+    summary = {}
+    for name, rs in runs.items():
+        n = min(len(r["curve"]) for r in rs)
+        curve = [float(np.mean([r["curve"][i]["success_rate"] for r in rs])) for i in range(n)]
+        gain = np.concatenate([paired_gain(r["curve"][0], r["curve"][n - 1]) for r in rs])
+        low, high = t_interval(gain)
+        summary[name] = {"seeds": [r["seed"] for r in rs], "episodes_per_point": int(gain.size),
+                         "env_steps": [int(np.mean([r["curve"][i]["env_steps"] for r in rs])) for i in range(n)],
+                         "curve": curve, "max_drop": float(curve[0] - min(curve)), "gain": float(gain.mean()),
+                         "gain_ci": (low, high)}  # fmt: skip
+        print(f"{name}: seeds {summary[name]['seeds']}, curve " + " ".join(f"{c:.3f}" for c in curve)
+              + f"; largest drop {summary[name]['max_drop']:.3f}; gain {gain.mean():+.3f} [{low:+.3f}, {high:+.3f}]")
+    if summary:
+        atomic_write_json(BON_OUT / "summary.json", summary)
+    return summary
+
+
 def report(args) -> None:
+    out_dir = out_dirs(args.method)[0]
     rows, panels = [], {}
-    for path in sorted(OUT.glob("*.json")):
+    for path in sorted(out_dir.glob("*.json")):
+        if path.name == "summary.json":
+            continue
         r = json.loads(path.read_text())
         pre, fin = r["curve"][0]["success_rate"], final_success(r["curve"])
         target = max(0.80, pre + 0.30)
@@ -117,8 +187,10 @@ def report(args) -> None:
                                   "grad steps", "wall min", "curve"])  # fmt: skip
     print(table)
     if panels:
-        plot_curve_panels(panels, OUT / "curves.png")
-        print(f"plot: {OUT / 'curves.png'}")
+        plot_curve_panels(panels, out_dir / "curves.png")
+        print(f"plot: {out_dir / 'curves.png'}")
+    if args.method == "best_of_n":
+        report_best_of_n()
 
 
 def mc_returns(reward: torch.Tensor, done: torch.Tensor, steps: torch.Tensor, gamma: float) -> torch.Tensor:
@@ -204,10 +276,12 @@ def main(argv=None) -> None:
     r.add_argument("--episodes", type=int, default=40)
     r.add_argument("--points", type=int, default=10)
     r.add_argument("--tag", default="")
-    r.add_argument("--method", choices=("dsrl", "dsrl_na"), default="dsrl", help="DSRL-SAC or DSRL-NA")
+    r.add_argument("--method", choices=("dsrl", "dsrl_na", "best_of_n"), default="dsrl",
+                   help="DSRL-SAC, DSRL-NA or Best-of-N (Best-of-N's protocol: --env-steps 20000 --points 4)")
     r.add_argument("--progress", action="store_true")
     r.add_argument("overrides", nargs="*")
-    sub.add_parser("report")
+    rep = sub.add_parser("report")
+    rep.add_argument("--method", choices=("dsrl", "best_of_n"), default="dsrl", help="which results to report")
     c = sub.add_parser("critic")
     c.add_argument("run", help="a result name, e.g. push-v3_d5_n0.3_seed100_D")
     args = parser.parse_args(argv)

@@ -44,7 +44,6 @@ from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import CatTensors, ObservationNorm, RewardScaling, StepCounter, UnaryTransform
 from torchrl.modules import MLP, ValueOperator
-from torchrl.objectives import IQLLoss
 from torchrl.record.loggers import CSVLogger
 
 # run as a script: this file is named like the `metaworld` package, so drop its own folder from the
@@ -54,16 +53,23 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
 sys.path.insert(0, str(_HERE.parent))
 
 from postbc import keys  # noqa: E402
-from postbc.data import Normalizer, collect_demos, demo_buffer, load_demos, save_demos  # noqa: E402
+from postbc.data import (  # noqa: E402
+    Normalizer,
+    chunk_transitions,
+    collect_demos,
+    demo_buffer,
+    load_demos,
+    offline_to_online_buffer,
+    save_demos,
+)
 from postbc.envs import make_env, make_expert  # noqa: E402
 from postbc.evaluate import evaluate  # noqa: E402
 from postbc.losses.diffusion import DiffusionLoss  # noqa: E402
 from postbc.losses.flow import FlowMatchingLoss  # noqa: E402
-from postbc.modules.best_of_n import BestOfNActor  # noqa: E402
 from postbc.modules.diffusion import DiffusionPolicy  # noqa: E402
 from postbc.modules.flow import FlowPolicy  # noqa: E402
 from postbc.posterior import PosteriorEnsemble  # noqa: E402
-from postbc.train import finetune_best_of_n, pretrain  # noqa: E402
+from postbc.train import finetune_best_of_n, make_best_of_n, pretrain  # noqa: E402
 from postbc.transforms import ExecuteChunk, IsotropicNoise, PosteriorNoise  # noqa: E402
 from recipes.common import (  # noqa: E402
     SparseSuccessReward,
@@ -343,10 +349,10 @@ def append_finetune_tail(cfg, env, observation_key):
     return observation_key
 
 
-def critics(cfg, obs_dim: int, chunk_dim: int, width: int):
+def critics(cfg, obs_dim: int, chunk_dim: int, width: int, observation_key=keys.OBSERVATION):
     q = ValueOperator(MLP(in_features=obs_dim + chunk_dim, out_features=1, num_cells=[width, width]),
-                      in_keys=[keys.OBSERVATION, keys.ACTION])  # fmt: skip
-    v = ValueOperator(MLP(in_features=obs_dim, out_features=1, num_cells=[width, width]), in_keys=[keys.OBSERVATION])
+                      in_keys=[observation_key, keys.ACTION])  # fmt: skip
+    v = ValueOperator(MLP(in_features=obs_dim, out_features=1, num_cells=[width, width]), in_keys=[observation_key])
     return q, v
 
 
@@ -381,8 +387,69 @@ def sac_from_scratch(cfg, seed: int, ckpt: Path, logger) -> dict:
     return sac_loop(cfg, env, eval_env, actor, loss, seed, ckpt, logger)
 
 
-def finetune_stage(cfg, policy, seed: int, ckpt: Path, logger) -> dict:
-    """Run ``finetune.method`` for ``finetune.env_steps`` base-env steps; returns the loop's output with "curve"."""
+def demo_critic_transitions(cfg, demos, normalizer: Normalizer) -> TensorDict:
+    """The demos as chunk transitions of the finetuning MDP, with the keys the Best-of-N critic reads.
+
+    The sparse reward ``success - 1`` per step (what the finetuning env pays), chunks of
+    ``policy.action_steps`` with the env's discount inside, observations normalized like the env's.
+    """
+    steps = demos.exclude(keys.NEXT).clone(recurse=False)
+    nxt = demos.get(keys.NEXT).clone(recurse=False)
+    if cfg.env.reward == "sparse":
+        nxt.set(keys.REWARD, nxt.get(keys.SUCCESS).to(torch.float32).reshape(nxt.get(keys.REWARD).shape) - 1.0)
+    steps.set(keys.NEXT, nxt)
+    rows = chunk_transitions(steps, int(cfg.policy.action_steps), gamma=float(cfg.env.gamma))
+    norm = normalized_observation(normalizer)
+    rows = norm(rows)
+    rows.set(keys.NEXT, norm(rows.get(keys.NEXT)))
+    return rows.select(*BEST_OF_N_CRITIC_KEYS)
+
+
+BEST_OF_N_CRITIC_KEYS = [NORMALIZED_OBSERVATION, keys.ACTION, (keys.NEXT, NORMALIZED_OBSERVATION),
+                         (keys.NEXT, keys.REWARD), (keys.NEXT, keys.DONE), (keys.NEXT, keys.TERMINATED),
+                         (keys.NEXT, keys.EXECUTED_STEPS)]  # fmt: skip
+
+
+def best_of_n_stage(cfg, policy, seed: int, ckpt: Path, logger, demos=None) -> dict:
+    """Q-ranked Best-of-N: K pessimistic IQL heads on normalized observations, demos in the critic's buffer.
+
+    The critic learns from the demos (as chunk transitions, ``best_of_n.demo_fraction`` of every batch)
+    and the base policy's first round, is pre-fit (``best_of_n.prefit_updates``) before the first
+    Best-of-N decision, and ranks the N candidates by the minimum over its heads (``LossQEnsemble``).
+    """
+    f, b, h = cfg.finetune, cfg.finetune.best_of_n, int(cfg.policy.action_steps)
+    budget, eval_seed = int(f.env_steps), 10_000 + seed
+
+    def env_for(split, s, base: bool = False):
+        env = make_base_env(cfg, split, s) if base else make_chunk_env(cfg, split, s)
+        return env.append_transform(normalized_observation(policy.normalizer))
+
+    q, v = critics(cfg, policy.obs_dim, h * policy.action_dim, int(b.width), observation_key=NORMALIZED_OBSERVATION)
+    actor, loss = make_best_of_n(policy, q, v, int(b.num_samples), num_qvalue_nets=int(b.num_qvalue_nets),
+                                 expectile=float(b.expectile), aggregate=str(b.aggregate), action_steps=h,
+                                 critic_observation_key=NORMALIZED_OBSERVATION)  # fmt: skip
+    collector = Collector(env_for("finetune", 1000 + seed), actor, frames_per_batch=int(f.frames_per_batch),
+                          total_frames=-1, auto_register_policy_transforms=False)  # fmt: skip
+    size, batch = int(cfg.replay_buffer.size), int(cfg.replay_buffer.batch_size)
+    if demos is not None and float(b.demo_fraction) > 0:
+        rb = offline_to_online_buffer(demo_critic_transitions(cfg, demos, policy.normalizer), online_capacity=size,
+                                      batch_size=batch, offline_fraction=float(b.demo_fraction))  # fmt: skip
+    else:
+        rb = TensorDictReplayBuffer(storage=LazyTensorStorage(size), batch_size=batch)
+    return finetune_best_of_n(
+        actor, loss, collector, rb, total_steps=budget, eval_every=max(1, budget // int(cfg.eval.points)),
+        utd_ratio=float(b.utd_ratio), base_rounds=int(b.base_rounds), prefit_updates=int(b.prefit_updates),
+        lr=float(cfg.optim.lr), tau_target=float(cfg.loss.tau_target), gamma=float(cfg.env.gamma),
+        eval_env=env_for(cfg.eval.split, eval_seed, base=True), eval_episodes=int(cfg.eval.episodes),
+        eval_seed=eval_seed, logger=logger, checkpoint=ckpt, resume=True, progress=bool(cfg.progress),
+    )  # fmt: skip
+
+
+def finetune_stage(cfg, policy, seed: int, ckpt: Path, logger, demos=None) -> dict:
+    """Run ``finetune.method`` for ``finetune.env_steps`` base-env steps; returns the loop's output with "curve".
+
+    ``demos`` (the policy's demonstrations) feed the critic of the methods that learn from them (Best-of-N).
+    """
     f, h = cfg.finetune, int(cfg.policy.action_steps)
     method, budget = f.method, int(f.env_steps)
     eval_seed = 10_000 + seed
@@ -391,25 +458,9 @@ def finetune_stage(cfg, policy, seed: int, ckpt: Path, logger) -> dict:
     torch.manual_seed(seed)
     if method == "sac":
         return sac_from_scratch(cfg, seed, ckpt, logger)
-    obs_dim, act_dim = policy.obs_dim, policy.action_dim
+    obs_dim = policy.obs_dim
     if method == "best_of_n":
-        b = f.best_of_n
-        env = make_chunk_env(cfg, "finetune", 1000 + seed)
-        q, v = critics(cfg, obs_dim, h * act_dim, int(b.width))
-        actor = BestOfNActor(policy, q, int(b.num_samples), action_steps=h)
-        loss = IQLLoss(policy, q, v, num_qvalue_nets=1, expectile=float(b.expectile))
-        collector = Collector(env, actor, frames_per_batch=int(f.frames_per_batch), total_frames=-1,
-                              auto_register_policy_transforms=False)  # fmt: skip
-        rb = TensorDictReplayBuffer(storage=LazyTensorStorage(int(cfg.replay_buffer.size)),
-                                    batch_size=int(cfg.replay_buffer.batch_size))  # fmt: skip
-        num_rounds = max(1, math.ceil(budget / (int(f.frames_per_batch) * h)))
-        return finetune_best_of_n(
-            actor, loss, collector, rb, num_rounds=num_rounds, utd_ratio=float(b.utd_ratio), lr=float(cfg.optim.lr),
-            tau_target=float(cfg.loss.tau_target), gamma=float(cfg.env.gamma),
-            eval_env=make_base_env(cfg, cfg.eval.split, eval_seed), eval_episodes=int(cfg.eval.episodes),
-            eval_seed=eval_seed,
-            logger=logger, checkpoint=ckpt, resume=True, progress=bool(cfg.progress),
-        )  # fmt: skip
+        return best_of_n_stage(cfg, policy, seed, ckpt, logger, demos)
     if method in ("dsrl", "dsrl_na"):
         from postbc.losses.dsrl import make_dsrl_na, make_dsrl_sac
         from postbc.transforms.noise_to_action import NoiseToAction
@@ -473,7 +524,7 @@ def run_one(cfg, method: str, seed: int, cache: StageCache, run_dir: Path) -> di
         normalizer = fit_normalizer(cfg, demos)
         policy = pretrain_stage(cfg, method, seed, demos, normalizer, cache)
     ckpt = run_dir / "checkpoints" / f"{method}_seed{seed}.pt"
-    out = finetune_stage(cfg, policy, seed, ckpt, make_logger(cfg, run_dir, f"{method}_seed{seed}"))
+    out = finetune_stage(cfg, policy, seed, ckpt, make_logger(cfg, run_dir, f"{method}_seed{seed}"), demos=demos)
     curve = [{"env_steps": int(p["env_steps"]), "success_rate": float(p["success_rate"])} for p in out["curve"]]
     budget = max(int(cfg.finetune.env_steps), curve[-1]["env_steps"])
     num_demos = 0 if demos is None else int(demos[keys.EPISODE].max()) + 1

@@ -11,10 +11,11 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.modules import MLP, ValueOperator
 from torchrl.objectives import IQLLoss
 
+from postbc.data import chunk_transitions, offline_to_online_buffer
 from postbc.modules import DiffusionPolicy
-from postbc.modules.best_of_n import BestOfNActor
+from postbc.modules.best_of_n import BestOfNActor, LossQEnsemble
 from postbc.train.finetune_best_of_n import finetune_best_of_n
-from tests.test_dppo import bandit_eval_env, bandit_train_env, weak_bandit_policy
+from tests.test_dppo import bandit_eval_env, bandit_train_env, weak_bandit_demos, weak_bandit_policy
 
 
 def distance_q(center: torch.Tensor) -> TensorDictModule:
@@ -121,28 +122,101 @@ def test_critic_training_updates_the_actors_qvalue_and_resume_is_bit_exact(tmp_p
     assert resumed["history"][-1] == full["history"][-1]
 
 
-def test_loop_rejects_a_stacked_critic():
+def test_loop_rejects_a_critic_the_loss_does_not_train():
     policy = small_policy()
     q, v = _critics()
-    actor = BestOfNActor(policy, q, num_samples=2)
     loss = IQLLoss(policy, q, v, num_qvalue_nets=2)
-    with pytest.raises(ValueError, match="num_qvalue_nets=1"):
-        finetune_best_of_n(actor, loss, None, None, num_rounds=1, progress=False)
+    with pytest.raises(ValueError, match="trains 2 Q heads"):
+        finetune_best_of_n(BestOfNActor(policy, q, num_samples=2), loss, None, None, num_rounds=1, progress=False)
+    other = IQLLoss(policy, *_critics(1), num_qvalue_nets=2)
+    with pytest.raises(ValueError, match="another loss"):
+        finetune_best_of_n(BestOfNActor(policy, LossQEnsemble(other), num_samples=2), loss, None, None,
+                           num_rounds=1, progress=False)  # fmt: skip
+    q_other, _ = _critics(2)
+    single = IQLLoss(policy, q, v, num_qvalue_nets=1)
+    with pytest.raises(ValueError, match="not the ones the loss trains"):
+        finetune_best_of_n(BestOfNActor(policy, q_other, num_samples=2), single, None, None,
+                           num_rounds=1, progress=False)  # fmt: skip
+
+
+def test_loss_q_ensemble_scores_with_the_losss_own_heads():
+    policy = small_policy()
+    q, v = _critics()
+    loss = IQLLoss(policy, q, v, num_qvalue_nets=3)
+    td = TensorDict(observation=torch.randn(7, 2), action=torch.randn(7, 2), batch_size=[7])
+    heads = []
+    for k in range(3):
+        with loss.qvalue_network_params[k].to_module(loss.qvalue_network):
+            heads.append(loss.qvalue_network(td.clone())["state_action_value"])
+    heads = torch.stack(heads)  # (K, B, 1)
+    assert not torch.allclose(heads[0], heads[1])  # the loss re-draws each head
+    torch.testing.assert_close(LossQEnsemble(loss).heads(td), heads)
+    torch.testing.assert_close(LossQEnsemble(loss)(td.clone())["state_action_value"], heads.min(0).values)
+    pessimistic = LossQEnsemble(loss, aggregate="mean_std", std_coef=2.0)(td.clone())["state_action_value"]
+    torch.testing.assert_close(pessimistic, heads.mean(0) - 2.0 * heads.std(0))
+    with torch.no_grad():  # a change to the loss's parameters is what the actor sees next
+        loss.qvalue_network_params["module", "4", "bias"].add_(1.0)  # the output layer
+    torch.testing.assert_close(LossQEnsemble(loss).heads(td), heads + 1.0)
+    with pytest.raises(ValueError, match="aggregate"):
+        LossQEnsemble(loss, aggregate="max")
+
+
+def _bandit_demo_transitions(n=512, seed=0):
+    """The weak policy's own demos as chunk transitions of the one-step bandit, labelled by the env's reward."""
+    demos = weak_bandit_demos(n, seed=seed)
+    bandit = bandit_train_env().base_env
+    obs, action = demos["observation"], demos["action"][:, 0]  # (n, D), (n, A)
+    success = bandit.is_success(obs, action.clamp(-1, 1))  # (n, 1)
+    reward = success.float() if bandit.reward_type == "success" else success.float() - 1.0
+    steps = TensorDict({"observation": obs, "action": action, "episode": torch.arange(n),
+                        ("next", "observation"): obs, ("next", "reward"): reward, ("next", "success"): success,
+                        ("next", "done"): torch.ones(n, 1, dtype=torch.bool), ("next", "terminated"): success,
+                        ("next", "truncated"): ~success}, batch_size=[n])  # fmt: skip
+    critic_keys = ["observation", "action", ("next", "observation"), ("next", "reward"), ("next", "done"),
+                   ("next", "terminated"), ("next", "executed_steps")]  # fmt: skip
+    return chunk_transitions(steps, 1, gamma=0.9).select(*critic_keys)
+
+
+def test_demo_transitions_join_the_online_data_and_resume_is_bit_exact(tmp_path):
+    def run(path, *, init_seed, stop_after=None):
+        torch.manual_seed(0)
+        policy = DiffusionPolicy(2, 2, horizon=1, width=16, num_blocks=1, num_inference_steps=2)
+        loss = IQLLoss(policy, *_critics(init_seed), num_qvalue_nets=2, expectile=0.7)
+        actor = BestOfNActor(policy, LossQEnsemble(loss), num_samples=4)
+        collector = Collector(bandit_train_env(), actor, frames_per_batch=32, total_frames=-1,
+                              auto_register_policy_transforms=False)  # fmt: skip
+        rb = offline_to_online_buffer(_bandit_demo_transitions(), online_capacity=1000, batch_size=16)
+        torch.manual_seed(1234)
+        out = finetune_best_of_n(actor, loss, collector, rb, num_rounds=2, utd_ratio=0.5, prefit_updates=8,
+                                 gamma=0.9, progress=False, checkpoint=path, stop_after=stop_after)  # fmt: skip
+        return out, loss, rb
+
+    full, loss_full, rb_full = run(None, init_seed=0)
+    assert full["updates"] == 16 + 16 + 8 and len(rb_full.online_buffer) == 64
+    assert set(rb_full.online_buffer[:1].keys(True, True)) == set(rb_full.offline_buffer[:1].keys(True, True))
+    part, *_ = run(tmp_path / "bon.pt", init_seed=0, stop_after=1)
+    assert part["stopped"]
+    resumed, loss_res, rb_res = run(tmp_path / "bon.pt", init_seed=99)
+    assert resumed["resumed_from"] == 1 and len(rb_res.online_buffer) == 64
+    for a, b in zip(loss_full.state_dict().values(), loss_res.state_dict().values()):
+        assert torch.equal(a, b)
 
 
 def test_best_of_n_improves_a_weak_pretrained_policy():
-    """Measured (seed 1, 200 held-out episodes): pretrained 0.095 -> 0.85 after one base round of 512 chunks.
+    """Measured (seed 1, 200 held-out episodes): pretrained 0.07 -> 0.815 after one base round of 512 chunks.
 
-    N = 16, IQL expectile 0.7, Q/V 2x128, utd 2. Tolerances: pretrained <= 0.2, Best-of-N >= 0.5.
+    The recipe's critic: 2 IQL heads ranked by their minimum, a quarter of every batch from the demos
+    as chunk transitions. N = 16, expectile 0.7, Q/V 2x128, utd 2 (seed 2: 0.09 -> 0.715; one head
+    without demos, seed 1: 0.095 -> 0.85). Tolerances: pretrained <= 0.2, Best-of-N >= 0.5.
     """
     policy = weak_bandit_policy()
-    q, v = _critics(1, width=128)
-    actor = BestOfNActor(policy, q, num_samples=16)
-    loss = IQLLoss(policy, q, v, num_qvalue_nets=1, expectile=0.7)
+    torch.manual_seed(1)
+    loss = IQLLoss(policy, *_critics(1, width=128), num_qvalue_nets=2, expectile=0.7)
+    actor = BestOfNActor(policy, LossQEnsemble(loss), num_samples=16)
     collector = Collector(
         bandit_train_env(), actor, frames_per_batch=512, total_frames=-1, auto_register_policy_transforms=False
     )
-    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(2000), batch_size=256)
+    rb = offline_to_online_buffer(_bandit_demo_transitions(), online_capacity=2000, batch_size=256)
     out = finetune_best_of_n(
         actor, loss, collector, rb, num_rounds=1, utd_ratio=2.0, lr=1e-3, gamma=0.9,
         eval_env=bandit_eval_env(), eval_episodes=200, progress=False,
@@ -176,3 +250,20 @@ def test_loop_discounts_a_chunk_by_gamma_to_its_executed_steps():
                               "executed_steps": torch.tensor([[1], [3]])}}, batch_size=[2])  # fmt: skip
     target = loss.value_estimator.value_estimate(td).squeeze(-1)  # (2,)
     assert torch.allclose(target, torch.tensor([0.9 * -10.0, 0.9**3 * -10.0]), atol=1e-5), target
+
+
+def test_budget_in_env_steps_and_evaluation_schedule():
+    """Rounds of 16 one-step decisions until 80 env steps; points at 0, each crossing of 32, and the end."""
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(2, 2, horizon=1, width=16, num_blocks=1, num_inference_steps=2)
+    loss = IQLLoss(policy, *_critics(0), num_qvalue_nets=2)
+    actor = BestOfNActor(policy, LossQEnsemble(loss), num_samples=2)
+    collector = Collector(bandit_train_env(), actor, frames_per_batch=16, total_frames=-1,
+                          auto_register_policy_transforms=False)  # fmt: skip
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(200), batch_size=8)
+    out = finetune_best_of_n(actor, loss, collector, rb, total_steps=80, eval_every=32, utd_ratio=0.25, gamma=0.9,
+                             eval_env=bandit_eval_env(), eval_episodes=4, progress=False)  # fmt: skip
+    assert out["env_steps"] == 80 and out["rounds"] == 5
+    assert [p["env_steps"] for p in out["curve"]] == [0, 32, 64, 80]
+    assert [p["num_samples"] for p in out["curve"]] == [1, 2, 2, 2]
+    assert all(len(p["successes"]) == 4 for p in out["curve"])

@@ -4,7 +4,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from postbc.data.buffers import chunk_demos, demo_buffer
+from postbc.data.buffers import chunk_demos, chunk_transitions, demo_buffer
 
 LENGTHS = [3, 7, 1, 5]  # unequal on purpose, one episode shorter than the chunk
 
@@ -85,3 +85,46 @@ def test_missing_episode_column_names_the_key():
     demos = hand_built_demos().exclude("episode")
     with pytest.raises(KeyError, match="episode"):
         demo_buffer(demos, batch_size=2)
+
+
+def test_chunk_transitions_match_what_execute_chunk_reports():
+    """Step-level Pendulum transitions, chunked, equal the chunk env's own transitions for the same actions."""
+    from torchrl.envs import GymEnv, StepCounter, TransformedEnv
+    from torchrl.envs.utils import step_mdp
+
+    from postbc.transforms import ExecuteChunk
+
+    h, gamma, steps = 4, 0.9, 10
+    actions = torch.rand(steps, 1, generator=torch.Generator().manual_seed(0)) * 4 - 2  # (T, A)
+    env = TransformedEnv(GymEnv("Pendulum-v1"), StepCounter(max_steps=steps))
+    env.set_seed(3)
+    td, rows = env.reset(), []
+    for t in range(steps):
+        td = env.step(td.set("action", actions[t]))
+        rows.append(td.clone())
+        td = step_mdp(td)
+    trajectory = torch.stack(rows).set("episode", torch.zeros(steps, dtype=torch.int64))
+    chunked = chunk_transitions(trajectory, h, gamma=gamma)
+
+    chunk_env = TransformedEnv(GymEnv("Pendulum-v1"), StepCounter(max_steps=steps))
+    chunk_env.append_transform(ExecuteChunk(h, gamma=gamma))
+    chunk_env.set_seed(3)
+    padded = torch.cat([actions, actions[-1:].expand(2, 1)])  # (12, A): the last chunk runs 2 of its 4 actions
+    td = chunk_env.reset()
+    for i, start in enumerate(range(0, steps, h)):
+        td = chunk_env.step(td.set("action", padded[start : start + h].flatten()))
+        row = chunked[start]
+        torch.testing.assert_close(row["observation"], td["observation"])
+        torch.testing.assert_close(row["action"], td["action"])
+        for key in ("observation", "reward", "done", "truncated", "executed_steps"):
+            torch.testing.assert_close(row["next", key], td["next", key], msg=f"chunk {i}: next {key}")
+        td = step_mdp(td)
+    assert chunked["next", "executed_steps"].flatten().tolist() == [4, 4, 4, 4, 4, 4, 4, 3, 2, 1]
+
+
+def test_chunk_transitions_errors():
+    steps = TensorDict(action=torch.zeros(3, 1), episode=torch.zeros(3, dtype=torch.int64), batch_size=[3])
+    with pytest.raises(KeyError, match="reward"):
+        chunk_transitions(steps, 2)
+    with pytest.raises(ValueError, match="action_steps"):
+        chunk_transitions(steps, 0)

@@ -1,9 +1,10 @@
 """Crash safety of ``recipes/metaworld.py``: SIGKILL a tiny run mid-finetuning, resume, verify the files.
 
-A subprocess runs the recipe (BC, Best-of-N, 10 rounds); once its finetuning checkpoint appears it is
-killed with SIGKILL inside the next critic fit. ``resume=true`` must then complete the run: a valid
-``results.json`` with the full curve (pretrained + 10 rounds), the checkpoint of the last round, the
-cached stages reused rather than rebuilt, and no temporary files left behind.
+A subprocess runs the recipe (BC, Best-of-N, 320 env steps in rounds of 8 decisions); once its
+finetuning checkpoint appears it is killed with SIGKILL inside the next critic fit. ``resume=true``
+must then complete the run: a valid ``results.json`` with the full curve (pretrained + a point at
+each crossing of 80 env steps), the checkpoint of the last round, the cached stages reused rather
+than rebuilt, and no temporary files left behind.
 """
 
 from __future__ import annotations
@@ -40,15 +41,18 @@ def test_sigkill_mid_finetuning_then_resume_completes(tmp_path: Path):
     proc.wait()
     assert killed, "the run finished before it could be killed; raise finetune.env_steps"
     rounds_at_kill = torch.load(ckpt, weights_only=False)["state"]["rounds"]
-    assert rounds_at_kill < 9 and not (run_dir / "results.json").exists()
+    assert rounds_at_kill < 5 and not (run_dir / "results.json").exists()
     stage_dirs = sorted(p for p in cache.glob("*/*") if (p / "DONE").exists())
 
     done = subprocess.run([*args, "resume=true"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     results = json.loads((run_dir / "results.json").read_text())
     curve = results["runs"]["bc"]["0"]["curve"]
-    assert len(curve) == 11 and curve[-1]["env_steps"] > curve[1]["env_steps"] > 0  # pretrained + 10 rounds
-    assert torch.load(ckpt, weights_only=False)["state"]["rounds"] == 9  # written after round 10's collection
+    steps = [p["env_steps"] for p in curve]
+    assert steps[0] == 0 and steps == sorted(set(steps)) and steps[-1] >= 320, steps
+    assert [s // 80 for s in steps[1:5]] == [1, 2, 3, 4], steps  # one point per crossing of 80 env steps
+    state = torch.load(ckpt, weights_only=False)["state"]  # written after the last round's collection
+    assert state["env_steps"] == steps[-1] and state["rounds"] > rounds_at_kill
     assert sorted(p for p in cache.glob("*/*") if (p / "DONE").exists()) == stage_dirs  # demos, bc weights reused
     leftovers = [str(p) for p in tmp_path.rglob("*") if p.name.endswith(".tmp") or p.name.startswith(".tmp-")]
     assert not leftovers, leftovers

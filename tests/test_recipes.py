@@ -20,7 +20,8 @@ TINY = [
     "pretrain.checkpoint_every=10",
     "posterior.steps=20", "posterior.num_members=4", "policy.width=32", "policy.num_blocks=1",
     "policy.num_inference_steps=2", "eval.episodes=1", "finetune.frames_per_batch=8", "finetune.best_of_n.width=16",
-    "finetune.best_of_n.num_samples=2", "replay_buffer.batch_size=16", "progress=false",
+    "finetune.best_of_n.num_samples=2", "finetune.best_of_n.prefit_updates=8", "replay_buffer.batch_size=16",
+    "progress=false",
 ]  # fmt: skip
 
 

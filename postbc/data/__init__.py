@@ -1,6 +1,6 @@
 """Demonstrations: collect from a policy, save/load memory-mapped, chunked replay buffers, normalization."""
 
-from postbc.data.buffers import chunk_demos, demo_buffer, episode_ends
+from postbc.data.buffers import chunk_demos, chunk_transitions, demo_buffer, episode_ends, offline_to_online_buffer
 from postbc.data.chunks import flatten_chunk, flatten_pad_mask, unflatten_chunk
 from postbc.data.demos import DemoFileError, collect_demos, demo_summary, load_demos, read_header, save_demos
 from postbc.data.normalizer import Normalizer
@@ -9,6 +9,7 @@ __all__ = [
     "DemoFileError",
     "Normalizer",
     "chunk_demos",
+    "chunk_transitions",
     "collect_demos",
     "demo_buffer",
     "demo_summary",
@@ -16,6 +17,7 @@ __all__ = [
     "flatten_chunk",
     "flatten_pad_mask",
     "load_demos",
+    "offline_to_online_buffer",
     "read_header",
     "save_demos",
     "unflatten_chunk",

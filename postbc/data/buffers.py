@@ -16,7 +16,13 @@ import warnings
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
+from torchrl.data import (
+    LazyTensorStorage,
+    OfflineToOnlineReplayBuffer,
+    RandomSampler,
+    ReplayBuffer,
+    TensorDictReplayBuffer,
+)
 from torchrl.envs.transforms import ActionChunkTransform, CatFrames, Transform
 
 from postbc import keys
@@ -35,19 +41,13 @@ def episode_ends(episode: torch.Tensor) -> torch.Tensor:
 
 def _check_episodes(demos: TensorDictBase) -> torch.Tensor:
     if keys.EPISODE not in demos.keys():
-        raise KeyError(
-            f"demos need an {keys.EPISODE!r} column (one index per row); keys are {list(demos.keys())}"
-        )
+        raise KeyError(f"demos need an {keys.EPISODE!r} column (one index per row); keys are {list(demos.keys())}")
     if demos.batch_dims != 1:
-        raise ValueError(
-            f"demos must be one flat TensorDict of transitions, got batch_size {tuple(demos.batch_size)}"
-        )
+        raise ValueError(f"demos must be one flat TensorDict of transitions, got batch_size {tuple(demos.batch_size)}")
     episode = demos.get(keys.EPISODE).reshape(-1)
     ends = episode_ends(episode)
     if torch.unique(episode).numel() != int(ends.sum()):
-        raise ValueError(
-            "demos: the rows of each episode must be contiguous (an 'episode' index reappears later)"
-        )
+        raise ValueError("demos: the rows of each episode must be contiguous (an 'episode' index reappears later)")
     return ends
 
 
@@ -175,3 +175,97 @@ def demo_buffer(
     if transform is not None:
         buffer.append_transform(transform)
     return buffer
+
+
+def chunk_transitions(trajectories: TensorDictBase, action_steps: int, *, gamma: float = 1.0) -> TensorDict:
+    """Step-level episodes as chunk-level transitions, one per start step, in ExecuteChunk's layout.
+
+    Row ``t`` executes actions ``t .. t+h'-1`` with ``h' = min(h, steps left in its episode)``: it
+    holds the root entries of step ``t`` (observation, ...), the flat chunk ``"action"`` ``[h * A]``
+    (padded with the episode's last action past its end), and the ``"next"`` entries of step
+    ``t+h'-1`` (next observation, done, terminated, truncated, ...) with ``("next", "reward")`` the
+    discounted sum ``sum_{k < h'} gamma^k r_{t+k}``, ``("next", "success")`` OR-ed over those steps
+    and ``("next", "executed_steps")`` ``h'``: what :class:`~postbc.transforms.ExecuteChunk` reports
+    for the same actions, so demonstrations can join online chunk data in one critic buffer (an
+    offline dataset of :class:`~torchrl.data.OfflineToOnlineReplayBuffer`). Every step starts a
+    chunk, not only every ``h``-th: each is a transition of the chunk-level MDP.
+
+    Args:
+        trajectories: flat step-level data ``[N]`` with an ``"episode"`` column (rows of an episode
+            contiguous), ``"action"`` ``[N, A]``, ``("next", "reward")`` ``[N, 1]`` and the
+            ``"next"`` entries the critic reads.
+        action_steps: ``h``, actions executed per chunk.
+        gamma: per-step discount inside a chunk (the ExecuteChunk env's).
+
+    Example:
+        >>> steps = TensorDict({"observation": torch.arange(5.).unsqueeze(-1), "action": torch.arange(5.).unsqueeze(-1),
+        ...                     "episode": torch.tensor([0, 0, 0, 1, 1]),
+        ...                     ("next", "observation"): torch.arange(1., 6.).unsqueeze(-1),
+        ...                     ("next", "reward"): -torch.ones(5, 1),
+        ...                     ("next", "done"): torch.tensor([[False], [False], [True], [False], [True]])},
+        ...                    batch_size=[5])
+        >>> rows = chunk_transitions(steps, 2, gamma=0.5)
+        >>> rows["action"].tolist()
+        [[0.0, 1.0], [1.0, 2.0], [2.0, 2.0], [3.0, 4.0], [4.0, 4.0]]
+        >>> rows["next", "reward"].flatten().tolist(), rows["next", "executed_steps"].flatten().tolist()
+        ([-1.5, -1.5, -1.0, -1.5, -1.0], [2, 2, 1, 2, 1])
+        >>> rows["next", "observation"].flatten().tolist(), rows["next", "done"].flatten().tolist()
+        ([2.0, 3.0, 3.0, 5.0, 5.0], [False, True, True, True, True])
+    """
+    if action_steps < 1:
+        raise ValueError(f"chunk_transitions: action_steps must be >= 1, got {action_steps}")
+    ends = _check_episodes(trajectories)
+    reward_key = (keys.NEXT, keys.REWARD)
+    for key in (keys.ACTION, reward_key):
+        if key not in trajectories.keys(include_nested=True):
+            raise KeyError(f"chunk_transitions: trajectories have no {key!r}; keys are {list(trajectories.keys(True))}")
+    n = trajectories.shape[0]
+    rows = torch.arange(n)
+    group = torch.zeros(n, dtype=torch.int64)
+    group[1:] = ends[:-1].cumsum(0)  # (N,) episode ordinal of each row
+    last = torch.nonzero(ends).squeeze(-1)[group]  # (N,) last row of the row's episode
+    executed = torch.clamp(last - rows + 1, max=action_steps)  # (N,) h'
+    offsets = torch.arange(action_steps)
+    window = torch.minimum(rows.unsqueeze(-1) + offsets, last.unsqueeze(-1))  # (N, h) rows of each chunk
+    valid = offsets < executed.unsqueeze(-1)  # (N, h)
+    action = trajectories.get(keys.ACTION)
+    chunk = action[window]  # (N, h, A)
+    reward = trajectories.get(reward_key)
+    per_step = reward.reshape(n)[window] * (gamma**offsets) * valid  # (N, h)
+    final = rows + executed - 1  # (N,) the chunk's last executed step
+    out = trajectories.exclude(keys.NEXT).clone(recurse=False)
+    out.set(keys.ACTION, chunk.flatten(-2))  # (N, h*A), time-major like flatten_chunk
+    nxt = trajectories.get(keys.NEXT)[final].clone(recurse=False)
+    nxt.set(keys.REWARD, per_step.sum(-1, keepdim=True).to(reward.dtype).reshape(reward.shape))
+    success_key = (keys.NEXT, keys.SUCCESS)
+    if success_key in trajectories.keys(include_nested=True):
+        success = trajectories.get(success_key).reshape(n)[window] & valid  # (N, h)
+        nxt.set(keys.SUCCESS, success.any(-1, keepdim=True))
+    nxt.set(keys.EXECUTED_STEPS, executed.unsqueeze(-1))  # (N, 1) int64
+    out.set(keys.NEXT, nxt)
+    return out
+
+
+def offline_to_online_buffer(
+    offline: TensorDictBase, *, online_capacity: int, batch_size: int, offline_fraction: float = 0.25
+) -> OfflineToOnlineReplayBuffer:
+    """TorchRL's offline-plus-online replay buffer over fixed transitions (e.g. demos as chunk transitions).
+
+    Every ``sample()`` draws ``round(offline_fraction * batch_size)`` rows from ``offline`` and the rest
+    from the online part once it holds data. The offline part is a plain ``ReplayBuffer`` (no ``"index"``
+    entry), so its samples concatenate with the online ones; online data must carry the same keys.
+
+    Example:
+        >>> rows = TensorDict(observation=torch.randn(10, 3), action=torch.randn(10, 2), batch_size=[10])
+        >>> rb = offline_to_online_buffer(rows, online_capacity=100, batch_size=8, offline_fraction=0.25)
+        >>> _ = rb.extend(TensorDict(observation=torch.ones(4, 3), action=torch.ones(4, 2), batch_size=[4]))
+        >>> int((rb.sample()["observation"] == 1).all(-1).sum())  # 6 online rows, 2 offline
+        6
+    """
+    if offline.batch_dims != 1 or offline.shape[0] == 0:
+        raise ValueError(f"offline_to_online_buffer: offline must be a non-empty flat TensorDict, got {offline.shape}")
+    dataset = ReplayBuffer(storage=LazyTensorStorage(offline.shape[0]))
+    dataset.extend(offline)
+    return OfflineToOnlineReplayBuffer(
+        dataset, online_capacity=online_capacity, offline_fraction=offline_fraction, batch_size=batch_size
+    )

@@ -12,6 +12,10 @@ policy itself: the same sample for the same RNG state, whatever the critic says.
 separately (:func:`postbc.train.finetune_best_of_n.finetune_best_of_n`, IQL expectile objective); the
 policy is never updated.
 
+An argmax over N candidates picks whichever one the critic overrates most, so the critic should be
+pessimistic: :class:`LossQEnsemble` scores with the K Q heads of the IQL loss itself (its own trained
+parameters, vmapped) and ranks by their minimum (or mean - k std), as clipped double Q does for SAC.
+
 Example:
     >>> import torch
     >>> from tensordict import TensorDict
@@ -38,6 +42,83 @@ from postbc.data.chunks import flatten_chunk
 from postbc.modules.dppo import ACTION_CHUNK, ChunkPolicy
 
 BON_Q = "bon_q"
+AGGREGATES = ("min", "mean", "mean_std")
+
+
+class LossQEnsemble(TensorDictModuleBase):
+    """``Q(s, a)`` from a TorchRL loss's own K Q heads, aggregated pessimistically over the heads.
+
+    The loss (``IQLLoss(..., num_qvalue_nets=K)``, ``SACLoss``, ...) keeps its K heads as stacked
+    functional parameters (``loss.qvalue_network_params``, ``[K]``), which its optimizer trains; the
+    module passed to its constructor is only their template. This module runs the template under those
+    parameters with ``torch.vmap`` (read at every call, so a ``loss.load_state_dict`` is seen) and
+    writes one value per input row.
+
+    Args:
+        loss: a TorchRL loss with ``qvalue_network`` and ``qvalue_network_params``.
+        aggregate: ``"min"`` (default: clipped double Q), ``"mean"``, or ``"mean_std"``
+            (``mean - std_coef * std`` over the heads; needs K >= 2).
+        std_coef: ``k`` of ``"mean_std"``.
+        qvalue_key: the key the heads write and this module writes (``"state_action_value"``).
+
+    Keys read: the Q template's in_keys. Keys written: ``qvalue_key`` ``[*B, 1]``.
+
+    Example:
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl.modules import MLP, ValueOperator
+        >>> from torchrl.objectives import IQLLoss
+        >>> q = ValueOperator(MLP(in_features=3, out_features=1, num_cells=[8]), in_keys=["observation", "action"])
+        >>> v = ValueOperator(MLP(in_features=2, out_features=1, num_cells=[8]), in_keys=["observation"])
+        >>> actor = TensorDictModule(torch.nn.Linear(2, 1), in_keys=["observation"], out_keys=["action"])
+        >>> loss = IQLLoss(actor, q, v, num_qvalue_nets=2)
+        >>> critic = LossQEnsemble(loss)
+        >>> td = TensorDict(observation=torch.randn(5, 2), action=torch.randn(5, 1), batch_size=[5])
+        >>> critic(td)["state_action_value"].shape, critic.heads(td).shape
+        (torch.Size([5, 1]), torch.Size([2, 5, 1]))
+    """
+
+    def __init__(self, loss, *, aggregate: str = "min", std_coef: float = 1.0,
+                 qvalue_key: NestedKey = "state_action_value") -> None:  # fmt: skip
+        super().__init__()
+        if aggregate not in AGGREGATES:
+            raise ValueError(f"LossQEnsemble: aggregate must be one of {AGGREGATES}, got {aggregate!r}")
+        for name in ("qvalue_network", "qvalue_network_params"):
+            if not hasattr(loss, name):
+                raise TypeError(f"LossQEnsemble needs a loss with {name!r}; {type(loss).__name__} has none")
+        num_heads = loss.qvalue_network_params.batch_size
+        if aggregate == "mean_std" and (not num_heads or num_heads[0] < 2):
+            raise ValueError(f"LossQEnsemble: 'mean_std' needs >= 2 Q heads, the loss has {tuple(num_heads)}")
+        # the loss is referenced, not owned: its parameters stay in its state_dict only
+        object.__setattr__(self, "loss", loss)
+        self.aggregate, self.std_coef, self.qvalue_key = aggregate, float(std_coef), qvalue_key
+        self.in_keys = list(loss.qvalue_network.in_keys)
+        self.out_keys = [qvalue_key]
+
+    def heads(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """Every head's value ``[K, *B, 1]`` (``K = 1`` for a loss with a single, unstacked head)."""
+        network, params = self.loss.qvalue_network, self.loss.qvalue_network_params
+        inputs = tensordict.select(*self.in_keys)
+        if params.batch_dims == 0:
+            params = params.unsqueeze(0)
+
+        def one_head(p, td):
+            with p.to_module(network):
+                return network(td).get(self.qvalue_key)
+
+        return torch.vmap(one_head, (0, None), randomness="same")(params, inputs)  # (K, *B, 1)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        q = self.heads(tensordict)  # (K, *B, 1)
+        if self.aggregate == "min":
+            value = q.min(0).values
+        elif self.aggregate == "mean":
+            value = q.mean(0)
+        else:
+            value = q.mean(0) - self.std_coef * q.std(0)
+        return tensordict.set(self.qvalue_key, value)  # (*B, 1)
+
+    def extra_repr(self) -> str:
+        return f"aggregate={self.aggregate!r}, heads={tuple(self.loss.qvalue_network_params.batch_size)}"
 
 
 class BestOfNActor(TensorDictModuleBase):
@@ -49,9 +130,11 @@ class BestOfNActor(TensorDictModuleBase):
             and writing ``qvalue_key`` ``[*S, 1]`` (the critic the IQL loss trains).
         num_samples: N (>= 1; mutable attribute, e.g. 1 to collect with the base policy).
         action_steps: ``h``, executed actions per chunk (default ``H``); Q sees those ``h`` actions.
+        critic_observation_key: the observation key the critic reads (default ``observation_key``; e.g. a
+            normalized copy written by an env transform).
         observation_key, action_key, chunk_key, q_key, qvalue_key: tensordict keys.
 
-    Keys read: "observation" ``[*B, D]``.
+    Keys read: "observation" ``[*B, D]`` (and ``critic_observation_key``).
     Keys written: "action" ``[*B, h*A]`` (flat executed chunk, env units, for
     :class:`~postbc.transforms.ExecuteChunk`), "action_chunk" ``[*B, H, A]`` (the chosen chunk),
     "bon_q" ``[*B, 1]`` (its Q value).
@@ -64,6 +147,7 @@ class BestOfNActor(TensorDictModuleBase):
         num_samples: int,
         *,
         action_steps: int | None = None,
+        critic_observation_key: NestedKey | None = None,
         observation_key: NestedKey = keys.OBSERVATION,
         action_key: NestedKey = keys.ACTION,
         chunk_key: NestedKey = ACTION_CHUNK,
@@ -81,8 +165,9 @@ class BestOfNActor(TensorDictModuleBase):
         self.num_samples = num_samples
         self.action_steps = action_steps
         self.observation_key, self.action_key, self.chunk_key = observation_key, action_key, chunk_key
+        self.critic_observation_key = observation_key if critic_observation_key is None else critic_observation_key
         self.q_key, self.qvalue_key = q_key, qvalue_key
-        self.in_keys = [observation_key]
+        self.in_keys = list(dict.fromkeys([observation_key, self.critic_observation_key]))
         self.out_keys = [action_key, chunk_key, q_key]
 
     @property
@@ -96,11 +181,11 @@ class BestOfNActor(TensorDictModuleBase):
         self._num_samples = int(value)
 
     def score(self, observation: torch.Tensor, chunks: torch.Tensor) -> torch.Tensor:
-        """``Q(s, flat(a_{:h}))`` of candidate chunks ``[N, *B, H, A]`` for observations ``[*B, D]`` -> ``[N, *B]``."""
+        """``Q(s, flat(a_{:h}))`` of chunks ``[N, *B, H, A]`` for critic observations ``[*B, D]`` -> ``[N, *B]``."""
         n, batch = chunks.shape[0], chunks.shape[1:-2]
         td = TensorDict(
             {
-                self.observation_key: observation.expand(n, *observation.shape),  # (N, *B, D)
+                self.critic_observation_key: observation.expand(n, *observation.shape),  # (N, *B, D)
                 self.action_key: flatten_chunk(chunks[..., : self.action_steps, :]),  # (N, *B, h*A)
             },
             batch_size=[n, *batch],
@@ -114,11 +199,11 @@ class BestOfNActor(TensorDictModuleBase):
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if self.observation_key not in tensordict.keys(include_nested=True):
-            raise KeyError(f"BestOfNActor: the input has no {self.observation_key!r} entry")
-        observation = tensordict.get(self.observation_key)
+        for key in self.in_keys:
+            if key not in tensordict.keys(include_nested=True):
+                raise KeyError(f"BestOfNActor: the input has no {key!r} entry")
         chunks = self.policy.sample(tensordict, self.num_samples)  # (N, *B, H, A)
-        q = self.score(observation, chunks)  # (N, *B)
+        q = self.score(tensordict.get(self.critic_observation_key), chunks)  # (N, *B)
         best = q.argmax(0)  # (*B,)
         index = best.reshape(1, *best.shape, 1, 1).expand(1, *chunks.shape[1:])  # (1, *B, H, A)
         chosen = chunks.gather(0, index).squeeze(0)  # (*B, H, A)

@@ -1,7 +1,7 @@
 """Small, reusable training loops that take built objects (no config)."""
 
 from postbc.train.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
-from postbc.train.finetune_best_of_n import finetune_best_of_n
+from postbc.train.finetune_best_of_n import finetune_best_of_n, make_best_of_n
 from postbc.train.finetune_dppo import finetune_dppo
 from postbc.train.finetune_dsrl import DSRLUpdater, GaussianNoisePolicy, finetune_dsrl
 from postbc.train.pretrain import ema_decay, pretrain, warmup_cosine
@@ -14,6 +14,7 @@ __all__ = [
     "finetune_dppo",
     "finetune_dsrl",
     "load_checkpoint",
+    "make_best_of_n",
     "pretrain",
     "rng_state",
     "save_checkpoint",

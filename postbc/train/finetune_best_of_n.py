@@ -17,8 +17,17 @@ actor loss would need a log-prob, Best-of-N does not):
 
 with ``tau`` the expectile (0.5-0.9 in PostBC), ``bar Q`` a Polyak-averaged target (``tau_target``),
 ``R`` the chunk's discounted reward and ``h`` its executed length (TD0's ``steps_to_next_obs`` key is
-set to ``("next", "executed_steps")``). Build the loss with ``num_qvalue_nets=1`` so that the actor's
-``qvalue`` module *is* the trained critic (a stacked ensemble would train copies).
+set to ``("next", "executed_steps")``). With ``num_qvalue_nets = K >= 2`` (the default of IQL) the
+loss trains K heads and its V target uses their minimum; the actor must then score with those heads,
+``BestOfNActor(policy, LossQEnsemble(loss), N)`` (min over heads by default), so that the argmax never
+runs on an untrained copy. ``num_qvalue_nets=1`` with the actor's own ``qvalue`` module also works.
+
+The critic's data: ``replay_buffer`` may be a :class:`~torchrl.data.OfflineToOnlineReplayBuffer` whose
+offline part holds the demonstrations as chunk transitions
+(:func:`postbc.data.chunk_transitions`); collected batches then go to its online part, reduced to the
+offline data's keys. The first ``base_rounds`` rounds collect with the base policy and are followed
+by ``prefit_updates`` extra critic updates, so the first Best-of-N decision uses a critic fit on the
+demos and the base rollouts.
 
 Checkpoints hold the critic, optimizer, target, replay buffer, counters, curve and RNG states and are
 written right after a round's collection, so the following critic fit resumes bit-exactly (collection
@@ -34,20 +43,20 @@ Example:
     >>> from torchrl.objectives import IQLLoss
     >>> from postbc.envs.bandit import ContextualBandit
     >>> from postbc.modules import DiffusionPolicy
-    >>> from postbc.modules.best_of_n import BestOfNActor
+    >>> from postbc.modules.best_of_n import BestOfNActor, LossQEnsemble
     >>> from postbc.transforms import ExecuteChunk
     >>> policy = DiffusionPolicy(2, 2, width=16, num_blocks=1, num_inference_steps=2)
     >>> q = ValueOperator(MLP(in_features=4, out_features=1, num_cells=[16]), in_keys=["observation", "action"])
     >>> v = ValueOperator(MLP(in_features=2, out_features=1, num_cells=[16]), in_keys=["observation"])
-    >>> actor = BestOfNActor(policy, q, num_samples=4)
-    >>> loss = IQLLoss(policy, q, v, num_qvalue_nets=1, expectile=0.7)
+    >>> loss = IQLLoss(policy, q, v, num_qvalue_nets=2, expectile=0.7)
+    >>> actor = BestOfNActor(policy, LossQEnsemble(loss), num_samples=4)
     >>> env = TransformedEnv(ContextualBandit(), ExecuteChunk(1, gamma=0.9))
     >>> collector = Collector(env, actor, frames_per_batch=16, total_frames=-1, auto_register_policy_transforms=False)
     >>> rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100), batch_size=8)
-    >>> out = finetune_best_of_n(actor, loss, collector, rb, num_rounds=2, gamma=0.9,
+    >>> out = finetune_best_of_n(actor, loss, collector, rb, num_rounds=2, gamma=0.9, prefit_updates=10,
     ...                          eval_env=ContextualBandit(seed=1), eval_episodes=4, progress=False)
     >>> out["env_steps"], out["updates"], [p["env_steps"] for p in out["curve"]]
-    (32, 32, [0, 16, 32])
+    (32, 42, [0, 16, 32])
 """
 
 from __future__ import annotations
@@ -58,15 +67,96 @@ import time
 from typing import Any
 
 import torch
-from torchrl.objectives import SoftUpdate
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.objectives import IQLLoss, SoftUpdate
 from torchrl.objectives.utils import ValueEstimators
 from tqdm.auto import tqdm
 
 from postbc import keys
+from postbc.modules.best_of_n import BestOfNActor, LossQEnsemble
 from postbc.train.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from postbc.train.loop_utils import batch_success, env_steps_of, log_scalars, loop_summary, run_evaluation
 
 log = logging.getLogger(__name__)
+
+
+def make_best_of_n(
+    policy,
+    qvalue,
+    value,
+    num_samples: int,
+    *,
+    num_qvalue_nets: int = 2,
+    expectile: float = 0.7,
+    aggregate: str = "min",
+    action_steps: int | None = None,
+    critic_observation_key=keys.OBSERVATION,
+) -> tuple[BestOfNActor, IQLLoss]:
+    """The TorchRL pieces of Q-ranked Best-of-N: ``(actor, loss)`` for :func:`finetune_best_of_n`.
+
+    ``loss`` is TorchRL's ``IQLLoss`` over ``num_qvalue_nets`` heads built from the ``qvalue`` template
+    (``Q(critic observation, flat executed chunk)``) and ``value`` (``V(critic observation)``); ``actor``
+    ranks ``num_samples`` chunks of the frozen ``policy`` by ``aggregate`` over those very heads
+    (:class:`~postbc.modules.best_of_n.LossQEnsemble`). No policy parameter enters the loss: its
+    actor slot holds a parameter-free stand-in that declares the critic's observation key, because
+    ``IQLLoss.qvalue_loss`` keeps only its actor's in_keys (plus "next" and the action) of a batch, so
+    a critic reading another key than the policy would otherwise receive nothing.
+
+    Example:
+        >>> from torchrl.modules import MLP, ValueOperator
+        >>> from postbc.modules import DiffusionPolicy
+        >>> policy = DiffusionPolicy(2, 2, horizon=2, width=16, num_blocks=1, num_inference_steps=2)
+        >>> q = ValueOperator(MLP(in_features=4, out_features=1, num_cells=[16]), in_keys=["observation", "action"])
+        >>> v = ValueOperator(MLP(in_features=2, out_features=1, num_cells=[16]), in_keys=["observation"])
+        >>> actor, loss = make_best_of_n(policy, q, v, 8, action_steps=1)
+        >>> actor.num_samples, tuple(loss.qvalue_network_params.batch_size)
+        (8, (2,))
+        >>> sum(p.numel() for p in loss.actor_network_params.values(True, True))  # no policy weights in the loss
+        0
+    """
+    stand_in = TensorDictModule(nn.Identity(), in_keys=[critic_observation_key], out_keys=["_iql_actor_unused"])
+    loss = IQLLoss(stand_in, qvalue, value, num_qvalue_nets=num_qvalue_nets, expectile=expectile)
+    actor = BestOfNActor(policy, LossQEnsemble(loss, aggregate=aggregate), num_samples, action_steps=action_steps,
+                         critic_observation_key=critic_observation_key)  # fmt: skip
+    return actor, loss
+
+
+def _check_critic(actor, loss) -> None:
+    """The actor must rank with the heads the loss trains (an argmax over an untrained copy is noise)."""
+    qvalue = actor.qvalue
+    if isinstance(qvalue, LossQEnsemble):
+        if qvalue.loss is not loss:
+            raise ValueError("finetune_best_of_n: actor.qvalue is a LossQEnsemble of another loss")
+        return
+    if getattr(loss, "num_qvalue_nets", 1) != 1:
+        raise ValueError(
+            f"finetune_best_of_n: the loss trains {loss.num_qvalue_nets} Q heads; score with them, "
+            "BestOfNActor(policy, LossQEnsemble(loss), N), or build IQLLoss with num_qvalue_nets=1"
+        )
+    trained = {id(p) for p in loss.qvalue_network_params.values(True, True)}
+    if not all(id(p) in trained for p in qvalue.parameters()):
+        raise ValueError("finetune_best_of_n: actor.qvalue's parameters are not the ones the loss trains")
+
+
+def _offline_keys(replay_buffer) -> list | None:
+    """The offline dataset's keys (online batches are reduced to them, so the two can be concatenated)."""
+    offline = getattr(replay_buffer, "offline_buffer", None)
+    if offline is None:
+        return None
+    if len(offline) == 0:
+        raise ValueError("finetune_best_of_n: the replay buffer's offline dataset is empty")
+    return [k for k in offline[:1].keys(True, True) if k != "index"]
+
+
+def _select_like(batch, offline_keys: list):
+    missing = [k for k in offline_keys if k not in batch.keys(True, True)]
+    if missing:
+        raise KeyError(
+            f"finetune_best_of_n: the offline dataset has keys {missing} that the collected batches lack; "
+            "build it with the critic's keys only (e.g. chunk_transitions(...).select(...))"
+        )
+    return batch.select(*offline_keys)
 
 
 def finetune_best_of_n(
@@ -75,9 +165,12 @@ def finetune_best_of_n(
     collector,
     replay_buffer,
     *,
-    num_rounds: int,
+    num_rounds: int | None = None,
+    total_steps: int | None = None,
+    eval_every: int | None = None,
     utd_ratio: float = 1.0,
     base_rounds: int = 1,
+    prefit_updates: int = 0,
     lr: float = 3e-4,
     tau_target: float = 0.005,
     max_grad_norm: float | None = None,
@@ -96,13 +189,20 @@ def finetune_best_of_n(
 
     Args:
         actor: a :class:`~postbc.modules.best_of_n.BestOfNActor` (also the collector's policy).
-        loss: ``IQLLoss(actor.policy, actor.qvalue, value_net, num_qvalue_nets=1, expectile=...)``.
+        loss: ``IQLLoss(actor.policy, q_template, value_net, num_qvalue_nets=K, expectile=...)``, with
+            ``actor.qvalue = LossQEnsemble(loss)`` (or ``K = 1`` and ``q_template = actor.qvalue``).
         collector: a TorchRL ``Collector`` over an ExecuteChunk env with ``actor`` as policy; one batch
             per round (``total_frames=-1`` or enough for ``num_rounds`` batches).
-        replay_buffer: a TensorDict replay buffer with a ``batch_size``; every round's data is added.
+        replay_buffer: a TensorDict replay buffer with a ``batch_size``, or an
+            ``OfflineToOnlineReplayBuffer`` (demos offline); every round's data is added (online).
         num_rounds: collect / fit / evaluate rounds.
+        total_steps: the budget in base-env steps (the executed steps, warm-up and base rounds included):
+            no round starts once it is spent. Give ``num_rounds``, ``total_steps`` or both.
+        eval_every: evaluate after the first round that reaches each multiple of this many env steps, and
+            after the last round (``None``: after every round).
         utd_ratio: critic gradient steps per collected chunk transition (update-to-data ratio).
         base_rounds: the first rounds collect with the base policy (N = 1).
+        prefit_updates: extra critic updates after the last base round, before any Best-of-N decision.
         lr, tau_target, max_grad_norm: Adam learning rate of Q and V, Polyak rate of the target Q,
             gradient clipping (``None``: off).
         gamma: per-base-step discount (``gamma ** h`` per chunk); must match the ExecuteChunk env's.
@@ -121,17 +221,19 @@ def finetune_best_of_n(
         "num_samples"), "env_steps", "rounds", "updates", "history" (per-round means of the critic
         losses), "wall_time_s", "env_steps_per_s", "updates_per_s", "resumed_from", "stopped".
     """
-    if num_rounds < 1 or utd_ratio < 0:
-        raise ValueError("finetune_best_of_n: num_rounds must be >= 1 and utd_ratio >= 0")
-    if getattr(loss, "num_qvalue_nets", 1) != 1:
-        raise ValueError(
-            "finetune_best_of_n: build IQLLoss with num_qvalue_nets=1 "
-            "so that the actor's qvalue module is the trained critic"
-        )
+    if num_rounds is None and total_steps is None:
+        raise ValueError("finetune_best_of_n: give num_rounds, total_steps or both")
+    if (num_rounds is not None and num_rounds < 1) or (total_steps is not None and total_steps < 1):
+        raise ValueError("finetune_best_of_n: num_rounds and total_steps must be >= 1")
+    if utd_ratio < 0 or prefit_updates < 0 or (eval_every is not None and eval_every < 1):
+        raise ValueError("finetune_best_of_n: utd_ratio and prefit_updates must be >= 0, eval_every >= 1")
+    _check_critic(actor, loss)
     loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
     loss.value_estimator.set_keys(steps_to_next_obs=(keys.NEXT, keys.EXECUTED_STEPS))
-    params = [p for p in actor.qvalue.parameters() if p.requires_grad]
-    params += [p for p in loss.value_network.parameters() if p.requires_grad]
+    params = [p for p in loss.qvalue_network_params.values(True, True) if p.requires_grad]
+    params += [p for p in loss.value_network_params.values(True, True) if p.requires_grad]
+    online = getattr(replay_buffer, "online_buffer", replay_buffer)  # the part that grows and is saved
+    offline_keys = _offline_keys(replay_buffer)
     optimizer = torch.optim.Adam(params, lr=lr)
     updater = SoftUpdate(loss, tau=tau_target)
     num_samples = actor.num_samples
@@ -144,7 +246,7 @@ def finetune_best_of_n(
         ckpt = load_checkpoint(checkpoint)
         loss.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
-        replay_buffer.load_state_dict(ckpt["buffer"])
+        online.load_state_dict(ckpt["buffer"])
         state = ckpt["state"]
         set_rng_state(ckpt["rng"])
         pending, resumed_from = True, state["rounds"]
@@ -152,7 +254,7 @@ def finetune_best_of_n(
 
     def save() -> None:
         save_checkpoint(
-            {"model": loss.state_dict(), "optimizer": optimizer.state_dict(), "buffer": replay_buffer.state_dict(),
+            {"model": loss.state_dict(), "optimizer": optimizer.state_dict(), "buffer": online.state_dict(),
              "state": state, "rng": rng_state()},
             checkpoint,
         )  # fmt: skip
@@ -176,17 +278,30 @@ def finetune_best_of_n(
 
     num_threads = torch.get_num_threads()
     t0, start_updates, start_steps = time.perf_counter(), state["updates"], state["env_steps"]
-    bar = tqdm(total=num_rounds, initial=state["rounds"], disable=not progress, desc="best-of-n", dynamic_ncols=True)
+
+    def more_rounds() -> bool:
+        return (num_rounds is None or state["rounds"] < num_rounds) and (
+            total_steps is None or state["env_steps"] < total_steps
+        )
+
+    def evaluation_due() -> bool:
+        if eval_every is None or not more_rounds():
+            return True
+        last = state["curve"][-1]["env_steps"] if state["curve"] else 0
+        return state["env_steps"] // eval_every > last // eval_every
+
+    bar = tqdm(total=total_steps or num_rounds, initial=state["env_steps"] if total_steps else state["rounds"],
+               disable=not progress, desc="best-of-n", dynamic_ncols=True)  # fmt: skip
     if not pending:
         evaluate_now(1)  # the base policy = Best-of-1
     iterator = iter(collector)
     stopped = False
     try:
-        while state["rounds"] < num_rounds:
+        while pending or more_rounds():
             if not pending:
                 actor.num_samples = 1 if state["rounds"] < base_rounds else num_samples
                 batch = next(iterator).reshape(-1)  # (envs * T,) chunk transitions
-                replay_buffer.extend(batch)
+                replay_buffer.extend(batch if offline_keys is None else _select_like(batch, offline_keys))
                 state["env_steps"] += env_steps_of(batch)
                 state["last_batch_frames"] = batch.numel()
                 state["last_train_success"] = batch_success(batch)
@@ -197,7 +312,8 @@ def finetune_best_of_n(
                     break
             pending = False
             # ---- fit the critic
-            num_updates = int(round(utd_ratio * state["last_batch_frames"]))
+            prefit = prefit_updates if state["rounds"] == base_rounds - 1 else 0  # before the first Best-of-N round
+            num_updates = int(round(utd_ratio * state["last_batch_frames"])) + prefit
             sums = {"loss_qvalue": 0.0, "loss_value": 0.0}
             for _ in range(num_updates):
                 sample = replay_buffer.sample()
@@ -218,8 +334,10 @@ def finetune_best_of_n(
             stats["env_steps"] = state["env_steps"]
             state["history"].append(stats)
             log_scalars(logger, {k: v for k, v in stats.items() if k != "env_steps"}, state["env_steps"])
-            evaluate_now(num_samples)
-            bar.update(1)
+            if evaluation_due():
+                evaluate_now(num_samples)
+            bar.n = state["env_steps"] if total_steps else state["rounds"]
+            bar.refresh()
             bar.set_postfix(env_steps=state["env_steps"], loss_q=f"{stats['loss_qvalue']:.3g}")
     finally:
         actor.num_samples = num_samples

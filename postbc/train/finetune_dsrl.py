@@ -388,6 +388,8 @@ def finetune_dsrl(
             "success_rate": res["success_rate"],
             "success_ci": res["success_ci"],
             "mean_return": res["mean_return"],
+            "successes": res["successes"],  # per episode, for comparisons paired by config
+            "config_ids": res["config_ids"],
             "wall_time_s": elapsed0 + time.perf_counter() - t0,
         }
         recent = {k: sum(v) / len(v) for k, v in window.items() if v} or last_stats  # since the last log point

@@ -34,6 +34,8 @@ def run_evaluation(policy, env, num_episodes: int, *, seed: int, action_steps: i
         "success_ci": tuple(result["success_ci"]),
         "mean_return": result["mean_return"],
         "num_episodes": num_episodes,
+        "successes": [bool(x) for x in result["successes"]],  # per episode, for comparisons paired by config
+        "config_ids": [int(c) for c in result["config_ids"]],
     }
 
 

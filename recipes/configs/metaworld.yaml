@@ -49,10 +49,15 @@ finetune:
   env_steps: 4000                    # finetuning budget in base-env steps (all methods)
   frames_per_batch: 250              # chunk decisions per collection round (best_of_n, dppo) / per SAC collection (dsrl)
   best_of_n:
-    num_samples: 16                  # N chunks sampled per decision, the critic's argmax executed
+    num_samples: 16                  # N chunks sampled per decision, the critic's argmax executed (fixed before any run)
     expectile: 0.7                   # IQL expectile tau (PostBC: 0.5-0.9)
     width: 256                       # Q and V MLP width (2 hidden layers)
     utd_ratio: 1.0                   # critic gradient steps per collected chunk transition
+    num_qvalue_nets: 2               # Q heads (IQL's clipped double Q); the actor ranks by their aggregate
+    aggregate: min                   # min | mean | mean_std: pessimism of the ranking (an argmax picks what the critic overrates)
+    demo_fraction: 0.25              # share of every critic batch drawn from the demos as chunk transitions (0: no demos)
+    base_rounds: 1                   # collection rounds of the base policy (N = 1) before Best-of-N acts
+    prefit_updates: 2000             # extra critic updates after the base rounds, before the first Best-of-N decision
   dsrl:
     hidden: 256                      # critic / actor width (paper: 2048; scaled down for 2 CPU cores)
     num_layers: 3                    # hidden layers
