@@ -206,6 +206,48 @@ def mc_returns(reward: torch.Tensor, done: torch.Tensor, steps: torch.Tensor, ga
     return out
 
 
+def critic_best_of_n(run_name: str) -> dict:
+    """How well a Best-of-N run's final critic ranks the executed candidates by their Monte Carlo returns.
+
+    Every online transition of the run's buffer is a candidate chunk that was executed (a base-policy
+    sample in the base round, Best-of-N's choice later); its return is the discounted return-to-go of
+    its episode. Reports the ranking score (min over the heads) against those returns: means, Pearson,
+    Spearman, and each head's spread. Writes ``benchmarks/results/best_of_n_lift/critic/<run>.json``.
+    """
+    from scipy.stats import spearmanr
+    from tensordict import TensorDict
+
+    from postbc.modules.best_of_n import LossQEnsemble
+    from postbc.train import best_of_n_loss
+
+    res = json.loads((BON_OUT / f"{run_name}.json").read_text())
+    st = res["settings"]
+    state = torch.load(BON_RUNS / run_name / "checkpoint.pt", weights_only=False)
+    storage = state["buffer"]["_storage"]
+    n, data = int(storage["_len"]), dict(storage["_storage"])
+    key = recipe.NORMALIZED_OBSERVATION
+    obs, chunk = data[key][:n], data["action"][:n]  # (N, D), (N, h*A)
+    reward, done = data["next.reward"][:n].squeeze(-1), data["next.done"][:n].squeeze(-1)  # (N,)
+    steps = data["next.executed_steps"][:n].squeeze(-1)
+    G = mc_returns(reward, done, steps, float(st["gamma_per_step"]))
+    q, v = recipe.critics(None, obs.shape[-1], chunk.shape[-1], int(st["width"]), observation_key=key)
+    loss = best_of_n_loss(q, v, num_qvalue_nets=int(st["num_qvalue_nets"]), expectile=float(st["expectile"]),
+                          critic_observation_key=key)  # fmt: skip
+    loss.load_state_dict(state["model"])
+    td = TensorDict({key: obs, "action": chunk}, batch_size=[n])
+    with torch.no_grad():
+        heads = LossQEnsemble(loss).heads(td).squeeze(-1)  # (K, N)
+    Q = heads.min(0).values
+    out = {"run": run_name, "transitions": n, "episodes": int(done.sum()), "mean_q": float(Q.mean()),
+           "mean_return": float(G.mean()), "pearson": float(np.corrcoef(Q.numpy(), G.numpy())[0, 1]),
+           "spearman": float(spearmanr(Q, G).correlation),
+           "spearman_per_head": [float(spearmanr(h, G).correlation) for h in heads],
+           "mean_head_gap": float((heads.max(0).values - heads.min(0).values).mean())}  # fmt: skip
+    print(json.dumps(out, indent=1))
+    atomic_write_json(BON_OUT / "critic" / f"{run_name}.json", out)
+    return out
+
+
 def critic(args) -> dict:
     """How well the final critic of a run predicts the returns in its own replay buffer.
 
@@ -220,6 +262,8 @@ def critic(args) -> dict:
 
     from postbc.losses.dsrl import MLP
 
+    if (BON_OUT / f"{args.run}.json").exists():
+        return critic_best_of_n(args.run)
     res = json.loads((OUT / f"{args.run}.json").read_text())
     state = torch.load(RUNS / args.run / "checkpoint.pt", weights_only=False)
     storage = state["buffer"]["_storage"]
@@ -283,7 +327,7 @@ def main(argv=None) -> None:
     rep = sub.add_parser("report")
     rep.add_argument("--method", choices=("dsrl", "best_of_n"), default="dsrl", help="which results to report")
     c = sub.add_parser("critic")
-    c.add_argument("run", help="a result name, e.g. push-v3_d5_n0.3_seed100_D")
+    c.add_argument("run", help="a result name, e.g. push-v3_d5_n0.3_seed100_D (DSRL) or a best_of_n_lift one")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     {"run": run, "report": report, "critic": critic}[args.phase](args)

@@ -504,7 +504,8 @@ def finetune_stage(cfg, policy, seed: int, ckpt: Path, logger, demos=None) -> di
                           total_frames=-1, auto_register_policy_transforms=False)  # fmt: skip
     return finetune_dppo(
         DPPOLoss(actor, critic), collector, num_batches=max(1, math.ceil(budget / (int(f.frames_per_batch) * h))),
-        num_epochs=int(p.num_epochs), minibatch_size=int(p.minibatch_size), lr_actor=float(cfg.optim.lr) / 3,
+        num_epochs=int(p.num_epochs), minibatch_size=int(p.minibatch_size),
+        critic_warmup_batches=int(p.critic_warmup_batches), lr_actor=float(cfg.optim.lr) / 3,
         lr_critic=float(cfg.optim.lr), gamma=float(cfg.env.gamma),
         eval_env=make_base_env(cfg, cfg.eval.split, eval_seed),
         eval_every=max(1, budget // int(cfg.eval.points)), eval_episodes=int(cfg.eval.episodes), eval_seed=eval_seed,

@@ -294,6 +294,27 @@ def test_resume_reproduces_the_next_update_bit_exactly(tmp_path):
     assert resumed["history"][-1] == full["history"][-1]
 
 
+def test_critic_warmup_batches_train_the_critic_only():
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(2, 2, horizon=1, width=16, num_blocks=1, num_inference_steps=4)
+    actor = DiffusionChainActor(policy, finetune_steps=2)
+    critic = value_net(obs_dim=2)
+    loss = DPPOLoss(actor, critic, clip_epsilon=(0.05, 0.2))
+    actor0 = {k: v.clone() for k, v in actor.state_dict().items()}
+    critic0 = {k: v.clone() for k, v in critic.state_dict().items()}
+    collector = Collector(bandit_train_env(), actor, frames_per_batch=32, total_frames=-1,
+                          auto_register_policy_transforms=False)  # fmt: skip
+    out = finetune_dppo(loss, collector, num_batches=2, critic_warmup_batches=2, num_epochs=2, minibatch_size=16,
+                        gamma=0.9, progress=False)  # fmt: skip
+    assert out["updates"] == 8 and out["env_steps"] == 64  # warm-up batches count their env steps and updates
+    assert all(torch.equal(actor0[k], v) for k, v in actor.state_dict().items())
+    assert any(not torch.equal(critic0[k], v) for k, v in critic.state_dict().items())
+    collector = Collector(bandit_train_env(), actor, frames_per_batch=32, total_frames=-1,
+                          auto_register_policy_transforms=False)  # fmt: skip
+    finetune_dppo(loss, collector, num_batches=1, num_epochs=1, minibatch_size=16, gamma=0.9, progress=False)
+    assert any(not torch.equal(actor0[k], v) for k, v in actor.state_dict().items())  # after it, the actor learns
+
+
 def test_dppo_improves_a_weak_pretrained_policy():
     """Measured (seed 1, 200 held-out episodes): pretrained 0.09 -> 0.90 after 2048 env steps (8 batches of 256).
 

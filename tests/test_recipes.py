@@ -88,3 +88,17 @@ def test_sac_from_scratch_needs_no_demos(tmp_path):
     assert row["num_demos"] == 0 and not cache.exists()  # no demo, ensemble or pretraining stage ran
     assert [p["env_steps"] for p in row["curve"]][0] == 0 and row["curve"][-1]["env_steps"] >= 48
     assert len(row["curve"]) >= 3 and row["auc"] is not None
+
+
+def test_recipe_dppo_runs_with_critic_warmup(tmp_path):
+    """The recipe's DPPO stage end to end on a tiny config: points at 0 and at each crossing of the schedule."""
+    from recipes import metaworld as recipe
+
+    cfg = compose_cfg([*TINY, f"cache_dir={tmp_path / 'cache'}", f"run_dir={tmp_path / 'run'}", "pretrain.method=bc",
+                       "finetune.method=dppo", "finetune.env_steps=200", "finetune.dppo.minibatch_size=8",
+                       "finetune.dppo.finetune_steps=2"])  # fmt: skip
+    out = recipe.run(cfg)
+    curve = json.loads((tmp_path / "run" / "results.json").read_text())["runs"]["bc"]["0"]["curve"]
+    steps = [p["env_steps"] for p in curve]
+    assert steps[0] == 0 and steps == sorted(set(steps)) and steps[-1] >= 150, steps
+    assert {r["method"] for r in out["summary"]} == {"bc"}

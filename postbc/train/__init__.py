@@ -1,7 +1,7 @@
 """Small, reusable training loops that take built objects (no config)."""
 
 from postbc.train.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
-from postbc.train.finetune_best_of_n import finetune_best_of_n, make_best_of_n
+from postbc.train.finetune_best_of_n import best_of_n_loss, finetune_best_of_n, make_best_of_n
 from postbc.train.finetune_dppo import finetune_dppo
 from postbc.train.finetune_dsrl import DSRLUpdater, GaussianNoisePolicy, finetune_dsrl
 from postbc.train.pretrain import ema_decay, pretrain, warmup_cosine
@@ -9,6 +9,7 @@ from postbc.train.pretrain import ema_decay, pretrain, warmup_cosine
 __all__ = [
     "DSRLUpdater",
     "GaussianNoisePolicy",
+    "best_of_n_loss",
     "ema_decay",
     "finetune_best_of_n",
     "finetune_dppo",

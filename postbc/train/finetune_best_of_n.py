@@ -115,11 +115,18 @@ def make_best_of_n(
         >>> sum(p.numel() for p in loss.actor_network_params.values(True, True))  # no policy weights in the loss
         0
     """
-    stand_in = TensorDictModule(nn.Identity(), in_keys=[critic_observation_key], out_keys=["_iql_actor_unused"])
-    loss = IQLLoss(stand_in, qvalue, value, num_qvalue_nets=num_qvalue_nets, expectile=expectile)
+    loss = best_of_n_loss(qvalue, value, num_qvalue_nets=num_qvalue_nets, expectile=expectile,
+                          critic_observation_key=critic_observation_key)  # fmt: skip
     actor = BestOfNActor(policy, LossQEnsemble(loss, aggregate=aggregate), num_samples, action_steps=action_steps,
                          critic_observation_key=critic_observation_key)  # fmt: skip
     return actor, loss
+
+
+def best_of_n_loss(qvalue, value, *, num_qvalue_nets: int = 2, expectile: float = 0.7,
+                   critic_observation_key=keys.OBSERVATION) -> IQLLoss:  # fmt: skip
+    """The critic half of :func:`make_best_of_n`: ``IQLLoss`` with a parameter-free stand-in actor."""
+    stand_in = TensorDictModule(nn.Identity(), in_keys=[critic_observation_key], out_keys=["_iql_actor_unused"])
+    return IQLLoss(stand_in, qvalue, value, num_qvalue_nets=num_qvalue_nets, expectile=expectile)
 
 
 def _check_critic(actor, loss) -> None:

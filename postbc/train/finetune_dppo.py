@@ -61,6 +61,7 @@ def finetune_dppo(
     num_batches: int,
     num_epochs: int = 5,
     minibatch_size: int = 256,
+    critic_warmup_batches: int = 0,
     lr_actor: float = 1e-4,
     lr_critic: float = 1e-3,
     max_grad_norm: float | None = 1.0,
@@ -89,6 +90,9 @@ def finetune_dppo(
             (``total_frames=-1`` or at least ``num_batches`` batches).
         num_batches: collector batches (PPO iterations) of the whole run.
         num_epochs, minibatch_size: PPO passes over each batch and their minibatch size.
+        critic_warmup_batches: the first batches train the critic only (``loss_critic``; the actor and
+            its chain stay the pretrained policy), so the first policy update uses advantages from a
+            critic fit to the policy's returns (DPPO's ``n_critic_warmup_itr``). Their env steps count.
         lr_actor, lr_critic, max_grad_norm: Adam learning rates and gradient clipping (``None``: off).
         gamma, lmbda: GAE discount per base step (``gamma ** h`` per chunk) and lambda per decision;
             ``gamma`` must match the ExecuteChunk env's in-chunk discount.
@@ -111,8 +115,9 @@ def finetune_dppo(
         "mean_return"), "env_steps", "batches", "updates", "history" (per-batch means of the loss
         outputs), "wall_time_s", "env_steps_per_s", "updates_per_s", "resumed_from", "stopped".
     """
-    if num_batches < 1 or num_epochs < 1 or minibatch_size < 1:
-        raise ValueError("finetune_dppo: num_batches, num_epochs and minibatch_size must be >= 1")
+    if num_batches < 1 or num_epochs < 1 or minibatch_size < 1 or critic_warmup_batches < 0:
+        raise ValueError("finetune_dppo: num_batches, num_epochs and minibatch_size must be >= 1, "
+                         "critic_warmup_batches >= 0")  # fmt: skip
     actor, critic = loss.actor_network, loss.critic_network
     loss.make_value_estimator(ValueEstimators.GAE, gamma=gamma, lmbda=lmbda)
     if getattr(loss, "executed_steps_key", None) is None:  # stock ClipPPOLoss: set the chunk discount here
@@ -182,13 +187,16 @@ def finetune_dppo(
                 break
         else:
             batch, pending = pending, None
-        # ---- PPO epochs on the batch
+        # ---- PPO epochs on the batch (the critic alone during its warm-up)
+        warmup = state["batches"] < critic_warmup_batches
         sums: dict[str, float] = {}
         n, count = batch.shape[0], 0
         for _ in range(num_epochs):
             for idx in torch.randperm(n).split(minibatch_size):
                 out = loss(batch[idx])
-                total = out["loss_objective"] + out.get("loss_critic", 0.0)
+                if warmup and "loss_critic" not in out:
+                    raise ValueError("finetune_dppo: critic_warmup_batches needs a loss with a critic term")
+                total = out.get("loss_critic", 0.0) + (0.0 if warmup else out["loss_objective"])
                 optimizer.zero_grad(set_to_none=True)
                 total.backward()
                 if max_grad_norm is not None:

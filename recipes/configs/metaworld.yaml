@@ -75,8 +75,9 @@ finetune:
     time_limit: terminal             # DSRL-SAC and SAC from scratch: a 150-step cut ends the TD target (DSRL's code treats timeouts as terminal) and the actor/critics read the elapsed share of the episode; bootstrap: cuts bootstrap (config C's critic then drifted to Q +8.7 vs returns -7.5, uncorrelated)
   dppo:
     finetune_steps: 4                # K' last denoising steps finetuned
-    num_epochs: 5                    # PPO epochs per batch
-    minibatch_size: 256              # PPO minibatch (chunk transitions)
+    num_epochs: 10                   # PPO epochs per batch (irom-lab/dppo: update_epochs 10)
+    minibatch_size: 50               # PPO minibatch (chunk transitions): 10 x 5 = 50 gradient steps per 250-decision batch, 200 per 1k decisions
+    critic_warmup_batches: 2         # the first batches train V only, so the first policy update sees a fitted critic (irom-lab/dppo: n_critic_warmup_itr 2)
     critic_width: 256                # V(s) width (2 hidden layers)
 
 replay_buffer:
