@@ -100,8 +100,11 @@ def as_list(x) -> list:
 
 
 def check_config(cfg) -> None:
-    """Validate the switches up front, listing the allowed values."""
+    """Validate the config up front (switches, lists, ranges), every message naming its key."""
+    _check_numbers(cfg)
     methods = as_list(cfg.pretrain.method)
+    if not methods:
+        raise ValueError("pretrain.method: empty list; give at least one of " + str(PRETRAIN_METHODS))
     for m in methods:
         if m not in PRETRAIN_METHODS:
             raise ValueError(f"pretrain.method: {m!r} is not one of {PRETRAIN_METHODS}")
@@ -124,6 +127,35 @@ def check_config(cfg) -> None:
     if cfg.finetune.dsrl.time_limit == "terminal" and cfg.env.max_episode_steps >= MW_EPISODE_LIMIT:
         raise ValueError(f"finetune.dsrl.time_limit=terminal needs the recipe's step counter, i.e. "
                          f"env.max_episode_steps < {MW_EPISODE_LIMIT}; got {cfg.env.max_episode_steps}")  # fmt: skip
+
+
+def _check_numbers(cfg) -> None:
+    """Types and ranges of the numeric settings and the seed list, before any stage runs."""
+    seeds = cfg.seeds
+    if not OmegaConf.is_list(seeds) or len(seeds) == 0:
+        raise ValueError(f"seeds: need a non-empty list of integers, got {seeds!r}")
+    for s in seeds:
+        if not isinstance(s, int) or isinstance(s, bool) or s < 0:
+            raise ValueError(f"seeds: every seed must be an integer >= 0, got {s!r}")
+    positive_ints = ["demos.num", "eval.episodes", "eval.points", "posterior.steps", "posterior.num_members",
+                     "pretrain.steps", "policy.horizon", "policy.action_steps", "replay_buffer.batch_size",
+                     "replay_buffer.size", "env.max_episode_steps", "finetune.frames_per_batch"]  # fmt: skip
+    for key in positive_ints:
+        value = OmegaConf.select(cfg, key)
+        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            raise ValueError(f"{key}: need an integer >= 1, got {value!r}")
+    if not isinstance(cfg.finetune.env_steps, int) or cfg.finetune.env_steps < 0:
+        raise ValueError(f"finetune.env_steps: need an integer >= 0 (0: no finetuning), got {cfg.finetune.env_steps!r}")
+    finite_nonneg = ["posterior.alpha", "pretrain.sigma", "demos.noise_std", "optim.lr"]
+    for key in finite_nonneg:
+        value = OmegaConf.select(cfg, key)
+        if value is not None and not (isinstance(value, (int, float)) and 0 <= value < float("inf")):
+            raise ValueError(f"{key}: need a finite number >= 0, got {value!r}")
+    if not cfg.optim.lr > 0:
+        raise ValueError(f"optim.lr: need a learning rate > 0, got {cfg.optim.lr!r}")
+    if cfg.policy.action_steps > cfg.policy.horizon:
+        raise ValueError(f"policy.action_steps ({cfg.policy.action_steps}) must be <= policy.horizon "
+                         f"({cfg.policy.horizon}): a chunk cannot execute more actions than it holds")  # fmt: skip
 
 
 # ------------------------------------------------------------------------------ envs

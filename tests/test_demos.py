@@ -4,6 +4,7 @@ import json
 
 import pytest
 import torch
+from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torchrl.envs import StepCounter, TransformedEnv
 
@@ -46,6 +47,14 @@ def test_only_success_gives_up_with_a_clear_error():
     env = TransformedEnv(CountingEnv(terminate_at=2), StepCounter())
     with pytest.raises(RuntimeError, match="successful episodes"):
         collect_demos(env, constant_policy(1.0), 2, only_success=True, max_attempts=3, progress=False)
+
+
+def make_demos(seed: int):
+    """Random demos of 3 episodes; ``seed`` changes their values and their length."""
+    g = torch.Generator().manual_seed(seed)
+    n = 12 + 3 * seed
+    return TensorDict(observation=torch.randn(n, 3, generator=g), action=torch.randn(n, 2, generator=g),
+                      episode=torch.arange(n) * 3 // n, batch_size=[n])  # fmt: skip
 
 
 @pytest.fixture
@@ -124,3 +133,58 @@ def test_newer_version_is_refused(saved):
     (path / "header.json").write_text(json.dumps(header))
     with pytest.raises(DemoFileError, match="version 99"):
         load_demos(path)
+
+
+def test_concurrent_writers_and_a_reader_never_see_half_a_demo_set(tmp_path):
+    """Two writers replace the same set 25 times each while a reader loads it 100 times: every load
+    is one of the two sets exactly, no writer crashes, and no aside or staging directory is left."""
+    import threading
+
+    sets = [make_demos(seed) for seed in (1, 2)]
+    path = tmp_path / "demos"
+    save_demos(sets[0], path)
+    errors: list[BaseException] = []
+
+    def writer(which):
+        try:
+            for _ in range(25):
+                save_demos(sets[which], path, overwrite=True)
+        except BaseException as err:  # noqa: BLE001 - reported below
+            errors.append(err)
+
+    threads = [threading.Thread(target=writer, args=(i,)) for i in (0, 1)]
+    for t in threads:
+        t.start()
+    loads = 0
+    for _ in range(100):
+        loaded = load_demos(path, retries=50).clone()
+        assert any(loaded.shape == d.shape and bool((loaded == d).all()) for d in sets)
+        loads += 1
+    for t in threads:
+        t.join()
+    assert not errors, errors
+    assert loads == 100 and sorted(p.name for p in tmp_path.iterdir()) == ["demos"]
+
+
+def test_save_refuses_to_replace_what_is_not_a_demo_set_and_non_finite_demos(tmp_path):
+    precious = tmp_path / "precious"
+    precious.mkdir()
+    (precious / "notes.txt").write_text("mine")
+    with pytest.raises(FileExistsError, match="not a postbc demo set"):
+        save_demos(make_demos(0), precious, overwrite=True)
+    assert (precious / "notes.txt").read_text() == "mine"
+    bad = make_demos(0)
+    bad["observation"][3, 1] = float("nan")
+    with pytest.raises(ValueError, match="'observation' holds non-finite values \\(first at row 3\\)"):
+        save_demos(bad, tmp_path / "bad")
+    assert not (tmp_path / "bad").exists()
+
+
+def test_load_detects_a_same_size_corruption_by_checksum(tmp_path):
+    path = save_demos(make_demos(0), tmp_path / "demos")
+    file = path / "data" / "action.memmap"
+    raw = bytearray(file.read_bytes())
+    raw[5] ^= 0x01  # one flipped bit, same size
+    file.write_bytes(bytes(raw))
+    with pytest.raises(DemoFileError, match="action.memmap: checksum mismatch for key 'action'"):
+        load_demos(path, retries=0)

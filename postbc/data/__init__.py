@@ -2,12 +2,21 @@
 
 from postbc.data.buffers import chunk_demos, chunk_transitions, demo_buffer, episode_ends, offline_to_online_buffer
 from postbc.data.chunks import flatten_chunk, flatten_pad_mask, unflatten_chunk
-from postbc.data.demos import DemoFileError, collect_demos, demo_summary, load_demos, read_header, save_demos
+from postbc.data.demos import (
+    DemoFileError,
+    check_finite,
+    collect_demos,
+    demo_summary,
+    load_demos,
+    read_header,
+    save_demos,
+)
 from postbc.data.normalizer import Normalizer
 
 __all__ = [
     "DemoFileError",
     "Normalizer",
+    "check_finite",
     "chunk_demos",
     "chunk_transitions",
     "collect_demos",

@@ -163,6 +163,11 @@ def demo_buffer(
         >>> batch["action"].shape, batch["action_is_pad"].shape
         (torch.Size([6, 4, 2]), torch.Size([6, 4]))
     """
+    if batch_size < 1:
+        raise ValueError(f"demo_buffer: batch_size must be >= 1, got {batch_size}")
+    from postbc.data.demos import check_finite
+
+    check_finite(demos.select(keys.OBSERVATION, keys.ACTION, strict=False), "demo_buffer")
     rows = chunk_demos(demos, horizon, obs_history=obs_history)
     generator = None if seed is None else torch.Generator().manual_seed(seed)
     buffer = TensorDictReplayBuffer(

@@ -11,15 +11,20 @@ On disk a demo set is a directory::
       data/            the TensorDict, memory-mapped (tensordict's memmap layout)
 
 :func:`load_demos` checks the directory against its header before touching the data, so a missing,
-truncated or foreign file fails with an error that names it.
+truncated, corrupted (per-file checksums) or foreign file fails with an error that names it. Neither
+function lets a non-finite value through, and :func:`save_demos` replaces only a postbc demo set,
+by renames that a concurrent reader survives (it retries) and a concurrent writer too (last one wins).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
 import tempfile
+import time
+import uuid
 from pathlib import Path
 from typing import Any
 
@@ -38,7 +43,27 @@ _DATA = "data"
 
 
 class DemoFileError(ValueError):
-    """A demo directory is missing, truncated, or not a postbc demo set."""
+    """A demo directory is missing, truncated, corrupted, or not a postbc demo set."""
+
+
+def check_finite(data: TensorDictBase, where: str) -> None:
+    """Raise ``ValueError`` naming the first key (and row) of ``data`` that holds a NaN or an infinity.
+
+    >>> bad = TensorDict(action=torch.tensor([[0.0], [float("nan")]]), batch_size=[2])
+    >>> check_finite(bad, "demos")  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    ValueError: demos: 'action' holds non-finite values (first at row 1); ...
+    """
+    for key, value in data.items(include_nested=True, leaves_only=True):
+        if torch.is_tensor(value) and value.is_floating_point():
+            bad = ~torch.isfinite(value)
+            if bad.any():
+                row = int(bad.reshape(bad.shape[0], -1).any(-1).nonzero()[0, 0]) if bad.ndim else 0
+                raise ValueError(
+                    f"{where}: {key!r} holds non-finite values (first at row {row}); "
+                    "NaN/inf actions or observations cannot be learned from"
+                )
 
 
 def collect_demos(
@@ -94,6 +119,7 @@ def collect_demos(
                 )
             attempts += 1
             rollout = env.rollout(max_steps, policy, break_when_any_done=True)
+            check_finite(rollout, f"collect_demos, episode attempt {attempts}")
             if only_success and not _episode_success(rollout):
                 continue
             n = rollout.shape[0]
@@ -175,9 +201,13 @@ def save_demos(
     path = Path(path)
     if demos.batch_dims != 1 or keys.EPISODE not in demos.keys():
         raise ValueError("save_demos expects one flat TensorDict [N] with an 'episode' column")
-    if path.exists():
+    if demos.shape[0] == 0:
+        raise ValueError(f"save_demos: the demos to write to {path} have no rows")
+    check_finite(demos, f"save_demos({path})")
+    if path.exists() or path.is_symlink():
         if not overwrite:
             raise FileExistsError(f"{path} already exists; pass overwrite=True to replace it")
+        _check_replaceable(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     header = {
         "format": FORMAT,
@@ -185,25 +215,66 @@ def save_demos(
         **demo_summary(demos),
         "keys": _schema(demos),
         "metadata": metadata or {},
+        "write_id": uuid.uuid4().hex,  # a reader that sees another id after loading was raced by a writer
     }
     json.dumps(header)  # fail before writing anything if the metadata is not serialisable
     staging = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
     try:
         demos.memmap(staging / _DATA)
+        header["checksums"] = {name: _checksum(staging / _DATA / f"{name}.memmap") for name in header["keys"]}
         with open(staging / _HEADER, "w") as f:
             json.dump(header, f, indent=1)
-        if path.exists():
-            old = path.with_name(f".{path.name}.old")
-            shutil.rmtree(old, ignore_errors=True)
-            os.replace(path, old)
-            os.replace(staging, path)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(staging, path)
+        _swap_into_place(staging, path)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
     return path
+
+
+def _check_replaceable(path: Path, attempts: int = 10) -> None:
+    """Refuse to replace anything but a postbc demo set (a concurrent writer may be mid-swap: retry)."""
+    for _ in range(attempts):
+        try:
+            read_header(path)
+            return
+        except DemoFileError as err:
+            if not path.exists():
+                return  # moved aside by a concurrent writer: nothing of the user's is at path
+            last = err
+            time.sleep(0.01)
+    raise FileExistsError(f"{path} is not a postbc demo set ({last}); refusing to replace it")
+
+
+def _checksum(file: Path) -> str:
+    return hashlib.blake2b(file.read_bytes(), digest_size=16).hexdigest()
+
+
+def _swap_into_place(staging: Path, path: Path, attempts: int = 20) -> None:
+    """Rename ``staging`` to ``path``, moving a previous set aside first (each writer its own aside name).
+
+    A reader may find ``path`` missing for the instant between the two renames (``load_demos``
+    retries); a concurrent writer's rename may land in between, in which case this one moves it aside
+    too and tries again: the last writer wins and nobody crashes.
+    """
+    asides = []
+    try:
+        for _ in range(attempts):
+            if path.exists():
+                aside = path.with_name(f".{path.name}.old-{uuid.uuid4().hex[:8]}")
+                try:
+                    os.replace(path, aside)
+                    asides.append(aside)
+                except FileNotFoundError:  # another writer moved it first
+                    pass
+            try:
+                os.rename(staging, path)
+                return
+            except OSError:  # another writer's set landed at path in between
+                continue
+        raise OSError(f"save_demos: could not move the new demo set into {path} after {attempts} attempts")
+    finally:
+        for aside in asides:
+            shutil.rmtree(aside, ignore_errors=True)
 
 
 def read_header(path: str | os.PathLike) -> dict[str, Any]:
@@ -216,13 +287,22 @@ def read_header(path: str | os.PathLike) -> dict[str, Any]:
         raise DemoFileError(f"{header_file}: missing header; {path} is not a postbc demo set")
     try:
         header = json.loads(header_file.read_text())
-    except json.JSONDecodeError as err:
+    except FileNotFoundError as err:
+        raise DemoFileError(f"{header_file}: missing header; {path} is not a postbc demo set") from err
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise DemoFileError(f"{header_file}: not valid JSON ({err})") from err
     if not isinstance(header, dict) or header.get("format") != FORMAT:
         raise DemoFileError(
             f"{header_file}: format is {header.get('format') if isinstance(header, dict) else None!r}, "
             f"expected {FORMAT!r}"
         )
+    schema = header.get("keys")
+    if not isinstance(schema, dict) or not schema:
+        raise DemoFileError(f"{header_file}: no 'keys' schema (a dict of key -> shape and dtype)")
+    for name, info in schema.items():
+        dtype = info.get("dtype") if isinstance(info, dict) else None
+        if not isinstance(getattr(torch, str(dtype), None), torch.dtype) or not isinstance(info.get("shape"), list):
+            raise DemoFileError(f"{header_file}: key {name!r} has no valid shape/dtype ({info!r})")
     if header.get("version") != VERSION:
         raise DemoFileError(
             f"{header_file}: version {header.get('version')!r}, this postbc reads version {VERSION}"
@@ -230,27 +310,46 @@ def read_header(path: str | os.PathLike) -> dict[str, Any]:
     return header
 
 
-def load_demos(path: str | os.PathLike) -> TensorDict:
+def load_demos(path: str | os.PathLike, *, retries: int = 3) -> TensorDict:
     """Load a demo directory written by :func:`save_demos`, memory-mapped (nothing is copied).
 
     Every data file is checked against the header first: a missing file, a file whose size does not
-    match its declared shape and dtype (truncated), or a schema change raises :class:`DemoFileError`
-    naming the file.
+    match its declared shape and dtype (truncated), a checksum mismatch (corrupted; sets written
+    before checksums existed skip this check), a schema change or a non-finite value raises
+    :class:`DemoFileError` naming the file. ``retries`` re-reads (20 ms apart) ride out a concurrent
+    :func:`save_demos` replacing the set.
     """
-    path = Path(path)
+    for attempt in range(retries + 1):
+        try:
+            return _load_once(Path(path))
+        except DemoFileError:
+            if attempt == retries:
+                raise
+            time.sleep(0.02)
+    raise AssertionError("unreachable")
+
+
+def _check_data_file(file: Path, name: str, info: dict, checksum: str | None) -> None:
+    dtype = getattr(torch, info["dtype"])
+    expected = int(np.prod(info["shape"])) * torch.empty((), dtype=dtype).element_size()
+    actual = file.stat().st_size
+    if actual != expected:
+        raise DemoFileError(
+            f"{file}: {actual} bytes, expected {expected} for shape {info['shape']} {info['dtype']} (truncated?)"
+        )
+    if checksum is not None and _checksum(file) != checksum:
+        raise DemoFileError(f"{file}: checksum mismatch for key {name!r} (the file was modified or corrupted)")
+
+
+def _load_once(path: Path) -> TensorDict:
     header = read_header(path)
     data_dir = path / _DATA
     for name, info in header["keys"].items():
         file = data_dir / f"{name}.memmap"
-        if not file.is_file():
-            raise DemoFileError(f"{file}: missing data file for key {name!r}")
-        dtype = getattr(torch, info["dtype"])
-        expected = int(np.prod(info["shape"])) * torch.empty((), dtype=dtype).element_size()
-        actual = file.stat().st_size
-        if actual != expected:
-            raise DemoFileError(
-                f"{file}: {actual} bytes, expected {expected} for shape {info['shape']} {info['dtype']} (truncated?)"
-            )
+        try:
+            _check_data_file(file, name, info, header.get("checksums", {}).get(name))
+        except FileNotFoundError as err:  # also when a concurrent writer moves the set away mid-check
+            raise DemoFileError(f"{file}: missing data file for key {name!r}") from err
     try:
         demos = TensorDict.load_memmap(data_dir)
     except Exception as err:  # tensordict raises several types on a damaged layout
@@ -261,4 +360,10 @@ def load_demos(path: str | os.PathLike) -> TensorDict:
             k for k in set(schema) | set(header["keys"]) if schema.get(k) != header["keys"].get(k)
         )
         raise DemoFileError(f"{data_dir}: keys/shapes differ from {path / _HEADER} for {differ}")
+    try:
+        check_finite(demos, str(data_dir))
+    except ValueError as err:
+        raise DemoFileError(str(err)) from err
+    if header.get("write_id") is not None and read_header(path).get("write_id") != header["write_id"]:
+        raise DemoFileError(f"{path}: replaced by another writer while being read")
     return demos

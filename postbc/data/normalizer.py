@@ -112,6 +112,11 @@ class Normalizer(nn.Module):
         for key in (obs_key, action_key):
             if key not in demos.keys(include_nested=True):
                 raise KeyError(f"Normalizer.fit: demos have no key {key!r}; keys are {list(demos.keys())}")
+        from postbc.data.demos import check_finite
+
+        check_finite(demos.select(obs_key, action_key), "Normalizer.fit")
+        if demos.batch_size.numel() == 0:
+            raise ValueError("Normalizer.fit: the demos have no rows")
         obs = demos.get(obs_key).float()
         obs = obs.reshape(-1, obs.shape[-1])  # (N, D_obs)
         act = demos.get(action_key).float()

@@ -30,8 +30,8 @@ class _NoisyExpert(TensorDictModuleBase):
 
     def __init__(self, noise_std: float, seed: int):
         super().__init__()
-        if noise_std < 0:
-            raise ValueError(f"noise_std must be >= 0, got {noise_std}")
+        if not 0 <= noise_std < float("inf"):  # also rejects NaN
+            raise ValueError(f"noise_std must be a finite number >= 0, got {noise_std}")
         self.noise_std = float(noise_std)
         self.generator = torch.Generator().manual_seed(seed)
 

@@ -37,6 +37,7 @@ from tqdm.auto import tqdm
 from postbc import keys
 from postbc.data.buffers import chunk_demos
 from postbc.data.chunks import flatten_chunk, flatten_pad_mask, unflatten_chunk
+from postbc.data.demos import check_finite
 from postbc.data.normalizer import Normalizer
 
 logger = logging.getLogger(__name__)
@@ -411,6 +412,11 @@ class PosteriorEnsemble(TensorDictModuleBase):
         """
         if bootstrap not in BOOTSTRAPS:
             raise ValueError(f"bootstrap must be one of {BOOTSTRAPS}, got {bootstrap!r}")
+        if steps < 1 or batch_size < 1 or not lr > 0:
+            raise ValueError(
+                f"PosteriorEnsemble.fit: steps, batch_size and lr must be > 0, got {steps}, {batch_size}, {lr}"
+            )
+        check_finite(demos.select(keys.OBSERVATION, keys.ACTION, strict=False), "PosteriorEnsemble.fit")
         gen = torch.Generator().manual_seed(int(seed))
         self.net.reset_parameters(gen)
         device = self.net.weights[0].device
@@ -427,7 +433,7 @@ class PosteriorEnsemble(TensorDictModuleBase):
         optim = torch.optim.Adam(self.net.parameters(), lr=lr, fused=True)  # one fused kernel for all K
         self.train()
         bar = tqdm(range(steps), desc="ensemble fit", disable=not progress, leave=False)
-        for _ in bar:
+        for step in bar:
             pos = (torch.rand(k, batch_size, generator=gen).to(device) * lengths.unsqueeze(1)).long()  # (K, B)
             idx = rows.gather(1, pos)  # (K, B)
             y = target[idx]  # (K, B, D)
@@ -443,6 +449,10 @@ class PosteriorEnsemble(TensorDictModuleBase):
                 err = (out - y).square()
             loss_per_member = (err * mask).sum((1, 2)) / mask.sum((1, 2)).clamp_min(1.0)  # (K,)
             loss = loss_per_member.sum()
+            if not torch.isfinite(loss):
+                raise FloatingPointError(
+                    f"PosteriorEnsemble.fit: non-finite loss at step {step} (members {loss_per_member.tolist()})"
+                )
             optim.zero_grad(set_to_none=True)
             loss.backward()
             optim.step()

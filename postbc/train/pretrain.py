@@ -192,6 +192,12 @@ def pretrain(
         optimizer.zero_grad(set_to_none=True)
         total.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(params, grad_clip if grad_clip is not None else float("inf"))
+        if not (torch.isfinite(total) and torch.isfinite(grad_norm)):  # stop before the weights are touched
+            raise FloatingPointError(
+                f"pretrain: non-finite loss or gradient at step {step} ({_scalar_losses(out)}, grad norm "
+                f"{float(grad_norm)}); the weights are those of step {step - 1}"
+                + (f", the last checkpoint {checkpoint} is kept" if checkpoint is not None else "")
+            )
         optimizer.step()
         scheduler.step()
         if ema_model is not None:

@@ -1,0 +1,190 @@
+"""Bad inputs give clear errors that name the key, file, step or setting at fault, and lose nothing.
+
+One table: each case builds a bad input the way a user would and states the exception type and a
+pattern its message must contain (the thing at fault). ``CASES`` is the table the reliability notes
+are generated from (``python -m tests.test_bad_inputs``).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from postbc.data import Normalizer, demo_buffer, load_demos, save_demos
+from postbc.data.demos import DemoFileError, collect_demos
+from postbc.envs.experts import make_expert
+from postbc.posterior import PosteriorEnsemble
+from postbc.train import pretrain
+
+
+def demos(n: int = 12, *, nan_at: tuple[str, int] | None = None) -> TensorDict:
+    g = torch.Generator().manual_seed(0)
+    td = TensorDict(observation=torch.randn(n, 3, generator=g), action=torch.rand(n, 2, generator=g) * 2 - 1,
+                    episode=torch.arange(n) * 3 // max(n, 1), batch_size=[n])  # fmt: skip
+    if nan_at is not None:
+        key, row = nan_at
+        td[key][row, 0] = float("nan")
+    return td
+
+
+def saved(tmp: Path) -> Path:
+    return save_demos(demos(), tmp / "demos")
+
+
+def edit_header(tmp: Path, edit: Callable[[dict], None]) -> Path:
+    path = saved(tmp)
+    header = json.loads((path / "header.json").read_text())
+    edit(header)
+    (path / "header.json").write_text(json.dumps(header))
+    return path
+
+
+def garble_header(tmp: Path) -> Path:
+    path = saved(tmp)
+    (path / "header.json").write_bytes(b"\xff\xfe\x00")
+    return path
+
+
+def user_directory(tmp: Path) -> Path:
+    mine = tmp / "mine"
+    mine.mkdir()
+    (mine / "f.txt").write_text("x")
+    return mine
+
+
+def flip_a_bit(tmp: Path) -> Path:
+    path = saved(tmp)
+    file = path / "data" / "observation.memmap"
+    raw = bytearray(file.read_bytes())
+    raw[7] ^= 0x10
+    file.write_bytes(bytes(raw))
+    return path
+
+
+class NaNLoss(nn.Module):
+    """A loss whose output turns NaN at its third call (a diverging run)."""
+
+    def __init__(self):
+        super().__init__()
+        self.w = nn.Parameter(torch.ones(1))
+        self.calls = 0
+
+    def forward(self, batch):
+        self.calls += 1
+        scale = float("nan") if self.calls >= 3 else 1.0
+        return {"loss_fit": (self.w * scale - batch["action"].mean()).square().sum()}
+
+
+def nan_policy():
+    from tensordict.nn import TensorDictModule
+
+    return TensorDictModule(lambda obs: obs[..., :1] * float("nan"), in_keys=["observation"], out_keys=["action"])
+
+
+def counting_env():
+    from torchrl.envs import StepCounter, TransformedEnv
+
+    from tests.toy_envs import CountingEnv
+
+    return TransformedEnv(CountingEnv(terminate_at=4), StepCounter())
+
+
+@dataclass(frozen=True)
+class Case:
+    id: str
+    run: Callable[[Path], object]
+    error: type[BaseException]
+    names: str  # a regex the message must contain: the key, file, step or setting at fault
+    before: str  # what happened before the fix (for the reliability notes)
+
+
+CASES = [
+    Case("save_demos: NaN observation", lambda t: save_demos(demos(nan_at=("observation", 4)), t / "d"),
+         ValueError, r"'observation' holds non-finite values \(first at row 4\)", "silently saved"),
+    Case("save_demos: zero rows", lambda t: save_demos(demos(0), t / "d"), ValueError, r"no rows", "raw error"),
+    Case("save_demos: overwrite a user directory", lambda t: save_demos(demos(), user_directory(t), overwrite=True),
+         FileExistsError, r"mine is not a postbc demo set", "deleted the directory"),
+    Case("load_demos: binary header", lambda t: load_demos(garble_header(t), retries=0), DemoFileError,
+         r"header.json: not valid JSON", "raw UnicodeDecodeError"),
+    Case("load_demos: header without keys", lambda t: load_demos(edit_header(t, lambda h: h.pop("keys")), retries=0),
+         DemoFileError, r"header.json: no 'keys' schema", "raw KeyError"),
+    Case("load_demos: header with a bad dtype",
+         lambda t: load_demos(edit_header(t, lambda h: h["keys"]["action"].update(dtype="float99")), retries=0),
+         DemoFileError, r"key 'action' has no valid shape/dtype", "raw AttributeError"),
+    Case("load_demos: same-size bit flip", lambda t: load_demos(flip_a_bit(t), retries=0), DemoFileError,
+         r"observation.memmap: checksum mismatch for key 'observation'", "loaded a NaN or a wrong value"),
+    Case("collect_demos: NaN actions", lambda t: collect_demos(counting_env(), nan_policy(), 1, progress=False),
+         ValueError, r"collect_demos, episode attempt 1: 'action' holds non-finite", "silently collected"),
+    Case("Normalizer.fit: NaN action", lambda t: Normalizer.fit(demos(nan_at=("action", 2))), ValueError,
+         r"Normalizer.fit: 'action' holds non-finite values \(first at row 2\)", "NaN centre and scale"),
+    Case("Normalizer.fit: zero rows", lambda t: Normalizer.fit(demos(0)), ValueError, r"Normalizer.fit: .*no rows",
+         "raw error"),
+    Case("demo_buffer: NaN observation", lambda t: demo_buffer(demos(nan_at=("observation", 0)), batch_size=4),
+         ValueError, r"demo_buffer: 'observation' holds non-finite", "silently sampled NaN"),
+    Case("demo_buffer: batch_size 0", lambda t: demo_buffer(demos(), batch_size=0), ValueError,
+         r"demo_buffer: batch_size must be >= 1", "raw error at sample time"),
+    Case("PosteriorEnsemble.fit: NaN action",
+         lambda t: PosteriorEnsemble(3, 2, num_members=2).fit(demos(nan_at=("action", 5)), steps=2, progress=False),
+         ValueError, r"PosteriorEnsemble.fit: 'action' holds non-finite", "every parameter NaN"),
+    Case("PosteriorEnsemble.fit: steps -5",
+         lambda t: PosteriorEnsemble(3, 2, num_members=2).fit(demos(), steps=-5, progress=False), ValueError,
+         r"steps, batch_size and lr must be > 0, got -5", "UnboundLocalError"),
+    Case("pretrain: loss turns NaN",
+         lambda t: pretrain(NaNLoss(), demo_buffer(demos(), batch_size=4), steps=5, progress=False),
+         FloatingPointError, r"non-finite loss or gradient at step 2", "returned normally with NaN weights"),
+    Case("make_expert: noise_std NaN", lambda t: make_expert("metaworld/push-v3", noise_std=float("nan"), seed=0),
+         ValueError, r"noise_std must be a finite number >= 0, got nan", "added no noise"),
+    *[Case(f"recipe config: {override}", lambda t, o=override: recipe_config(o), ValueError, names, before)
+      for override, names, before in [
+          ("eval.episodes=0", r"eval.episodes: need an integer >= 1, got 0", "ZeroDivisionError after pretraining"),
+          ("eval.points=0", r"eval.points: need an integer >= 1", "ZeroDivisionError after pretraining"),
+          ("posterior.steps=-5", r"posterior.steps: need an integer >= 1, got -5", "UnboundLocalError"),
+          ("finetune.env_steps=-64", r"finetune.env_steps: need an integer >= 0", "exit 0, nothing done"),
+          ("seeds=[]", r"seeds: need a non-empty list", "exit 0, nothing done"),
+          ("seeds=[abc]", r"seeds: every seed must be an integer >= 0, got 'abc'", "error not naming seed"),
+          ("pretrain.method=[]", r"pretrain.method: empty list", "exit 0, nothing done"),
+          ("posterior.alpha=nan", r"posterior.alpha: need a finite number >= 0, got nan", "NaN policy cached as done"),
+          ("pretrain.sigma=-0.1", r"pretrain.sigma: need a finite number >= 0", "silently trained"),
+          ("policy.action_steps=8", r"policy.action_steps \(8\) must be <= policy.horizon", "caught after pretraining"),
+      ]],
+]  # fmt: skip
+
+
+def recipe_config(override: str):
+    from recipes import metaworld as recipe
+    from tests.test_recipes import compose_cfg
+
+    return recipe.check_config(compose_cfg([override]))
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
+def test_bad_input_is_named(case: Case, tmp_path: Path):
+    with pytest.raises(case.error, match=case.names):
+        case.run(tmp_path)
+
+
+def test_a_refused_overwrite_keeps_the_users_files(tmp_path: Path):
+    mine = user_directory(tmp_path)
+    with pytest.raises(FileExistsError):
+        save_demos(demos(), mine, overwrite=True)
+    assert (mine / "f.txt").read_text() == "x" and sorted(p.name for p in tmp_path.iterdir()) == ["mine"]
+
+
+def test_a_diverging_pretraining_keeps_finite_weights(tmp_path: Path):
+    loss = NaNLoss()
+    with pytest.raises(FloatingPointError):
+        pretrain(loss, demo_buffer(demos(), batch_size=4), steps=5, progress=False)
+    assert torch.isfinite(loss.w).all()
+
+
+if __name__ == "__main__":  # the case table of the reliability notes
+    print("| case | before | after |\n|---|---|---|")
+    for c in CASES:
+        print(f"| {c.id} | {c.before} | {c.error.__name__} naming `{c.names}` |")
