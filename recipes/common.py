@@ -98,17 +98,55 @@ def git_commit(repo: str | os.PathLike | None = None) -> str:
         return "unknown"
 
 
+RESUME_IGNORED = ("resume", "resume_force", "progress", "threads")  # settings a resume may change
+
+
+def config_diff(old_yaml: str, new_yaml: str, ignore: Sequence[str] = RESUME_IGNORED) -> list[str]:
+    r"""``"key: old -> new"`` for every dotted key whose value differs between two resolved configs.
+
+    >>> config_diff("a: 1\nb: {c: 2}\nprogress: true", "a: 1\nb: {c: 3}\nprogress: false")
+    ['b.c: 2 -> 3']
+    """
+    import yaml
+
+    def flat(tree, prefix=""):
+        if isinstance(tree, dict):
+            out = {}
+            for k, v in tree.items():
+                out.update(flat(v, f"{prefix}{k}."))
+            return out
+        return {prefix[:-1]: tree}
+
+    old, new = flat(yaml.safe_load(old_yaml) or {}), flat(yaml.safe_load(new_yaml) or {})
+    missing = object()
+    return [f"{k}: {old.get(k, '<absent>')} -> {new.get(k, '<absent>')}" for k in sorted(set(old) | set(new))
+            if k not in ignore and old.get(k, missing) != new.get(k, missing)]  # fmt: skip
+
+
 def make_run_dir(
-    root: str | os.PathLike, *, config_yaml: str, seeds: Sequence[int], resume: bool, extra: Mapping | None = None
+    root: str | os.PathLike,
+    *,
+    config_yaml: str,
+    seeds: Sequence[int],
+    resume: bool,
+    extra: Mapping | None = None,
+    force: bool = False,
 ) -> Path:
     """Create (or, with ``resume``, reuse) ``root`` and record ``config.yaml``, ``commit.txt``, ``seeds.json``.
 
-    Raises FileExistsError if ``root`` already holds a ``results.json`` or ``config.yaml`` and ``resume`` is False
-    (a finished or started run is never silently overwritten).
+    Raises FileExistsError if ``root`` already holds a ``config.yaml`` and ``resume`` is False (a finished or
+    started run is never silently overwritten), and ValueError, listing the differences, if ``resume`` is True
+    but the run's stored config differs from ``config_yaml`` (its results would mix two configs) unless
+    ``force``. Either refusal leaves ``root`` untouched.
     """
     root = Path(root)
     if not resume and (root / "config.yaml").exists():
         raise FileExistsError(f"{root} already holds a run; pass resume=true or choose another run_dir")
+    if resume and (root / "config.yaml").exists() and not force:
+        diff = config_diff((root / "config.yaml").read_text(), config_yaml)
+        if diff:
+            raise ValueError(f"{root}: resume=true, but the config differs from the run's config.yaml:\n  "
+                             + "\n  ".join(diff) + "\npass resume_force=true to continue anyway")  # fmt: skip
     root.mkdir(parents=True, exist_ok=True)
     atomic_write_text(root / "config.yaml", config_yaml)
     atomic_write_text(root / "commit.txt", git_commit() + "\n")

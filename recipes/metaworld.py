@@ -592,7 +592,8 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     torch.set_num_threads(int(cfg.threads))
     methods, seeds = as_list(cfg.pretrain.method), [int(s) for s in as_list(cfg.seeds)]
     run_dir = make_run_dir(cfg.run_dir, config_yaml=OmegaConf.to_yaml(cfg, resolve=True), seeds=seeds,
-                           resume=bool(cfg.resume), extra={"methods": methods})  # fmt: skip
+                           resume=bool(cfg.resume), extra={"methods": methods},
+                           force=bool(cfg.resume_force))  # fmt: skip
     cache = StageCache(cfg.cache_dir)
     results_path = run_dir / "results.json"
     results = {

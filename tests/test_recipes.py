@@ -74,6 +74,10 @@ def test_recipe_runs_caches_stages_and_validates(tmp_path):
     assert out2["runs"]["bc"]["0"]["pretrained_success"] == out["runs"]["bc"]["0"]["pretrained_success"]
     with pytest.raises(FileExistsError):
         recipe.run(compose_cfg([*base, f"run_dir={run_dir}"]))
+    before = {p.name: p.read_bytes() for p in run_dir.iterdir() if p.is_file()}
+    with pytest.raises(ValueError, match=r"pretrain.steps: 30 -> 40\n.*resume_force=true"):
+        recipe.run(compose_cfg([*base, f"run_dir={run_dir}", "resume=true", "pretrain.steps=40"]))
+    assert {p.name: p.read_bytes() for p in run_dir.iterdir() if p.is_file()} == before  # refused: untouched
 
 
 def test_sac_from_scratch_needs_no_demos(tmp_path):

@@ -3,6 +3,7 @@
 run_dir: runs/metaworld/${env.task}_d${demos.num}_n${demos.noise_std}  # outputs of this run (config, commit, seeds, results)
 cache_dir: runs/metaworld/cache      # stage cache (demos, ensembles + annotations, pretrained checkpoints), shared by runs
 resume: false                        # true: continue a killed run in run_dir (cached stages + finetuning checkpoints)
+resume_force: false                  # true: resume even though the config differs from the run's config.yaml
 seeds: [0, 1, 2]                     # one run per seed; each seed draws its own demo subset, shared by all methods
 threads: 1                           # torch.set_num_threads per process (2 shared CPU cores: 1 thread, <= 2 processes)
 progress: true                       # tqdm bars
