@@ -8,6 +8,7 @@ are generated from (``python -m tests.test_bad_inputs``).
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +23,7 @@ from postbc.data.demos import DemoFileError, collect_demos
 from postbc.envs.experts import make_expert
 from postbc.posterior import PosteriorEnsemble
 from postbc.train import pretrain
+from postbc.train.checkpoint import load_checkpoint, save_checkpoint
 
 
 def demos(n: int = 12, *, nan_at: tuple[str, int] | None = None) -> TensorDict:
@@ -65,6 +67,13 @@ def flip_a_bit(tmp: Path) -> Path:
     raw = bytearray(file.read_bytes())
     raw[7] ^= 0x10
     file.write_bytes(bytes(raw))
+    return path
+
+
+def truncated_checkpoint(tmp: Path) -> Path:
+    path = tmp / "ckpt.pt"
+    save_checkpoint({"w": torch.ones(1000)}, path)
+    path.write_bytes(path.read_bytes()[:100])
     return path
 
 
@@ -139,6 +148,8 @@ CASES = [
     Case("pretrain: loss turns NaN",
          lambda t: pretrain(NaNLoss(), demo_buffer(demos(), batch_size=4), steps=5, progress=False),
          FloatingPointError, r"non-finite loss or gradient at step 2", "returned normally with NaN weights"),
+    Case("load_checkpoint: truncated file", lambda t: load_checkpoint(truncated_checkpoint(t)), RuntimeError,
+         r"ckpt.pt: not a readable checkpoint", "raw unpickling error naming no file"),
     Case("make_expert: noise_std NaN", lambda t: make_expert("metaworld/push-v3", noise_std=float("nan"), seed=0),
          ValueError, r"noise_std must be a finite number >= 0, got nan", "added no noise"),
     *[Case(f"recipe config: {override}", lambda t, o=override: recipe_config(o), ValueError, names, before)
@@ -175,6 +186,19 @@ def test_a_refused_overwrite_keeps_the_users_files(tmp_path: Path):
     with pytest.raises(FileExistsError):
         save_demos(demos(), mine, overwrite=True)
     assert (mine / "f.txt").read_text() == "x" and sorted(p.name for p in tmp_path.iterdir()) == ["mine"]
+
+
+def test_a_dead_writers_checkpoint_temporary_is_removed_by_the_next_save(tmp_path: Path):
+    import subprocess
+    import sys
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    stale = tmp_path / f".tmp-{int(dead.stdout)}-abc.pt"
+    stale.write_bytes(b"half a checkpoint")
+    alive = tmp_path / f".tmp-{os.getpid()}-mine.pt"  # this process's own: left alone
+    alive.write_bytes(b"in use")
+    save_checkpoint({"step": 1}, tmp_path / "ckpt.pt")
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["ckpt.pt", alive.name])
 
 
 def test_a_diverging_pretraining_keeps_finite_weights(tmp_path: Path):

@@ -2,7 +2,9 @@
 
 A checkpoint is written to a temporary file in the destination's directory, flushed and fsynced,
 then moved over the destination with ``os.replace`` (atomic on POSIX): a crash mid-write leaves
-the previous checkpoint intact, never a truncated one.
+the previous checkpoint intact, never a truncated one. The temporary file's name carries its
+writer's pid; the next save into the same directory removes those of writers that are gone (a
+``kill -9`` mid-write leaves no file behind for long).
 
 Example:
     >>> import os, tempfile, torch
@@ -30,7 +32,8 @@ def save_checkpoint(state: dict[str, Any], path: str | os.PathLike) -> None:
     path = os.fspath(path)
     directory = os.path.dirname(os.path.abspath(path))
     os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".pt", dir=directory)
+    _remove_stale_temporaries(directory)
+    fd, tmp = tempfile.mkstemp(prefix=f".tmp-{os.getpid()}-", suffix=".pt", dir=directory)
     try:
         with os.fdopen(fd, "wb") as f:
             torch.save(state, f)
@@ -43,6 +46,26 @@ def save_checkpoint(state: dict[str, Any], path: str | os.PathLike) -> None:
         raise
 
 
+def _remove_stale_temporaries(directory: str) -> None:
+    """Delete ``.tmp-<pid>-*.pt`` files of this directory whose writer process no longer exists."""
+    for name in os.listdir(directory):
+        parts = name.split("-")
+        if not (name.startswith(".tmp-") and name.endswith(".pt") and len(parts) >= 3 and parts[1].isdigit()):
+            continue
+        pid = int(parts[1])
+        if pid == os.getpid():
+            continue
+        try:
+            os.kill(pid, 0)  # the writer is alive: its file is in use
+        except ProcessLookupError:
+            try:
+                os.remove(os.path.join(directory, name))
+            except FileNotFoundError:
+                pass
+        except PermissionError:  # alive, owned by another user
+            pass
+
+
 def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device | None = "cpu") -> dict[str, Any]:
     """Load a checkpoint written by :func:`save_checkpoint`.
 
@@ -52,7 +75,10 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device | 
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"no checkpoint at {path!r}")
-    return torch.load(path, map_location=map_location, weights_only=False)
+    try:
+        return torch.load(path, map_location=map_location, weights_only=False)
+    except Exception as err:  # torch raises several types on a damaged file
+        raise RuntimeError(f"{path}: not a readable checkpoint ({type(err).__name__}: {err})") from err
 
 
 def rng_state() -> dict[str, Any]:
