@@ -16,11 +16,14 @@ so it is importable without Hydra.
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
 import os
+import socket
 import subprocess
 import tempfile
+import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -166,6 +169,12 @@ class StageCache:
     ``get(stage, inputs, build, save, load)``: if ``<dir>/DONE`` exists, return ``load(dir)``; else
     ``obj = build()``, ``save(obj, dir)``, write ``inputs.json`` and then ``DONE`` (the marker is written
     last, so a stage killed half-way is rebuilt, never half-loaded).
+
+    Two processes never build the same stage twice: the builder holds an exclusive ``flock`` on
+    ``<dir>/CLAIM`` (which records its pid, host and start time), and a second process blocks on it,
+    then finds ``DONE`` and loads. The kernel releases the lock when its owner dies, ``kill -9``
+    included, so a dead builder never blocks a later resume (an ``O_EXCL`` claim file would need
+    a liveness check with a race between two processes breaking the same stale claim).
     """
 
     def __init__(self, root: str | os.PathLike) -> None:
@@ -190,11 +199,22 @@ class StageCache:
         if (d / "DONE").exists():
             return load(d), True
         d.mkdir(parents=True, exist_ok=True)
-        obj = build()
-        save(obj, d)
-        atomic_write_json(d / "inputs.json", dict(inputs))
-        atomic_write_text(d / "DONE", "")
-        return obj, False
+        with open(d / "CLAIM", "a+") as claim:
+            fcntl.flock(claim, fcntl.LOCK_EX)  # blocks while another process builds this stage
+            try:
+                if (d / "DONE").exists():  # built by the process we waited for
+                    return load(d), True
+                claim.seek(0)
+                claim.truncate()
+                json.dump({"pid": os.getpid(), "host": socket.gethostname(), "since": time.time()}, claim)
+                claim.flush()
+                obj = build()
+                save(obj, d)
+                atomic_write_json(d / "inputs.json", dict(inputs))
+                atomic_write_text(d / "DONE", "")
+                return obj, False
+            finally:
+                fcntl.flock(claim, fcntl.LOCK_UN)
 
 
 # ------------------------------------------------------------------------------ env reward

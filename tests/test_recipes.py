@@ -6,6 +6,7 @@ The SIGKILL-and-resume check is in ``tests/test_recipe_kill_resume.py``.
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -106,3 +107,52 @@ def test_recipe_dppo_runs_with_critic_warmup(tmp_path):
     steps = [p["env_steps"] for p in curve]
     assert steps[0] == 0 and steps == sorted(set(steps)) and steps[-1] >= 150, steps
     assert {r["method"] for r in out["summary"]} == {"bc"}
+
+
+def _build_stage_in_a_process(args):
+    root, counter = args
+    from recipes.common import StageCache
+
+    def build():
+        with open(counter, "a") as f:
+            f.write("built\n")
+        time.sleep(0.5)  # long enough for the other process to ask meanwhile
+        return 42
+
+    obj, _ = StageCache(root).get("stage", {"x": 1}, build, lambda o, d: (d / "obj.txt").write_text(str(o)),
+                                  lambda d: int((d / "obj.txt").read_text()))  # fmt: skip
+    return obj
+
+
+def test_two_processes_never_build_the_same_stage_twice(tmp_path):
+    import multiprocessing
+
+    counter = tmp_path / "builds.txt"
+    with multiprocessing.get_context("fork").Pool(2) as pool:
+        objs = pool.map(_build_stage_in_a_process, [(tmp_path / "cache", counter)] * 2)
+    assert objs == [42, 42] and counter.read_text() == "built\n"
+
+
+def test_a_killed_builders_claim_does_not_block_the_next_build(tmp_path):
+    import signal
+    import subprocess
+    import sys
+
+    from recipes.common import StageCache
+
+    cache = StageCache(tmp_path / "cache")
+    code = ("import time; from recipes.common import StageCache; "
+            f"StageCache({str(tmp_path / 'cache')!r}).get('stage', {{'x': 1}}, lambda: time.sleep(60), "
+            "lambda o, d: None, lambda d: None)")  # fmt: skip
+    proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT)
+    claim = cache.dir("stage", {"x": 1}) / "CLAIM"
+    deadline = time.time() + 60
+    while not (claim.exists() and claim.read_text()) and time.time() < deadline:
+        time.sleep(0.05)
+    assert json.loads(claim.read_text())["pid"] == proc.pid  # the builder holds the claim
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    t0 = time.time()
+    obj, hit = cache.get("stage", {"x": 1}, lambda: 7, lambda o, d: (d / "o").write_text(str(o)),
+                         lambda d: int((d / "o").read_text()))  # fmt: skip
+    assert (obj, hit) == (7, False) and time.time() - t0 < 5
