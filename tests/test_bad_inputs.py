@@ -193,12 +193,24 @@ def test_a_dead_writers_checkpoint_temporary_is_removed_by_the_next_save(tmp_pat
     import sys
 
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
-    stale = tmp_path / f".tmp-{int(dead.stdout)}-abc.pt"
+    stale = tmp_path / f".ckpt.pt.pid{int(dead.stdout)}.abc.tmp"
     stale.write_bytes(b"half a checkpoint")
-    alive = tmp_path / f".tmp-{os.getpid()}-mine.pt"  # this process's own: left alone
+    alive = tmp_path / f".ckpt.pt.pid{os.getpid()}.mine.tmp"  # this process's own: left alone
     alive.write_bytes(b"in use")
     save_checkpoint({"step": 1}, tmp_path / "ckpt.pt")
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["ckpt.pt", alive.name])
+
+
+def test_a_dead_writers_demo_staging_is_removed_by_the_next_save(tmp_path: Path):
+    import subprocess
+    import sys
+
+    dead = int(subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                              text=True).stdout)  # fmt: skip
+    staging = tmp_path / f".demos.pid{dead}.abc"
+    (staging / "data").mkdir(parents=True)  # a save_demos killed mid-write
+    save_demos(demos(), tmp_path / "other")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["other"]
 
 
 def test_a_diverging_pretraining_keeps_finite_weights(tmp_path: Path):

@@ -35,6 +35,7 @@ from torchrl.envs import EnvBase
 from tqdm.auto import tqdm
 
 from postbc import keys
+from postbc.files import remove_stale_temporaries, temp_prefix
 
 FORMAT = "postbc-demos"
 VERSION = 1
@@ -218,7 +219,8 @@ def save_demos(
         "write_id": uuid.uuid4().hex,  # a reader that sees another id after loading was raced by a writer
     }
     json.dumps(header)  # fail before writing anything if the metadata is not serialisable
-    staging = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+    remove_stale_temporaries(path.parent)
+    staging = Path(tempfile.mkdtemp(prefix=temp_prefix(path.name), dir=path.parent))
     try:
         demos.memmap(staging / _DATA)
         header["checksums"] = {name: _checksum(staging / _DATA / f"{name}.memmap") for name in header["keys"]}
@@ -260,7 +262,7 @@ def _swap_into_place(staging: Path, path: Path, attempts: int = 20) -> None:
     try:
         for _ in range(attempts):
             if path.exists():
-                aside = path.with_name(f".{path.name}.old-{uuid.uuid4().hex[:8]}")
+                aside = path.with_name(f"{temp_prefix(path.name)}old-{uuid.uuid4().hex[:8]}")
                 try:
                     os.replace(path, aside)
                     asides.append(aside)

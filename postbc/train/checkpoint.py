@@ -26,14 +26,16 @@ from typing import Any
 import numpy as np
 import torch
 
+from postbc.files import remove_stale_temporaries, temp_prefix
+
 
 def save_checkpoint(state: dict[str, Any], path: str | os.PathLike) -> None:
     """``torch.save(state)`` to ``path`` atomically (tmp file in the same directory + ``os.replace``)."""
     path = os.fspath(path)
     directory = os.path.dirname(os.path.abspath(path))
     os.makedirs(directory, exist_ok=True)
-    _remove_stale_temporaries(directory)
-    fd, tmp = tempfile.mkstemp(prefix=f".tmp-{os.getpid()}-", suffix=".pt", dir=directory)
+    remove_stale_temporaries(directory)
+    fd, tmp = tempfile.mkstemp(prefix=temp_prefix(os.path.basename(path)), suffix=".tmp", dir=directory)
     try:
         with os.fdopen(fd, "wb") as f:
             torch.save(state, f)
@@ -44,26 +46,6 @@ def save_checkpoint(state: dict[str, Any], path: str | os.PathLike) -> None:
         if os.path.exists(tmp):
             os.remove(tmp)
         raise
-
-
-def _remove_stale_temporaries(directory: str) -> None:
-    """Delete ``.tmp-<pid>-*.pt`` files of this directory whose writer process no longer exists."""
-    for name in os.listdir(directory):
-        parts = name.split("-")
-        if not (name.startswith(".tmp-") and name.endswith(".pt") and len(parts) >= 3 and parts[1].isdigit()):
-            continue
-        pid = int(parts[1])
-        if pid == os.getpid():
-            continue
-        try:
-            os.kill(pid, 0)  # the writer is alive: its file is in use
-        except ProcessLookupError:
-            try:
-                os.remove(os.path.join(directory, name))
-            except FileNotFoundError:
-                pass
-        except PermissionError:  # alive, owned by another user
-            pass
 
 
 def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device | None = "cpu") -> dict[str, Any]:

@@ -1,0 +1,62 @@
+"""Temporary files that name their writer, so that what a killed process left behind can be removed.
+
+Every atomic write in postbc (checkpoints, demo sets, run files) first writes a temporary sibling
+named ``.<name>.pid<PID>.<random>`` and renames it into place. A ``kill -9`` between the two leaves
+that sibling behind; :func:`remove_stale_temporaries`, called by the next write into the same
+folder, deletes the ones whose writer process is gone (never a live writer's). Liveness is checked
+on this host: folders that processes on several hosts write at once are not supported.
+
+Example:
+    >>> import tempfile, pathlib
+    >>> d = pathlib.Path(tempfile.mkdtemp())
+    >>> temp_prefix("ckpt.pt").startswith(".ckpt.pt.pid")
+    True
+    >>> _ = (d / ".ckpt.pt.pid999999999.x").write_text("left by a dead writer")
+    >>> remove_stale_temporaries(d), sorted(p.name for p in d.iterdir())
+    (1, [])
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+from pathlib import Path
+
+_TEMP = re.compile(r"^\..+\.pid(\d+)\.")
+
+
+def temp_prefix(name: str) -> str:
+    """The prefix of this process's temporary siblings of ``name``."""
+    return f".{name}.pid{os.getpid()}."
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # exists, owned by someone else
+        return True
+    return True
+
+
+def remove_stale_temporaries(directory: str | os.PathLike) -> int:
+    """Delete the temporaries (files or folders) in ``directory`` whose writer is dead; returns how many."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        return 0
+    removed = 0
+    for entry in directory.iterdir():
+        match = _TEMP.match(entry.name)
+        if match is None or int(match.group(1)) == os.getpid() or _alive(int(match.group(1))):
+            continue
+        try:
+            if entry.is_dir() and not entry.is_symlink():
+                shutil.rmtree(entry)
+            else:
+                entry.unlink()
+            removed += 1
+        except FileNotFoundError:  # another process removed it first
+            pass
+    return removed
