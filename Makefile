@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 export RL_LOGGING_LEVEL ?= WARNING
 export MUJOCO_GL ?= egl
 
-.PHONY: demo test lint venv clean
+.PHONY: demo test lint venv clean stress
 
 venv: $(STAMP)
 
@@ -26,6 +26,9 @@ lint: $(STAMP)
 
 test: lint
 	$(PY) -m pytest
+
+stress: $(STAMP)  # kill -9 a tiny recipe run 20 times across its stages, resuming each time (~15 min; not in `make test`)
+	$(PY) benchmarks/kill_resume_stress.py --kills 20 --seed 0
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
