@@ -77,6 +77,16 @@ def truncated_checkpoint(tmp: Path) -> Path:
     return path
 
 
+def pad_key_missing():
+    from postbc.losses import DiffusionLoss
+    from postbc.modules import DiffusionPolicy
+
+    loss = DiffusionLoss(DiffusionPolicy(3, 2, horizon=2, width=16, num_blocks=1))
+    loss.set_keys(action_is_pad="nope")
+    batch = TensorDict(observation=torch.randn(4, 3), action=torch.rand(4, 2, 2), batch_size=[4])
+    return loss(batch)
+
+
 class NaNLoss(nn.Module):
     """A loss whose output turns NaN at its third call (a diverging run)."""
 
@@ -150,6 +160,8 @@ CASES = [
          FloatingPointError, r"non-finite loss or gradient at step 2", "returned normally with NaN weights"),
     Case("load_checkpoint: truncated file", lambda t: load_checkpoint(truncated_checkpoint(t)), RuntimeError,
          r"ckpt.pt: not a readable checkpoint", "raw unpickling error naming no file"),
+    Case("DiffusionLoss: set_keys(action_is_pad=...) to a key the data lacks", lambda t: pad_key_missing(),
+         KeyError, r"the batch has no 'nope' entry", "trained silently without pad masking"),
     Case("make_expert: noise_std NaN", lambda t: make_expert("metaworld/push-v3", noise_std=float("nan"), seed=0),
          ValueError, r"noise_std must be a finite number >= 0, got nan", "added no noise"),
     *[Case(f"recipe config: {override}", lambda t, o=override: recipe_config(o), ValueError, names, before)

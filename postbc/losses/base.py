@@ -134,7 +134,8 @@ class ChunkBCLoss(LossModule):
         tk = self.tensor_keys
         obs = self._get(tensordict, tk.observation)
         target = self._get(tensordict, tk.action)
-        pad = self._get(tensordict, tk.action_is_pad, required=False)
+        # the default pad key is optional (unchunked data has none); a key the user set must be there
+        pad = self._get(tensordict, tk.action_is_pad, required=tk.action_is_pad != keys.ACTION_IS_PAD)
         H, A = self.policy.horizon, self.policy.action_dim
         if target.shape[-2:] != (H, A):
             raise ValueError(
