@@ -212,10 +212,13 @@ def critic_best_of_n(run_name: str) -> dict:
     Every online transition of the run's buffer is a candidate chunk that was executed (a base-policy
     sample in the base round, Best-of-N's choice later); its return is the discounted return-to-go of
     its episode. Reports the ranking score (min over the heads) against those returns: means, Pearson,
-    Spearman, and each head's spread. Writes ``benchmarks/results/best_of_n_lift/critic/<run>.json``.
+    Spearman, each head's spread, and the same within the episodes that end in success (a failing
+    episode's return is cut at the time limit, which the critic's target bootstraps through).
+    Writes ``benchmarks/results/best_of_n_lift/critic/<run>.json``.
     """
     from scipy.stats import spearmanr
     from tensordict import TensorDict
+    from torchrl.objectives.utils import ValueEstimators
 
     from postbc.modules.best_of_n import LossQEnsemble
     from postbc.train import best_of_n_loss
@@ -228,11 +231,17 @@ def critic_best_of_n(run_name: str) -> dict:
     key = recipe.NORMALIZED_OBSERVATION
     obs, chunk = data[key][:n], data["action"][:n]  # (N, D), (N, h*A)
     reward, done = data["next.reward"][:n].squeeze(-1), data["next.done"][:n].squeeze(-1)  # (N,)
-    steps = data["next.executed_steps"][:n].squeeze(-1)
+    steps, terminated = data["next.executed_steps"][:n].squeeze(-1), data["next.terminated"][:n].squeeze(-1)
     G = mc_returns(reward, done, steps, float(st["gamma_per_step"]))
+    success = torch.zeros(n, dtype=torch.bool)  # the transition belongs to an episode that ends in success
+    flag = False
+    for i in range(n - 1, -1, -1):
+        flag = bool(terminated[i]) if done[i] else flag
+        success[i] = flag
     q, v = recipe.critics(None, obs.shape[-1], chunk.shape[-1], int(st["width"]), observation_key=key)
     loss = best_of_n_loss(q, v, num_qvalue_nets=int(st["num_qvalue_nets"]), expectile=float(st["expectile"]),
                           critic_observation_key=key)  # fmt: skip
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=float(st["gamma_per_step"]))  # as the loop did
     loss.load_state_dict(state["model"])
     td = TensorDict({key: obs, "action": chunk}, batch_size=[n])
     with torch.no_grad():
@@ -242,7 +251,11 @@ def critic_best_of_n(run_name: str) -> dict:
            "mean_return": float(G.mean()), "pearson": float(np.corrcoef(Q.numpy(), G.numpy())[0, 1]),
            "spearman": float(spearmanr(Q, G).correlation),
            "spearman_per_head": [float(spearmanr(h, G).correlation) for h in heads],
-           "mean_head_gap": float((heads.max(0).values - heads.min(0).values).mean())}  # fmt: skip
+           "mean_head_gap": float((heads.max(0).values - heads.min(0).values).mean()),
+           "spearman_success_episodes": float(spearmanr(Q[success], G[success]).correlation),
+           "q_success_episodes": float(Q[success].mean()), "return_success_episodes": float(G[success].mean()),
+           "q_failing_episodes": float(Q[~success].mean()),
+           "return_failing_episodes": float(G[~success].mean())}  # fmt: skip
     print(json.dumps(out, indent=1))
     atomic_write_json(BON_OUT / "critic" / f"{run_name}.json", out)
     return out
