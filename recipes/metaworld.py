@@ -388,8 +388,11 @@ def critics(cfg, obs_dim: int, chunk_dim: int, width: int, observation_key=keys.
     return q, v
 
 
-def sac_loop(cfg, env, eval_env, actor, loss, seed: int, ckpt: Path, logger) -> dict:
-    """The off-policy loop shared by DSRL-SAC, DSRL-NA and SAC from scratch (``finetune.dsrl``'s settings)."""
+def sac_loop(cfg, env, eval_env, actor, loss, seed: int, ckpt: Path, logger, demos=None) -> dict:
+    """The off-policy loop shared by DSRL-SAC, DSRL-NA and SAC from scratch (``finetune.dsrl``'s settings).
+
+    ``demos`` (DSRL-NA's demo transitions) take ``finetune.dsrl.na_demo_fraction`` of every batch.
+    """
     from postbc.train.finetune_dsrl import finetune_dsrl
 
     f, d = cfg.finetune, cfg.finetune.dsrl
@@ -400,7 +403,7 @@ def sac_loop(cfg, env, eval_env, actor, loss, seed: int, ckpt: Path, logger) -> 
         buffer_size=int(cfg.replay_buffer.size), frames_per_batch=int(d.frames_per_batch), lr=float(cfg.optim.lr),
         alpha_lr=float(d.alpha_lr), tau=float(d.tau), eval_every=every, eval_episodes=int(cfg.eval.episodes),
         eval_seed=10_000 + seed, logger=logger, checkpoint=ckpt, checkpoint_every=every, resume=True,
-        progress=bool(cfg.progress), seed=seed,
+        progress=bool(cfg.progress), seed=seed, demos=demos, demo_fraction=float(d.na_demo_fraction),
     )  # fmt: skip
 
 
@@ -419,11 +422,11 @@ def sac_from_scratch(cfg, seed: int, ckpt: Path, logger) -> dict:
     return sac_loop(cfg, env, eval_env, actor, loss, seed, ckpt, logger)
 
 
-def demo_critic_transitions(cfg, demos, normalizer: Normalizer) -> TensorDict:
-    """The demos as chunk transitions of the finetuning MDP, with the keys the Best-of-N critic reads.
+def demo_chunk_rows(cfg, demos, normalizer: Normalizer) -> TensorDict:
+    """The demos as chunk transitions of the finetuning MDP, observations normalized like the envs'.
 
     The sparse reward ``success - 1`` per step (what the finetuning env pays), chunks of
-    ``policy.action_steps`` with the env's discount inside, observations normalized like the env's.
+    ``policy.action_steps`` with the env's discount inside, ``observation_normalized`` at both ends.
     """
     steps = demos.exclude(keys.NEXT).clone(recurse=False)
     nxt = demos.get(keys.NEXT).clone(recurse=False)
@@ -434,7 +437,32 @@ def demo_critic_transitions(cfg, demos, normalizer: Normalizer) -> TensorDict:
     norm = normalized_observation(normalizer)
     rows = norm(rows)
     rows.set(keys.NEXT, norm(rows.get(keys.NEXT)))
-    return rows.select(*BEST_OF_N_CRITIC_KEYS)
+    return rows
+
+
+def demo_critic_transitions(cfg, demos, normalizer: Normalizer) -> TensorDict:
+    """The demos in the Best-of-N critic's keys (see :func:`demo_chunk_rows`)."""
+    return demo_chunk_rows(cfg, demos, normalizer).select(*BEST_OF_N_CRITIC_KEYS)
+
+
+def demo_noise_env_transitions(cfg, demos, policy, loss) -> TensorDict:
+    """The demos in the layout of the DSRL-NA noise env, reduced to the keys ``loss`` reads.
+
+    Each executed demo chunk becomes ``("next", "executed_chunk")`` (what ``Q^A`` learns from); the
+    noise entry is a zero placeholder (``DSRLNALoss`` never reads a stored noise); the time feature and
+    the reward scale are those of :func:`append_finetune_tail`.
+    """
+    d = cfg.finetune.dsrl
+    rows = demo_chunk_rows(cfg, demos, policy.normalizer)
+    if d.time_limit == "terminal":
+        for td in (rows, rows.get(keys.NEXT)):
+            fraction = td.get("episode_steps").to(torch.float32) / int(cfg.env.max_episode_steps)  # (N, 1)
+            td.set(TIMED_OBSERVATION, torch.cat([td.get(NORMALIZED_OBSERVATION), fraction], -1))
+    rows.set((keys.NEXT, keys.REWARD), rows.get((keys.NEXT, keys.REWARD)) * float(d.reward_scale))
+    rows.set((keys.NEXT, keys.EXECUTED_CHUNK), rows.get(keys.ACTION))
+    noise_dim = int(policy.horizon) * int(policy.action_dim)
+    rows.set(keys.ACTION, torch.zeros(rows.shape[0], noise_dim))
+    return rows.select(*loss.in_keys)
 
 
 BEST_OF_N_CRITIC_KEYS = [NORMALIZED_OBSERVATION, keys.ACTION, (keys.NEXT, NORMALIZED_OBSERVATION),
@@ -522,7 +550,10 @@ def finetune_stage(cfg, policy, seed: int, ckpt: Path, logger, demos=None) -> di
                                              gamma=float(cfg.env.gamma), alpha_init=float(d.alpha_init),
                                              target_entropy=target, bootstrap_truncated=bootstrap,
                                              observation_key=obs_key)  # fmt: skip
-        return sac_loop(cfg, env, eval_env, actor, loss, seed, ckpt, logger)
+        na_demos = None
+        if method == "dsrl_na" and demos is not None and float(d.na_demo_fraction) > 0:
+            na_demos = demo_noise_env_transitions(cfg, demos, policy, loss)
+        return sac_loop(cfg, env, eval_env, actor, loss, seed, ckpt, logger, demos=na_demos)
     # dppo
     from postbc.losses.dppo import DPPOLoss
     from postbc.modules.dppo import DiffusionChainActor

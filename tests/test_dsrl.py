@@ -263,6 +263,33 @@ def test_finetune_loop_counts_steps_and_resumes(tmp_path):
     assert steps[: len(first["curve"])] == [c["env_steps"] for c in first["curve"]] and steps[-1] == second["env_steps"]
 
 
+def test_na_loop_mixes_demo_transitions_into_every_batch_and_resumes(tmp_path, monkeypatch):
+    """``finetune_dsrl(demos=...)``: each update's batch holds ``demo_fraction`` demo rows (marked here by an
+    observation no env state has), the checkpoint holds only the online part, and a resume continues."""
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(2, 2, horizon=2, width=16, num_blocks=1)
+    env, eval_env = noise_env(policy, 2, max_steps=4), noise_env(policy, 2, max_steps=4, configs=[5, 6], seed=1)
+    actor, _, _, loss = make_dsrl_na(env, hidden=16, num_layers=1)
+    with torch.no_grad():
+        demos = env.rollout(20, actor, break_when_any_done=False).select(*loss.in_keys)
+    demos["observation"] = torch.full_like(demos["observation"], 7.0)  # (20, 2): the demo rows' mark
+    seen = []
+    update = DSRLUpdater.update
+    monkeypatch.setattr(DSRLUpdater, "update", lambda self, batch, **kw: seen.append(
+        (batch["observation"] == 7.0).all(-1).float().mean().item()) or update(self, batch, **kw))  # fmt: skip
+    kwargs = dict(total_steps=48, warmup_steps=8, utd_ratio=0.5, batch_size=16, frames_per_batch=2, eval_every=24,
+                  eval_episodes=2, checkpoint=tmp_path / "na.pt", progress=False, demos=demos, demo_fraction=0.25)
+    first = finetune_dsrl(env, eval_env, actor, loss, stop_after=24, **kwargs)  # fmt: skip
+    assert seen and all(f == 0.25 for f in seen), seen  # 4 of 16 rows from the demos in every batch
+    saved = torch.load(tmp_path / "na.pt", weights_only=False)["buffer"]["_storage"]
+    assert int(saved["_len"]) == first["decisions"]  # the online part only; the demos are rebuilt
+    second = finetune_dsrl(env, eval_env, actor, loss, **kwargs)
+    assert second["resumed_from"] == first["env_steps"] and second["env_steps"] >= 48
+    with pytest.raises(ValueError, match="demos need DSRLNALoss"):
+        finetune_dsrl(env, eval_env, *make_dsrl_sac(env, hidden=8, num_layers=1)[::2], total_steps=8, demos=demos,
+                      progress=False)  # fmt: skip
+
+
 # ------------------------------------------------------------------------------------ it learns
 RADIUS = 0.25
 

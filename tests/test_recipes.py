@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from hydra import compose, initialize_config_dir
 
 from recipes.common import curve_auc, iqm, ratio_ci, steps_to_threshold, stratified_bootstrap_ci
@@ -156,3 +157,31 @@ def test_a_killed_builders_claim_does_not_block_the_next_build(tmp_path):
     obj, hit = cache.get("stage", {"x": 1}, lambda: 7, lambda o, d: (d / "o").write_text(str(o)),
                          lambda d: int((d / "o").read_text()))  # fmt: skip
     assert (obj, hit) == (7, False) and time.time() - t0 < 5
+
+
+def test_recipe_dsrl_na_learns_from_demo_chunks(tmp_path, monkeypatch):
+    """DSRL-NA with ``na_demo_fraction``: the demos reach the loop in the noise env's keys, and it runs."""
+    import importlib
+
+    from recipes import metaworld as recipe
+
+    loop = importlib.import_module("postbc.train.finetune_dsrl")  # the module (the package exports the function)
+    passed = {}
+    real = loop.finetune_dsrl
+
+    def spy(*args, **kwargs):
+        passed.update(demos=kwargs["demos"], fraction=kwargs["demo_fraction"])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(loop, "finetune_dsrl", spy)
+    cfg = compose_cfg([*TINY, f"cache_dir={tmp_path / 'cache'}", f"run_dir={tmp_path / 'run'}", "pretrain.method=bc",
+                       "finetune.method=dsrl_na", "finetune.env_steps=48", "finetune.dsrl.warmup_steps=16",
+                       "finetune.dsrl.hidden=16", "finetune.dsrl.num_layers=1", "finetune.dsrl.utd_ratio=0.25",
+                       "finetune.dsrl.na_demo_fraction=0.25", "eval.points=2"])  # fmt: skip
+    row = recipe.run(cfg)["runs"]["bc"]["0"]
+    demos = passed["demos"]
+    assert passed["fraction"] == 0.25 and demos.shape[0] > 0
+    chunk = demos["next", "executed_chunk"]
+    assert chunk.shape[-1] == cfg.policy.action_steps * 4 and (demos["action"] == 0).all()  # noise: a placeholder
+    assert torch.all(demos["next", "reward"] <= 0) and torch.all(demos["next", "reward"] >= -0.4 - 1e-6)  # scaled
+    assert row["curve"][-1]["env_steps"] >= 48

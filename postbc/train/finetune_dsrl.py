@@ -64,8 +64,9 @@ from torchrl.objectives import SoftUpdate
 from tqdm.auto import tqdm
 
 from postbc import keys
+from postbc.data import offline_to_online_buffer
 from postbc.evaluate import evaluate
-from postbc.losses.dsrl import find_transform
+from postbc.losses.dsrl import DSRLNALoss, find_transform
 from postbc.train.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from postbc.train.loop_utils import per_second
 from postbc.transforms.noise_to_action import NoiseToAction
@@ -248,7 +249,7 @@ def save_dsrl_checkpoint(path, *, loss, updater: DSRLUpdater, buffer, counters: 
         {
             "loss": loss.state_dict(),
             "updater": updater.state_dict(),
-            "buffer": buffer.state_dict(),
+            "buffer": getattr(buffer, "online_buffer", buffer).state_dict(),  # demos (offline) are rebuilt
             "rng": rng_state(),
             "counters": dict(counters),
         },
@@ -261,7 +262,7 @@ def load_dsrl_checkpoint(path, *, loss, updater: DSRLUpdater, buffer) -> dict[st
     state = load_checkpoint(path)
     loss.load_state_dict(state["loss"])
     updater.load_state_dict(state["updater"])
-    buffer.load_state_dict(state["buffer"])
+    getattr(buffer, "online_buffer", buffer).load_state_dict(state["buffer"])
     set_rng_state(state["rng"])
     return state["counters"]
 
@@ -307,6 +308,8 @@ def finetune_dsrl(
     stop_after: int | None = None,
     progress: bool = True,
     seed: int = 0,
+    demos=None,
+    demo_fraction: float = 0.25,
 ) -> dict[str, Any]:
     """DSRL finetuning of ``actor`` on ``env`` for ``total_steps`` base-env steps.
 
@@ -333,6 +336,11 @@ def finetune_dsrl(
         stop_after: return once this many env steps are done (a preempted job; resumable).
         progress: tqdm bar over env steps.
         seed: seeds torch, the env (``set_seed``) and the replay buffer's generator.
+        demos: DSRL-NA only: demonstrations as chunk transitions in the env's layout (the keys the loss
+            reads; the noise entry a placeholder, which ``DSRLNALoss`` never reads); every batch then
+            draws ``demo_fraction`` of its rows from them (TorchRL's ``OfflineToOnlineReplayBuffer``),
+            so the action critic ``Q^A`` learns from the executed demo chunks too. Collected
+            transitions are reduced to the demos' keys.
 
     Returns:
         dict with "curve" (one entry per evaluation: env_steps, decisions, grad_steps, success_rate,
@@ -348,7 +356,20 @@ def finetune_dsrl(
         raise ValueError(f"finetune_dsrl: eval_every must be >= 1 or None, got {eval_every}")
     env = env() if callable(env) and not isinstance(env, nn.Module) else env
     torch.manual_seed(seed)
-    buffer = make_replay_buffer(buffer_size, batch_size, seed=seed)
+    if demos is None:
+        buffer = make_replay_buffer(buffer_size, batch_size, seed=seed)
+        env_keys = _env_keys(env)
+    else:
+        if not isinstance(loss, DSRLNALoss):
+            raise ValueError(
+                "finetune_dsrl: demos need DSRLNALoss (SAC's critic reads the stored noise, which demos lack)"
+            )
+        env_keys = list(demos.keys(True, True))
+        missing = [k for k in env_keys if k not in _env_keys(env)]
+        if missing:
+            raise KeyError(f"finetune_dsrl: the demo transitions have keys {missing} that the env does not write")
+        buffer = offline_to_online_buffer(demos, online_capacity=buffer_size, batch_size=batch_size,
+                                          offline_fraction=demo_fraction)  # fmt: skip
     updater = DSRLUpdater(loss, lr=lr, alpha_lr=alpha_lr, tau=tau, grad_clip=grad_clip)
     n2a = find_transform(env, NoiseToAction)
     if n2a is not None:
@@ -365,7 +386,6 @@ def finetune_dsrl(
         resumed_from = counters["env_steps"]
         log.info("finetune_dsrl: resumed from %s at env step %d", checkpoint, resumed_from)
     curve: list[dict[str, Any]] = counters["curve"]
-    env_keys = _env_keys(env)
 
     def state() -> dict[str, Any]:
         return {**counters, "curve": curve}
