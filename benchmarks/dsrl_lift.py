@@ -146,6 +146,8 @@ def report_best_of_n() -> dict:
     """
     runs: dict[str, list[dict]] = {}
     for path in sorted(BON_OUT.glob("*.json")):
+        if path.name == "summary.json":
+            continue
         r = json.loads(path.read_text())
         if r["split"] == "eval" and not r["tag"]:
             runs.setdefault(f"{r['task']} {r['cell']}", []).append(r)
