@@ -122,6 +122,11 @@ def final_success(curve: list[dict]) -> float:
     return float(np.mean([p["success_rate"] for p in curve[-2:]]))
 
 
+def wall_minutes(result: dict) -> float:
+    """A run's finetuning wall time across its resumes (the curve's cumulative clock where it has one)."""
+    return float(result["curve"][-1].get("wall_time_s", result["finetune_wall_s"])) / 60
+
+
 def paired_gain(first: dict, last: dict) -> np.ndarray:
     """Per-episode success differences ``last - first`` of two points evaluated on the same configs."""
     if first.get("config_ids") and first["config_ids"] != last["config_ids"]:
@@ -180,7 +185,7 @@ def report(args) -> None:
         rows.append({"run": path.stem, "split": r["split"], "pretrained": f"{pre:.2f}",
                      "final (last 2)": f"{fin:.2f}", "target": f"{target:.2f}", "met": "yes" if fin >= target else "no",
                      "env steps": r["env_steps"], "grad steps": r["grad_steps"],
-                     "wall min": f"{r['finetune_wall_s'] / 60:.1f}",
+                     "wall min": f"{wall_minutes(r):.1f}",
                      "curve": " ".join(f"{p['success_rate']:.2f}" for p in r["curve"])})  # fmt: skip
         label = "tuning (finetune pool)" if r["split"] == "finetune" else "reported (eval pool)"
         panels.setdefault(f"{r['task']} {r['cell']}", {}).setdefault(f"{label}{' ' + r['tag'] if r['tag'] else ''}",
