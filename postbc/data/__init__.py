@@ -1,6 +1,13 @@
 """Demonstrations: collect from a policy, save/load memory-mapped, chunked replay buffers, normalization."""
 
-from postbc.data.buffers import chunk_demos, chunk_transitions, demo_buffer, episode_ends, offline_to_online_buffer
+from postbc.data.buffers import (
+    DemoMixReplayBuffer,
+    chunk_demos,
+    chunk_transitions,
+    demo_buffer,
+    episode_ends,
+    offline_to_online_buffer,
+)
 from postbc.data.chunks import flatten_chunk, flatten_pad_mask, unflatten_chunk
 from postbc.data.demos import (
     DemoFileError,
@@ -15,6 +22,7 @@ from postbc.data.normalizer import Normalizer
 
 __all__ = [
     "DemoFileError",
+    "DemoMixReplayBuffer",
     "Normalizer",
     "check_finite",
     "chunk_demos",

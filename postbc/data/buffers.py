@@ -251,26 +251,44 @@ def chunk_transitions(trajectories: TensorDictBase, action_steps: int, *, gamma:
     return out
 
 
+class DemoMixReplayBuffer(OfflineToOnlineReplayBuffer):
+    """TorchRL's offline-plus-online replay buffer whose online part stores the offline data's keys only.
+
+    ``extend`` reduces each collected batch to the keys of the offline transitions (so every sample
+    concatenates), raising a ``KeyError`` that names the missing keys if a batch lacks one.
+    """
+
+    def __init__(self, offline: TensorDictBase, **kwargs) -> None:
+        if offline.batch_dims != 1 or offline.shape[0] == 0:
+            raise ValueError(f"DemoMixReplayBuffer: offline must be a non-empty flat TensorDict, got {offline.shape}")
+        dataset = ReplayBuffer(storage=LazyTensorStorage(offline.shape[0]))  # no "index" entry, unlike TD buffers
+        dataset.extend(offline)
+        super().__init__(dataset, **kwargs)
+        self.offline_keys = list(offline.keys(include_nested=True, leaves_only=True))
+
+    def extend(self, data: TensorDictBase) -> torch.Tensor:
+        missing = [k for k in self.offline_keys if k not in data.keys(include_nested=True, leaves_only=True)]
+        if missing:
+            raise KeyError(f"DemoMixReplayBuffer: the collected batch lacks the offline keys {missing}")
+        return super().extend(data.select(*self.offline_keys))
+
+
 def offline_to_online_buffer(
     offline: TensorDictBase, *, online_capacity: int, batch_size: int, offline_fraction: float = 0.25
-) -> OfflineToOnlineReplayBuffer:
-    """TorchRL's offline-plus-online replay buffer over fixed transitions (e.g. demos as chunk transitions).
+) -> DemoMixReplayBuffer:
+    """Fixed transitions (e.g. demos as chunk transitions) mixed into every batch of a growing online buffer.
 
     Every ``sample()`` draws ``round(offline_fraction * batch_size)`` rows from ``offline`` and the rest
-    from the online part once it holds data. The offline part is a plain ``ReplayBuffer`` (no ``"index"``
-    entry), so its samples concatenate with the online ones; online data must carry the same keys.
+    from the online part once it holds data (:class:`~torchrl.data.OfflineToOnlineReplayBuffer`);
+    ``extend`` keeps only ``offline``'s keys of the online data (:class:`DemoMixReplayBuffer`).
 
     Example:
         >>> rows = TensorDict(observation=torch.randn(10, 3), action=torch.randn(10, 2), batch_size=[10])
         >>> rb = offline_to_online_buffer(rows, online_capacity=100, batch_size=8, offline_fraction=0.25)
-        >>> _ = rb.extend(TensorDict(observation=torch.ones(4, 3), action=torch.ones(4, 2), batch_size=[4]))
+        >>> _ = rb.extend(TensorDict(observation=torch.ones(4, 3), action=torch.ones(4, 2), extra=torch.ones(4),
+        ...                          batch_size=[4]))
         >>> int((rb.sample()["observation"] == 1).all(-1).sum())  # 6 online rows, 2 offline
         6
     """
-    if offline.batch_dims != 1 or offline.shape[0] == 0:
-        raise ValueError(f"offline_to_online_buffer: offline must be a non-empty flat TensorDict, got {offline.shape}")
-    dataset = ReplayBuffer(storage=LazyTensorStorage(offline.shape[0]))
-    dataset.extend(offline)
-    return OfflineToOnlineReplayBuffer(
-        dataset, online_capacity=online_capacity, offline_fraction=offline_fraction, batch_size=batch_size
-    )
+    return DemoMixReplayBuffer(offline, online_capacity=online_capacity, offline_fraction=offline_fraction,
+                               batch_size=batch_size)  # fmt: skip

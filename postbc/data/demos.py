@@ -321,14 +321,12 @@ def load_demos(path: str | os.PathLike, *, retries: int = 3) -> TensorDict:
     :class:`DemoFileError` naming the file. ``retries`` re-reads (20 ms apart) ride out a concurrent
     :func:`save_demos` replacing the set.
     """
-    for attempt in range(retries + 1):
+    for _ in range(retries):
         try:
             return _load_once(Path(path))
         except DemoFileError:
-            if attempt == retries:
-                raise
             time.sleep(0.02)
-    raise AssertionError("unreachable")
+    return _load_once(Path(path))
 
 
 def _check_data_file(file: Path, name: str, info: dict, checksum: str | None) -> None:

@@ -22,12 +22,11 @@ loss trains K heads and its V target uses their minimum; the actor must then sco
 ``BestOfNActor(policy, LossQEnsemble(loss), N)`` (min over heads by default), so that the argmax never
 runs on an untrained copy. ``num_qvalue_nets=1`` with the actor's own ``qvalue`` module also works.
 
-The critic's data: ``replay_buffer`` may be a :class:`~torchrl.data.OfflineToOnlineReplayBuffer` whose
-offline part holds the demonstrations as chunk transitions
-(:func:`postbc.data.chunk_transitions`); collected batches then go to its online part, reduced to the
-offline data's keys. The first ``base_rounds`` rounds collect with the base policy and are followed
-by ``prefit_updates`` extra critic updates, so the first Best-of-N decision uses a critic fit on the
-demos and the base rollouts.
+The critic's data: ``replay_buffer`` may be a :func:`postbc.data.offline_to_online_buffer` whose
+offline part holds the demonstrations as chunk transitions (:func:`postbc.data.chunk_transitions`);
+collected batches then go to its online part, reduced to the offline data's keys. The first
+``base_rounds`` rounds collect with the base policy and are followed by ``prefit_updates`` extra
+critic updates, so the first Best-of-N decision uses a critic fit on the demos and the base rollouts.
 
 Checkpoints hold the critic, optimizer, target, replay buffer, counters, curve and RNG states and are
 written right after a round's collection, so the following critic fit resumes bit-exactly (collection
@@ -146,26 +145,6 @@ def _check_critic(actor, loss) -> None:
         raise ValueError("finetune_best_of_n: actor.qvalue's parameters are not the ones the loss trains")
 
 
-def _offline_keys(replay_buffer) -> list | None:
-    """The offline dataset's keys (online batches are reduced to them, so the two can be concatenated)."""
-    offline = getattr(replay_buffer, "offline_buffer", None)
-    if offline is None:
-        return None
-    if len(offline) == 0:
-        raise ValueError("finetune_best_of_n: the replay buffer's offline dataset is empty")
-    return [k for k in offline[:1].keys(True, True) if k != "index"]
-
-
-def _select_like(batch, offline_keys: list):
-    missing = [k for k in offline_keys if k not in batch.keys(True, True)]
-    if missing:
-        raise KeyError(
-            f"finetune_best_of_n: the offline dataset has keys {missing} that the collected batches lack; "
-            "build it with the critic's keys only (e.g. chunk_transitions(...).select(...))"
-        )
-    return batch.select(*offline_keys)
-
-
 def finetune_best_of_n(
     actor,
     loss,
@@ -240,7 +219,6 @@ def finetune_best_of_n(
     params = [p for p in loss.qvalue_network_params.values(True, True) if p.requires_grad]
     params += [p for p in loss.value_network_params.values(True, True) if p.requires_grad]
     online = getattr(replay_buffer, "online_buffer", replay_buffer)  # the part that grows and is saved
-    offline_keys = _offline_keys(replay_buffer)
     optimizer = torch.optim.Adam(params, lr=lr)
     updater = SoftUpdate(loss, tau=tau_target)
     num_samples = actor.num_samples
@@ -308,7 +286,7 @@ def finetune_best_of_n(
             if not pending:
                 actor.num_samples = 1 if state["rounds"] < base_rounds else num_samples
                 batch = next(iterator).reshape(-1)  # (envs * T,) chunk transitions
-                replay_buffer.extend(batch if offline_keys is None else _select_like(batch, offline_keys))
+                replay_buffer.extend(batch)
                 state["env_steps"] += env_steps_of(batch)
                 state["last_batch_frames"] = batch.numel()
                 state["last_train_success"] = batch_success(batch)

@@ -356,18 +356,14 @@ def finetune_dsrl(
         raise ValueError(f"finetune_dsrl: eval_every must be >= 1 or None, got {eval_every}")
     env = env() if callable(env) and not isinstance(env, nn.Module) else env
     torch.manual_seed(seed)
+    env_keys = _env_keys(env)
     if demos is None:
         buffer = make_replay_buffer(buffer_size, batch_size, seed=seed)
-        env_keys = _env_keys(env)
     else:
         if not isinstance(loss, DSRLNALoss):
             raise ValueError(
                 "finetune_dsrl: demos need DSRLNALoss (SAC's critic reads the stored noise, which demos lack)"
             )
-        env_keys = list(demos.keys(True, True))
-        missing = [k for k in env_keys if k not in _env_keys(env)]
-        if missing:
-            raise KeyError(f"finetune_dsrl: the demo transitions have keys {missing} that the env does not write")
         buffer = offline_to_online_buffer(demos, online_capacity=buffer_size, batch_size=batch_size,
                                           offline_fraction=demo_fraction)  # fmt: skip
     updater = DSRLUpdater(loss, lr=lr, alpha_lr=alpha_lr, tau=tau, grad_clip=grad_clip)
