@@ -1,4 +1,4 @@
-"""Does finetuning (DSRL-SAC, DSRL-NA, Best-of-N) lift a weak BC policy on Meta-World? (by hand; one run per call).
+"""Does finetuning (DSRL, Best-of-N, DPPO) lift a weak BC policy on Meta-World? (by hand; one run per call).
 
 The protocol (fixed before the reported seeds ran) is in ``recipes/README.md``, "DSRL finetuning
 that finetunes": the BC policies of the sample-efficiency study's cells (push-v3 5 demos with expert
@@ -9,7 +9,8 @@ the budget counts every env step (warm-up included); the diffusion weights stay 
 
 ``run`` trains one (task, cell, seed) with ``recipes/metaworld.py``'s own finetuning stage and writes
 ``benchmarks/results/dsrl_lift/<task>_<cell>_seed<k>[_<tag>].json`` (``best_of_n_lift/`` for
-``--method best_of_n``): the curve with its training diagnostics and per-episode successes, wall
+``--method best_of_n``, ``dppo_lift/`` for ``dppo``, ``sac_scratch/`` for ``sac``, SAC from
+scratch): the curve with its training diagnostics and per-episode successes, wall
 time, env steps and gradient steps per second. A killed run resumes from its checkpoint under
 ``runs/dsrl_lift/`` (``runs/best_of_n_lift/``). ``report`` tabulates every result file and plots the
 curves; ``report --method best_of_n`` adds the seed-averaged, config-paired statistics of the
@@ -53,12 +54,16 @@ OUT = ROOT / "benchmarks" / "results" / "dsrl_lift"
 RUNS = ROOT / "runs" / "dsrl_lift"
 BON_OUT = ROOT / "benchmarks" / "results" / "best_of_n_lift"
 BON_RUNS = ROOT / "runs" / "best_of_n_lift"
+METHOD_DIRS = {"best_of_n": "best_of_n_lift", "dppo": "dppo_lift", "sac": "sac_scratch"}  # the others: dsrl_lift
 log = logging.getLogger("dsrl_lift")
 
 
 def out_dirs(method: str) -> tuple[Path, Path]:
     """(results, run checkpoints) of a method."""
-    return (BON_OUT, BON_RUNS) if method == "best_of_n" else (OUT, RUNS)
+    if method in ("dsrl", "dsrl_na"):
+        return OUT, RUNS
+    name = METHOD_DIRS[method]
+    return ROOT / "benchmarks" / "results" / name, ROOT / "runs" / name
 
 
 def result_path(task: str, cell: str, seed: int, tag: str, method: str = "dsrl") -> Path:
@@ -75,7 +80,13 @@ def settings(cfg, method: str) -> dict:
                 "utd_ratio": float(b.utd_ratio), "num_qvalue_nets": int(b.num_qvalue_nets),
                 "aggregate": str(b.aggregate), "demo_fraction": float(b.demo_fraction),
                 "base_rounds": int(b.base_rounds), "prefit_updates": int(b.prefit_updates),
-                "frames_per_batch": int(cfg.finetune.frames_per_batch)}  # fmt: skip
+                "frames_per_batch": int(cfg.finetune.frames_per_batch), "time_limit": str(b.time_limit)}  # fmt: skip
+    if method == "dppo":
+        p = cfg.finetune.dppo
+        return {**common, "finetune_steps": int(p.finetune_steps), "num_epochs": int(p.num_epochs),
+                "minibatch_size": int(p.minibatch_size), "critic_warmup_batches": int(p.critic_warmup_batches),
+                "critic_width": int(p.critic_width), "frames_per_batch": int(cfg.finetune.frames_per_batch),
+                "actor_lr": float(cfg.optim.lr) / 3, "critic_lr": float(cfg.optim.lr)}  # fmt: skip
     d = cfg.finetune.dsrl
     return {**common, "utd_ratio": float(d.utd_ratio), "hidden": int(d.hidden), "num_layers": int(d.num_layers),
             "warmup_steps": int(d.warmup_steps), "alpha_init": float(d.alpha_init),
@@ -103,14 +114,13 @@ def run(args) -> dict:
     ckpt.parent.mkdir(parents=True, exist_ok=True)
     cfg.progress = bool(args.progress)
     out = recipe.finetune_stage(cfg, policy, args.seed, ckpt, logger=None, demos=demos)
-    grad_steps, grad_rate = ("updates", "updates_per_s") if "updates" in out else ("grad_steps", "grad_steps_per_s")
     result = {
         "task": args.task, "cell": cell, "seed": args.seed, "split": args.split, "tag": args.tag, "method": args.method,
         "overrides": list(args.overrides), "budget": args.env_steps, "episodes_per_point": args.episodes,
         "settings": settings(cfg, args.method),
-        "curve": out["curve"], "env_steps": out["env_steps"], "grad_steps": out[grad_steps],
-        "finetune_wall_s": out["wall_time_s"], "build_wall_s": build_s, "resumed_from": out["resumed_from"],
-        "env_steps_per_s": out["env_steps_per_s"], "grad_steps_per_s": out[grad_rate],
+        "curve": out["curve"], "env_steps": out["env_steps"], "grad_steps": out["updates"],
+        "finetune_wall_s": out["total_wall_time_s"], "build_wall_s": build_s, "resumed_from": out["resumed_from"],
+        "env_steps_per_s": out["env_steps_per_s"], "grad_steps_per_s": out["updates_per_s"],
     }  # fmt: skip
     if not out["stopped"]:
         atomic_write_json(path, result)
@@ -213,6 +223,17 @@ def mc_returns(reward: torch.Tensor, done: torch.Tensor, steps: torch.Tensor, ga
     return out
 
 
+def run_state(path: Path) -> dict:
+    """The algorithm's state in a run's checkpoint ("loss", "buffer", ...), in either checkpoint layout.
+
+    Runs written before the shared finetuning driver kept it at the top level (Best-of-N's loss under "model").
+    """
+    ckpt = torch.load(path, weights_only=False)
+    if "finetuner" in ckpt:
+        return ckpt["finetuner"]
+    return {**ckpt, "loss": ckpt["loss"] if "loss" in ckpt else ckpt["model"]}
+
+
 def critic_best_of_n(run_name: str) -> dict:
     """How well a Best-of-N run's final critic ranks the executed candidates by their Monte Carlo returns.
 
@@ -232,10 +253,10 @@ def critic_best_of_n(run_name: str) -> dict:
 
     res = json.loads((BON_OUT / f"{run_name}.json").read_text())
     st = res["settings"]
-    state = torch.load(BON_RUNS / run_name / "checkpoint.pt", weights_only=False)
+    state = run_state(BON_RUNS / run_name / "checkpoint.pt")
     storage = state["buffer"]["_storage"]
     n, data = int(storage["_len"]), dict(storage["_storage"])
-    key = recipe.NORMALIZED_OBSERVATION
+    key = recipe.TIMED_OBSERVATION if st.get("time_limit") == "terminal" else recipe.NORMALIZED_OBSERVATION
     obs, chunk = data[key][:n], data["action"][:n]  # (N, D), (N, h*A)
     reward, done = data["next.reward"][:n].squeeze(-1), data["next.done"][:n].squeeze(-1)  # (N,)
     steps, terminated = data["next.executed_steps"][:n].squeeze(-1), data["next.terminated"][:n].squeeze(-1)
@@ -249,7 +270,7 @@ def critic_best_of_n(run_name: str) -> dict:
     loss = best_of_n_loss(q, v, num_qvalue_nets=int(st["num_qvalue_nets"]), expectile=float(st["expectile"]),
                           critic_observation_key=key)  # fmt: skip
     loss.make_value_estimator(ValueEstimators.TD0, gamma=float(st["gamma_per_step"]))  # as the loop did
-    loss.load_state_dict(state["model"])
+    loss.load_state_dict(state["loss"])
     td = TensorDict({key: obs, "action": chunk}, batch_size=[n])
     with torch.no_grad():
         heads = LossQEnsemble(loss).heads(td).squeeze(-1)  # (K, N)
@@ -285,7 +306,7 @@ def critic(args) -> dict:
     if (BON_OUT / f"{args.run}.json").exists():
         return critic_best_of_n(args.run)
     res = json.loads((OUT / f"{args.run}.json").read_text())
-    state = torch.load(RUNS / args.run / "checkpoint.pt", weights_only=False)
+    state = run_state(RUNS / args.run / "checkpoint.pt")
     storage = state["buffer"]["_storage"]
     n, data = int(storage["_len"]), dict(storage["_storage"])
     timed = res["settings"].get("time_limit") == "terminal"
@@ -340,8 +361,9 @@ def main(argv=None) -> None:
     r.add_argument("--episodes", type=int, default=40)
     r.add_argument("--points", type=int, default=10)
     r.add_argument("--tag", default="")
-    r.add_argument("--method", choices=("dsrl", "dsrl_na", "best_of_n"), default="dsrl",
-                   help="DSRL-SAC, DSRL-NA or Best-of-N (Best-of-N's protocol: --env-steps 20000 --points 4)")
+    r.add_argument("--method", choices=("dsrl", "dsrl_na", "best_of_n", "dppo", "sac"), default="dsrl",
+                   help="DSRL-SAC, DSRL-NA, Best-of-N (its protocol: --env-steps 20000 --points 4), DPPO, or SAC "
+                        "from scratch (no demos, no policy)")
     r.add_argument("--progress", action="store_true")
     r.add_argument("overrides", nargs="*")
     rep = sub.add_parser("report")

@@ -1,8 +1,8 @@
-"""Where a DSRL-SAC env step's wall time goes: the loop against its parts, measured side by side in one run.
+"""Where a DSRL env step's wall time goes: the loop against its parts, measured side by side in one run.
 
-Builds the recipe's DSRL-SAC pieces on Meta-World push-v3 (a DDIM-8 residual-MLP diffusion policy
-256 x 3, H = h = 4; LayerNorm-Tanh actor and critics ``--hidden`` x 3, batch 256) and times, in this
-order and in one process:
+Builds the recipe's DSRL-SAC pieces (``--method na``: DSRL-NA's) on Meta-World push-v3 (a DDIM-8
+residual-MLP diffusion policy 256 x 3, H = h = 4; LayerNorm-Tanh actor and critics ``--hidden`` x 3,
+batch 256) and times, in this order and in one process:
 
 * ``update``: one ``DSRLUpdater.update`` (TorchRL ``SACLoss`` forward + backward + Adam + Polyak) on a
   filled replay buffer;
@@ -18,6 +18,8 @@ it also times the same update (loss, backward, Adam) under ``torch.compile``, be
 Run::
 
     .venv/bin/python benchmarks/dsrl_loop_overhead.py --out benchmarks/results/dsrl_loop_overhead.json
+    .venv/bin/python benchmarks/dsrl_loop_overhead.py --method na --utd 0.1 \
+        --out benchmarks/results/dsrl_loop_overhead_na.json
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from sample_efficiency import config  # noqa: E402
 
 from postbc.data import Normalizer  # noqa: E402
-from postbc.losses.dsrl import make_dsrl_sac  # noqa: E402
+from postbc.losses.dsrl import make_dsrl_na, make_dsrl_sac  # noqa: E402
 from postbc.modules.diffusion import DiffusionPolicy  # noqa: E402
 from postbc.train.finetune_dsrl import DSRLUpdater, finetune_dsrl, make_replay_buffer  # noqa: E402
 from postbc.transforms.noise_to_action import NoiseToAction  # noqa: E402
@@ -70,6 +72,7 @@ def sac_step(updater: DSRLUpdater, batch):
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--method", choices=("sac", "na"), default="sac", help="DSRL-SAC or DSRL-NA")
     parser.add_argument("--hidden", type=int, default=256)
     parser.add_argument("--decisions", type=int, default=300)
     parser.add_argument("--utd", type=float, default=0.25, help="updates per env step")
@@ -94,7 +97,9 @@ def main(argv=None) -> None:
         return env
 
     env = noise_env("finetune", 0)
-    actor, _, loss = make_dsrl_sac(env, hidden=args.hidden, num_layers=3, gamma=float(cfg.env.gamma))
+    build = make_dsrl_sac if args.method == "sac" else make_dsrl_na
+    parts = build(env, hidden=args.hidden, num_layers=3, gamma=float(cfg.env.gamma))  # (actor, critics..., loss)
+    actor, loss = parts[0], parts[-1]
     updater = DSRLUpdater(loss)
     buffer = make_replay_buffer(10_000, 256)
     with torch.no_grad():
@@ -126,7 +131,8 @@ def main(argv=None) -> None:
 
     warmup = 200
     loop_env = noise_env("finetune", 1)
-    actor, _, loss = make_dsrl_sac(loop_env, hidden=args.hidden, num_layers=3, gamma=float(cfg.env.gamma))
+    parts = build(loop_env, hidden=args.hidden, num_layers=3, gamma=float(cfg.env.gamma))
+    actor, loss = parts[0], parts[-1]
     t = time.perf_counter()
     out = finetune_dsrl(loop_env, None, actor, loss, total_steps=warmup + args.decisions * h, warmup_steps=warmup,
                         utd_ratio=args.utd, batch_size=256, frames_per_batch=1, progress=False)  # fmt: skip
@@ -135,11 +141,11 @@ def main(argv=None) -> None:
     # the loop's wall per env step, the warm-up's updates (paid at its end) included in the UTD term
     loop_per_env_step = loop_s / out["env_steps"]
     res = {
-        "hidden": args.hidden, "utd_per_env_step": args.utd, "action_steps": h,
+        "method": args.method, "hidden": args.hidden, "utd_per_env_step": args.utd, "action_steps": h,
         "update_ms": 1e3 * update_s, "decode_ms": 1e3 * decode_s, "env_step_ms": 1e3 * env_step_s,
         "loop_ms_per_env_step": 1e3 * loop_per_env_step, "parts_ms_per_env_step": 1e3 * parts_per_env_step,
         "overhead_ratio": loop_per_env_step / parts_per_env_step,
-        "loop_env_steps": out["env_steps"], "loop_grad_steps": out["grad_steps"], **compiled,
+        "loop_env_steps": out["env_steps"], "loop_grad_steps": out["updates"], **compiled,
     }  # fmt: skip
     for k, v in res.items():
         print(f"{k:24s} {v:.3f}" if isinstance(v, float) else f"{k:24s} {v}")

@@ -167,8 +167,8 @@ def bench_dppo(args) -> dict:
     critic_e2e = ValueOperator(MLP(in_features=obs_dim, out_features=1, num_cells=[256, 256]), in_keys=["observation"])
     collector = Collector(make_chunk_env(1), actor_e2e, frames_per_batch=args.frames, total_frames=-1,
                           auto_register_policy_transforms=False)  # fmt: skip
-    e2e = finetune_dppo(DPPOLoss(actor_e2e, critic_e2e), collector, num_batches=args.e2e_batches, num_epochs=5,
-                        minibatch_size=256, gamma=GAMMA, progress=False)  # fmt: skip
+    e2e = finetune_dppo(DPPOLoss(actor_e2e, critic_e2e), collector, total_steps=args.e2e_batches * args.frames * h,
+                        num_epochs=5, minibatch_size=256, gamma=GAMMA, progress=False)  # fmt: skip
     return {
         "setting": f"DDIM K=8 (eta=1), K'=4 finetuned, critic 256x2, minibatch {mb_size} chunks "
         f"({mb_size * 4} denoiser rows), 5 epochs of one minibatch per batch end to end",
@@ -231,8 +231,8 @@ def bench_best_of_n(args) -> dict:
     collector = Collector(make_chunk_env(1), actor_e2e, frames_per_batch=args.frames, total_frames=-1,
                           auto_register_policy_transforms=False)  # fmt: skip
     rb2 = TensorDictReplayBuffer(storage=LazyTensorStorage(10_000), batch_size=256)
-    e2e = finetune_best_of_n(actor_e2e, loss_e2e, collector, rb2, num_rounds=args.e2e_batches, utd_ratio=1.0,
-                             gamma=GAMMA, progress=False)  # fmt: skip
+    e2e = finetune_best_of_n(actor_e2e, loss_e2e, collector, rb2, total_steps=args.e2e_batches * args.frames * h,
+                             utd_ratio=1.0, gamma=GAMMA, progress=False)  # fmt: skip
     return {
         "setting": f"N={args.num_samples} chunks per decision (one batched sample), IQL Q/V 256x2, batch 256, utd 1",
         "collection_env_steps_per_s": coll_rate,

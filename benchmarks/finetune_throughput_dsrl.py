@@ -201,8 +201,8 @@ def main() -> None:
         actor, loss = build(kind, env, args.width)
         _, top, text = profile_loop(env, actor, loss, args.steps // 2, args.batch_size)
         row["loop_env_steps_per_s"] = loop["env_steps_per_s"]
-        row["loop_grad_steps_per_s"] = loop["grad_steps_per_s"]
-        row["loop_env_steps"], row["loop_grad_steps"] = loop["env_steps"], loop["grad_steps"]
+        row["loop_grad_steps_per_s"] = loop["updates_per_s"]
+        row["loop_env_steps"], row["loop_grad_steps"] = loop["env_steps"], loop["updates"]
         row["loop_wall_time_s"] = loop["wall_time_s"]
         row["profile_top_tottime"] = top
         results["runs"][kind] = row

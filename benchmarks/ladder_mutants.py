@@ -51,7 +51,7 @@ MUTANTS = [
            "return float(noise_dim) * math.log(float(noise_bound))",
            "return -float(noise_dim) * math.log(float(noise_bound))"),
     Mutant("best_of_n_untrained_critic", "argmax over an untrained critic", "postbc/train/finetune_best_of_n.py",
-           'num_updates = int(round(utd_ratio * state["last_batch_frames"])) + prefit', "num_updates = 0"),
+           "num_updates = int(round(self.utd_ratio * batch.numel())) + prefit", "num_updates = 0"),
     Mutant("sac_gamma_not_gamma_h", "gamma instead of gamma^h", "postbc/losses/dsrl.py",
            "loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma**action_steps)",
            "loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)"),

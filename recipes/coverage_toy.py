@@ -43,16 +43,14 @@ from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import TransformedEnv
 from torchrl.modules import MLP, ValueOperator
-from torchrl.objectives import IQLLoss
 
 from postbc.data import Normalizer, demo_buffer
 from postbc.envs.bandit import ContextualBandit
 from postbc.evaluate import evaluate
 from postbc.losses.diffusion import DiffusionLoss
-from postbc.modules.best_of_n import BestOfNActor
 from postbc.modules.diffusion import DiffusionPolicy
 from postbc.posterior import PosteriorEnsemble
-from postbc.train import finetune_best_of_n, pretrain
+from postbc.train import finetune_best_of_n, make_best_of_n, pretrain
 from postbc.transforms import ExecuteChunk
 from postbc.transforms.posterior_noise import IsotropicNoise, PosteriorNoise
 
@@ -113,8 +111,7 @@ def finetune_with_learned_critic(policy, args, seed: int) -> dict:
     torch.manual_seed(seed)
     qvalue = ValueOperator(MLP(in_features=4, out_features=1, num_cells=[128, 128]), in_keys=["observation", "action"])
     value = ValueOperator(MLP(in_features=2, out_features=1, num_cells=[128, 128]), in_keys=["observation"])
-    actor = BestOfNActor(policy, qvalue, num_samples=args.best_of)
-    loss = IQLLoss(policy, qvalue, value, num_qvalue_nets=1, expectile=0.7)
+    actor, loss = make_best_of_n(policy, qvalue, value, args.best_of, num_qvalue_nets=1, expectile=0.7)
     finetune_ids = half_config_ids("dense", FINETUNE_IDS, 500) + half_config_ids("sparse", FINETUNE_IDS, 500)
     train_env = TransformedEnv(
         ContextualBandit(radius=args.radius, configs=finetune_ids, seed=seed), ExecuteChunk(1, gamma=0.9)
@@ -129,8 +126,9 @@ def finetune_with_learned_critic(policy, args, seed: int) -> dict:
     capacity = args.finetune_batch * args.finetune_rounds
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(capacity), batch_size=256)
     out = finetune_best_of_n(
-        actor, loss, collector, buffer, num_rounds=args.finetune_rounds, utd_ratio=2.0, lr=1e-3, gamma=0.9,
-        eval_env=eval_envs["sparse"], eval_episodes=args.eval_episodes, eval_seed=seed, progress=False,
+        actor, loss, collector, buffer, total_steps=capacity, eval_every=args.finetune_batch, utd_ratio=2.0,
+        lr=1e-3, gamma=0.9, eval_env=eval_envs["sparse"], eval_episodes=args.eval_episodes, eval_seed=seed,
+        progress=False,
     )  # fmt: skip
     curve = [{"env_steps": p["env_steps"], "success": p["success_rate"]} for p in out["curve"]]
     steps = [p["env_steps"] for p in curve]

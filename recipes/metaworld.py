@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import functools
 import logging
-import math
 import os
 import sys
 from pathlib import Path
@@ -121,12 +120,13 @@ def check_config(cfg) -> None:
         raise ValueError(f"env.reward: {cfg.env.reward!r} is not one of ('sparse', 'dense')")
     if cfg.logger.backend not in ("csv", "wandb", "none"):
         raise ValueError(f"logger.backend: {cfg.logger.backend!r} is not one of ('csv', 'wandb', 'none')")
-    if cfg.finetune.dsrl.time_limit not in ("terminal", "bootstrap"):
-        raise ValueError(f"finetune.dsrl.time_limit: {cfg.finetune.dsrl.time_limit!r} is not one of "
-                         f"('terminal', 'bootstrap')")  # fmt: skip
-    if cfg.finetune.dsrl.time_limit == "terminal" and cfg.env.max_episode_steps >= MW_EPISODE_LIMIT:
-        raise ValueError(f"finetune.dsrl.time_limit=terminal needs the recipe's step counter, i.e. "
-                         f"env.max_episode_steps < {MW_EPISODE_LIMIT}; got {cfg.env.max_episode_steps}")  # fmt: skip
+    for name in ("dsrl", "best_of_n"):
+        limit = cfg.finetune[name].time_limit
+        if limit not in ("terminal", "bootstrap"):
+            raise ValueError(f"finetune.{name}.time_limit: {limit!r} is not one of ('terminal', 'bootstrap')")
+        if limit == "terminal" and cfg.env.max_episode_steps >= MW_EPISODE_LIMIT:
+            raise ValueError(f"finetune.{name}.time_limit=terminal needs the recipe's step counter, i.e. "
+                             f"env.max_episode_steps < {MW_EPISODE_LIMIT}, got {cfg.env.max_episode_steps}")
 
 
 def _check_numbers(cfg) -> None:
@@ -366,6 +366,14 @@ def with_time_feature(env, observation_key, max_steps: int):
     return env
 
 
+def with_time_feature_rows(rows: TensorDict, observation_key, max_steps: int) -> TensorDict:
+    """:func:`with_time_feature` on stored transitions (e.g. the demos): ``observation_timed`` at both ends."""
+    for td in (rows, rows.get(keys.NEXT)):
+        fraction = td.get("episode_steps").to(torch.float32) / max_steps  # (N, 1)
+        td.set(TIMED_OBSERVATION, torch.cat([td.get(observation_key), fraction], -1))
+    return rows
+
+
 def append_finetune_tail(cfg, env, observation_key):
     """The off-policy finetuning env's last transforms; returns the key its actor and critics read.
 
@@ -441,8 +449,13 @@ def demo_chunk_rows(cfg, demos, normalizer: Normalizer) -> TensorDict:
 
 
 def demo_critic_transitions(cfg, demos, normalizer: Normalizer) -> TensorDict:
-    """The demos in the Best-of-N critic's keys (see :func:`demo_chunk_rows`)."""
-    return demo_chunk_rows(cfg, demos, normalizer).select(*BEST_OF_N_CRITIC_KEYS)
+    """The demos in the Best-of-N critic's keys (see :func:`demo_chunk_rows`; with ``finetune.best_of_n.time_limit
+    =terminal`` the time feature too)."""
+    rows = demo_chunk_rows(cfg, demos, normalizer)
+    key = best_of_n_critic_key(cfg)
+    if key == TIMED_OBSERVATION:
+        with_time_feature_rows(rows, NORMALIZED_OBSERVATION, int(cfg.env.max_episode_steps))
+    return rows.select(key, keys.ACTION, (keys.NEXT, key), *BEST_OF_N_NEXT_KEYS)
 
 
 def demo_noise_env_transitions(cfg, demos, policy, loss) -> TensorDict:
@@ -455,9 +468,7 @@ def demo_noise_env_transitions(cfg, demos, policy, loss) -> TensorDict:
     d = cfg.finetune.dsrl
     rows = demo_chunk_rows(cfg, demos, policy.normalizer)
     if d.time_limit == "terminal":
-        for td in (rows, rows.get(keys.NEXT)):
-            fraction = td.get("episode_steps").to(torch.float32) / int(cfg.env.max_episode_steps)  # (N, 1)
-            td.set(TIMED_OBSERVATION, torch.cat([td.get(NORMALIZED_OBSERVATION), fraction], -1))
+        with_time_feature_rows(rows, NORMALIZED_OBSERVATION, int(cfg.env.max_episode_steps))
     rows.set((keys.NEXT, keys.REWARD), rows.get((keys.NEXT, keys.REWARD)) * float(d.reward_scale))
     rows.set((keys.NEXT, keys.EXECUTED_CHUNK), rows.get(keys.ACTION))
     noise_dim = int(policy.horizon) * int(policy.action_dim)
@@ -465,9 +476,13 @@ def demo_noise_env_transitions(cfg, demos, policy, loss) -> TensorDict:
     return rows.select(*loss.in_keys)
 
 
-BEST_OF_N_CRITIC_KEYS = [NORMALIZED_OBSERVATION, keys.ACTION, (keys.NEXT, NORMALIZED_OBSERVATION),
-                         (keys.NEXT, keys.REWARD), (keys.NEXT, keys.DONE), (keys.NEXT, keys.TERMINATED),
-                         (keys.NEXT, keys.EXECUTED_STEPS)]  # fmt: skip
+BEST_OF_N_NEXT_KEYS = [(keys.NEXT, keys.REWARD), (keys.NEXT, keys.DONE), (keys.NEXT, keys.TERMINATED),
+                       (keys.NEXT, keys.EXECUTED_STEPS)]  # fmt: skip
+
+
+def best_of_n_critic_key(cfg) -> str:
+    """The observation key of the Best-of-N critic: normalized, plus the time with terminal time-limit cuts."""
+    return TIMED_OBSERVATION if cfg.finetune.best_of_n.time_limit == "terminal" else NORMALIZED_OBSERVATION
 
 
 def best_of_n_stage(cfg, policy, seed: int, ckpt: Path, logger, demos=None) -> dict:
@@ -479,15 +494,19 @@ def best_of_n_stage(cfg, policy, seed: int, ckpt: Path, logger, demos=None) -> d
     """
     f, b, h = cfg.finetune, cfg.finetune.best_of_n, int(cfg.policy.action_steps)
     budget, eval_seed = int(f.env_steps), 10_000 + seed
+    key, timed = best_of_n_critic_key(cfg), b.time_limit == "terminal"
 
     def env_for(split, s, base: bool = False):
         env = make_base_env(cfg, split, s) if base else make_chunk_env(cfg, split, s)
-        return env.append_transform(normalized_observation(policy.normalizer))
+        env.append_transform(normalized_observation(policy.normalizer))
+        return with_time_feature(env, NORMALIZED_OBSERVATION, int(cfg.env.max_episode_steps)) if timed else env
 
-    q, v = critics(cfg, policy.obs_dim, h * policy.action_dim, int(b.width), observation_key=NORMALIZED_OBSERVATION)
+    q, v = critics(cfg, policy.obs_dim + int(timed), h * policy.action_dim, int(b.width), observation_key=key)
     actor, loss = make_best_of_n(policy, q, v, int(b.num_samples), num_qvalue_nets=int(b.num_qvalue_nets),
                                  expectile=float(b.expectile), aggregate=str(b.aggregate), action_steps=h,
-                                 critic_observation_key=NORMALIZED_OBSERVATION)  # fmt: skip
+                                 critic_observation_key=key)  # fmt: skip
+    if timed:
+        loss.set_keys(terminated=keys.DONE)  # a cut at the time limit ends the TD target, as DSRL's
     collector = Collector(env_for("finetune", 1000 + seed), actor, frames_per_batch=int(f.frames_per_batch),
                           total_frames=-1, auto_register_policy_transforms=False)  # fmt: skip
     size, batch = int(cfg.replay_buffer.size), int(cfg.replay_buffer.batch_size)
@@ -499,7 +518,7 @@ def best_of_n_stage(cfg, policy, seed: int, ckpt: Path, logger, demos=None) -> d
     return finetune_best_of_n(
         actor, loss, collector, rb, total_steps=budget, eval_every=max(1, budget // int(cfg.eval.points)),
         utd_ratio=float(b.utd_ratio), base_rounds=int(b.base_rounds), prefit_updates=int(b.prefit_updates),
-        lr=float(cfg.optim.lr), tau_target=float(cfg.loss.tau_target), gamma=float(cfg.env.gamma),
+        lr=float(cfg.optim.lr), tau=float(cfg.loss.tau_target), gamma=float(cfg.env.gamma),
         eval_env=env_for(cfg.eval.split, eval_seed, base=True), eval_episodes=int(cfg.eval.episodes),
         eval_seed=eval_seed, logger=logger, checkpoint=ckpt, resume=True, progress=bool(cfg.progress),
     )  # fmt: skip
@@ -518,7 +537,6 @@ def finetune_stage(cfg, policy, seed: int, ckpt: Path, logger, demos=None) -> di
     torch.manual_seed(seed)
     if method == "sac":
         return sac_from_scratch(cfg, seed, ckpt, logger)
-    obs_dim = policy.obs_dim
     if method == "best_of_n":
         return best_of_n_stage(cfg, policy, seed, ckpt, logger, demos)
     if method in ("dsrl", "dsrl_na"):
@@ -555,21 +573,19 @@ def finetune_stage(cfg, policy, seed: int, ckpt: Path, logger, demos=None) -> di
             na_demos = demo_noise_env_transitions(cfg, demos, policy, loss)
         return sac_loop(cfg, env, eval_env, actor, loss, seed, ckpt, logger, demos=na_demos)
     # dppo
-    from postbc.losses.dppo import DPPOLoss
-    from postbc.modules.dppo import DiffusionChainActor
+    from postbc.losses.dppo import make_dppo
     from postbc.train.finetune_dppo import finetune_dppo
 
     p = f.dppo
-    actor = DiffusionChainActor(policy, finetune_steps=int(p.finetune_steps), action_steps=h)
-    critic = ValueOperator(MLP(in_features=obs_dim, out_features=1, num_cells=[int(p.critic_width)] * 2),
-                           in_keys=[keys.OBSERVATION])  # fmt: skip
+    actor, _, loss = make_dppo(policy, finetune_steps=int(p.finetune_steps), action_steps=h,
+                               critic_width=int(p.critic_width))  # fmt: skip
     collector = Collector(make_chunk_env(cfg, "finetune", 1000 + seed), actor, frames_per_batch=int(f.frames_per_batch),
                           total_frames=-1, auto_register_policy_transforms=False)  # fmt: skip
     return finetune_dppo(
-        DPPOLoss(actor, critic), collector, num_batches=max(1, math.ceil(budget / (int(f.frames_per_batch) * h))),
+        loss, collector, total_steps=budget,
         num_epochs=int(p.num_epochs), minibatch_size=int(p.minibatch_size),
-        critic_warmup_batches=int(p.critic_warmup_batches), lr_actor=float(cfg.optim.lr) / 3,
-        lr_critic=float(cfg.optim.lr), gamma=float(cfg.env.gamma),
+        critic_warmup_batches=int(p.critic_warmup_batches), actor_lr=float(cfg.optim.lr) / 3,
+        critic_lr=float(cfg.optim.lr), gamma=float(cfg.env.gamma),
         eval_env=make_base_env(cfg, cfg.eval.split, eval_seed),
         eval_every=max(1, budget // int(cfg.eval.points)), eval_episodes=int(cfg.eval.episodes), eval_seed=eval_seed,
         logger=logger, checkpoint=ckpt, resume=True, progress=bool(cfg.progress),

@@ -89,7 +89,7 @@ def _critics(seed=0, width=32):
     return q, v
 
 
-def _bon_run(tmp_path, *, init_seed, num_rounds, stop_after=None, checkpoint=True):
+def _bon_run(tmp_path, *, init_seed, total_steps, stop_after=None, checkpoint=True):
     torch.manual_seed(0)
     policy = DiffusionPolicy(2, 2, horizon=1, width=16, num_blocks=1, num_inference_steps=2)
     q, v = _critics(init_seed)
@@ -101,7 +101,7 @@ def _bon_run(tmp_path, *, init_seed, num_rounds, stop_after=None, checkpoint=Tru
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(1000), batch_size=16)
     torch.manual_seed(1234)
     out = finetune_best_of_n(
-        actor, loss, collector, rb, num_rounds=num_rounds, utd_ratio=0.5, gamma=0.9, progress=False,
+        actor, loss, collector, rb, total_steps=total_steps, utd_ratio=0.5, gamma=0.9, progress=False,
         checkpoint=tmp_path / "bon.pt" if checkpoint else None, stop_after=stop_after,
     )  # fmt: skip
     return out, q, v, rb
@@ -109,13 +109,13 @@ def _bon_run(tmp_path, *, init_seed, num_rounds, stop_after=None, checkpoint=Tru
 
 def test_critic_training_updates_the_actors_qvalue_and_resume_is_bit_exact(tmp_path):
     q0, _ = _critics(0)
-    full, q_full, v_full, rb_full = _bon_run(tmp_path / "a", init_seed=0, num_rounds=2, checkpoint=False)
+    full, q_full, v_full, rb_full = _bon_run(tmp_path / "a", init_seed=0, total_steps=64, checkpoint=False)
     assert full["updates"] == 32 and len(rb_full) == 64
     assert any(not torch.equal(a, b) for a, b in zip(q0.state_dict().values(), q_full.state_dict().values()))
-    part, *_ = _bon_run(tmp_path / "b", init_seed=0, num_rounds=2, stop_after=1)
-    assert part["stopped"] and part["rounds"] == 1
-    resumed, q_res, v_res, rb_res = _bon_run(tmp_path / "b", init_seed=99, num_rounds=2)
-    assert resumed["resumed_from"] == 1 and len(rb_res) == 64
+    part, *_ = _bon_run(tmp_path / "b", init_seed=0, total_steps=64, stop_after=40)
+    assert part["stopped"] and part["iterations"] == 2 and part["updates"] == 16  # the 2nd batch is pending
+    resumed, q_res, v_res, rb_res = _bon_run(tmp_path / "b", init_seed=99, total_steps=64)
+    assert resumed["resumed_from"] == 64 and len(rb_res) == 64
     for a, b in zip(list(q_full.state_dict().values()) + list(v_full.state_dict().values()),
                     list(q_res.state_dict().values()) + list(v_res.state_dict().values())):  # fmt: skip
         assert torch.equal(a, b)
@@ -127,16 +127,16 @@ def test_loop_rejects_a_critic_the_loss_does_not_train():
     q, v = _critics()
     loss = IQLLoss(policy, q, v, num_qvalue_nets=2)
     with pytest.raises(ValueError, match="trains 2 Q heads"):
-        finetune_best_of_n(BestOfNActor(policy, q, num_samples=2), loss, None, None, num_rounds=1, progress=False)
+        finetune_best_of_n(BestOfNActor(policy, q, num_samples=2), loss, None, None, total_steps=1, progress=False)
     other = IQLLoss(policy, *_critics(1), num_qvalue_nets=2)
     with pytest.raises(ValueError, match="another loss"):
         finetune_best_of_n(BestOfNActor(policy, LossQEnsemble(other), num_samples=2), loss, None, None,
-                           num_rounds=1, progress=False)  # fmt: skip
+                           total_steps=1, progress=False)  # fmt: skip
     q_other, _ = _critics(2)
     single = IQLLoss(policy, q, v, num_qvalue_nets=1)
     with pytest.raises(ValueError, match="not the ones the loss trains"):
         finetune_best_of_n(BestOfNActor(policy, q_other, num_samples=2), single, None, None,
-                           num_rounds=1, progress=False)  # fmt: skip
+                           total_steps=1, progress=False)  # fmt: skip
 
 
 def test_loss_q_ensemble_scores_with_the_losss_own_heads():
@@ -187,17 +187,17 @@ def test_demo_transitions_join_the_online_data_and_resume_is_bit_exact(tmp_path)
                               auto_register_policy_transforms=False)  # fmt: skip
         rb = offline_to_online_buffer(_bandit_demo_transitions(), online_capacity=1000, batch_size=16)
         torch.manual_seed(1234)
-        out = finetune_best_of_n(actor, loss, collector, rb, num_rounds=2, utd_ratio=0.5, prefit_updates=8,
+        out = finetune_best_of_n(actor, loss, collector, rb, total_steps=64, utd_ratio=0.5, prefit_updates=8,
                                  gamma=0.9, progress=False, checkpoint=path, stop_after=stop_after)  # fmt: skip
         return out, loss, rb
 
     full, loss_full, rb_full = run(None, init_seed=0)
     assert full["updates"] == 16 + 16 + 8 and len(rb_full.online_buffer) == 64
     assert set(rb_full.online_buffer[:1].keys(True, True)) == set(rb_full.offline_buffer[:1].keys(True, True))
-    part, *_ = run(tmp_path / "bon.pt", init_seed=0, stop_after=1)
+    part, *_ = run(tmp_path / "bon.pt", init_seed=0, stop_after=40)
     assert part["stopped"]
     resumed, loss_res, rb_res = run(tmp_path / "bon.pt", init_seed=99)
-    assert resumed["resumed_from"] == 1 and len(rb_res.online_buffer) == 64
+    assert resumed["resumed_from"] == 64 and len(rb_res.online_buffer) == 64
     for a, b in zip(loss_full.state_dict().values(), loss_res.state_dict().values()):
         assert torch.equal(a, b)
 
@@ -218,7 +218,7 @@ def test_best_of_n_improves_a_weak_pretrained_policy():
     )
     rb = offline_to_online_buffer(_bandit_demo_transitions(), online_capacity=2000, batch_size=256)
     out = finetune_best_of_n(
-        actor, loss, collector, rb, num_rounds=1, utd_ratio=2.0, lr=1e-3, gamma=0.9,
+        actor, loss, collector, rb, total_steps=512, utd_ratio=2.0, lr=1e-3, gamma=0.9,
         eval_env=bandit_eval_env(), eval_episodes=200, progress=False,
     )  # fmt: skip
     curve = out["curve"]
@@ -238,7 +238,7 @@ def test_loop_discounts_a_chunk_by_gamma_to_its_executed_steps():
     collector = Collector(bandit_train_env(), actor, frames_per_batch=8, total_frames=-1,
                           auto_register_policy_transforms=False)  # fmt: skip
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100), batch_size=4)
-    finetune_best_of_n(actor, loss, collector, rb, num_rounds=1, utd_ratio=0.0, gamma=0.9, progress=False)
+    finetune_best_of_n(actor, loss, collector, rb, total_steps=8, utd_ratio=0.0, gamma=0.9, progress=False)
     with torch.no_grad():
         head = v.module[-1]
         head.weight.zero_()
@@ -263,7 +263,7 @@ def test_budget_in_env_steps_and_evaluation_schedule():
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(200), batch_size=8)
     out = finetune_best_of_n(actor, loss, collector, rb, total_steps=80, eval_every=32, utd_ratio=0.25, gamma=0.9,
                              eval_env=bandit_eval_env(), eval_episodes=4, progress=False)  # fmt: skip
-    assert out["env_steps"] == 80 and out["rounds"] == 5
+    assert out["env_steps"] == 80 and out["iterations"] == 5
     assert [p["env_steps"] for p in out["curve"]] == [0, 32, 64, 80]
     assert [p["num_samples"] for p in out["curve"]] == [1, 2, 2, 2]
     assert all(len(p["successes"]) == 4 for p in out["curve"])

@@ -264,7 +264,7 @@ def test_stock_clip_ppo_loss_runs_on_the_mean_log_prob_actor():
 
 
 # ------------------------------------------------------------------ the loop
-def _dppo_run(tmp_path, *, init_seed, num_batches, stop_after=None, checkpoint=True, logger=None):
+def _dppo_run(tmp_path, *, init_seed, total_steps, stop_after=None, checkpoint=True, logger=None):
     torch.manual_seed(init_seed)
     policy = DiffusionPolicy(2, 2, horizon=1, width=16, num_blocks=1, num_inference_steps=4)
     actor = DiffusionChainActor(policy, finetune_steps=2)
@@ -274,7 +274,8 @@ def _dppo_run(tmp_path, *, init_seed, num_batches, stop_after=None, checkpoint=T
     )
     torch.manual_seed(1234)
     out = finetune_dppo(
-        loss, collector, num_batches=num_batches, num_epochs=2, minibatch_size=16, gamma=0.9, progress=False,
+        loss, collector, total_steps=total_steps, num_epochs=2, minibatch_size=16, gamma=0.9, progress=False,
+        log_every=32,
         checkpoint=tmp_path / "dppo.pt" if checkpoint else None, stop_after=stop_after, logger=logger,
     )  # fmt: skip
     return out, actor
@@ -282,13 +283,13 @@ def _dppo_run(tmp_path, *, init_seed, num_batches, stop_after=None, checkpoint=T
 
 def test_resume_reproduces_the_next_update_bit_exactly(tmp_path):
     logger = RecordingLogger()
-    full, actor_full = _dppo_run(tmp_path / "a", init_seed=0, num_batches=2, checkpoint=False, logger=logger)
-    assert {"loss_objective", "loss_critic", "mean_ratio"} <= {name for name, _, _ in logger.scalars}
-    assert [step for name, _, step in logger.scalars if name == "loss_objective"] == [32, 64]  # base-env steps
-    part, _ = _dppo_run(tmp_path / "b", init_seed=0, num_batches=2, stop_after=1)
-    assert part["stopped"] and part["batches"] == 1
-    resumed, actor_resumed = _dppo_run(tmp_path / "b", init_seed=99, num_batches=2)  # fresh, differently initialized
-    assert resumed["resumed_from"] == 1 and resumed["batches"] == 2 and resumed["env_steps"] == full["env_steps"]
+    full, actor_full = _dppo_run(tmp_path / "a", init_seed=0, total_steps=64, checkpoint=False, logger=logger)
+    assert {"train/loss_objective", "train/loss_critic", "train/mean_ratio"} <= {name for name, _, _ in logger.scalars}
+    assert [step for name, _, step in logger.scalars if name == "train/loss_objective"] == [32, 64]  # base-env steps
+    part, _ = _dppo_run(tmp_path / "b", init_seed=0, total_steps=64, stop_after=40)
+    assert part["stopped"] and part["iterations"] == 2  # the second batch is checkpointed, not yet trained on
+    resumed, actor_resumed = _dppo_run(tmp_path / "b", init_seed=99, total_steps=64)  # fresh, differently initialized
+    assert resumed["resumed_from"] == 64 and resumed["iterations"] == 2 and resumed["env_steps"] == full["env_steps"]
     for (name, a), b in zip(actor_full.state_dict().items(), actor_resumed.state_dict().values()):
         assert torch.equal(a, b), name
     assert resumed["history"][-1] == full["history"][-1]
@@ -304,14 +305,14 @@ def test_critic_warmup_batches_train_the_critic_only():
     critic0 = {k: v.clone() for k, v in critic.state_dict().items()}
     collector = Collector(bandit_train_env(), actor, frames_per_batch=32, total_frames=-1,
                           auto_register_policy_transforms=False)  # fmt: skip
-    out = finetune_dppo(loss, collector, num_batches=2, critic_warmup_batches=2, num_epochs=2, minibatch_size=16,
+    out = finetune_dppo(loss, collector, total_steps=64, critic_warmup_batches=2, num_epochs=2, minibatch_size=16,
                         gamma=0.9, progress=False)  # fmt: skip
     assert out["updates"] == 8 and out["env_steps"] == 64  # warm-up batches count their env steps and updates
     assert all(torch.equal(actor0[k], v) for k, v in actor.state_dict().items())
     assert any(not torch.equal(critic0[k], v) for k, v in critic.state_dict().items())
     collector = Collector(bandit_train_env(), actor, frames_per_batch=32, total_frames=-1,
                           auto_register_policy_transforms=False)  # fmt: skip
-    finetune_dppo(loss, collector, num_batches=1, num_epochs=1, minibatch_size=16, gamma=0.9, progress=False)
+    finetune_dppo(loss, collector, total_steps=32, num_epochs=1, minibatch_size=16, gamma=0.9, progress=False)
     assert any(not torch.equal(actor0[k], v) for k, v in actor.state_dict().items())  # after it, the actor learns
 
 
@@ -330,7 +331,7 @@ def test_dppo_improves_a_weak_pretrained_policy():
         bandit_train_env(), actor, frames_per_batch=256, total_frames=-1, auto_register_policy_transforms=False
     )
     out = finetune_dppo(
-        loss, collector, num_batches=8, num_epochs=5, minibatch_size=64, lr_actor=1e-3, lr_critic=1e-3, gamma=0.9,
+        loss, collector, total_steps=2048, num_epochs=5, minibatch_size=64, actor_lr=1e-3, critic_lr=1e-3, gamma=0.9,
         eval_env=bandit_eval_env(), eval_every=2048, eval_episodes=200, progress=False,
     )  # fmt: skip
     curve = out["curve"]

@@ -21,13 +21,12 @@ from postbc.losses.dsrl import DSRLNALoss, find_noise_to_action, make_dsrl_na, m
 from postbc.modules.diffusion import DiffusionPolicy
 from postbc.modules.flow import FlowPolicy
 from postbc.modules.regression import RegressionPolicy
+from postbc.train.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from postbc.train.finetune_dsrl import (
+    DSRLFinetuner,
     DSRLUpdater,
     GaussianNoisePolicy,
     finetune_dsrl,
-    load_dsrl_checkpoint,
-    make_replay_buffer,
-    save_dsrl_checkpoint,
 )
 from postbc.train.pretrain import pretrain
 from postbc.transforms.execute_chunk import ExecuteChunk
@@ -203,22 +202,24 @@ def test_checkpoint_reproduces_the_next_update_bit_exactly(tmp_path, kind):
             make_dsrl_sac(env, hidden=16, num_layers=1) if kind == "sac" else make_dsrl_na(env, hidden=16, num_layers=1)
         )
         actor, loss = parts[0], parts[-1]
-        return env, actor, loss, DSRLUpdater(loss, lr=1e-3), make_replay_buffer(1000, 32, seed=seed)
+        return env, actor, loss, DSRLFinetuner(env, actor, loss, batch_size=32, buffer_size=1000, lr=1e-3, seed=seed)
 
-    env, actor, loss, updater, buffer = build(0)
+    env, actor, loss, finetuner = build(0)
     with torch.no_grad():
-        buffer.extend(env.rollout(64, actor, break_when_any_done=False))
+        finetuner.buffer.extend(env.rollout(64, actor, break_when_any_done=False))
     for _ in range(3):
-        updater.update(buffer.sample())
+        finetuner.updater.update(finetuner.buffer.sample())
     path = tmp_path / "dsrl.pt"
-    save_dsrl_checkpoint(path, loss=loss, updater=updater, buffer=buffer, counters={"env_steps": 7})
-    updater.update(buffer.sample())
+    save_checkpoint({"finetuner": finetuner.state_dict(), "rng": rng_state()}, path)
+    finetuner.updater.update(finetuner.buffer.sample())
     expected = {k: v.clone() for k, v in loss.state_dict().items()}
 
-    env2, actor2, loss2, updater2, buffer2 = build(1)  # fresh objects, other weights
-    assert load_dsrl_checkpoint(path, loss=loss2, updater=updater2, buffer=buffer2) == {"env_steps": 7}
-    assert len(buffer2) == len(buffer)
-    updater2.update(buffer2.sample())
+    env2, actor2, loss2, finetuner2 = build(1)  # fresh objects, other weights
+    ckpt = load_checkpoint(path)
+    finetuner2.load_state_dict(ckpt["finetuner"])
+    set_rng_state(ckpt["rng"])
+    assert len(finetuner2.buffer) == len(finetuner.buffer) and finetuner2.updater.num_updates == 3
+    finetuner2.updater.update(finetuner2.buffer.sample())
     got = loss2.state_dict()
     assert set(got) == set(expected)
     for k, v in expected.items():
@@ -252,13 +253,15 @@ def test_finetune_loop_counts_steps_and_resumes(tmp_path):
         "success_rate" in p.name for p in (tmp_path / "dsrl").rglob("*")
     )
     assert first["stopped"] and 32 <= first["env_steps"] < 40 and first["decisions"] < first["env_steps"]
-    assert first["grad_steps"] == int(0.5 * first["env_steps"])  # warm-up steps' updates are paid when it ends
+    # warm-up steps' updates are paid when it ends; the batch (4 chunks of 2 steps) that reached stop_after is
+    # checkpointed but not yet trained on
+    assert first["updates"] == int(0.5 * (first["env_steps"] - 8))
     assert [c["env_steps"] for c in first["curve"]][0] == 0
     torch.manual_seed(123)
     actor2, _, loss2 = make_dsrl_sac(env, hidden=16, num_layers=1)
     second = finetune_dsrl(env, eval_env, actor2, loss2, **kwargs)
     assert second["resumed_from"] == first["env_steps"] and not second["stopped"]
-    assert second["env_steps"] >= 64 and second["grad_steps"] > first["grad_steps"]
+    assert second["env_steps"] >= 64 and second["updates"] > first["updates"]
     steps = [c["env_steps"] for c in second["curve"]]
     assert steps[: len(first["curve"])] == [c["env_steps"] for c in first["curve"]] and steps[-1] == second["env_steps"]
 
@@ -281,7 +284,7 @@ def test_na_loop_mixes_demo_transitions_into_every_batch_and_resumes(tmp_path, m
                   eval_episodes=2, checkpoint=tmp_path / "na.pt", progress=False, demos=demos, demo_fraction=0.25)
     first = finetune_dsrl(env, eval_env, actor, loss, stop_after=24, **kwargs)  # fmt: skip
     assert seen and all(f == 0.25 for f in seen), seen  # 4 of 16 rows from the demos in every batch
-    saved = torch.load(tmp_path / "na.pt", weights_only=False)["buffer"]["_storage"]
+    saved = torch.load(tmp_path / "na.pt", weights_only=False)["finetuner"]["buffer"]["_storage"]
     assert int(saved["_len"]) == first["decisions"]  # the online part only; the demos are rebuilt
     second = finetune_dsrl(env, eval_env, actor, loss, **kwargs)
     assert second["resumed_from"] == first["env_steps"] and second["env_steps"] >= 48
@@ -327,11 +330,13 @@ EVAL_CONFIGS = list(range(10_000, 10_200))
 def test_dsrl_improves_a_weak_pretrained_policy(weak_policy, kind, budget, threshold):
     """1-step bandit, H = h = 1, disc radius 0.25; demos 85% in the mirrored (wrong) mode.
 
-    Measured here (seeds fixed, 1 thread): pretrained 0.03-0.065 (varies with the eval noise draw);
-    DSRL-SAC after 600 env steps (600 updates, the warm-up's 200 fitting the critic alone) 0.46-0.515
-    over loop seeds 0-2 (before the critic-only pre-fit and the zero-loc actor start: 0.55-0.755 with
-    400 updates); DSRL-NA after 800 env steps 0.47-0.55. 200 eval episodes: binomial sd <= 0.035, so
-    0.4 leaves ~2-3 sd (NA learns slower on this bandit, hence marked slow: `pytest -m slow`). Both
+    Measured here (seeds fixed, 1 thread): pretrained 0.02-0.065 (varies with the eval noise draw);
+    DSRL-SAC after 600 env steps (600 updates, the warm-up's 200 fitting the critic alone) 0.58-0.80
+    over loop seeds 0-2 with the shared driver, whose pretrained point at step 0 shifts the random
+    stream (0.46-0.515 before it; before the critic-only pre-fit and the zero-loc actor start:
+    0.55-0.755 with 400 updates); DSRL-NA after 800 env steps 0.47-0.55 (before the driver). 200 eval
+    episodes: binomial sd <= 0.035, so 0.4 leaves >= 5 sd (NA learns slower on this bandit, hence marked
+    slow: `pytest -m slow`). Both
     also require +0.3 over the pretrained rate; a loop that does not learn stays at ~0.05.
     """
     torch.manual_seed(0)  # evaluate draws the policy's noise from the global RNG

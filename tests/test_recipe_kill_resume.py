@@ -40,7 +40,7 @@ def test_sigkill_mid_finetuning_then_resume_completes(tmp_path: Path):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert killed, "the run finished before it could be killed; raise finetune.env_steps"
-    rounds_at_kill = torch.load(ckpt, weights_only=False)["state"]["rounds"]
+    rounds_at_kill = torch.load(ckpt, weights_only=False)["finetuner"]["rounds"]
     assert rounds_at_kill < 5 and not (run_dir / "results.json").exists()
     stage_dirs = sorted(p for p in cache.glob("*/*") if (p / "DONE").exists())
 
@@ -51,8 +51,9 @@ def test_sigkill_mid_finetuning_then_resume_completes(tmp_path: Path):
     steps = [p["env_steps"] for p in curve]
     assert steps[0] == 0 and steps == sorted(set(steps)) and steps[-1] >= 320, steps
     assert [s // 80 for s in steps[1:5]] == [1, 2, 3, 4], steps  # one point per crossing of 80 env steps
-    state = torch.load(ckpt, weights_only=False)["state"]  # written after the last round's collection
-    assert state["env_steps"] == steps[-1] and state["rounds"] > rounds_at_kill
+    state = torch.load(ckpt, weights_only=False)  # written at the end of the run
+    assert state["driver"]["env_steps"] == steps[-1] and state["pending"] is None
+    assert state["finetuner"]["rounds"] > rounds_at_kill
     assert sorted(p for p in cache.glob("*/*") if (p / "DONE").exists()) == stage_dirs  # demos, bc weights reused
     leftovers = [str(p) for p in tmp_path.rglob("*") if p.name.endswith(".tmp") or p.name.startswith(".tmp-")]
     assert not leftovers, leftovers

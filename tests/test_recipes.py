@@ -185,3 +185,32 @@ def test_recipe_dsrl_na_learns_from_demo_chunks(tmp_path, monkeypatch):
     assert chunk.shape[-1] == cfg.policy.action_steps * 4 and (demos["action"] == 0).all()  # noise: a placeholder
     assert torch.all(demos["next", "reward"] <= 0) and torch.all(demos["next", "reward"] >= -0.4 - 1e-6)  # scaled
     assert row["curve"][-1]["env_steps"] >= 48
+
+
+def test_recipe_best_of_n_with_terminal_time_limit_cuts(tmp_path, monkeypatch):
+    """``finetune.best_of_n.time_limit=terminal``: a cut ends IQL's target and the critic reads the time, demos too."""
+    from recipes import metaworld as recipe
+
+    passed = {}
+    real = recipe.finetune_best_of_n
+
+    def spy(actor, loss, collector, replay_buffer, **kwargs):
+        passed.update(loss=loss, actor=actor, demos=replay_buffer.offline_buffer[:])
+        return real(actor, loss, collector, replay_buffer, **kwargs)
+
+    monkeypatch.setattr(recipe, "finetune_best_of_n", spy)
+    cfg = compose_cfg([*TINY, f"cache_dir={tmp_path / 'cache'}", f"run_dir={tmp_path / 'run'}", "pretrain.method=bc",
+                       "finetune.method=best_of_n", "finetune.env_steps=64", "finetune.best_of_n.time_limit=terminal",
+                       "eval.points=2"])  # fmt: skip
+    row = recipe.run(cfg)["runs"]["bc"]["0"]
+    assert passed["loss"].tensor_keys.terminated == "done"
+    assert passed["actor"].critic_observation_key == recipe.TIMED_OBSERVATION
+    demos = passed["demos"]
+    now, nxt = demos[recipe.TIMED_OBSERVATION][:, -1:], demos["next", recipe.TIMED_OBSERVATION][:, -1:]  # (N, 1)
+    elapsed = demos["next", "executed_steps"].float() / cfg.env.max_episode_steps  # (N, 1)
+    assert demos[recipe.TIMED_OBSERVATION].shape[-1] == 40  # Meta-World's 39 + the time
+    torch.testing.assert_close(nxt - now, elapsed)
+    assert bool((now >= 0).all()) and bool((nxt <= 1).all())
+    assert row["curve"][-1]["env_steps"] >= 64
+    with pytest.raises(ValueError, match="finetune.best_of_n.time_limit"):
+        recipe.check_config(compose_cfg(["finetune.best_of_n.time_limit=never"]))

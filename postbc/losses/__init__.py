@@ -7,7 +7,7 @@ whose transform is :class:`postbc.transforms.PosteriorNoise`.
 from postbc.losses.base import ChunkBCLoss, edge_pad, masked_mean
 from postbc.losses.bet import BeTLoss, focal_loss
 from postbc.losses.diffusion import DiffusionLoss
-from postbc.losses.dppo import DPPOLoss, clip_epsilon_schedule
+from postbc.losses.dppo import DPPOLoss, clip_epsilon_schedule, make_dppo
 from postbc.losses.dsrl import DSRLNALoss, make_chunk_sac, make_dsrl_na, make_dsrl_sac, make_noise_actor
 from postbc.losses.flow import FlowMatchingLoss
 from postbc.losses.regression import GaussianNLLLoss, RegressionLoss
@@ -26,6 +26,7 @@ __all__ = [
     "clip_epsilon_schedule",
     "edge_pad",
     "focal_loss",
+    "make_dppo",
     "make_dsrl_na",
     "make_dsrl_sac",
     "make_chunk_sac",

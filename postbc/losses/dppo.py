@@ -202,3 +202,39 @@ class DPPOLoss(ClipPPOLoss):
             "target_critic_network_params",
         )
         return td_out
+
+
+def make_dppo(
+    policy,
+    *,
+    finetune_steps: int,
+    action_steps: int | None = None,
+    critic_width: int = 256,
+    critic_layers: int = 2,
+    clip_epsilon: tuple[float, float] = (1e-3, 1e-2),
+    observation_key=keys.OBSERVATION,
+    **actor_kwargs,
+):
+    """The TorchRL pieces of DPPO: ``(actor, critic, loss)`` for :func:`postbc.train.finetune_dppo`.
+
+    ``actor`` is a :class:`~postbc.modules.dppo.DiffusionChainActor` over a frozen copy of ``policy``
+    whose last ``finetune_steps`` reverse steps are trained (``actor_kwargs`` go to it: ``sampler``,
+    ``eta``, ``min_std``, ...); ``critic`` is a TorchRL ``ValueOperator`` over an MLP of
+    ``critic_layers`` x ``critic_width`` reading ``observation_key``; ``loss`` is :class:`DPPOLoss`.
+
+    Example:
+        >>> from postbc.modules import DiffusionPolicy
+        >>> policy = DiffusionPolicy(3, 2, horizon=4, width=16, num_blocks=1, num_inference_steps=4)
+        >>> actor, critic, loss = make_dppo(policy, finetune_steps=2, action_steps=2, critic_width=16)
+        >>> actor.finetune_steps, actor.action_steps, loss.critic_network is critic
+        (2, 2, True)
+    """
+    from torchrl.modules import MLP, ValueOperator
+
+    from postbc.modules.dppo import DiffusionChainActor
+
+    actor = DiffusionChainActor(policy, finetune_steps=finetune_steps, action_steps=action_steps,
+                                observation_key=observation_key, **actor_kwargs)  # fmt: skip
+    mlp = MLP(in_features=int(policy.obs_dim), out_features=1, num_cells=[critic_width] * critic_layers)
+    critic = ValueOperator(mlp, in_keys=[observation_key])
+    return actor, critic, DPPOLoss(actor, critic, clip_epsilon=clip_epsilon)

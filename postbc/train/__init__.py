@@ -1,13 +1,19 @@
 """Small, reusable training loops that take built objects (no config)."""
 
 from postbc.train.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
-from postbc.train.finetune_best_of_n import best_of_n_loss, finetune_best_of_n, make_best_of_n
-from postbc.train.finetune_dppo import finetune_dppo
-from postbc.train.finetune_dsrl import DSRLUpdater, GaussianNoisePolicy, finetune_dsrl
+from postbc.train.driver import CollectorFinetuner, Finetuner, run_finetuning
+from postbc.train.finetune_best_of_n import BestOfNFinetuner, best_of_n_loss, finetune_best_of_n, make_best_of_n
+from postbc.train.finetune_dppo import DPPOFinetuner, finetune_dppo
+from postbc.train.finetune_dsrl import DSRLFinetuner, DSRLUpdater, GaussianNoisePolicy, finetune_dsrl
 from postbc.train.pretrain import ema_decay, pretrain, warmup_cosine
 
 __all__ = [
+    "BestOfNFinetuner",
+    "CollectorFinetuner",
+    "DPPOFinetuner",
+    "DSRLFinetuner",
     "DSRLUpdater",
+    "Finetuner",
     "GaussianNoisePolicy",
     "best_of_n_loss",
     "ema_decay",
@@ -18,6 +24,7 @@ __all__ = [
     "make_best_of_n",
     "pretrain",
     "rng_state",
+    "run_finetuning",
     "save_checkpoint",
     "set_rng_state",
     "warmup_cosine",

@@ -5,14 +5,15 @@ Each iteration takes one batch from a TorchRL ``Collector`` whose env ends in
 computes advantages once with the loss's GAE (``gamma ** executed_steps`` discounting, see
 :mod:`postbc.losses.dppo`), runs ``num_epochs`` passes of shuffled minibatches of
 ``loss_objective + loss_critic`` (Adam, separate actor/critic learning rates, gradient clipping) and
-evaluates the deterministic chain (DDIM ``eta = 0``) on held-out configurations every ``eval_every``
-base-env steps. Env steps are counted as base-env steps: ``sum(("next", "executed_steps"))``.
+evaluates the deterministic chain (DDIM ``eta = 0``) on held-out configurations; the first point is
+the pretrained policy itself, sampled.
 
-Checkpoints and exact resume: a checkpoint is written right after a batch is collected (before its
-updates) and holds the model, optimizer, counters, curve, global RNG states *and that batch*, so
-resuming replays the pending update on the same data from the same state: the next update is
-bit-identical to the uninterrupted run's. Envs cannot be snapshotted, so collection after a resume
-restarts the collector's envs from a reset (statistically, not bitwise, the same run).
+The budget in base-env steps (``sum(("next", "executed_steps"))``), the evaluation schedule,
+checkpoints and resume are :func:`postbc.train.driver.run_finetuning`'s. A checkpoint is written
+right after a batch is collected (before its updates) and holds *that batch* with the model and
+optimizer, so resuming replays the pending update on the same data from the same state: the next
+update is bit-identical to the uninterrupted run's. Envs cannot be snapshotted, so collection after
+a resume restarts the collector's envs from a reset (statistically, not bitwise, the same run).
 
 Example:
     >>> import torch
@@ -29,7 +30,7 @@ Example:
     ...                             finetune_steps=2)
     >>> critic = ValueOperator(MLP(in_features=2, out_features=1, num_cells=[16]), in_keys=["observation"])
     >>> collector = Collector(env, actor, frames_per_batch=16, total_frames=-1, auto_register_policy_transforms=False)
-    >>> out = finetune_dppo(DPPOLoss(actor, critic), collector, num_batches=2, gamma=0.9, minibatch_size=8,
+    >>> out = finetune_dppo(DPPOLoss(actor, critic), collector, total_steps=32, gamma=0.9, minibatch_size=8,
     ...                     eval_env=ContextualBandit(seed=1), eval_episodes=4, eval_every=16, progress=False)
     >>> out["env_steps"], [p["env_steps"] for p in out["curve"]]
     (32, [0, 16, 32])
@@ -37,44 +38,129 @@ Example:
 
 from __future__ import annotations
 
-import logging
 import os
-import time
 from typing import Any
 
 import torch
+from torchrl.envs.utils import ExplorationType
 from torchrl.objectives.utils import ValueEstimators
-from tqdm.auto import tqdm
 
 from postbc import keys
-from postbc.train.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
-from postbc.train.loop_utils import batch_success, env_steps_of, log_scalars, loop_summary, run_evaluation
-
-log = logging.getLogger(__name__)
+from postbc.train.driver import CollectorFinetuner, run_finetuning
 
 
-# ------------------------------------------------------------------------------ the loop
+class DPPOFinetuner(CollectorFinetuner):
+    """DPPO (or stock PPO) as a :class:`~postbc.train.driver.Finetuner` (see the module docstring).
+
+    One batch is one collector batch with GAE computed along its time dimension; ``train`` runs
+    ``num_epochs`` passes of minibatches on it (the critic alone during the first
+    ``critic_warmup_batches``). Evaluations: the pretrained policy (``actor.policy``, sampled) at
+    env step 0, then ``eval_policy`` (default: the deterministic chain).
+    """
+
+    name = "dppo"
+    eval_exploration = ExplorationType.DETERMINISTIC
+
+    def __init__(
+        self,
+        loss,
+        collector,
+        *,
+        num_epochs: int = 5,
+        minibatch_size: int = 256,
+        critic_warmup_batches: int = 0,
+        actor_lr: float = 1e-4,
+        critic_lr: float = 1e-3,
+        max_grad_norm: float | None = 1.0,
+        gamma: float = 0.99,
+        lmbda: float = 0.95,
+        eval_policy=None,
+        shutdown_collector: bool = True,
+    ) -> None:
+        if num_epochs < 1 or minibatch_size < 1 or critic_warmup_batches < 0:
+            raise ValueError("finetune_dppo: num_epochs and minibatch_size must be >= 1, critic_warmup_batches >= 0")
+        super().__init__(collector, shutdown_collector=shutdown_collector)
+        self.loss = loss
+        self.actor, critic = loss.actor_network, loss.critic_network
+        loss.make_value_estimator(ValueEstimators.GAE, gamma=gamma, lmbda=lmbda)
+        if getattr(loss, "executed_steps_key", None) is None:  # stock ClipPPOLoss: set the chunk discount here
+            loss.value_estimator.set_keys(steps_to_next_obs=(keys.NEXT, keys.EXECUTED_STEPS))
+        self.actor_params = [p for p in self.actor.parameters() if p.requires_grad]
+        self.critic_params = [p for p in critic.parameters() if p.requires_grad]
+        if not self.actor_params:
+            raise ValueError("finetune_dppo: the actor has no trainable parameters")
+        self.optimizer = torch.optim.Adam([{"params": self.actor_params, "lr": actor_lr},
+                                           {"params": self.critic_params, "lr": critic_lr}])  # fmt: skip
+        self.num_epochs, self.minibatch_size = int(num_epochs), int(minibatch_size)
+        self.critic_warmup_batches, self.max_grad_norm = int(critic_warmup_batches), max_grad_norm
+        self.eval_policy = eval_policy if eval_policy is not None else self.actor.chunk_policy(deterministic=True)
+        self.eval_action_steps = getattr(self.actor, "action_steps", None)
+        self.batches = 0
+
+    def collect(self):
+        batch = next(self.iterator)
+        with torch.no_grad():
+            self.loss.value_estimator(batch)  # advantage, value_target (*B, T, 1) with gamma ** h
+        return batch.reshape(-1)  # (envs * T,) chunk transitions, after GAE ran along T
+
+    def train(self, batch, env_steps: int) -> dict[str, float]:
+        warmup = self.batches < self.critic_warmup_batches  # the critic alone during its warm-up
+        sums: dict[str, float] = {}
+        n, count = batch.shape[0], 0
+        for _ in range(self.num_epochs):
+            for idx in torch.randperm(n).split(self.minibatch_size):
+                out = self.loss(batch[idx])
+                if warmup and "loss_critic" not in out:
+                    raise ValueError("finetune_dppo: critic_warmup_batches needs a loss with a critic term")
+                total = out.get("loss_critic", 0.0) + (0.0 if warmup else out["loss_objective"])
+                self.optimizer.zero_grad(set_to_none=True)
+                total.backward()
+                if self.max_grad_norm is not None:
+                    torch.nn.utils.clip_grad_norm_(self.actor_params, self.max_grad_norm)
+                    torch.nn.utils.clip_grad_norm_(self.critic_params, self.max_grad_norm)
+                self.optimizer.step()
+                count += 1
+                for k, v in out.items():
+                    if torch.is_tensor(v) and v.numel() == 1:
+                        sums[k] = sums.get(k, 0.0) + float(v.detach())
+        self.collector.update_policy_weights_()
+        self.batches += 1
+        return {"updates": count, **{k: v / count for k, v in sums.items()}}
+
+    def evaluation_policy(self, pretrained: bool):
+        return self.actor.policy if pretrained and hasattr(self.actor, "policy") else self.eval_policy
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"loss": self.loss.state_dict(), "optimizer": self.optimizer.state_dict(), "batches": self.batches}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.loss.load_state_dict(state["loss"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.batches = int(state["batches"])
+
+
 def finetune_dppo(
     loss,
     collector,
     *,
-    num_batches: int,
+    total_steps: int,
     num_epochs: int = 5,
     minibatch_size: int = 256,
     critic_warmup_batches: int = 0,
-    lr_actor: float = 1e-4,
-    lr_critic: float = 1e-3,
+    actor_lr: float = 1e-4,
+    critic_lr: float = 1e-3,
     max_grad_norm: float | None = 1.0,
     gamma: float = 0.99,
     lmbda: float = 0.95,
     eval_env=None,
-    eval_every: int = 10_000,
+    eval_every: int | None = 10_000,
     eval_episodes: int = 20,
     eval_seed: int = 0,
     eval_policy=None,
     logger=None,
+    log_every: int = 1000,
     checkpoint: str | os.PathLike | None = None,
-    checkpoint_every: int = 1,
+    checkpoint_every: int | None = 1,
     resume: bool = True,
     stop_after: int | None = None,
     shutdown_collector: bool = True,
@@ -82,145 +168,42 @@ def finetune_dppo(
 ) -> dict[str, Any]:
     """Finetune ``loss.actor_network`` (a DiffusionChainActor) with DPPO (or stock PPO) on ``collector``.
 
+    Builds a :class:`DPPOFinetuner` and runs it with :func:`~postbc.train.driver.run_finetuning`.
+
     Args:
         loss: a :class:`~postbc.losses.dppo.DPPOLoss` (or a stock ``ClipPPOLoss`` on a ``per_step=False``
-            actor: the single-ratio baseline); its actor's trainable parameters get ``lr_actor``, the
-            critic's ``lr_critic``.
+            actor: the single-ratio baseline); its actor's trainable parameters get ``actor_lr``, the
+            critic's ``critic_lr``.
         collector: a TorchRL ``Collector`` over an ExecuteChunk env with the same actor as policy
-            (``total_frames=-1`` or at least ``num_batches`` batches).
-        num_batches: collector batches (PPO iterations) of the whole run.
+            (``total_frames=-1``).
+        total_steps: the budget in base-env steps.
         num_epochs, minibatch_size: PPO passes over each batch and their minibatch size.
         critic_warmup_batches: the first batches train the critic only (``loss_critic``; the actor and
             its chain stay the pretrained policy), so the first policy update uses advantages from a
             critic fit to the policy's returns (DPPO's ``n_critic_warmup_itr``). Their env steps count.
-        lr_actor, lr_critic, max_grad_norm: Adam learning rates and gradient clipping (``None``: off).
+        actor_lr, critic_lr, max_grad_norm: Adam learning rates and gradient clipping (``None``: off).
         gamma, lmbda: GAE discount per base step (``gamma ** h`` per chunk) and lambda per decision;
             ``gamma`` must match the ExecuteChunk env's in-chunk discount.
         eval_env: unbatched env on held-out configurations (no ExecuteChunk: ``evaluate`` adds it);
             ``None`` skips evaluation.
-        eval_every: evaluate when this many more base-env steps have been collected (and at step 0).
-        eval_episodes, eval_seed: episodes per evaluation and the env seed of each evaluation.
-        eval_policy: policy evaluated (default ``actor.chunk_policy(deterministic=True)``).
-        logger: a TorchRL logger (``log_scalar``); the x axis is base-env steps.
-        checkpoint, checkpoint_every, resume: checkpoint path, written every ``checkpoint_every``
-            batches right after collection; resume from it if it exists.
-        stop_after: return after this many completed PPO iterations, once the next batch has been
-            collected and checkpointed (a preempted job); a later call with the same arguments resumes.
+        eval_policy: policy evaluated after the first point (default ``actor.chunk_policy(deterministic=True)``).
+        eval_every, eval_episodes, eval_seed, logger, log_every, checkpoint, resume, stop_after, progress:
+            see :func:`~postbc.train.driver.run_finetuning`; ``checkpoint_every=1`` (the default here)
+            writes the checkpoint after every batch's collection.
         shutdown_collector: call ``collector.shutdown()`` at the end (the caller's torch thread count is
             restored afterwards: closing a TorchRL batched env raises it, which oversubscribes small machines).
-        progress: tqdm bar over batches.
 
     Returns:
-        dict with "curve" (list of evaluation points: "env_steps", "success_rate", "success_ci",
-        "mean_return"), "env_steps", "batches", "updates", "history" (per-batch means of the loss
-        outputs), "wall_time_s", "env_steps_per_s", "updates_per_s", "resumed_from", "stopped".
+        :func:`~postbc.train.driver.run_finetuning`'s dict.
     """
-    if num_batches < 1 or num_epochs < 1 or minibatch_size < 1 or critic_warmup_batches < 0:
-        raise ValueError("finetune_dppo: num_batches, num_epochs and minibatch_size must be >= 1, "
-                         "critic_warmup_batches >= 0")  # fmt: skip
-    actor, critic = loss.actor_network, loss.critic_network
-    loss.make_value_estimator(ValueEstimators.GAE, gamma=gamma, lmbda=lmbda)
-    if getattr(loss, "executed_steps_key", None) is None:  # stock ClipPPOLoss: set the chunk discount here
-        loss.value_estimator.set_keys(steps_to_next_obs=(keys.NEXT, keys.EXECUTED_STEPS))
-    actor_params = [p for p in actor.parameters() if p.requires_grad]
-    critic_params = [p for p in critic.parameters() if p.requires_grad]
-    if not actor_params:
-        raise ValueError("finetune_dppo: the actor has no trainable parameters")
-    optimizer = torch.optim.Adam([{"params": actor_params, "lr": lr_actor}, {"params": critic_params, "lr": lr_critic}])
-    if eval_policy is None and eval_env is not None:
-        eval_policy = actor.chunk_policy(deterministic=True)
-    action_steps = getattr(actor, "action_steps", None)
-
-    state = {"batches": 0, "updates": 0, "env_steps": 0, "next_eval": 0, "curve": [], "history": []}
-    pending, resumed_from = None, None
-    if checkpoint is not None and resume and os.path.exists(checkpoint):
-        ckpt = load_checkpoint(checkpoint)
-        loss.load_state_dict(ckpt["model"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        state = ckpt["state"]
-        pending = ckpt["pending"]
-        set_rng_state(ckpt["rng"])
-        resumed_from = state["batches"]
-        log.info("finetune_dppo: resumed from %s after %d batches", checkpoint, resumed_from)
-
-    def save(batch) -> None:
-        save_checkpoint(
-            {"model": loss.state_dict(), "optimizer": optimizer.state_dict(), "state": state, "pending": batch,
-             "rng": rng_state()},
-            checkpoint,
-        )  # fmt: skip
-
-    def maybe_evaluate() -> None:
-        if eval_env is None or state["env_steps"] < state["next_eval"]:
-            return
-        point = run_evaluation(
-            eval_policy,
-            eval_env,
-            eval_episodes,
-            seed=eval_seed,
-            action_steps=action_steps,
-            env_steps=state["env_steps"],
-        )
-        state["curve"].append(point)
-        state["next_eval"] = state["env_steps"] + eval_every
-        log_scalars(logger, {"eval/success_rate": point["success_rate"], "eval/return": point["mean_return"]},
-                    state["env_steps"])  # fmt: skip
-
-    num_threads = torch.get_num_threads()
-    t0, start_updates, start_steps = time.perf_counter(), state["updates"], state["env_steps"]
-    bar = tqdm(total=num_batches, initial=state["batches"], disable=not progress, desc="dppo", dynamic_ncols=True)
-    if pending is None:
-        maybe_evaluate()
-    iterator = iter(collector)
-    stopped = False
-    while state["batches"] < num_batches:
-        if pending is None:
-            batch = next(iterator)
-            with torch.no_grad():
-                loss.value_estimator(batch)  # advantage, value_target (*B, T, 1) with gamma ** h
-            batch = batch.reshape(-1)  # (envs * T,) chunk transitions, after GAE ran along T
-            state["env_steps"] += env_steps_of(batch)
-            if checkpoint is not None and (state["batches"] % checkpoint_every == 0 or state["batches"] == stop_after):
-                save(batch)
-            if stop_after is not None and state["batches"] >= stop_after:
-                stopped = True
-                break
-        else:
-            batch, pending = pending, None
-        # ---- PPO epochs on the batch (the critic alone during its warm-up)
-        warmup = state["batches"] < critic_warmup_batches
-        sums: dict[str, float] = {}
-        n, count = batch.shape[0], 0
-        for _ in range(num_epochs):
-            for idx in torch.randperm(n).split(minibatch_size):
-                out = loss(batch[idx])
-                if warmup and "loss_critic" not in out:
-                    raise ValueError("finetune_dppo: critic_warmup_batches needs a loss with a critic term")
-                total = out.get("loss_critic", 0.0) + (0.0 if warmup else out["loss_objective"])
-                optimizer.zero_grad(set_to_none=True)
-                total.backward()
-                if max_grad_norm is not None:
-                    torch.nn.utils.clip_grad_norm_(actor_params, max_grad_norm)
-                    torch.nn.utils.clip_grad_norm_(critic_params, max_grad_norm)
-                optimizer.step()
-                state["updates"] += 1
-                count += 1
-                for k, v in out.items():
-                    if torch.is_tensor(v) and v.numel() == 1:
-                        sums[k] = sums.get(k, 0.0) + float(v.detach())
-        collector.update_policy_weights_()
-        state["batches"] += 1
-        stats = {k: v / count for k, v in sums.items()}
-        stats["train/success_rate"] = batch_success(batch)
-        stats["env_steps"] = state["env_steps"]
-        state["history"].append(stats)
-        log_scalars(logger, {k: v for k, v in stats.items() if k != "env_steps"}, state["env_steps"])
-        bar.update(1)
-        bar.set_postfix(env_steps=state["env_steps"], ratio=f"{stats.get('mean_ratio', float('nan')):.3f}")
-        maybe_evaluate()
-    bar.close()
-    if shutdown_collector:
-        collector.shutdown()
-        torch.set_num_threads(num_threads)  # closing a batched env raises the thread count
-    return loop_summary(state, "batches", elapsed=time.perf_counter() - t0, start_steps=start_steps,
-                        start_updates=start_updates, resumed_from=resumed_from, stopped=stopped)  # fmt: skip
+    finetuner = DPPOFinetuner(
+        loss, collector, num_epochs=num_epochs, minibatch_size=minibatch_size,
+        critic_warmup_batches=critic_warmup_batches, actor_lr=actor_lr, critic_lr=critic_lr,
+        max_grad_norm=max_grad_norm, gamma=gamma, lmbda=lmbda, eval_policy=eval_policy,
+        shutdown_collector=shutdown_collector,
+    )  # fmt: skip
+    return run_finetuning(
+        finetuner, total_steps=total_steps, eval_env=eval_env, eval_every=eval_every, eval_episodes=eval_episodes,
+        eval_seed=eval_seed, logger=logger, log_every=log_every, checkpoint=checkpoint,
+        checkpoint_every=checkpoint_every, resume=resume, stop_after=stop_after, progress=progress,
+    )  # fmt: skip

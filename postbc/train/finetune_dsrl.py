@@ -17,12 +17,13 @@ as ``base + ExecuteChunk(h) + NoiseToAction(policy)`` with either loss of :mod:`
    ``eval_every`` env steps the deterministic actor (``w = b tanh(loc)``) is evaluated on
    ``eval_env`` (held-out configurations) with :func:`postbc.evaluate.evaluate`.
 
-Env steps are base-env steps (the sum of ``("next", "executed_steps")``); decisions (chunks) are
-counted separately. A checkpoint (atomic) holds the loss (actor, critics, targets, temperature),
-the optimizers, the replay buffer with its sampler generator, the global RNG states and the
-counters; resuming from it reproduces the next update bit-exactly. The env itself is not saved: a
-resumed run starts fresh episodes. The frozen pretrained policy is not in the checkpoint either
-(it is not trained): rebuild it from its own pretraining checkpoint.
+The budget, the evaluation schedule, checkpoints, logs and resume are those of every finetuner,
+:func:`postbc.train.driver.run_finetuning`; this module supplies :class:`DSRLFinetuner`. Env steps
+are base-env steps (the sum of ``("next", "executed_steps")``); decisions (chunks) are counted
+separately. A checkpoint holds the loss (actor, critics, targets, temperature), the optimizers, the
+replay buffer with its sampler generator and the counters; resuming from it reproduces the next
+update bit-exactly. The frozen pretrained policy is not in the checkpoint (it is not trained):
+rebuild it from its own pretraining checkpoint.
 
 Example:
     >>> import torch
@@ -40,15 +41,13 @@ Example:
     >>> actor, qvalue, loss = make_dsrl_sac(env, hidden=16, num_layers=1)
     >>> out = finetune_dsrl(env, eval_env, actor, loss, total_steps=16, warmup_steps=8, batch_size=8,
     ...                     eval_every=8, eval_episodes=2, progress=False)
-    >>> [c["env_steps"] for c in out["curve"]][0], out["env_steps"] >= 16, out["grad_steps"] > 0
+    >>> [c["env_steps"] for c in out["curve"]][0], out["env_steps"] >= 16, out["updates"] > 0
     (0, True, True)
 """
 
 from __future__ import annotations
 
-import logging
 import os
-import time
 from typing import Any
 
 import torch
@@ -58,20 +57,15 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
-from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.envs.utils import ExplorationType
 from torchrl.modules import RandomPolicy
 from torchrl.objectives import SoftUpdate
-from tqdm.auto import tqdm
 
 from postbc import keys
 from postbc.data import offline_to_online_buffer
-from postbc.evaluate import evaluate
 from postbc.losses.dsrl import DSRLNALoss, find_transform
-from postbc.train.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
-from postbc.train.loop_utils import per_second
+from postbc.train.driver import Finetuner, env_steps_of, run_finetuning
 from postbc.transforms.noise_to_action import NoiseToAction
-
-log = logging.getLogger(__name__)
 
 
 class GaussianNoisePolicy(TensorDictModuleBase):
@@ -141,7 +135,7 @@ class DSRLUpdater:
         loss: ``SACLoss`` or :class:`~postbc.losses.dsrl.DSRLNALoss`.
         lr, actor_lr, alpha_lr: Adam learning rates (the last two default to ``lr``).
         tau: Polyak rate of the target critics (``SoftUpdate(loss, tau=tau)``).
-        grad_clip: max gradient norm per group (None: no clipping).
+        max_grad_norm: max gradient norm per group (None: no clipping).
 
     >>> from torchrl.envs import TransformedEnv
     >>> from postbc.envs.bandit import ContextualBandit
@@ -166,7 +160,7 @@ class DSRLUpdater:
         actor_lr: float | None = None,
         alpha_lr: float | None = None,
         tau: float = 0.005,
-        grad_clip: float | None = None,
+        max_grad_norm: float | None = None,
     ) -> None:
         self.loss = loss
         groups: dict[str, list[nn.Parameter]] = {"actor": [], "critic": [], "alpha": []}
@@ -192,7 +186,7 @@ class DSRLUpdater:
         self.optimizers = {k: torch.optim.Adam(v, lr=rates[k]) for k, v in groups.items() if v}
         self.groups = groups
         self.target_updater = SoftUpdate(loss, tau=tau)
-        self.grad_clip = grad_clip
+        self.max_grad_norm = max_grad_norm
         self.num_updates = 0
 
     def update(self, batch: TensorDictBase, *, critic_only: bool = False) -> dict[str, float]:
@@ -211,7 +205,7 @@ class DSRLUpdater:
         stats = {k: float(v.detach()) for k, v in out.items() if torch.is_tensor(v) and v.numel() == 1}
         for name in self.optimizers:
             norm = torch.nn.utils.clip_grad_norm_(
-                self.groups[name], self.grad_clip if self.grad_clip is not None else float("inf")
+                self.groups[name], self.max_grad_norm if self.max_grad_norm is not None else float("inf")
             )
             stats[f"grad_norm_{name}"] = float(norm)
         for opt in self.optimizers.values():
@@ -243,42 +237,128 @@ def make_replay_buffer(size: int, batch_size: int, *, seed: int = 0) -> TensorDi
     )
 
 
-def save_dsrl_checkpoint(path, *, loss, updater: DSRLUpdater, buffer, counters: dict[str, Any]) -> None:
-    """Atomically save what an exact resume needs (see the module docstring)."""
-    save_checkpoint(
-        {
-            "loss": loss.state_dict(),
-            "updater": updater.state_dict(),
-            "buffer": getattr(buffer, "online_buffer", buffer).state_dict(),  # demos (offline) are rebuilt
-            "rng": rng_state(),
-            "counters": dict(counters),
-        },
-        path,
-    )
-
-
-def load_dsrl_checkpoint(path, *, loss, updater: DSRLUpdater, buffer) -> dict[str, Any]:
-    """Restore a :func:`save_dsrl_checkpoint` into built objects (and the global RNG); returns the counters."""
-    state = load_checkpoint(path)
-    loss.load_state_dict(state["loss"])
-    updater.load_state_dict(state["updater"])
-    getattr(buffer, "online_buffer", buffer).load_state_dict(state["buffer"])
-    set_rng_state(state["rng"])
-    return state["counters"]
-
-
 def _env_keys(env) -> list:
     """The keys of one env transition (what the replay buffer stores)."""
     return list(env.fake_tensordict().keys(include_nested=True, leaves_only=True))
 
 
-# training statistics copied into each curve point (window means), to read a run without its logs
-_CURVE_DIAGNOSTICS = ("alpha", "entropy", "loss_qvalue", "loss_actor", "q_action", "q_noise")
+class DSRLFinetuner(Finetuner):
+    """DSRL-SAC, DSRL-NA or SAC from scratch as a :class:`~postbc.train.driver.Finetuner`.
 
+    One batch is ``frames_per_batch`` decisions of a TorchRL ``Collector`` (per env of a batched env),
+    stored in the replay buffer; ``utd_ratio`` updates are owed per env step and paid after each batch
+    once the warm-up is over (the warm-up's own ``utd_ratio * warmup_steps`` updates at once, critics
+    only). Evaluations: the pretrained policy (:class:`GaussianNoisePolicy`, sampled) at env step 0,
+    then the deterministic actor. See the module docstring and :func:`finetune_dsrl` for the arguments.
+    """
 
-def _evaluate(actor, eval_env, episodes: int, seed: int, mode=ExplorationType.DETERMINISTIC) -> dict[str, Any]:
-    with set_exploration_type(mode), torch.no_grad():
-        return evaluate(actor, eval_env, episodes, seed=seed, progress=False)
+    name = "dsrl"
+
+    def __init__(
+        self,
+        env,
+        actor,
+        loss,
+        *,
+        warmup_steps: int = 0,
+        utd_ratio: float = 1.0,
+        batch_size: int = 256,
+        buffer_size: int = 1_000_000,
+        frames_per_batch: int = 1,
+        lr: float = 3e-4,
+        alpha_lr: float | None = None,
+        tau: float = 0.005,
+        max_grad_norm: float | None = None,
+        seed: int = 0,
+        demos=None,
+        demo_fraction: float = 0.25,
+    ) -> None:
+        if utd_ratio < 0 or warmup_steps < 0:
+            raise ValueError("finetune_dsrl: utd_ratio and warmup_steps must be >= 0")
+        self.env = env() if callable(env) and not isinstance(env, nn.Module) else env
+        self.actor, self.loss = actor, loss
+        self.warmup_steps, self.utd_ratio, self.seed = int(warmup_steps), float(utd_ratio), int(seed)
+        self.frames_per_batch = int(frames_per_batch)
+        self.env_keys = _env_keys(self.env)
+        if demos is None:
+            self.buffer = make_replay_buffer(buffer_size, batch_size, seed=seed)
+        else:
+            if not isinstance(loss, DSRLNALoss):
+                raise ValueError(
+                    "finetune_dsrl: demos need DSRLNALoss (SAC's critic reads the stored noise, which demos lack)"
+                )
+            self.buffer = offline_to_online_buffer(demos, online_capacity=buffer_size, batch_size=batch_size,
+                                                   offline_fraction=demo_fraction)  # fmt: skip
+        self.updater = DSRLUpdater(loss, lr=lr, alpha_lr=alpha_lr, tau=tau, max_grad_norm=max_grad_norm)
+        n2a = find_transform(self.env, NoiseToAction)
+        if n2a is not None:
+            self.warmup_policy = GaussianNoisePolicy(n2a.noise_dim, noise_bound=n2a.noise_bound)
+        else:  # plain SAC (e.g. from scratch on the chunk env): uniform over the action box
+            self.warmup_policy = RandomPolicy(self.env.full_action_spec)
+        self.behaviour = _BehaviourPolicy(actor, self.warmup_policy)
+        self.counters: dict[str, Any] = {"decisions": 0, "owed": 0.0}
+        self.collector = self.iterator = None
+
+    def start(self, env_steps: int) -> None:
+        self.behaviour.warmup = env_steps < self.warmup_steps
+        self.collector = Collector(
+            self.env,
+            self.behaviour,
+            frames_per_batch=self.frames_per_batch * max(1, self.env.batch_size.numel()),
+            total_frames=-1,
+            exploration_type=ExplorationType.RANDOM,
+            auto_register_policy_transforms=False,
+        )
+        self.collector.set_seed(self.seed + self.counters["decisions"])
+        self.iterator = iter(self.collector)
+
+    def collect(self) -> TensorDictBase:
+        return next(self.iterator).select(*self.env_keys, strict=False).reshape(-1)  # (N,) decisions
+
+    def train(self, batch: TensorDictBase, env_steps: int) -> dict[str, float]:
+        self.buffer.extend(batch)
+        self.counters["decisions"] += batch.numel()
+        self.counters["owed"] += self.utd_ratio * env_steps_of(batch)  # warm-up steps too: paid when it ends
+        if env_steps < self.warmup_steps:
+            return {"updates": 0}
+        self.behaviour.warmup = False
+        prefit_updates = int(self.utd_ratio * self.warmup_steps)
+        sums: dict[str, float] = {}
+        n = 0
+        while self.counters["owed"] >= 1.0:
+            # the warm-up's own updates fit the critic alone (to the pretrained policy's values)
+            stats = self.updater.update(self.buffer.sample(), critic_only=self.updater.num_updates < prefit_updates)
+            self.counters["owed"] -= 1.0
+            n += 1
+            for k, v in stats.items():
+                sums[k] = sums.get(k, 0.0) + v
+        return {"updates": n, **{k: v / n for k, v in sums.items()}}
+
+    def evaluation_policy(self, pretrained: bool):
+        # the curve's first point is the pretrained policy itself (w ~ N(0, I), clipped), sampled
+        return self.warmup_policy if pretrained and isinstance(self.warmup_policy, GaussianNoisePolicy) else self.actor
+
+    def point_info(self, pretrained: bool) -> dict[str, Any]:
+        return {"decisions": self.counters["decisions"]}
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "loss": self.loss.state_dict(),
+            "updater": self.updater.state_dict(),
+            "buffer": getattr(self.buffer, "online_buffer", self.buffer).state_dict(),  # demos (offline) are rebuilt
+            "counters": dict(self.counters),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.loss.load_state_dict(state["loss"])
+        self.updater.load_state_dict(state["updater"])
+        getattr(self.buffer, "online_buffer", self.buffer).load_state_dict(state["buffer"])
+        self.counters = dict(state["counters"])
+
+    def close(self) -> None:
+        if self.collector is not None:
+            self.collector.shutdown()
+            self.collector = self.iterator = None
 
 
 def finetune_dsrl(
@@ -296,12 +376,12 @@ def finetune_dsrl(
     lr: float = 3e-4,
     alpha_lr: float | None = None,
     tau: float = 0.005,
-    grad_clip: float | None = None,
+    max_grad_norm: float | None = None,
     eval_every: int | None = None,
     eval_episodes: int = 10,
     eval_seed: int = 12345,
     logger=None,
-    log_every: int = 100,
+    log_every: int = 1000,
     checkpoint: str | os.PathLike | None = None,
     checkpoint_every: int | None = None,
     resume: bool = True,
@@ -312,6 +392,8 @@ def finetune_dsrl(
     demo_fraction: float = 0.25,
 ) -> dict[str, Any]:
     """DSRL finetuning of ``actor`` on ``env`` for ``total_steps`` base-env steps.
+
+    Builds a :class:`DSRLFinetuner` and runs it with :func:`~postbc.train.driver.run_finetuning`.
 
     Args:
         env: the noise-action training env (``base + ExecuteChunk + NoiseToAction``), or a callable
@@ -326,15 +408,9 @@ def finetune_dsrl(
         utd_ratio: gradient steps per env step (DSRL on Robomimic: 20 per 16 env steps = 1.25).
         batch_size, buffer_size: replay-buffer sample size and capacity (transitions = decisions).
         frames_per_batch: decisions per collector batch (per env for a batched env).
-        lr, alpha_lr, tau, grad_clip: see :class:`DSRLUpdater` (``alpha_lr`` defaults to ``lr``).
-        eval_every: evaluate every this many env steps (and at 0 and at the end); None: only at the end.
-        eval_episodes, eval_seed: episodes per evaluation, and the eval env's seed (the same each time).
-        logger: a TorchRL logger; ``log_scalar(name, value, step=env_steps)`` for losses (window means
-            every ``log_every`` gradient steps) and evaluations ("eval/success_rate", ...).
-        checkpoint: checkpoint path, written every ``checkpoint_every`` env steps (default ``eval_every``)
-            and at the end; with ``resume`` an existing one is continued.
-        stop_after: return once this many env steps are done (a preempted job; resumable).
-        progress: tqdm bar over env steps.
+        lr, alpha_lr, tau, max_grad_norm: see :class:`DSRLUpdater` (``alpha_lr`` defaults to ``lr``).
+        eval_every, eval_episodes, eval_seed, logger, log_every, checkpoint, checkpoint_every, resume,
+            stop_after, progress: see :func:`~postbc.train.driver.run_finetuning`.
         seed: seeds torch, the env (``set_seed``) and the replay buffer's generator.
         demos: DSRL-NA only: demonstrations as chunk transitions in the env's layout (the keys the loss
             reads; the noise entry a placeholder, which ``DSRLNALoss`` never reads); every batch then
@@ -343,176 +419,19 @@ def finetune_dsrl(
             transitions are reduced to the demos' keys.
 
     Returns:
-        dict with "curve" (one entry per evaluation: env_steps, decisions, grad_steps, success_rate,
-        success_ci, mean_return, wall_time_s), "env_steps", "decisions", "grad_steps", "wall_time_s",
-        "env_steps_per_s", "grad_steps_per_s", "final" (the last evaluation or None), "last_stats",
-        "resumed_from" (env steps or None), "stopped".
+        :func:`~postbc.train.driver.run_finetuning`'s dict; its points also carry "decisions" and the
+        window means of the loss outputs ("alpha", "entropy", "loss_qvalue", ...).
     """
-    if total_steps < 1:
-        raise ValueError(f"finetune_dsrl: total_steps must be >= 1, got {total_steps}")
-    if utd_ratio < 0 or warmup_steps < 0:
-        raise ValueError("finetune_dsrl: utd_ratio and warmup_steps must be >= 0")
-    if eval_every is not None and eval_every < 1:
-        raise ValueError(f"finetune_dsrl: eval_every must be >= 1 or None, got {eval_every}")
-    env = env() if callable(env) and not isinstance(env, nn.Module) else env
     torch.manual_seed(seed)
-    env_keys = _env_keys(env)
-    if demos is None:
-        buffer = make_replay_buffer(buffer_size, batch_size, seed=seed)
-    else:
-        if not isinstance(loss, DSRLNALoss):
-            raise ValueError(
-                "finetune_dsrl: demos need DSRLNALoss (SAC's critic reads the stored noise, which demos lack)"
-            )
-        buffer = offline_to_online_buffer(demos, online_capacity=buffer_size, batch_size=batch_size,
-                                          offline_fraction=demo_fraction)  # fmt: skip
-    updater = DSRLUpdater(loss, lr=lr, alpha_lr=alpha_lr, tau=tau, grad_clip=grad_clip)
-    n2a = find_transform(env, NoiseToAction)
-    if n2a is not None:
-        warmup_policy = GaussianNoisePolicy(n2a.noise_dim, noise_bound=n2a.noise_bound)
-    else:  # plain SAC (e.g. from scratch on the chunk env): uniform over the action box
-        warmup_policy = RandomPolicy(env.full_action_spec)
-    behaviour = _BehaviourPolicy(actor, warmup_policy)
-    checkpoint_every = checkpoint_every if checkpoint_every is not None else eval_every
-
-    counters: dict[str, Any] = {"env_steps": 0, "decisions": 0, "grad_steps": 0, "owed": 0.0, "curve": []}
-    resumed_from = None
-    if checkpoint is not None and resume and os.path.exists(checkpoint):
-        counters = load_dsrl_checkpoint(checkpoint, loss=loss, updater=updater, buffer=buffer)
-        resumed_from = counters["env_steps"]
-        log.info("finetune_dsrl: resumed from %s at env step %d", checkpoint, resumed_from)
-    curve: list[dict[str, Any]] = counters["curve"]
-
-    def state() -> dict[str, Any]:
-        return {**counters, "curve": curve}
-
-    t0 = time.perf_counter()
-    elapsed0 = curve[-1]["wall_time_s"] if curve else 0.0
-
-    def run_eval() -> None:
-        if eval_env is None:
-            return
-        if counters["env_steps"] == 0 and n2a is not None:
-            # the curve's first point is the pretrained policy itself (w ~ N(0, I), clipped), sampled
-            res = _evaluate(warmup_policy, eval_env, eval_episodes, eval_seed, ExplorationType.RANDOM)
-        else:
-            res = _evaluate(actor, eval_env, eval_episodes, eval_seed)
-        entry = {
-            "env_steps": counters["env_steps"],
-            "decisions": counters["decisions"],
-            "grad_steps": counters["grad_steps"],
-            "success_rate": res["success_rate"],
-            "success_ci": res["success_ci"],
-            "mean_return": res["mean_return"],
-            "successes": res["successes"],  # per episode, for comparisons paired by config
-            "config_ids": res["config_ids"],
-            "wall_time_s": elapsed0 + time.perf_counter() - t0,
-        }
-        recent = {k: sum(v) / len(v) for k, v in window.items() if v} or last_stats  # since the last log point
-        entry.update({k: v for k, v in recent.items() if k in _CURVE_DIAGNOSTICS})
-        curve.append(entry)
-        if logger is not None:
-            for k in ("success_rate", "mean_return"):
-                logger.log_scalar(f"eval/{k}", entry[k], step=entry["env_steps"])
-        bar.set_postfix(success=f"{entry['success_rate']:.2f}", grad_steps=counters["grad_steps"])
-
-    end = total_steps if stop_after is None else min(total_steps, int(stop_after))
-    bar = tqdm(total=total_steps, initial=counters["env_steps"], disable=not progress, desc="dsrl", dynamic_ncols=True)
-    window: dict[str, list[float]] = {}
-    last_stats: dict[str, float] = {}
-    if not curve and eval_every is not None:
-        run_eval()
-    next_eval = _next_multiple(counters["env_steps"], eval_every)
-    next_ckpt = _next_multiple(counters["env_steps"], checkpoint_every)
-
-    behaviour.warmup = counters["env_steps"] < warmup_steps
-    if counters["env_steps"] >= end:
-        bar.close()
-        return _summary(
-            counters, curve, 0.0, counters["env_steps"], counters["grad_steps"], {}, resumed_from, total_steps
-        )
-    collector = Collector(
-        env,
-        behaviour,
-        frames_per_batch=frames_per_batch * max(1, env.batch_size.numel()),
-        total_frames=-1,
-        exploration_type=ExplorationType.RANDOM,
-        auto_register_policy_transforms=False,
-    )
-    collector.set_seed(seed + counters["decisions"])
-    start_env, start_grad = counters["env_steps"], counters["grad_steps"]
-    prefit_updates = int(utd_ratio * warmup_steps)
-    try:
-        for batch in collector:
-            if counters["env_steps"] >= end:
-                break
-            batch = batch.select(*env_keys, strict=False).reshape(-1)  # (N,) decisions
-            buffer.extend(batch)
-            nxt = batch.get(keys.NEXT)
-            if (keys.NEXT, keys.EXECUTED_STEPS) in batch.keys(True):
-                new_steps = int(nxt.get(keys.EXECUTED_STEPS).sum())
-            else:
-                new_steps = batch.numel()
-            counters["env_steps"] += new_steps
-            counters["decisions"] += batch.numel()
-            bar.update(new_steps)
-            counters["owed"] += utd_ratio * new_steps  # warm-up steps too: paid at once when warm-up ends
-            if counters["env_steps"] >= warmup_steps:
-                behaviour.warmup = False
-                while counters["owed"] >= 1.0 and len(buffer) >= 1:
-                    # the warm-up's own updates fit the critic alone (to the pretrained policy's values)
-                    stats = updater.update(buffer.sample(), critic_only=counters["grad_steps"] < prefit_updates)
-                    counters["owed"] -= 1.0
-                    counters["grad_steps"] += 1
-                    for k, v in stats.items():
-                        window.setdefault(k, []).append(v)
-                    if counters["grad_steps"] % log_every == 0:
-                        last_stats = {k: sum(v) / len(v) for k, v in window.items()}
-                        window = {}
-                        if logger is not None:
-                            for k, v in last_stats.items():
-                                logger.log_scalar(f"train/{k}", v, step=counters["env_steps"])
-            done = counters["env_steps"] >= end
-            if next_eval is not None and (counters["env_steps"] >= next_eval or done):
-                run_eval()
-                next_eval = _next_multiple(counters["env_steps"], eval_every)
-            if checkpoint is not None and (done or (next_ckpt is not None and counters["env_steps"] >= next_ckpt)):
-                save_dsrl_checkpoint(checkpoint, loss=loss, updater=updater, buffer=buffer, counters=state())
-                next_ckpt = _next_multiple(counters["env_steps"], checkpoint_every)
-            if done:
-                break
-    finally:
-        collector.shutdown()
-        bar.close()
-    if eval_every is None and eval_env is not None:
-        run_eval()
-        if checkpoint is not None:
-            save_dsrl_checkpoint(checkpoint, loss=loss, updater=updater, buffer=buffer, counters=state())
-    if window:
-        last_stats = {k: sum(v) / len(v) for k, v in window.items()}
-    return _summary(
-        counters, curve, time.perf_counter() - t0, start_env, start_grad, last_stats, resumed_from, total_steps
-    )
-
-
-def _summary(counters, curve, elapsed, start_env, start_grad, last_stats, resumed_from, total_steps) -> dict[str, Any]:
-    return {
-        "curve": curve,
-        "env_steps": counters["env_steps"],
-        "decisions": counters["decisions"],
-        "grad_steps": counters["grad_steps"],
-        "wall_time_s": elapsed,
-        "env_steps_per_s": per_second(counters["env_steps"] - start_env, elapsed),
-        "grad_steps_per_s": per_second(counters["grad_steps"] - start_grad, elapsed),
-        "final": curve[-1] if curve else None,
-        "last_stats": last_stats,
-        "resumed_from": resumed_from,
-        "stopped": counters["env_steps"] < total_steps,
-    }
-
-
-def _next_multiple(x: int, every: int | None) -> int | None:
-    """The smallest multiple of ``every`` strictly above ``x`` (None if ``every`` is None)."""
-    if every is None:
-        return None
-    return (x // every + 1) * every
+    finetuner = DSRLFinetuner(
+        env, actor, loss, warmup_steps=warmup_steps, utd_ratio=utd_ratio, batch_size=batch_size,
+        buffer_size=buffer_size, frames_per_batch=frames_per_batch, lr=lr, alpha_lr=alpha_lr, tau=tau,
+        max_grad_norm=max_grad_norm, seed=seed, demos=demos, demo_fraction=demo_fraction,
+    )  # fmt: skip
+    out = run_finetuning(
+        finetuner, total_steps=total_steps, eval_env=eval_env, eval_every=eval_every, eval_episodes=eval_episodes,
+        eval_seed=eval_seed, logger=logger, log_every=log_every, checkpoint=checkpoint,
+        checkpoint_every=checkpoint_every, resume=resume, stop_after=stop_after, progress=progress,
+    )  # fmt: skip
+    out["decisions"] = finetuner.counters["decisions"]
+    return out

@@ -96,7 +96,7 @@ def pretrain(
     warmup_steps: int | None = None,
     ema: bool = True,
     ema_power: float = 0.75,
-    grad_clip: float | None = 1.0,
+    max_grad_norm: float | None = 1.0,
     logger=None,
     log_every: int = 100,
     checkpoint: str | os.PathLike | None = None,
@@ -115,7 +115,7 @@ def pretrain(
         warmup_steps: linear LR warm-up; default ``min(500, steps // 10)``.
         ema: keep an EMA (see the module docstring) and load it into the policy at the end.
         ema_power: ``p`` of the EMA warm-up (0.75).
-        grad_clip: max gradient norm (``None``: no clipping; the norm is still logged).
+        max_grad_norm: max gradient norm (``None``: no clipping; the norm is still logged).
         logger: a TorchRL logger (``CSVLogger``, ``WandbLogger``, ...): ``log_scalar(name, value, step=)``.
         log_every: log window means of every scalar output, "lr", "grad_norm", "ema_decay" every this many steps.
         checkpoint: path of the checkpoint file; written every ``checkpoint_every`` steps and at the end.
@@ -191,7 +191,7 @@ def pretrain(
         total = sum(v for k, v in out.items() if k.startswith("loss_"))
         optimizer.zero_grad(set_to_none=True)
         total.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(params, grad_clip if grad_clip is not None else float("inf"))
+        grad_norm = torch.nn.utils.clip_grad_norm_(params, max_grad_norm if max_grad_norm is not None else float("inf"))
         if not (torch.isfinite(total) and torch.isfinite(grad_norm)):  # stop before the weights are touched
             raise FloatingPointError(
                 f"pretrain: non-finite loss or gradient at step {step} ({_scalar_losses(out)}, grad norm "

@@ -59,6 +59,7 @@ finetune:
     demo_fraction: 0.25              # share of every critic batch drawn from the demos as chunk transitions (0: no demos)
     base_rounds: 1                   # collection rounds of the base policy (N = 1) before Best-of-N acts
     prefit_updates: 2000             # extra critic updates after the base rounds, before the first Best-of-N decision
+    time_limit: bootstrap            # bootstrap: IQL's target bootstraps through a 150-step cut (the reported runs); terminal: the cut ends it and the critic reads the elapsed share of the episode (DSRL-SAC's D semantics)
   dsrl:
     hidden: 256                      # critic / actor width (paper: 2048; scaled down for 2 CPU cores)
     num_layers: 3                    # hidden layers

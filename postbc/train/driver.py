@@ -1,0 +1,391 @@
+"""One driver for every finetuning algorithm: the env-step budget, the evaluation schedule, checkpoints, logs.
+
+An algorithm (DSRL-SAC, DSRL-NA, SAC from scratch, Best-of-N, DPPO) is a :class:`Finetuner`: it owns
+its TorchRL pieces (collector, loss, optimizers, replay buffer) and its update structure, and answers
+four questions: *collect* one batch, *train* on it, which policy to *evaluate*, and what its *state*
+is. :func:`run_finetuning` owns what they share:
+
+* **the budget in base-env steps**, the sum of ``("next", "executed_steps")`` over the collected chunk
+  transitions (never the collector's frame count, which counts decisions on a chunk env);
+* **one evaluation schedule**: the pretrained policy at env step 0 (every algorithm's
+  :meth:`Finetuner.evaluation_policy` with ``pretrained=True``, sampled), then after the first batch
+  that reaches each multiple of ``eval_every``, and at the end of the budget; every point runs
+  :func:`postbc.evaluate.evaluate` on the same held-out env with the same seed;
+* **atomic checkpoints and bit-exact resume**: a checkpoint is written right after a collection and
+  before the update on it; it holds the algorithm's state, the driver's counters and curve, the RNG
+  states, and the collected batch itself ("pending"), which a resumed run trains on first. Only the
+  live env (its episode in progress) is not saved, so a resumed run continues from fresh episodes;
+* **logs and progress**: window means of the update statistics (``"train/<name>"``, every
+  ``log_every`` env steps and at each evaluation), the evaluations (``"eval/success_rate"``,
+  ``"eval/mean_return"``), the success rate of the episodes that ended in training
+  (``"train/success_rate"``), all against env steps; a tqdm bar over env steps;
+* ``stop_after``: return once this many env steps are collected (a preempted job); the same call
+  again resumes.
+
+Why not :class:`torchrl.trainers.Trainer`: its budget and schedule count ``collected_frames``
+(``batch.numel()`` times a constant ``frame_skip``), i.e. decisions on a chunk env, where an episode's
+last chunk executes fewer steps than ``h``; its updates per batch are a constant
+``optim_steps_per_batch``, while DSRL pays ``utd_ratio`` updates per *env step* and fits its critics
+alone at the end of the warm-up, Best-of-N pre-fits its critic once after the base rounds and DPPO
+runs epochs of minibatches on an on-policy batch (no replay buffer); and its checkpoint does not carry
+the collected-but-untrained batch that makes a resume bit-exact. The pieces inside each algorithm are
+TorchRL's (``Collector``, ``SACLoss``/``IQLLoss``/``ClipPPOLoss``, ``SoftUpdate``, replay buffers,
+``OfflineToOnlineReplayBuffer``, loggers).
+
+Example (a Finetuner that only counts; real ones are in ``finetune_dsrl``, ``finetune_best_of_n`` and
+``finetune_dppo``):
+
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from torchrl.envs.utils import RandomPolicy
+    >>> from postbc.envs.bandit import ContextualBandit
+    >>> class Counting(Finetuner):
+    ...     def collect(self):
+    ...         return TensorDict({("next", "executed_steps"): torch.full((5, 1), 2)}, batch_size=[5])
+    ...     def train(self, batch, env_steps):
+    ...         return {"updates": 3, "loss": 1.0}
+    ...     def evaluation_policy(self, pretrained):
+    ...         return RandomPolicy(ContextualBandit().action_spec)
+    >>> out = run_finetuning(Counting(), total_steps=25, eval_env=ContextualBandit(), eval_every=10,
+    ...                      eval_episodes=2, progress=False)
+    >>> [p["env_steps"] for p in out["curve"]], out["env_steps"], out["updates"], out["iterations"]
+    ([0, 10, 20, 30], 30, 9, 3)
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import time
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from tqdm.auto import tqdm
+
+from postbc import keys
+from postbc.evaluate import evaluate
+from postbc.train.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT_FORMAT = "postbc-finetune-1"
+
+
+class Finetuner:
+    """One finetuning algorithm's side of :func:`run_finetuning` (see the module docstring).
+
+    Subclasses implement :meth:`collect`, :meth:`train` and :meth:`evaluation_policy`, and
+    :meth:`state_dict` / :meth:`load_state_dict` for resuming; :meth:`start`, :meth:`close` and
+    :meth:`point_info` are optional.
+
+    Attributes:
+        name: the tqdm bar's label.
+        eval_action_steps: ``action_steps`` for :func:`~postbc.evaluate.evaluate` (``None``: the
+            evaluated policy writes env actions, or evaluate runs whole chunks).
+        eval_exploration: the exploration type of the evaluations after the first
+            (``ExplorationType.DETERMINISTIC``: the actor's mode; the first point is always sampled).
+    """
+
+    name: str = "finetune"
+    eval_action_steps: int | None = None
+    eval_exploration: ExplorationType = ExplorationType.DETERMINISTIC
+
+    def start(self, env_steps: int) -> None:
+        """Called once before the first :meth:`collect` of a call (after a resume: with its env steps)."""
+
+    def collect(self) -> TensorDictBase:
+        """One batch of chunk transitions, flat ``(N,)``; not yet stored anywhere (``train`` stores it)."""
+        raise NotImplementedError
+
+    def train(self, batch: TensorDictBase, env_steps: int) -> dict[str, float]:
+        """Store ``batch`` (if the algorithm keeps data) and run the updates that follow it.
+
+        ``env_steps`` counts the batch. Returns ``{"updates": n, <statistic>: mean over the n updates}``.
+        """
+        raise NotImplementedError
+
+    def evaluation_policy(self, pretrained: bool):
+        """The policy to evaluate: the pretrained one (``pretrained=True``, at env step 0) or the current one."""
+        raise NotImplementedError
+
+    def point_info(self, pretrained: bool) -> dict[str, Any]:
+        """Extra entries of an evaluation point (e.g. Best-of-N's ``num_samples``)."""
+        return {}
+
+    def state_dict(self) -> dict[str, Any]:
+        return {}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        pass
+
+    def close(self) -> None:
+        """Called once at the end of a call (shut the collector down, restore the actor's settings)."""
+
+
+class CollectorFinetuner(Finetuner):
+    """A :class:`Finetuner` fed by the caller's TorchRL collector, one batch per iteration (Best-of-N, DPPO).
+
+    ``start`` iterates the collector; ``close`` shuts it down if ``shutdown_collector`` and restores torch's
+    thread count, which closing a TorchRL batched env raises (oversubscribing a small machine).
+    """
+
+    def __init__(self, collector, *, shutdown_collector: bool = True) -> None:
+        self.collector, self.shutdown_collector = collector, shutdown_collector
+        self.iterator, self.num_threads = None, torch.get_num_threads()
+
+    def start(self, env_steps: int) -> None:
+        self.num_threads = torch.get_num_threads()
+        self.iterator = iter(self.collector)
+
+    def close(self) -> None:
+        if self.shutdown_collector and self.iterator is not None:
+            self.collector.shutdown()
+            torch.set_num_threads(self.num_threads)
+
+
+def env_steps_of(batch: TensorDictBase, executed_key=(keys.NEXT, keys.EXECUTED_STEPS)) -> int:
+    """Base-env steps in a batch of chunk transitions: ``sum(executed_steps)`` (1 per row without the key)."""
+    executed = batch.get(executed_key, None)
+    return int(batch.numel()) if executed is None else int(executed.sum())
+
+
+def ended_episodes(batch: TensorDictBase) -> tuple[int, int]:
+    """(episodes that ended in this batch, how many of them succeeded)."""
+    nxt = batch.get(keys.NEXT, None)
+    if nxt is None or keys.DONE not in nxt.keys():
+        return 0, 0
+    done = nxt.get(keys.DONE).reshape(-1)  # (N,)
+    if keys.SUCCESS not in nxt.keys():
+        return int(done.sum()), 0
+    return int(done.sum()), int(nxt.get(keys.SUCCESS).reshape(-1)[done].sum())
+
+
+def per_second(count: float, elapsed: float) -> float:
+    """``count / elapsed``, NaN when no time has passed.
+
+    >>> per_second(10, 2.0), math.isnan(per_second(1, 0.0))
+    (5.0, True)
+    """
+    return count / elapsed if elapsed > 0 else math.nan
+
+
+def next_multiple(x: int, every: int | None) -> int | None:
+    """The smallest multiple of ``every`` strictly above ``x`` (None if ``every`` is None).
+
+    >>> next_multiple(0, 10), next_multiple(10, 10), next_multiple(13, 10), next_multiple(3, None)
+    (10, 20, 20, None)
+    """
+    return None if every is None else (x // every + 1) * every
+
+
+class _Window:
+    """Update statistics since the last flush, weighted by their number of updates."""
+
+    def __init__(self, state: dict | None = None) -> None:
+        self.reset(state)
+
+    def reset(self, state: dict | None = None) -> None:
+        state = state or {}
+        self.sums: dict[str, float] = dict(state.get("sums", {}))
+        self.counts: dict[str, int] = dict(state.get("counts", {}))
+        self.ended, self.succeeded = int(state.get("ended", 0)), int(state.get("succeeded", 0))
+
+    def add(self, stats: dict[str, float], updates: int, ended: tuple[int, int]) -> None:
+        for k, v in stats.items():
+            if v is None or not math.isfinite(float(v)):
+                continue
+            weight = max(updates, 1)
+            self.sums[k] = self.sums.get(k, 0.0) + float(v) * weight
+            self.counts[k] = self.counts.get(k, 0) + weight
+        self.ended += ended[0]
+        self.succeeded += ended[1]
+
+    def means(self) -> dict[str, float]:
+        out = {f"train/{k}": self.sums[k] / self.counts[k] for k in self.sums}
+        if self.ended:
+            out["train/success_rate"] = self.succeeded / self.ended
+        return out
+
+    def state(self) -> dict:
+        return {"sums": self.sums, "counts": self.counts, "ended": self.ended, "succeeded": self.succeeded}
+
+
+def run_finetuning(
+    finetuner: Finetuner,
+    *,
+    total_steps: int,
+    eval_env=None,
+    eval_every: int | None = None,
+    eval_episodes: int = 20,
+    eval_seed: int = 0,
+    logger=None,
+    log_every: int = 1000,
+    checkpoint: str | os.PathLike | None = None,
+    checkpoint_every: int | None = None,
+    resume: bool = True,
+    stop_after: int | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Run ``finetuner`` for ``total_steps`` base-env steps (see the module docstring).
+
+    Args:
+        finetuner: the algorithm (:class:`Finetuner`).
+        total_steps: the budget in base-env steps (warm-up, base rounds and critic pre-fit data included).
+            The last batch may overshoot it by less than one batch.
+        eval_env: the held-out env every evaluation runs on (``None``: no evaluation).
+        eval_every: evaluate after the first batch reaching each multiple of this many env steps (and at 0
+            and at the end); ``None``: at 0 and at the end only.
+        eval_episodes, eval_seed: episodes per evaluation and the eval env's seed (the same at every point).
+        logger: a TorchRL logger (``log_scalar(name, value, step=env_steps)``).
+        log_every: env steps between two logs of the update statistics' window means.
+        checkpoint: path of the checkpoint; written (atomically) after the collection that reaches each
+            multiple of ``checkpoint_every`` env steps (default ``eval_every``; 1: after every collection),
+            at ``stop_after``, and at the end. With ``resume`` an existing one is continued.
+        stop_after: return once this many env steps are collected (the batch that reaches it is
+            checkpointed, not yet trained on); ignored unless below ``total_steps``.
+        progress: tqdm bar over env steps.
+
+    Returns:
+        dict with "curve" (evaluation points: "env_steps", "updates", "success_rate", "success_ci",
+        "mean_return", "num_episodes", "successes" and "config_ids" per episode, "wall_time_s", the
+        window means of the update statistics since the last point, "train_success_rate" (the episodes that
+        ended in training since the last point), and the finetuner's :meth:`~Finetuner.point_info`),
+        "final" (the last point or None), "env_steps", "iterations" (batches), "updates", "history"
+        (the logged window means, with their "env_steps"), "wall_time_s" (this call), "total_wall_time_s"
+        (across resumes), "env_steps_per_s", "updates_per_s", "resumed_from" (env steps or None), "stopped".
+    """
+    if total_steps < 1:
+        raise ValueError(f"run_finetuning: total_steps must be >= 1, got {total_steps}")
+    for name, value in (("eval_every", eval_every), ("checkpoint_every", checkpoint_every), ("log_every", log_every)):
+        if value is not None and value < 1:
+            raise ValueError(f"run_finetuning: {name} must be >= 1 or None, got {value}")
+    checkpoint_every = checkpoint_every if checkpoint_every is not None else eval_every
+
+    state: dict[str, Any] = {"env_steps": 0, "iterations": 0, "updates": 0, "curve": [], "history": [],
+                             "wall_time_s": 0.0, "window": {}, "last_log": 0}  # fmt: skip
+    pending, resumed_from = None, None
+    if checkpoint is not None and resume and os.path.exists(checkpoint):
+        ckpt = load_checkpoint(checkpoint)
+        if ckpt.get("format") != CHECKPOINT_FORMAT:
+            found = ckpt.get("format")
+            raise ValueError(f"{checkpoint}: not a finetuning checkpoint of this version (format {found!r}, "
+                             f"expected {CHECKPOINT_FORMAT!r}); move it away to start over")  # fmt: skip
+        finetuner.load_state_dict(ckpt["finetuner"])
+        state, pending = ckpt["driver"], ckpt["pending"]
+        set_rng_state(ckpt["rng"])
+        resumed_from = state["env_steps"]
+        log.info("run_finetuning: resumed from %s at env step %d", checkpoint, resumed_from)
+    window = _Window(state["window"])
+    t0, wall0 = time.perf_counter(), state["wall_time_s"]
+    start_steps, start_updates = state["env_steps"], state["updates"]
+    curve, history = state["curve"], state["history"]
+
+    def save(batch) -> None:
+        state["wall_time_s"] = wall0 + time.perf_counter() - t0
+        state["window"] = window.state()
+        save_checkpoint({"format": CHECKPOINT_FORMAT, "driver": state, "finetuner": finetuner.state_dict(),
+                         "pending": batch, "rng": rng_state()}, checkpoint)  # fmt: skip
+
+    def flush_logs() -> dict[str, float]:
+        means = window.means()
+        if means:
+            history.append({"env_steps": state["env_steps"], **means})
+            if logger is not None:
+                for k, v in means.items():
+                    logger.log_scalar(k, v, step=state["env_steps"])
+        window.reset()
+        state["last_log"] = state["env_steps"]
+        return means
+
+    def evaluate_now() -> None:
+        pretrained = not curve
+        means = {} if pretrained else flush_logs()
+        policy = finetuner.evaluation_policy(pretrained)
+        mode = ExplorationType.RANDOM if pretrained else finetuner.eval_exploration
+        with set_exploration_type(mode), torch.no_grad():
+            res = evaluate(policy, eval_env, eval_episodes, seed=eval_seed, action_steps=finetuner.eval_action_steps,
+                           progress=False)  # fmt: skip
+        point = {
+            "env_steps": state["env_steps"],
+            "updates": state["updates"],
+            "success_rate": res["success_rate"],
+            "success_ci": tuple(res["success_ci"]),
+            "mean_return": res["mean_return"],
+            "num_episodes": eval_episodes,
+            "successes": [bool(x) for x in res["successes"]],  # per episode, for comparisons paired by config
+            "config_ids": [int(c) for c in res["config_ids"]],
+            "wall_time_s": wall0 + time.perf_counter() - t0,
+            **finetuner.point_info(pretrained),
+        }
+        for k, v in means.items():  # the update statistics since the last point, never over an evaluation's entry
+            name = k.removeprefix("train/")
+            point["train_" + name if name in point else name] = v
+        curve.append(point)
+        if logger is not None:
+            for k in ("success_rate", "mean_return"):
+                logger.log_scalar(f"eval/{k}", point[k], step=point["env_steps"])
+        bar.set_postfix(success=f"{point['success_rate']:.2f}", updates=state["updates"])
+
+    bar = tqdm(total=total_steps, initial=min(state["env_steps"], total_steps), disable=not progress,
+               desc=finetuner.name, dynamic_ncols=True)  # fmt: skip
+    stopped, stop_inside = False, stop_after is not None and stop_after < total_steps
+    finetuner.start(state["env_steps"])
+    try:
+        if eval_env is not None and not curve:
+            evaluate_now()
+        while pending is not None or state["env_steps"] < total_steps:
+            if pending is None:
+                if stop_inside and state["env_steps"] >= stop_after:
+                    stopped = True  # reached by a resumed call: keep what it trained
+                    if checkpoint is not None:
+                        save(None)
+                    break
+                before = state["env_steps"]
+                batch = finetuner.collect()
+                state["env_steps"] += env_steps_of(batch)
+                state["iterations"] += 1
+                bar.update(min(state["env_steps"], total_steps) - min(before, total_steps))
+                crossed = checkpoint_every is not None and state["env_steps"] >= next_multiple(before, checkpoint_every)
+                stop = stop_inside and state["env_steps"] >= stop_after
+                if checkpoint is not None and (crossed or stop or state["env_steps"] >= total_steps):
+                    save(batch)
+                if stop:
+                    stopped = True
+                    break
+            else:
+                batch, pending = pending, None
+            stats = dict(finetuner.train(batch, state["env_steps"]))
+            updates = int(stats.pop("updates", 0))
+            state["updates"] += updates
+            window.add(stats, updates, ended_episodes(batch))
+            if state["env_steps"] - state["last_log"] >= log_every:
+                flush_logs()
+            last = curve[-1]["env_steps"] if curve else 0
+            due = eval_every is not None and state["env_steps"] >= next_multiple(last, eval_every)
+            if eval_env is not None and (due or state["env_steps"] >= total_steps):
+                evaluate_now()
+        if not stopped:
+            flush_logs()
+            if checkpoint is not None:
+                save(None)  # the finished run: a rerun returns at once
+    finally:
+        bar.close()
+        finetuner.close()
+    elapsed = time.perf_counter() - t0
+    return {
+        "curve": curve,
+        "final": curve[-1] if curve else None,
+        "env_steps": state["env_steps"],
+        "iterations": state["iterations"],
+        "updates": state["updates"],
+        "history": history,
+        "wall_time_s": elapsed,
+        "total_wall_time_s": wall0 + elapsed,
+        "env_steps_per_s": per_second(state["env_steps"] - start_steps, elapsed),
+        "updates_per_s": per_second(state["updates"] - start_updates, elapsed),
+        "resumed_from": resumed_from,
+        "stopped": stopped,
+    }

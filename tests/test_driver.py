@@ -1,0 +1,101 @@
+"""The finetuning driver: budget in executed env steps, one schedule, pending-batch checkpoints, exact resume."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import RandomPolicy
+
+from postbc.envs.bandit import ContextualBandit
+from postbc.train.checkpoint import save_checkpoint
+from postbc.train.driver import Finetuner, run_finetuning
+
+
+class Recording(Finetuner):
+    """Batches of ``rows`` chunk transitions of ``steps`` env steps each; every training episode succeeds.
+
+    Its "model" is a running sum of random draws (the global RNG) over the batch ids it trained on, so an
+    exact resume must restore both the RNG and the pending batch.
+    """
+
+    def __init__(self, rows=4, steps=3):
+        self.rows, self.steps = rows, steps
+        self.collected, self.trained, self.pretrained_calls = 0, [], []
+        self.total = torch.zeros(())
+
+    def collect(self):
+        self.collected += 1
+        n = self.rows
+        return TensorDict({"batch_id": torch.full((n,), self.collected),
+                           ("next", "executed_steps"): torch.full((n, 1), self.steps),
+                           ("next", "done"): torch.ones(n, 1, dtype=torch.bool),
+                           ("next", "success"): torch.ones(n, 1, dtype=torch.bool)}, batch_size=[n])  # fmt: skip
+
+    def train(self, batch, env_steps):
+        self.trained.append(int(batch["batch_id"][0]))
+        self.total = self.total + torch.rand(()) * int(batch["batch_id"][0])
+        return {"updates": 2, "loss": float(self.total)}
+
+    def evaluation_policy(self, pretrained):
+        self.pretrained_calls.append(pretrained)
+        return RandomPolicy(ContextualBandit().action_spec)
+
+    def state_dict(self):
+        return {"collected": self.collected, "trained": list(self.trained), "total": self.total.clone()}
+
+    def load_state_dict(self, state):
+        self.collected, self.trained, self.total = state["collected"], list(state["trained"]), state["total"].clone()
+
+
+def _run(finetuner, **kwargs):
+    kwargs = {"eval_env": ContextualBandit(seed=3), "eval_episodes": 5, "progress": False, **kwargs}
+    return run_finetuning(finetuner, **kwargs)
+
+
+def test_budget_counts_executed_steps_and_the_schedule_is_shared():
+    ft = Recording(rows=4, steps=3)  # 12 env steps per batch (4 decisions)
+    out = _run(ft, total_steps=50, eval_every=20)
+    assert out["env_steps"] == 60 and out["iterations"] == 5 and out["updates"] == 10
+    assert [p["env_steps"] for p in out["curve"]] == [0, 24, 48, 60]  # first batch past 20, 40, then the end
+    assert ft.pretrained_calls == [True, False, False, False]
+    # the training episodes all succeeded; the evaluation's own rate is not overwritten by them
+    assert all(p["train_success_rate"] == 1.0 for p in out["curve"][1:])
+    assert all(p["success_rate"] == sum(p["successes"]) / 5 for p in out["curve"])
+    assert out["history"][-1]["env_steps"] == 60 and "train/loss" in out["history"][-1]
+
+
+def test_stop_and_resume_train_the_pending_batch_and_match_the_uninterrupted_run(tmp_path):
+    torch.manual_seed(0)
+    full = Recording()
+    ref = _run(full, total_steps=48, eval_every=24)
+    path = tmp_path / "ft.pt"
+    torch.manual_seed(0)
+    first = Recording()
+    part = _run(first, total_steps=48, eval_every=24, checkpoint=path, stop_after=30)
+    assert part["stopped"] and part["env_steps"] == 36 and first.trained == [1, 2]  # batch 3 is pending
+    torch.manual_seed(123)  # another RNG state: the checkpoint's must win
+    second = Recording()
+    rest = _run(second, total_steps=48, eval_every=24, checkpoint=path)
+    assert rest["resumed_from"] == 36 and not rest["stopped"]
+    assert second.trained == [1, 2, 3, 4] == full.trained
+    assert torch.equal(second.total, full.total)
+    assert [p["env_steps"] for p in rest["curve"]] == [p["env_steps"] for p in ref["curve"]]
+    again = _run(Recording(), total_steps=48, eval_every=24, checkpoint=path)  # a finished run returns at once
+    assert again["env_steps"] == 48 and again["iterations"] == 4 and len(again["curve"]) == len(ref["curve"])
+
+
+def test_stop_after_at_or_past_the_budget_is_ignored():
+    out = _run(Recording(), total_steps=24, stop_after=24)
+    assert not out["stopped"] and out["env_steps"] == 24
+
+
+def test_foreign_checkpoint_and_bad_arguments_are_refused(tmp_path):
+    path = tmp_path / "old.pt"
+    save_checkpoint({"counters": {"env_steps": 3}}, path)  # another loop's layout
+    with pytest.raises(ValueError, match="old.pt.*not a finetuning checkpoint"):
+        _run(Recording(), total_steps=12, checkpoint=path)
+    with pytest.raises(ValueError, match="total_steps"):
+        _run(Recording(), total_steps=0)
+    with pytest.raises(ValueError, match="eval_every"):
+        _run(Recording(), total_steps=12, eval_every=0)
