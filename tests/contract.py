@@ -10,6 +10,7 @@ import io
 
 import torch
 from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from postbc import keys
 from postbc.data.normalizer import Normalizer
@@ -63,6 +64,13 @@ def check_policy_contract(policy, make_fresh, *, obs_history: int | None = None)
         a3 = policy(td.clone().set(keys.NOISE, -noise))[keys.ACTION]
         assert not torch.allclose(a1, a3), "different noise should give a different action"
         torch.testing.assert_close(policy.decode(td[keys.OBSERVATION], noise), a1)
+
+    # TorchRL's deterministic exploration type: the same observation gives the same action every call
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        d1, d2 = policy(td.clone())[keys.ACTION], policy(td.clone())[keys.ACTION]
+        if policy.supports_noise:  # the mode of the initial noise, w = 0
+            torch.testing.assert_close(d1, policy.decode(td[keys.OBSERVATION], torch.zeros(6, H, A)))
+    torch.testing.assert_close(d1, d2, rtol=0, atol=0)
 
     # state_dict round trip, normalizer included
     state = policy.state_dict()

@@ -29,10 +29,20 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from tensordict.nn.probabilistic import InteractionType, interaction_type
 from tensordict.utils import NestedKey
 
 from postbc import keys
 from postbc.data.normalizer import Normalizer
+
+# the exploration types under which a policy acts deterministically (``set_exploration_type(DETERMINISTIC)``)
+DETERMINISTIC_INTERACTIONS = (InteractionType.DETERMINISTIC, InteractionType.MODE, InteractionType.MEAN)
+
+
+def acting_deterministically() -> bool:
+    """True under TorchRL's deterministic exploration types: noise families then decode ``w = 0``, the
+    discrete families (BeT, tokens) take the argmax bin and do not dither."""
+    return interaction_type() in DETERMINISTIC_INTERACTIONS
 
 
 class GBCPolicy(TensorDictModuleBase):
@@ -137,6 +147,9 @@ class GBCPolicy(TensorDictModuleBase):
         noise = tensordict.get(self.noise_key, None) if self.supports_noise else None
         if noise is not None:
             self._check_noise(noise, observation)
+        elif self.supports_noise and acting_deterministically():
+            # TorchRL's deterministic exploration: the chunk of the initial noise's mode, w = 0
+            noise = observation.new_zeros((*observation.shape[:-1], *self.chunk_shape))  # (*B, H, A)
         action = self.act_normalized(self.normalize_obs(observation), noise)
         tensordict.set(self.action_key, self.to_env_action(action))
         return tensordict

@@ -47,15 +47,14 @@ import copy
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from tensordict.nn.probabilistic import InteractionType, interaction_type
 from tensordict.utils import NestedKey
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from postbc import keys
 from postbc.data.chunks import flatten_chunk
+from postbc.modules.base import acting_deterministically
 
 SAMPLERS = ("ddim", "ddpm")
-_DETERMINISTIC = (InteractionType.DETERMINISTIC, InteractionType.MODE, InteractionType.MEAN)
 
 CHAIN = "chain"
 ACTION_LOG_PROB = "action_log_prob"
@@ -237,7 +236,7 @@ class DiffusionChainActor(TensorDictModuleBase):
             raise KeyError(f"DiffusionChainActor: the input has no {self.observation_key!r} entry")
         observation = tensordict.get(self.observation_key)
         self._check_obs(observation)
-        deterministic = interaction_type() in _DETERMINISTIC
+        deterministic = acting_deterministically()
         obs_n = self.policy.normalize_obs(observation)
         batch = observation.shape[:-1]
         x = torch.randn(*batch, self.policy.horizon, self.policy.action_dim, device=observation.device)

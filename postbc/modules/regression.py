@@ -24,7 +24,7 @@ from torch import nn
 
 from postbc.data.normalizer import Normalizer
 from postbc.modules.backbones import ResidualMLP
-from postbc.modules.base import GBCPolicy
+from postbc.modules.base import GBCPolicy, acting_deterministically
 
 
 class RegressionPolicy(GBCPolicy):
@@ -122,4 +122,5 @@ class GaussianRegressionPolicy(GBCPolicy):
         return self.distribution(obs_normalized).mean
 
     def act_normalized(self, obs_normalized: torch.Tensor, noise: torch.Tensor | None = None) -> torch.Tensor:
-        return self.distribution(obs_normalized).sample()
+        dist = self.distribution(obs_normalized)
+        return dist.mean if acting_deterministically() else dist.sample()  # the mean under DETERMINISTIC

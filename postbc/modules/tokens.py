@@ -33,7 +33,7 @@ from torch import nn
 from postbc import keys
 from postbc.data.chunks import unflatten_chunk
 from postbc.data.normalizer import Normalizer
-from postbc.modules.base import GBCPolicy
+from postbc.modules.base import GBCPolicy, acting_deterministically
 from postbc.modules.transformer import CausalTransformer, gpt_init_, sample_categorical
 
 
@@ -101,7 +101,7 @@ class TokenPolicy(GBCPolicy):
 
     def dequantize(self, tokens: torch.Tensor, dither: bool | None = None) -> torch.Tensor:
         """Bin indices -> normalized values: the bin centre, or a uniform draw in the bin if ``dither``."""
-        dither = self.dither if dither is None else dither
+        dither = (self.dither and not acting_deterministically()) if dither is None else dither
         width = 2.0 / self.num_bins
         offset = torch.rand(tokens.shape, device=tokens.device) if dither else 0.5
         return -1.0 + (tokens.float() + offset) * width

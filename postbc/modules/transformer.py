@@ -16,6 +16,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from postbc.modules.base import acting_deterministically
+
 
 class CausalTransformer(nn.Module):
     """minGPT-style causal transformer over a sequence of embeddings ``[*B, T, W] -> [*B, T, W]``.
@@ -105,7 +107,8 @@ def gpt_init_(module: nn.Module, std: float = 0.02) -> nn.Module:
 
 
 def sample_categorical(logits: torch.Tensor, temperature: float, num_samples: int | None = None) -> torch.Tensor:
-    """Draw indices from ``softmax(logits / temperature)`` over the last dim; argmax when ``temperature == 0``.
+    """Draw indices from ``softmax(logits / temperature)`` over the last dim; argmax when ``temperature == 0``
+    or under a deterministic exploration type (``set_exploration_type(DETERMINISTIC)``).
 
     Args:
         logits: ``[*B, K]``.
@@ -119,7 +122,7 @@ def sample_categorical(logits: torch.Tensor, temperature: float, num_samples: in
     """
     if temperature < 0:
         raise ValueError(f"temperature must be >= 0, got {temperature}")
-    if temperature == 0:
+    if temperature == 0 or acting_deterministically():
         idx = logits.argmax(-1)  # (*B,)
         return idx if num_samples is None else idx.expand(num_samples, *idx.shape)  # (N, *B)
     dist = torch.distributions.Categorical(logits=logits / temperature)

@@ -67,6 +67,7 @@ from typing import Any
 import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
+from torchrl.envs.utils import ExplorationType
 from torchrl.objectives import IQLLoss, SoftUpdate
 from torchrl.objectives.utils import ValueEstimators
 
@@ -149,6 +150,7 @@ class BestOfNFinetuner(CollectorFinetuner):
     """
 
     name = "best-of-n"
+    eval_exploration = ExplorationType.RANDOM  # Best-of-N samples its N candidates at every evaluation
 
     def __init__(
         self,
