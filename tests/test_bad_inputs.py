@@ -115,6 +115,21 @@ def counting_env():
     return TransformedEnv(CountingEnv(terminate_at=4), StepCounter())
 
 
+def negative_covariance():
+    from postbc.transforms.posterior_noise import PosteriorNoise
+
+    cov = -torch.eye(2).expand(4, 2, 2)  # (B, D, D): -I, not a covariance
+    return PosteriorNoise(1.0)(TensorDict(action=torch.zeros(4, 1, 2), action_cov=cov, batch_size=[4]))
+
+
+def foreign_finetuning_checkpoint(tmp: Path):
+    from tests.test_driver import Recording, _run
+
+    path = tmp / "dsrl_old.pt"
+    save_checkpoint({"counters": {"env_steps": 3}}, path)  # a loop's checkpoint from before the shared driver
+    return _run(Recording(), total_steps=12, checkpoint=path)
+
+
 @dataclass(frozen=True)
 class Case:
     id: str
@@ -162,6 +177,13 @@ CASES = [
          r"ckpt.pt: not a readable checkpoint", "raw unpickling error naming no file"),
     Case("DiffusionLoss: set_keys(action_is_pad=...) to a key the data lacks", lambda t: pad_key_missing(),
          KeyError, r"the batch has no 'nope' entry", "trained silently without pad masking"),
+    Case("pretrain: lr 0", lambda t: pretrain(NaNLoss(), demo_buffer(demos(), batch_size=4), steps=2, lr=0.0,
+                                              progress=False),
+         ValueError, r"pretrain: lr must be a finite number > 0, got 0.0", "trained nothing without a word"),
+    Case("PosteriorNoise: covariance -I", lambda t: negative_covariance(), ValueError,
+         r"'action_cov' is not a covariance: negative variances", "zero noise, silently"),
+    Case("run_finetuning: a checkpoint of another layout", foreign_finetuning_checkpoint, ValueError,
+         r"dsrl_old.pt: not a finetuning checkpoint", "new in the shared driver"),
     Case("make_expert: noise_std NaN", lambda t: make_expert("metaworld/push-v3", noise_std=float("nan"), seed=0),
          ValueError, r"noise_std must be a finite number >= 0, got nan", "added no noise"),
     *[Case(f"recipe config: {override}", lambda t, o=override: recipe_config(o), ValueError, names, before)

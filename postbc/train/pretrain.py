@@ -130,6 +130,8 @@ def pretrain(
     """
     if steps < 1:
         raise ValueError(f"pretrain: steps must be >= 1, got {steps}")
+    if not (math.isfinite(lr) and lr > 0):
+        raise ValueError(f"pretrain: lr must be a finite number > 0, got {lr}")
     if log_every < 1 or checkpoint_every < 1:
         raise ValueError("pretrain: log_every and checkpoint_every must be >= 1")
     params = [p for p in loss.parameters() if p.requires_grad]

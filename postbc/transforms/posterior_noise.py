@@ -322,6 +322,11 @@ class PosteriorNoise(_TargetNoise):
                     "Annotate the demos with PosteriorEnsemble.annotate or pass ensemble=."
                 )
             extra = self._check(self.cov_key, cov, bd, dim, {1: "D", 2: "D, D"})
+            variances = cov if extra == 1 else cov.diagonal(dim1=-2, dim2=-1)  # (*B, D)
+            if bool((variances < -1e-6).any()):
+                row = int((variances < -1e-6).reshape(-1, dim).any(-1).nonzero()[0])
+                raise ValueError(f"PosteriorNoise: {self.cov_key!r} is not a covariance: negative variances "
+                                 f"(first at row {row}, min {float(variances.min()):.3g})")  # fmt: skip
             chol = psd_factor(cov) if extra == 2 else cov.clamp_min(0).sqrt()
         else:
             self._check(self.chol_key, chol, bd, dim, {1: "D", 2: "D, D"})
