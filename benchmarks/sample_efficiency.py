@@ -41,7 +41,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import math
 import os
 import sys
 import time
@@ -59,6 +58,7 @@ sys.path.insert(0, str(ROOT))
 from postbc import keys  # noqa: E402
 from postbc.envs import config_pool, make_expert  # noqa: E402
 from postbc.evaluate import evaluate  # noqa: E402
+from postbc.metrics import pass_at  # noqa: E402
 from recipes import metaworld as recipe  # noqa: E402
 from recipes.common import (  # noqa: E402
     StageCache,
@@ -256,11 +256,6 @@ def main_phase(args) -> None:
                                          f"pretrain.method=[{','.join(methods)}]"])  # fmt: skip
                 log.info("main: cell %s seed %d %s %s", key, seed, finetuner, methods)
                 recipe.run(cfg)
-
-
-def pass_at(n: int, c: int, j: int) -> float:
-    """Unbiased P(at least one success in j of n rollouts with c successes), 1 - C(n-c, j) / C(n, j)."""
-    return 1.0 - math.comb(n - c, j) / math.comb(n, j) if j <= n else float("nan")
 
 
 def coverage(args) -> dict:

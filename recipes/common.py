@@ -8,8 +8,8 @@ so it is importable without Hydra.
   inputs that determine it; a stage is recomputed only when those inputs change.
 * :func:`atomic_write_text` / :func:`atomic_save`: write to a temp file in the same folder, then
   ``os.replace`` (a killed process never leaves a half-written file behind).
-* :func:`iqm`, :func:`stratified_bootstrap_ci`: interquartile mean and its stratified bootstrap CI
-  (Agarwal et al. 2021: resample runs with replacement within each task / cell).
+* the statistics (IQM, bootstrap CIs, AUC, steps to threshold) live in :mod:`postbc.metrics`; they are
+  re-exported here for the recipes.
 * :func:`plot_curves`: success vs env steps, mean and 95% CI over seeds, one line per method.
 * :class:`SparseSuccessReward`: the -1 / 0 success reward of DSRL and PostBC (per base-env step).
 """
@@ -35,6 +35,7 @@ from torchrl.envs.transforms import Transform
 
 from postbc import keys
 from postbc.files import remove_stale_temporaries, temp_prefix
+from postbc.metrics import curve_auc, iqm, ratio_ci, steps_to_threshold, stratified_bootstrap_ci  # noqa: F401
 
 # ------------------------------------------------------------------------------ atomic files
 
@@ -233,89 +234,6 @@ class SparseSuccessReward(Transform):
 
 
 # ------------------------------------------------------------------------------ statistics
-
-
-def iqm(x: Sequence[float] | np.ndarray) -> float:
-    """Interquartile mean: the mean of the middle 50% of the values (scipy's trim_mean(x, 0.25))."""
-    x = np.sort(np.asarray(x, dtype=float).ravel())
-    n = x.size
-    if n == 0:
-        return float("nan")
-    lo = int(np.floor(0.25 * n))
-    hi = n - lo
-    return float(x[lo:hi].mean())
-
-
-def stratified_bootstrap_ci(
-    scores: Mapping[str, Sequence[float]],
-    statistic: Callable[[np.ndarray], float] = iqm,
-    *,
-    reps: int = 2000,
-    level: float = 0.95,
-    seed: int = 0,
-) -> tuple[float, float, float]:
-    """``statistic`` over all runs pooled and its percentile CI, resampling runs within each stratum.
-
-    ``scores``: stratum (task / cell) -> the runs' scores (one per seed). Returns ``(point, lo, hi)``.
-    """
-    rng = np.random.default_rng(seed)
-    strata = [np.asarray(v, dtype=float) for v in scores.values() if len(v)]
-    if not strata:
-        return float("nan"), float("nan"), float("nan")
-    point = statistic(np.concatenate(strata))
-    boots = np.empty(reps)
-    for r in range(reps):
-        boots[r] = statistic(np.concatenate([s[rng.integers(0, s.size, s.size)] for s in strata]))
-    a = (1 - level) / 2
-    return point, float(np.quantile(boots, a)), float(np.quantile(boots, 1 - a))
-
-
-def ratio_ci(
-    num: Mapping[str, Sequence[float]], den: Mapping[str, Sequence[float]], *, reps: int = 2000, seed: int = 0
-) -> tuple[float, float, float]:
-    """IQM(num) / IQM(den) with a paired stratified bootstrap CI (same resampled seeds for both)."""
-    rng = np.random.default_rng(seed)
-    cells = [c for c in num if c in den and len(num[c])]
-    a = [np.asarray(num[c], dtype=float) for c in cells]
-    b = [np.asarray(den[c], dtype=float) for c in cells]
-    if not cells:
-        return float("nan"), float("nan"), float("nan")
-
-    def ratio(xs, ys):
-        d = iqm(np.concatenate(ys))
-        return iqm(np.concatenate(xs)) / d if d > 0 else float("nan")
-
-    point = ratio(a, b)
-    boots = []
-    for _ in range(reps):
-        idx = [rng.integers(0, x.size, x.size) for x in a]
-        boots.append(ratio([x[i] for x, i in zip(a, idx)], [y[i] for y, i in zip(b, idx)]))
-    boots = np.asarray(boots)
-    boots = boots[np.isfinite(boots)]
-    if boots.size == 0:
-        return point, float("nan"), float("nan")
-    return point, float(np.quantile(boots, 0.025)), float(np.quantile(boots, 0.975))
-
-
-def curve_auc(curve: Sequence[Mapping[str, float]], budget: int) -> float:
-    """Normalized area under success(env_steps) on [0, budget] (trapezoid; last value held to the budget)."""
-    xs = [float(p["env_steps"]) for p in curve]
-    ys = [float(p["success_rate"]) for p in curve]
-    if not xs:
-        return float("nan")
-    if xs[-1] < budget:
-        xs.append(float(budget))
-        ys.append(ys[-1])
-    xs_arr, ys_arr = np.clip(np.asarray(xs), 0, budget), np.asarray(ys)
-    return float(np.trapezoid(ys_arr, xs_arr) / budget) if budget > 0 else float(ys_arr[0])
-
-
-def steps_to_threshold(curve: Sequence[Mapping[str, float]], threshold: float) -> float:
-    """First evaluated env-step count with success >= ``threshold``; ``inf`` if never (censored)."""
-    for p in curve:
-        if p["success_rate"] >= threshold:
-            return float(p["env_steps"])
-    return float("inf")
 
 
 # ------------------------------------------------------------------------------ tables and plots

@@ -14,7 +14,7 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
-from recipes.common import curve_auc, iqm, ratio_ci, steps_to_threshold, stratified_bootstrap_ci
+from postbc.metrics import curve_auc, iqm, pass_at, ratio_ci, steps_to_threshold, stratified_bootstrap_ci
 
 ROOT = Path(__file__).resolve().parent.parent
 TINY = [
@@ -46,6 +46,7 @@ def test_statistics():
     curve = [{"env_steps": 0, "success_rate": 0.0}, {"env_steps": 100, "success_rate": 1.0}]
     assert curve_auc(curve, 200) == pytest.approx(0.75)  # 50 under the ramp + 100 held to the budget
     assert steps_to_threshold(curve, 0.5) == 100 and steps_to_threshold(curve, 1.1) == float("inf")
+    assert pass_at(5, 0, 2) == 0.0 and pass_at(5, 5, 1) == 1.0 and pass_at(4, 1, 2) == pytest.approx(0.5)
 
 
 def test_recipe_runs_caches_stages_and_validates(tmp_path):
