@@ -54,6 +54,7 @@ OUT = ROOT / "benchmarks" / "results" / "dsrl_lift"
 RUNS = ROOT / "runs" / "dsrl_lift"
 BON_OUT = ROOT / "benchmarks" / "results" / "best_of_n_lift"
 BON_RUNS = ROOT / "runs" / "best_of_n_lift"
+STEER_OUT = ROOT / "benchmarks" / "results" / "steerability"
 METHOD_DIRS = {"best_of_n": "best_of_n_lift", "dppo": "dppo_lift", "sac": "sac_scratch"}  # the others: dsrl_lift
 log = logging.getLogger("dsrl_lift")
 
@@ -152,6 +153,27 @@ def t_interval(x: np.ndarray) -> tuple[float, float]:
     return float(x.mean() - half), float(x.mean() + half)
 
 
+def gain_target(runs: list[dict]) -> dict:
+    """The protocol's gain target min(0.15, (pass@16 - pass@1) / 2), from the runs' policies' steerability files.
+
+    pass@k: the share of 20 held-out configs solved by one of k rollouts of the pretrained policy with its own
+    noise (``steerability.py --sampler normal --rollouts 16``), averaged over the seeds; {} until every seed
+    has its file.
+    """
+    rates = {1: [], 16: []}
+    for r in runs:
+        path = STEER_OUT / f"{r['task']}_{r['cell']}_seed{r['seed']}_eval_normal.json"
+        if not path.exists():
+            return {}
+        solved = json.loads(path.read_text()).get("solved_at")
+        if not solved:
+            return {}
+        for k in rates:
+            rates[k].append(float(solved[str(k)]))
+    p1, p16 = float(np.mean(rates[1])), float(np.mean(rates[16]))
+    return {"pass@1": p1, "pass@16": p16, "gain_target": min(0.15, (p16 - p1) / 2)}
+
+
 def report_best_of_n() -> dict:
     """The Best-of-N protocol's statistics per task over the reported seeds (eval pool, untagged runs).
 
@@ -175,9 +197,15 @@ def report_best_of_n() -> dict:
         summary[name] = {"seeds": [r["seed"] for r in rs], "episodes_per_point": int(gain.size),
                          "env_steps": [int(np.mean([r["curve"][i]["env_steps"] for r in rs])) for i in range(n)],
                          "curve": curve, "max_drop": float(curve[0] - min(curve)), "gain": float(gain.mean()),
-                         "gain_ci": (low, high)}  # fmt: skip
+                         "gain_ci": (low, high), **gain_target(rs)}  # fmt: skip
+        target = summary[name].get("gain_target")
+        met = target is not None and gain.mean() >= target and low > 0 and summary[name]["max_drop"] <= 0.10
+        verdict = "" if target is None else (
+            f"; target gain {target:+.3f} (pass@16 {summary[name]['pass@16']:.3f}, "
+            f"pass@1 {summary[name]['pass@1']:.3f}): {'met' if met else 'missed'}")
         print(f"{name}: seeds {summary[name]['seeds']}, curve " + " ".join(f"{c:.3f}" for c in curve)
-              + f"; largest drop {summary[name]['max_drop']:.3f}; gain {gain.mean():+.3f} [{low:+.3f}, {high:+.3f}]")
+              + f"; largest drop {summary[name]['max_drop']:.3f}; gain {gain.mean():+.3f} [{low:+.3f}, {high:+.3f}]"
+              + verdict)
     if summary:
         atomic_write_json(BON_OUT / "summary.json", summary)
     return summary
