@@ -211,6 +211,14 @@ def report_best_of_n() -> dict:
     return summary
 
 
+def run_target(method: str, pretrained: float) -> float | None:
+    """One run's target in the issue's protocol: DSRL max(0.80, pretrained + 0.30); DPPO pretrained - 0.05 (a
+    seed-mean criterion, shown per run); none per run for Best-of-N (seed-averaged, see its summary) and SAC."""
+    if method == "dsrl":
+        return max(0.80, pretrained + 0.30)
+    return pretrained - 0.05 if method == "dppo" else None
+
+
 def report(args) -> None:
     out_dir = out_dirs(args.method)[0]
     rows, panels = [], {}
@@ -219,9 +227,10 @@ def report(args) -> None:
             continue
         r = json.loads(path.read_text())
         pre, fin = r["curve"][0]["success_rate"], final_success(r["curve"])
-        target = max(0.80, pre + 0.30)
+        target = run_target(args.method, pre)
         rows.append({"run": path.stem, "split": r["split"], "pretrained": f"{pre:.2f}",
-                     "final (last 2)": f"{fin:.2f}", "target": f"{target:.2f}", "met": "yes" if fin >= target else "no",
+                     "final (last 2)": f"{fin:.2f}", "target": "-" if target is None else f"{target:.2f}",
+                     "met": "-" if target is None else ("yes" if fin >= target else "no"),
                      "env steps": r["env_steps"], "grad steps": r["grad_steps"],
                      "wall min": f"{wall_minutes(r):.1f}",
                      "curve": " ".join(f"{p['success_rate']:.2f}" for p in r["curve"])})  # fmt: skip
@@ -395,7 +404,8 @@ def main(argv=None) -> None:
     r.add_argument("--progress", action="store_true")
     r.add_argument("overrides", nargs="*")
     rep = sub.add_parser("report")
-    rep.add_argument("--method", choices=("dsrl", "best_of_n"), default="dsrl", help="which results to report")
+    rep.add_argument("--method", choices=("dsrl", "best_of_n", "dppo", "sac"), default="dsrl",
+                     help="which results to report (dsrl: DSRL-SAC and DSRL-NA)")
     c = sub.add_parser("critic")
     c.add_argument("run", help="a result name, e.g. push-v3_d5_n0.3_seed100_D (DSRL) or a best_of_n_lift one")
     args = parser.parse_args(argv)
