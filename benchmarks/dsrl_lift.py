@@ -318,6 +318,7 @@ def critic_best_of_n(run_name: str) -> dict:
            "spearman_per_head": [float(spearmanr(h, G).correlation) for h in heads],
            "mean_head_gap": float((heads.max(0).values - heads.min(0).values).mean()),
            "spearman_success_episodes": float(spearmanr(Q[success], G[success]).correlation),
+           "spearman_failing_episodes": float(spearmanr(Q[~success], G[~success]).correlation),
            "q_success_episodes": float(Q[success].mean()), "return_success_episodes": float(G[success].mean()),
            "q_failing_episodes": float(Q[~success].mean()),
            "return_failing_episodes": float(G[~success].mean())}  # fmt: skip
