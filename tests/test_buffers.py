@@ -83,8 +83,30 @@ def test_non_contiguous_episodes_are_rejected():
 
 def test_missing_episode_column_names_the_key():
     demos = hand_built_demos().exclude("episode")
-    with pytest.raises(KeyError, match="episode"):
+    with pytest.raises(KeyError, match="episode.*traj_ids.*done"):
         demo_buffer(demos, batch_size=2)
+
+
+@pytest.mark.parametrize("source", ["done", "traj_ids"])
+def test_episodes_come_from_done_flags_or_a_collectors_traj_ids(source):
+    """Stock TorchRL data has no "episode" column: the chunks and the ensemble's bootstrap derive it."""
+    from postbc.posterior import PosteriorEnsemble
+
+    demos = hand_built_demos()
+    episode = demos["episode"]
+    stock = demos.exclude("episode")
+    if source == "done":
+        stock["next", "done"] = torch.cat([episode[1:] != episode[:-1], torch.ones(1, dtype=torch.bool)])[:, None]
+    else:
+        stock["collector", "traj_ids"] = episode + 7  # any ids, contiguous per trajectory
+    for key in ("action", "action_is_pad", "observation"):
+        torch.testing.assert_close(chunk_demos(stock, 4)[key], chunk_demos(demos, 4)[key])
+    ens = PosteriorEnsemble(2, 2, num_members=3, hidden_sizes=(8,))
+    gen = torch.Generator().manual_seed(0)
+    rows, lengths = ens._resample(stock, stock.shape[0], "trajectory", gen)
+    rows_ref, lengths_ref = ens._resample(demos, demos.shape[0], "trajectory", torch.Generator().manual_seed(0))
+    assert torch.equal(rows, rows_ref) and torch.equal(lengths, lengths_ref)  # the same episodes resampled
+    ens.fit(stock, steps=2, progress=False)  # and the whole fit runs on stock data
 
 
 def test_chunk_transitions_match_what_execute_chunk_reports():

@@ -6,6 +6,7 @@ from postbc.data.buffers import (
     chunk_transitions,
     demo_buffer,
     episode_ends,
+    episode_ids,
     offline_to_online_buffer,
 )
 from postbc.data.chunks import flatten_chunk, flatten_pad_mask, unflatten_chunk
@@ -31,6 +32,7 @@ __all__ = [
     "demo_buffer",
     "demo_summary",
     "episode_ends",
+    "episode_ids",
     "flatten_chunk",
     "flatten_pad_mask",
     "load_demos",

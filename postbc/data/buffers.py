@@ -39,12 +39,35 @@ def episode_ends(episode: torch.Tensor) -> torch.Tensor:
     return ends
 
 
+TRAJ_IDS = ("collector", "traj_ids")
+
+
+def episode_ids(data: TensorDictBase) -> torch.Tensor:
+    """One episode index per row ``[N]`` of flat step data: ``"episode"`` if present, else a TorchRL
+    collector's ``("collector", "traj_ids")``, else counted from ``("next", "done")`` (a new episode starts
+    after every done row), so data from a stock collector or replay buffer needs no extra column.
+
+    >>> from tensordict import TensorDict
+    >>> done = torch.tensor([[False], [True], [False], [False], [True]])
+    >>> episode_ids(TensorDict({("next", "done"): done}, batch_size=[5])).tolist()
+    [0, 0, 1, 1, 1]
+    """
+    if data.batch_dims != 1:
+        raise ValueError(f"demos must be one flat TensorDict of transitions, got batch_size {tuple(data.batch_size)}")
+    present = data.keys(include_nested=True)
+    if keys.EPISODE in present:
+        return data.get(keys.EPISODE).reshape(-1)
+    if TRAJ_IDS in present:
+        return data.get(TRAJ_IDS).reshape(-1)
+    if (keys.NEXT, keys.DONE) in present:
+        done = data.get((keys.NEXT, keys.DONE)).reshape(-1).long()  # (N,)
+        return torch.cat([done.new_zeros(1), done[:-1].cumsum(0)])  # (N,) episodes counted from the done flags
+    raise KeyError(f"demos need an {keys.EPISODE!r} column, {TRAJ_IDS!r} or ('next', 'done') to tell episodes "
+                   f"apart; keys are {list(data.keys())}")  # fmt: skip
+
+
 def _check_episodes(demos: TensorDictBase) -> torch.Tensor:
-    if keys.EPISODE not in demos.keys():
-        raise KeyError(f"demos need an {keys.EPISODE!r} column (one index per row); keys are {list(demos.keys())}")
-    if demos.batch_dims != 1:
-        raise ValueError(f"demos must be one flat TensorDict of transitions, got batch_size {tuple(demos.batch_size)}")
-    episode = demos.get(keys.EPISODE).reshape(-1)
+    episode = episode_ids(demos)
     ends = episode_ends(episode)
     if torch.unique(episode).numel() != int(ends.sum()):
         raise ValueError("demos: the rows of each episode must be contiguous (an 'episode' index reappears later)")
@@ -90,6 +113,8 @@ def chunk_demos(
     if horizon < 1 or obs_history < 1:
         raise ValueError(f"horizon and obs_history must be >= 1, got {horizon} and {obs_history}")
     ends = _check_episodes(demos)
+    if keys.EPISODE not in demos.keys():  # derived (traj_ids / done flags): kept as a column of the chunks
+        demos = demos.copy().set(keys.EPISODE, episode_ids(demos))
     for key in (obs_key, action_key):
         if key not in demos.keys(include_nested=True):
             raise KeyError(f"demos have no {key!r}; keys are {list(demos.keys())}")

@@ -35,7 +35,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from postbc import keys
-from postbc.data.buffers import chunk_demos
+from postbc.data.buffers import chunk_demos, episode_ids
 from postbc.data.chunks import flatten_chunk, flatten_pad_mask, unflatten_chunk
 from postbc.data.demos import check_finite
 from postbc.data.normalizer import Normalizer
@@ -366,9 +366,7 @@ class PosteriorEnsemble(TensorDictModuleBase):
             return torch.randint(n, (k, n), generator=gen), torch.full((k,), n)
         if bootstrap == "noise":
             return torch.arange(n).expand(k, n), torch.full((k,), n)
-        if keys.EPISODE not in demos.keys():
-            raise KeyError('bootstrap="trajectory" needs an "episode" column in the demos')
-        episode = demos.get(keys.EPISODE).reshape(n)
+        episode = episode_ids(demos).reshape(n)  # "episode", a collector's traj_ids, or counted from the done flags
         ep_ids, ep_index = torch.unique(episode, return_inverse=True)  # (E,), (N,)
         num_eps = ep_ids.numel()
         rows_of = [torch.nonzero(ep_index == e).flatten() for e in range(num_eps)]
