@@ -341,3 +341,16 @@ def test_dppo_improves_a_weak_pretrained_policy():
     # the finetuned deterministic chain is what evaluate() sees through chunk_policy
     again = evaluate(actor.chunk_policy(), bandit_eval_env(), 200, seed=0, progress=False)
     assert again["success_rate"] == pytest.approx(curve[-1]["success_rate"], abs=0.1)
+
+
+def test_stock_ppo_loss_on_a_raw_policy_names_the_fix():
+    """ClipPPOLoss(DiffusionPolicy, critic) fails at its first call with a message naming DiffusionChainActor."""
+    from torchrl.objectives import ClipPPOLoss
+
+    policy = DiffusionPolicy(2, 2, horizon=1, width=16, num_blocks=1, num_inference_steps=2)
+    loss = ClipPPOLoss(policy, value_net(obs_dim=2))
+    data = policy(TensorDict(observation=torch.randn(4, 2), batch_size=[4]))
+    data["action_log_prob"] = torch.zeros(4)
+    data["advantage"], data["value_target"] = torch.zeros(4, 1), torch.zeros(4, 1)
+    with pytest.raises(NotImplementedError, match="DiffusionChainActor"):
+        loss(data)

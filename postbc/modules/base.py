@@ -154,6 +154,18 @@ class GBCPolicy(TensorDictModuleBase):
         tensordict.set(self.action_key, self.to_env_action(action))
         return tensordict
 
+    def get_dist(self, tensordict: TensorDictBase):
+        """GBC policies have no tractable action log-prob: a PPO loss reaching for one gets this message.
+
+        TorchRL's ``ClipPPOLoss`` asks its actor for ``get_dist``; for DPPO wrap a diffusion policy in
+        :class:`postbc.modules.DiffusionChainActor`, whose denoising chain has per-step Gaussian log-probs.
+        """
+        raise NotImplementedError(
+            f"{type(self).__name__} has no action log-prob for a policy-gradient loss; wrap a DiffusionPolicy in "
+            "postbc.modules.DiffusionChainActor (DPPO: per-step log-probs of the denoising chain), or finetune "
+            "with DSRL / Best-of-N, which need none"
+        )
+
     def sample(self, tensordict: TensorDictBase, num_samples: int) -> torch.Tensor:
         """``num_samples`` chunks per observation in one batched call: ``[N, *B, H, A]`` in env units.
 
