@@ -64,7 +64,8 @@ MUTANTS = [
            "discount * (~terminated.bool()).to(next_q.dtype) * next_q", "discount * next_q"),
     Mutant("sac_terminal_ignored", "terminal flag ignored", "postbc/losses/dsrl.py",
            "gamma=gamma**action_steps)\n    if not bootstrap_truncated:\n        loss.set_keys(terminated=keys.DONE)",
-           "gamma=gamma**action_steps)\n    loss.set_keys(terminated=keys.TRUNCATED if bootstrap_truncated else keys.DONE)"),
+           "gamma=gamma**action_steps)\n    loss.set_keys(terminated=keys.TRUNCATED if bootstrap_truncated else "
+           "keys.DONE)"),
 ]  # fmt: skip
 
 
