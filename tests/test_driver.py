@@ -65,6 +65,19 @@ def test_budget_counts_executed_steps_and_the_schedule_is_shared():
     assert out["history"][-1]["env_steps"] == 60 and "train/loss" in out["history"][-1]
 
 
+class Silent(Recording):
+    """Every other batch runs no update (a warm-up): its statistics must not enter the means."""
+
+    def train(self, batch, env_steps):
+        idle = int(batch["batch_id"][0]) % 2 == 1
+        return {"updates": 0, "loss": 0.0} if idle else {"updates": 2, "loss": 5.0}
+
+
+def test_batches_without_updates_add_no_statistics():
+    out = _run(Silent(), total_steps=48, eval_env=None)
+    assert out["updates"] == 4 and out["history"][-1]["train/loss"] == 5.0
+
+
 def test_stop_and_resume_train_the_pending_batch_and_match_the_uninterrupted_run(tmp_path):
     torch.manual_seed(0)
     full = Recording()

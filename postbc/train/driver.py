@@ -134,7 +134,7 @@ class CollectorFinetuner(Finetuner):
 
     def __init__(self, collector, *, shutdown_collector: bool = True) -> None:
         self.collector, self.shutdown_collector = collector, shutdown_collector
-        self.iterator, self.num_threads = None, torch.get_num_threads()
+        self.iterator = None  # set by start, with the thread count close restores
 
     def start(self, env_steps: int) -> None:
         self.num_threads = torch.get_num_threads()
@@ -194,12 +194,11 @@ class _Window:
         self.ended, self.succeeded = int(state.get("ended", 0)), int(state.get("succeeded", 0))
 
     def add(self, stats: dict[str, float], updates: int, ended: tuple[int, int]) -> None:
-        for k, v in stats.items():
+        for k, v in stats.items() if updates > 0 else ():  # a batch without updates has no statistics
             if v is None or not math.isfinite(float(v)):
                 continue
-            weight = max(updates, 1)
-            self.sums[k] = self.sums.get(k, 0.0) + float(v) * weight
-            self.counts[k] = self.counts.get(k, 0) + weight
+            self.sums[k] = self.sums.get(k, 0.0) + float(v) * updates
+            self.counts[k] = self.counts.get(k, 0) + updates
         self.ended += ended[0]
         self.succeeded += ended[1]
 
@@ -305,7 +304,7 @@ def run_finetuning(
         means = {} if pretrained else flush_logs()
         policy = finetuner.evaluation_policy(pretrained)
         mode = ExplorationType.RANDOM if pretrained else finetuner.eval_exploration
-        with set_exploration_type(mode), torch.no_grad():
+        with set_exploration_type(mode):  # evaluate runs without gradients itself
             res = evaluate(policy, eval_env, eval_episodes, seed=eval_seed, action_steps=finetuner.eval_action_steps,
                            progress=False)  # fmt: skip
         point = {

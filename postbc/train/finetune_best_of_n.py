@@ -87,6 +87,7 @@ def make_best_of_n(
     aggregate: str = "min",
     action_steps: int | None = None,
     critic_observation_key=keys.OBSERVATION,
+    bootstrap_truncated: bool = True,
 ) -> tuple[BestOfNActor, IQLLoss]:
     """The TorchRL pieces of Q-ranked Best-of-N: ``(actor, loss)`` for :func:`finetune_best_of_n`.
 
@@ -111,17 +112,25 @@ def make_best_of_n(
         0
     """
     loss = best_of_n_loss(qvalue, value, num_qvalue_nets=num_qvalue_nets, expectile=expectile,
-                          critic_observation_key=critic_observation_key)  # fmt: skip
+                          critic_observation_key=critic_observation_key,
+                          bootstrap_truncated=bootstrap_truncated)  # fmt: skip
     actor = BestOfNActor(policy, LossQEnsemble(loss, aggregate=aggregate), num_samples, action_steps=action_steps,
                          critic_observation_key=critic_observation_key)  # fmt: skip
     return actor, loss
 
 
 def best_of_n_loss(qvalue, value, *, num_qvalue_nets: int = 2, expectile: float = 0.7,
-                   critic_observation_key=keys.OBSERVATION) -> IQLLoss:  # fmt: skip
-    """The critic half of :func:`make_best_of_n`: ``IQLLoss`` with a parameter-free stand-in actor."""
+                   critic_observation_key=keys.OBSERVATION, bootstrap_truncated: bool = True) -> IQLLoss:  # fmt: skip
+    """The critic half of :func:`make_best_of_n`: ``IQLLoss`` with a parameter-free stand-in actor.
+
+    ``bootstrap_truncated=False`` makes a time-limit cut end the TD target (the loss reads ``"done"`` as its
+    terminal flag), as :func:`~postbc.losses.dsrl.make_dsrl_sac` does; give the critic the time then.
+    """
     stand_in = TensorDictModule(nn.Identity(), in_keys=[critic_observation_key], out_keys=["_iql_actor_unused"])
-    return IQLLoss(stand_in, qvalue, value, num_qvalue_nets=num_qvalue_nets, expectile=expectile)
+    loss = IQLLoss(stand_in, qvalue, value, num_qvalue_nets=num_qvalue_nets, expectile=expectile)
+    if not bootstrap_truncated:
+        loss.set_keys(terminated=keys.DONE)
+    return loss
 
 
 def _check_critic(actor, loss) -> None:
@@ -209,14 +218,14 @@ class BestOfNFinetuner(CollectorFinetuner):
             sums["loss_qvalue"] += float(loss_q.detach())
             sums["loss_value"] += float(loss_v.detach())
         self.rounds += 1
-        return {"updates": num_updates, **{k: v / max(num_updates, 1) for k, v in sums.items()}}
+        return {"updates": num_updates, **{k: v / num_updates for k, v in sums.items() if num_updates}}
 
     def evaluation_policy(self, pretrained: bool):
         self.actor.num_samples = 1 if pretrained else self.num_samples  # the base policy = Best-of-1
         return self.eval_policy
 
     def point_info(self, pretrained: bool) -> dict[str, Any]:
-        return {"num_samples": 1 if pretrained else self.num_samples}
+        return {"num_samples": self.actor.num_samples}  # as evaluation_policy set it
 
     def state_dict(self) -> dict[str, Any]:
         return {"loss": self.loss.state_dict(), "optimizer": self.optimizer.state_dict(),

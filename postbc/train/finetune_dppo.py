@@ -42,7 +42,6 @@ import os
 from typing import Any
 
 import torch
-from torchrl.envs.utils import ExplorationType
 from torchrl.objectives.utils import ValueEstimators
 
 from postbc import keys
@@ -59,7 +58,6 @@ class DPPOFinetuner(CollectorFinetuner):
     """
 
     name = "dppo"
-    eval_exploration = ExplorationType.DETERMINISTIC
 
     def __init__(
         self,
