@@ -504,9 +504,7 @@ def best_of_n_stage(cfg, policy, seed: int, ckpt: Path, logger, demos=None) -> d
     q, v = critics(cfg, policy.obs_dim + int(timed), h * policy.action_dim, int(b.width), observation_key=key)
     actor, loss = make_best_of_n(policy, q, v, int(b.num_samples), num_qvalue_nets=int(b.num_qvalue_nets),
                                  expectile=float(b.expectile), aggregate=str(b.aggregate), action_steps=h,
-                                 critic_observation_key=key)  # fmt: skip
-    if timed:
-        loss.set_keys(terminated=keys.DONE)  # a cut at the time limit ends the TD target, as DSRL's
+                                 critic_observation_key=key, bootstrap_truncated=not timed)  # fmt: skip
     collector = Collector(env_for("finetune", 1000 + seed), actor, frames_per_batch=int(f.frames_per_batch),
                           total_frames=-1, auto_register_policy_transforms=False)  # fmt: skip
     size, batch = int(cfg.replay_buffer.size), int(cfg.replay_buffer.batch_size)

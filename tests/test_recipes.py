@@ -205,6 +205,7 @@ def test_recipe_best_of_n_with_terminal_time_limit_cuts(tmp_path, monkeypatch):
                        "eval.points=2"])  # fmt: skip
     row = recipe.run(cfg)["runs"]["bc"]["0"]
     assert passed["loss"].tensor_keys.terminated == "done"
+    assert passed["loss"].value_estimator.tensor_keys.terminated == "done"  # what the TD target reads
     assert passed["actor"].critic_observation_key == recipe.TIMED_OBSERVATION
     demos = passed["demos"]
     now, nxt = demos[recipe.TIMED_OBSERVATION][:, -1:], demos["next", recipe.TIMED_OBSERVATION][:, -1:]  # (N, 1)
