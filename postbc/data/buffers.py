@@ -66,12 +66,13 @@ def episode_ids(data: TensorDictBase) -> torch.Tensor:
                    f"apart; keys are {list(data.keys())}")  # fmt: skip
 
 
-def _check_episodes(demos: TensorDictBase) -> torch.Tensor:
+def _check_episodes(demos: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+    """(episode index per row, True on each episode's last row) of flat step data, rows contiguous per episode."""
     episode = episode_ids(demos)
     ends = episode_ends(episode)
     if torch.unique(episode).numel() != int(ends.sum()):
         raise ValueError("demos: the rows of each episode must be contiguous (an 'episode' index reappears later)")
-    return ends
+    return episode, ends
 
 
 def chunk_demos(
@@ -112,9 +113,9 @@ def chunk_demos(
     """
     if horizon < 1 or obs_history < 1:
         raise ValueError(f"horizon and obs_history must be >= 1, got {horizon} and {obs_history}")
-    ends = _check_episodes(demos)
+    episode, ends = _check_episodes(demos)
     if keys.EPISODE not in demos.keys():  # derived (traj_ids / done flags): kept as a column of the chunks
-        demos = demos.copy().set(keys.EPISODE, episode_ids(demos))
+        demos = demos.copy().set(keys.EPISODE, episode)
     for key in (obs_key, action_key):
         if key not in demos.keys(include_nested=True):
             raise KeyError(f"demos have no {key!r}; keys are {list(demos.keys())}")
@@ -244,7 +245,7 @@ def chunk_transitions(trajectories: TensorDictBase, action_steps: int, *, gamma:
     """
     if action_steps < 1:
         raise ValueError(f"chunk_transitions: action_steps must be >= 1, got {action_steps}")
-    ends = _check_episodes(trajectories)
+    _, ends = _check_episodes(trajectories)
     reward_key = (keys.NEXT, keys.REWARD)
     for key in (keys.ACTION, reward_key):
         if key not in trajectories.keys(include_nested=True):
