@@ -261,7 +261,7 @@ def test_finetune_loop_counts_steps_and_resumes(tmp_path):
     actor2, _, loss2 = make_dsrl_sac(env, hidden=16, num_layers=1)
     second = finetune_dsrl(env, eval_env, actor2, loss2, **kwargs)
     assert second["resumed_from"] == first["env_steps"] and not second["stopped"]
-    assert second["env_steps"] >= 64 and second["updates"] > first["updates"]
+    assert second["env_steps"] >= 64 and second["updates"] == int(0.5 * second["env_steps"])  # every batch paid
     steps = [c["env_steps"] for c in second["curve"]]
     assert steps[: len(first["curve"])] == [c["env_steps"] for c in first["curve"]] and steps[-1] == second["env_steps"]
 
