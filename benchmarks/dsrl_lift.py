@@ -87,7 +87,8 @@ def settings(cfg, method: str) -> dict:
         return {**common, "finetune_steps": int(p.finetune_steps), "num_epochs": int(p.num_epochs),
                 "minibatch_size": int(p.minibatch_size), "critic_warmup_batches": int(p.critic_warmup_batches),
                 "critic_width": int(p.critic_width), "frames_per_batch": int(cfg.finetune.frames_per_batch),
-                "actor_lr": float(cfg.optim.lr) / 3, "critic_lr": float(cfg.optim.lr)}  # fmt: skip
+                "actor_lr": float(p.actor_lr), "critic_lr": float(p.critic_lr),
+                "reward_scale": float(p.reward_scale)}  # fmt: skip
     d = cfg.finetune.dsrl
     return {**common, "utd_ratio": float(d.utd_ratio), "hidden": int(d.hidden), "num_layers": int(d.num_layers),
             "warmup_steps": int(d.warmup_steps), "alpha_init": float(d.alpha_init),
@@ -245,6 +246,31 @@ def report(args) -> None:
         print(f"plot: {out_dir / 'curves.png'}")
     if args.method == "best_of_n":
         report_best_of_n()
+    if args.method == "dppo":
+        report_dppo()
+
+
+def report_dppo() -> dict:
+    """DPPO's criterion per task and configuration (tag): seed-mean final >= seed-mean pretrained - 0.05.
+
+    Reported (eval pool) runs only, grouped by tag (the untagged runs are the first configuration).
+    """
+    groups: dict[str, list[dict]] = {}
+    for path in sorted(out_dirs("dppo")[0].glob("*.json")):
+        r = json.loads(path.read_text())
+        if path.name != "summary.json" and r["split"] == "eval":
+            groups.setdefault(f"{r['task']} {r['cell']} {r['tag'] or 'v1'}", []).append(r)
+    summary = {}
+    for name, rs in groups.items():
+        pre = float(np.mean([r["curve"][0]["success_rate"] for r in rs]))
+        fin = float(np.mean([final_success(r["curve"]) for r in rs]))
+        summary[name] = {"seeds": [r["seed"] for r in rs], "pretrained": pre, "final": fin,
+                         "target": pre - 0.05, "met": fin >= pre - 0.05}  # fmt: skip
+        print(f"{name}: seeds {summary[name]['seeds']}, seed-mean pretrained {pre:.3f}, final {fin:.3f}, "
+              f"target >= {pre - 0.05:.3f}: {'met' if fin >= pre - 0.05 else 'missed'}")
+    if summary:
+        atomic_write_json(out_dirs("dppo")[0] / "summary.json", summary)
+    return summary
 
 
 def mc_returns(reward: torch.Tensor, done: torch.Tensor, steps: torch.Tensor, gamma: float) -> torch.Tensor:

@@ -151,8 +151,10 @@ def _check_numbers(cfg) -> None:
         value = OmegaConf.select(cfg, key)
         if value is not None and not (isinstance(value, (int, float)) and 0 <= value < float("inf")):
             raise ValueError(f"{key}: need a finite number >= 0, got {value!r}")
-    if not cfg.optim.lr > 0:
-        raise ValueError(f"optim.lr: need a learning rate > 0, got {cfg.optim.lr!r}")
+    for key in ("optim.lr", "finetune.dppo.actor_lr", "finetune.dppo.critic_lr", "finetune.dppo.reward_scale"):
+        value = OmegaConf.select(cfg, key)
+        if not (isinstance(value, (int, float)) and not isinstance(value, bool) and 0 < value < float("inf")):
+            raise ValueError(f"{key}: need a finite number > 0, got {value!r}")
     if cfg.policy.action_steps > cfg.policy.horizon:
         raise ValueError(f"policy.action_steps ({cfg.policy.action_steps}) must be <= policy.horizon "
                          f"({cfg.policy.horizon}): a chunk cannot execute more actions than it holds")  # fmt: skip
@@ -577,13 +579,16 @@ def finetune_stage(cfg, policy, seed: int, ckpt: Path, logger, demos=None) -> di
     p = f.dppo
     actor, _, loss = make_dppo(policy, finetune_steps=int(p.finetune_steps), action_steps=h,
                                critic_width=int(p.critic_width))  # fmt: skip
-    collector = Collector(make_chunk_env(cfg, "finetune", 1000 + seed), actor, frames_per_batch=int(f.frames_per_batch),
-                          total_frames=-1, auto_register_policy_transforms=False)  # fmt: skip
+    env = make_chunk_env(cfg, "finetune", 1000 + seed)
+    if float(p.reward_scale) != 1.0:
+        env.append_transform(RewardScaling(loc=0.0, scale=float(p.reward_scale)))
+    collector = Collector(env, actor, frames_per_batch=int(f.frames_per_batch), total_frames=-1,
+                          auto_register_policy_transforms=False)  # fmt: skip
     return finetune_dppo(
         loss, collector, total_steps=budget,
         num_epochs=int(p.num_epochs), minibatch_size=int(p.minibatch_size),
-        critic_warmup_batches=int(p.critic_warmup_batches), actor_lr=float(cfg.optim.lr) / 3,
-        critic_lr=float(cfg.optim.lr), gamma=float(cfg.env.gamma),
+        critic_warmup_batches=int(p.critic_warmup_batches), actor_lr=float(p.actor_lr),
+        critic_lr=float(p.critic_lr), gamma=float(cfg.env.gamma),
         eval_env=make_base_env(cfg, cfg.eval.split, eval_seed),
         eval_every=max(1, budget // int(cfg.eval.points)), eval_episodes=int(cfg.eval.episodes), eval_seed=eval_seed,
         logger=logger, checkpoint=ckpt, resume=True, progress=bool(cfg.progress),

@@ -198,6 +198,8 @@ CASES = [
           ("posterior.alpha=nan", r"posterior.alpha: need a finite number >= 0, got nan", "NaN policy cached as done"),
           ("pretrain.sigma=-0.1", r"pretrain.sigma: need a finite number >= 0", "silently trained"),
           ("policy.action_steps=8", r"policy.action_steps \(8\) must be <= policy.horizon", "caught after pretraining"),
+          ("finetune.dppo.actor_lr=0", r"finetune.dppo.actor_lr: need a finite number > 0, got 0",
+           "DPPO ran with a frozen actor"),
       ]],
 ]  # fmt: skip
 

@@ -82,13 +82,16 @@ finetune:
     minibatch_size: 50               # PPO minibatch (chunk transitions): 10 x 5 = 50 gradient steps per 250-decision batch, 200 per 1k decisions
     critic_warmup_batches: 2         # the first batches train V only, so the first policy update sees a fitted critic (irom-lab/dppo: n_critic_warmup_itr 2)
     critic_width: 256                # V(s) width (2 hidden layers)
+    actor_lr: 0.00001                # irom-lab/dppo's robomimic actor_lr 1e-5 (with 1e-4, minibatches of 50 decisions and 10 epochs, push-v3 seed 0 fell 0.33 -> 0.05 after 200 actor updates, then 0.00)
+    critic_lr: 0.001                 # irom-lab/dppo's critic_lr 1e-3
+    reward_scale: 0.1                # chunk-reward multiplier (irom-lab/dppo scales rewards by a running return std): returns in [-8, 0], not [-78, 0], which V(s) fits during its warm-up
 
 replay_buffer:
   size: 100000                       # finetuning replay capacity (chunk transitions)
   batch_size: 256                    # finetuning minibatch
 
 optim:
-  lr: 0.0003                         # finetuning learning rate (critics; DPPO actor uses lr / 3)
+  lr: 0.0003                         # finetuning learning rate (DSRL / Best-of-N networks; DPPO has its own, finetune.dppo)
 
 loss:
   tau_target: 0.005                  # Polyak rate of target networks
