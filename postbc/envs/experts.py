@@ -54,7 +54,7 @@ class MetaWorldExpert(_NoisyExpert):
         noise_std: std of the Gaussian action noise (before clipping to ``[-1, 1]``).
         seed: seed of the noise generator.
 
-    Keys: reads "observation" [*B, 39]; writes "action" [*B, 4] float32.
+    Keys: reads "observation" ``[*B, 39]``; writes "action" ``[*B, 4]`` float32.
 
     >>> import torch
     >>> from tensordict import TensorDict
@@ -92,8 +92,8 @@ class ForkExpert(_NoisyExpert):
         noise_std: std of the Gaussian action noise (before clipping to ``[-1, 1]``).
         seed: seed of the route and noise generator.
 
-    Keys: reads "observation" [*B, 2] (and "is_init" or "step_count" [*B, 1] when present); writes
-    "action" [*B, 2].
+    Keys: reads "observation" ``[*B, 2]`` (and "is_init" or "step_count" ``[*B, 1]`` when present); writes
+    "action" ``[*B, 2]``.
 
     >>> import torch
     >>> from tensordict import TensorDict

@@ -42,8 +42,8 @@ class DiffusionLoss(ChunkBCLoss):
             ``predict_epsilon``, ``normalize_obs``/``normalize_action``, ``horizon``, ``action_dim``).
 
     Keys read: ``observation``, ``action`` (target chunk), ``action_is_pad`` (optional).
-    Output: "loss_diffusion" (differentiable), "pad_fraction" and "target_abs_max" (max |normalized
-    target|, a cheap check of the normalization; detached).
+    Output: "loss_diffusion" (differentiable), "pad_fraction" and "target_abs_max" (the largest
+    absolute normalized target, a cheap check of the normalization; detached).
     """
 
     loss_name = "loss_diffusion"

@@ -407,7 +407,7 @@ class DSRLNALoss(LossModule):
 
     Output: ``loss_qvalue_action``, ``loss_qvalue_noise``, ``loss_actor``, ``loss_alpha`` and the
     detached diagnostics ``alpha``, ``entropy``, ``q_action``, ``q_noise``, ``td_target``,
-    ``distill_gap`` (mean |Q^W - target|).
+    ``distill_gap`` (mean ``|Q^W - target|``).
 
     Example:
         >>> from postbc.modules.diffusion import DiffusionPolicy

@@ -409,8 +409,8 @@ def finetune_dsrl(
         batch_size, buffer_size: replay-buffer sample size and capacity (transitions = decisions).
         frames_per_batch: decisions per collector batch (per env for a batched env).
         lr, alpha_lr, tau, max_grad_norm: see :class:`DSRLUpdater` (``alpha_lr`` defaults to ``lr``).
-        eval_every, eval_episodes, eval_seed, logger, log_every, checkpoint, checkpoint_every, resume,
-            stop_after, progress: see :func:`~postbc.train.driver.run_finetuning`.
+        eval_every, eval_episodes, eval_seed, logger, log_every: see :func:`~postbc.train.driver.run_finetuning`.
+        checkpoint, checkpoint_every, resume, stop_after, progress: see the same.
         seed: seeds torch, the env (``set_seed``) and the replay buffer's generator.
         demos: DSRL-NA only: demonstrations as chunk transitions in the env's layout (the keys the loss
             reads; the noise entry a placeholder, which ``DSRLNALoss`` never reads); every batch then
