@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 export RL_LOGGING_LEVEL ?= WARNING
 export MUJOCO_GL ?= egl
 
-.PHONY: demo test lint venv clean stress
+.PHONY: demo test lint venv clean stress docs docs-check
 
 venv: $(STAMP)
 
@@ -22,13 +22,19 @@ demo: $(STAMP)
 	$(PY) -m recipes.demo
 
 lint: $(STAMP)
-	$(PY) -m ruff check postbc tests recipes benchmarks
+	$(PY) -m ruff check postbc tests recipes benchmarks docs
 
 test: lint
 	$(PY) -m pytest
+
+docs: $(STAMP)  # the documentation site, offline, warnings as errors -> site/index.html
+	$(PY) -m sphinx -W --keep-going -q -b html docs site
+
+docs-check: docs  # screenshots of the built site in headless Chromium -> site/screenshots/ (not in `make test`)
+	$(PY) docs/screenshots.py
 
 stress: $(STAMP)  # kill -9 a tiny recipe run 20 times across its stages, resuming each time (~15 min; not in `make test`)
 	$(PY) benchmarks/kill_resume_stress.py --kills 20 --seed 0
 
 clean:
-	rm -rf $(VENV) runs .pytest_cache
+	rm -rf $(VENV) runs .pytest_cache site

@@ -41,7 +41,19 @@ def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float,
 class ChunkActor(TensorDictModuleBase):
     """Adapter: a chunk policy's ``[*B, H, A]`` action -> the first ``action_steps`` actions, flattened.
 
-    The policy's full chunk is kept under ``"action_chunk"`` for inspection.
+    The actor view of any postbc policy on an env with :class:`~postbc.transforms.ExecuteChunk`, whose
+    action spec is the flat executed chunk ``[h * A]``. The policy's full chunk is kept under
+    ``"action_chunk"`` for inspection.
+
+    Example:
+        >>> from torchrl.envs import GymEnv, StepCounter, TransformedEnv
+        >>> from postbc.modules import DiffusionPolicy
+        >>> env = TransformedEnv(GymEnv("Pendulum-v1"), StepCounter(max_steps=8))
+        >>> env = env.append_transform(ExecuteChunk(2))
+        >>> policy = DiffusionPolicy(3, 1, horizon=4, width=16, num_blocks=1, num_inference_steps=2)
+        >>> td = env.rollout(10, ChunkActor(policy, action_steps=2))
+        >>> td["action"].shape, env.action_spec.shape, td["action_chunk"].shape
+        (torch.Size([4, 2]), torch.Size([2]), torch.Size([4, 4, 1]))
     """
 
     def __init__(self, policy, action_steps: int, *, action_key=keys.ACTION) -> None:

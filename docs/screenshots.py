@@ -1,0 +1,37 @@
+"""Open the built site in headless Chromium and save screenshots of the quickstart and a tutorial page.
+
+``make docs-check`` (not part of ``make test``): builds the site, then writes ``site/screenshots/*.png``.
+Chromium is Debian's package (``apt-get install chromium``); the script says so when it is missing.
+"""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+SITE = ROOT / "site"
+PAGES = {"quickstart": "index.html", "tutorial_finetuning": "tutorials/finetuning.html", "api_transforms":
+         "api/transforms.html"}  # fmt: skip
+
+
+def main() -> None:
+    browser = shutil.which("chromium") or shutil.which("chromium-browser")
+    if browser is None:
+        sys.exit("docs-check needs Chromium: apt-get install chromium")
+    out = SITE / "screenshots"
+    out.mkdir(parents=True, exist_ok=True)
+    for name, page in PAGES.items():
+        if not (SITE / page).exists():
+            sys.exit(f"{SITE / page} is missing: run `make docs` first")
+        shot = out / f"{name}.png"
+        subprocess.run([browser, "--headless", "--no-sandbox", "--disable-gpu", "--window-size=1280,1600",
+                        f"--screenshot={shot}", (SITE / page).as_uri()],
+                       check=True, capture_output=True, timeout=120)  # fmt: skip
+        print(f"{shot} ({shot.stat().st_size // 1024} KiB)")
+
+
+if __name__ == "__main__":
+    main()
