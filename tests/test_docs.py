@@ -21,19 +21,21 @@ EXPECTED_OUTPUT = {  # a line each tutorial prints when it reaches its end
     "own_data.py": "rollout (2, 50)",
     "policies.py": "tokens",
     "finetuning.py": "Best-of-16",
+    "dsrl.py": "DSRL-SAC",
 }
 
 
 def run(args: list[str], timeout: int) -> subprocess.CompletedProcess:
-    env = {**os.environ, "RL_LOGGING_LEVEL": "WARNING", "PYTHONWARNINGS": "ignore"}
+    # one torch thread, like the rest of the suite (tiny networks: more threads only oversubscribe the cores)
+    env = {**os.environ, "RL_LOGGING_LEVEL": "WARNING", "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1"}
     return subprocess.run(args, cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout)
 
 
 def test_every_tutorial_is_tested_and_in_the_docs():
     assert sorted(p.name for p in TUTORIALS) == sorted(EXPECTED_OUTPUT)
+    pages = " ".join(p.read_text() for p in (ROOT / "docs" / "tutorials").glob("*.md"))
     for script in TUTORIALS:
-        page = script.with_suffix(".md")
-        assert page.exists() and f"{{literalinclude}} {script.name}" in page.read_text(), page
+        assert f"{{literalinclude}} {script.name}" in pages, f"no tutorial page shows {script.name}"
 
 
 @pytest.mark.parametrize("script", TUTORIALS, ids=[p.stem for p in TUTORIALS])
