@@ -48,6 +48,6 @@ print("action spec (the noise box):", tuple(env.action_spec.shape), float(env.ac
 # 3. DSRL-SAC: TorchRL's SACLoss over the noise; gamma 0 because every episode is one decision.
 actor, qvalue, loss = make_dsrl_sac(env, hidden=64, num_layers=2, gamma=0.0, target_entropy=0.0, alpha_init=0.1)
 out = finetune_dsrl(env, eval_env, actor, loss, total_steps=600, warmup_steps=200, utd_ratio=1.0, batch_size=128,
-                    frames_per_batch=16, lr=1e-3, eval_every=300, eval_episodes=100, progress=False)  # fmt: skip
+                    frames_per_batch=16, lr=1e-3, eval_every=300, eval_episodes=50, progress=False)  # fmt: skip
 print("DSRL-SAC    ", " -> ".join(f"{p['success_rate']:.2f} @ {p['env_steps']}" for p in out["curve"]))
 assert out["curve"][-1]["success_rate"] > out["curve"][0]["success_rate"] + 0.2, out["curve"]

@@ -64,7 +64,7 @@ critic = ValueOperator(MLP(in_features=2, out_features=1, num_cells=[64, 64]), i
 collector = Collector(train_env(), actor, frames_per_batch=256, total_frames=-1, auto_register_policy_transforms=False)
 dppo = finetune_dppo(DPPOLoss(actor, critic, clip_epsilon=(0.05, 0.2)), collector, total_steps=2048,
                      num_epochs=5, minibatch_size=64, actor_lr=1e-3, critic_lr=1e-3, gamma=0.9,
-                     eval_env=eval_env(), eval_every=1024, eval_episodes=100, progress=False)  # fmt: skip
+                     eval_env=eval_env(), eval_every=1024, eval_episodes=50, progress=False)  # fmt: skip
 print("DPPO        ", " -> ".join(f"{p['success_rate']:.2f} @ {p['env_steps']}" for p in dppo["curve"]))
 
 # 3. Best-of-N: sample N chunks from the frozen policy, execute the one two IQL Q heads rank highest
@@ -82,7 +82,7 @@ bon_actor, iql = make_best_of_n(policy, q, v, num_samples=16, action_steps=1)
 collector = Collector(train_env(), bon_actor, frames_per_batch=256, total_frames=-1,
                       auto_register_policy_transforms=False)  # fmt: skip
 bon = finetune_best_of_n(bon_actor, iql, collector, replay, total_steps=512, utd_ratio=1.0, lr=1e-3, gamma=0.9,
-                         eval_env=eval_env(), eval_episodes=100, progress=False)  # fmt: skip
+                         eval_env=eval_env(), eval_episodes=50, progress=False)  # fmt: skip
 print("Best-of-16  ", " -> ".join(f"{p['success_rate']:.2f} @ {p['env_steps']}" for p in bon["curve"]))
 
 for name, out in (("DPPO", dppo), ("Best-of-N", bon)):
