@@ -236,7 +236,8 @@ def report(args) -> None:
                      "wall min": f"{wall_minutes(r):.1f}",
                      "curve": " ".join(f"{p['success_rate']:.2f}" for p in r["curve"])})  # fmt: skip
         label = "tuning (finetune pool)" if r["split"] == "finetune" else "reported (eval pool)"
-        panels.setdefault(f"{r['task']} {r['cell']}", {}).setdefault(f"{label}{' ' + r['tag'] if r['tag'] else ''}",
+        tag = r["tag"] or ("v1" if args.method == "dppo" else "")  # DPPO's untagged runs are its first configuration
+        panels.setdefault(f"{r['task']} {r['cell']}", {}).setdefault(f"{label}{' ' + tag if tag else ''}",
                                                                    []).append(r["curve"])  # fmt: skip
     table = markdown_table(rows, ["run", "split", "pretrained", "final (last 2)", "target", "met", "env steps",
                                   "grad steps", "wall min", "curve"])  # fmt: skip
