@@ -2,7 +2,7 @@
 
 The contextual bandit (``postbc.envs.bandit``) shows a context on the unit circle; an action that lands
 in a small disc succeeds. The demonstrator hits the disc only 15% of the time and otherwise goes to the
-opposite side, so the pretrained policy succeeds ~10% of the time: a weak policy with the right mode in
+opposite side, so the pretrained policy succeeds 1-5% of the time: a weak policy with the right mode in
 its support, which is what finetuning needs. Both finetuners take the policy unchanged and run on a
 stock TorchRL ``Collector`` over an env with :class:`~postbc.transforms.ExecuteChunk` (one env step
 executes a whole chunk); the shared driver owns the env-step budget, evaluation and checkpoints.
