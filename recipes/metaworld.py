@@ -146,7 +146,7 @@ def _check_numbers(cfg) -> None:
             raise ValueError(f"{key}: need an integer >= 1, got {value!r}")
     if not isinstance(cfg.finetune.env_steps, int) or cfg.finetune.env_steps < 0:
         raise ValueError(f"finetune.env_steps: need an integer >= 0 (0: no finetuning), got {cfg.finetune.env_steps!r}")
-    finite_nonneg = ["posterior.alpha", "pretrain.sigma", "demos.noise_std", "optim.lr"]
+    finite_nonneg = ["posterior.alpha", "pretrain.sigma", "demos.noise_std"]
     for key in finite_nonneg:
         value = OmegaConf.select(cfg, key)
         if value is not None and not (isinstance(value, (int, float)) and 0 <= value < float("inf")):
@@ -386,9 +386,14 @@ def append_finetune_tail(cfg, env, observation_key):
     if d.time_limit == "terminal":
         with_time_feature(env, observation_key, int(cfg.env.max_episode_steps))
         observation_key = TIMED_OBSERVATION
-    if float(d.reward_scale) != 1.0:
-        env.append_transform(RewardScaling(loc=0.0, scale=float(d.reward_scale)))
+    append_reward_scale(env, float(d.reward_scale))
     return observation_key
+
+
+def append_reward_scale(env, scale: float) -> None:
+    """Multiply the (chunk) reward by ``scale`` with TorchRL's ``RewardScaling`` (nothing when it is 1)."""
+    if scale != 1.0:
+        env.append_transform(RewardScaling(loc=0.0, scale=scale))
 
 
 def critics(cfg, obs_dim: int, chunk_dim: int, width: int, observation_key=keys.OBSERVATION):
@@ -580,8 +585,7 @@ def finetune_stage(cfg, policy, seed: int, ckpt: Path, logger, demos=None) -> di
     actor, _, loss = make_dppo(policy, finetune_steps=int(p.finetune_steps), action_steps=h,
                                critic_width=int(p.critic_width))  # fmt: skip
     env = make_chunk_env(cfg, "finetune", 1000 + seed)
-    if float(p.reward_scale) != 1.0:
-        env.append_transform(RewardScaling(loc=0.0, scale=float(p.reward_scale)))
+    append_reward_scale(env, float(p.reward_scale))
     collector = Collector(env, actor, frames_per_batch=int(f.frames_per_batch), total_frames=-1,
                           auto_register_policy_transforms=False)  # fmt: skip
     return finetune_dppo(
