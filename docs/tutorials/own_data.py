@@ -54,6 +54,7 @@ buffer.extend(rows)
 sample = buffer.sample()
 spread = (sample["action_target"] - sample["action"]).std().item()
 print(f"posterior noise on the targets: std {spread:.3f} (env units)")
+assert spread > 0.05, "the targets carry no posterior noise"  # measured: 0.16
 
 # 4. Pretrain a diffusion policy on the noised targets: PostBC is this one key remap.
 policy = DiffusionPolicy(3, 1, horizon=H, normalizer=normalizer, width=64, num_blocks=2, num_inference_steps=8)
