@@ -25,11 +25,12 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import dsrl_lift as lift  # noqa: E402
+from sample_efficiency import study_policy  # noqa: E402
 
 from postbc.evaluate import evaluate  # noqa: E402
 from postbc.losses.dppo import make_dppo  # noqa: E402
 from recipes import metaworld as recipe  # noqa: E402
-from recipes.common import StageCache, atomic_write_json  # noqa: E402
+from recipes.common import atomic_write_json  # noqa: E402
 
 
 def main(argv=None) -> dict:
@@ -44,9 +45,7 @@ def main(argv=None) -> dict:
     torch.set_num_threads(1)
     cfg = lift.config(args.task, [f"demos.num={args.demos}", f"demos.noise_std={args.noise}",
                                   "finetune.method=dppo", f"eval.split={args.split}"])  # fmt: skip
-    cache = StageCache(lift.STUDY_RUNS / "cache")
-    demos = recipe.demo_stage(cfg, args.seed, cache)
-    policy = recipe.pretrain_stage(cfg, "bc", args.seed, demos, recipe.fit_normalizer(cfg, demos), cache)
+    _, policy = study_policy(cfg, "bc", args.seed)
     p = cfg.finetune.dppo
     actor, _, _ = make_dppo(policy, finetune_steps=int(p.finetune_steps), action_steps=int(cfg.policy.action_steps))
     eval_seed = 10_000 + args.seed  # the finetuning stage's evaluation seed

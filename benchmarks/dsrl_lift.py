@@ -44,11 +44,10 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != ROOT / "recipe
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from sample_efficiency import RUNS as STUDY_RUNS  # noqa: E402
-from sample_efficiency import config  # noqa: E402
+from sample_efficiency import config, study_policy  # noqa: E402
 
 from recipes import metaworld as recipe  # noqa: E402
-from recipes.common import StageCache, atomic_write_json, markdown_table, plot_curve_panels  # noqa: E402
+from recipes.common import atomic_write_json, markdown_table, plot_curve_panels  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "results" / "dsrl_lift"
 RUNS = ROOT / "runs" / "dsrl_lift"
@@ -107,10 +106,8 @@ def run(args) -> dict:
                  f"eval.points={args.points}", f"eval.split={args.split}", *args.overrides]  # fmt: skip
     cfg = config(args.task, overrides)
     torch.set_num_threads(1)
-    cache = StageCache(STUDY_RUNS / "cache")  # the study's cache: the same BC policies as its main runs
     t0 = time.perf_counter()
-    demos = recipe.demo_stage(cfg, args.seed, cache)
-    policy = recipe.pretrain_stage(cfg, "bc", args.seed, demos, recipe.fit_normalizer(cfg, demos), cache)
+    demos, policy = study_policy(cfg, "bc", args.seed)  # the study's cache: the same BC policies as its main runs
     build_s = time.perf_counter() - t0
     ckpt = out_dirs(args.method)[1] / path.stem / "checkpoint.pt"
     ckpt.parent.mkdir(parents=True, exist_ok=True)

@@ -90,6 +90,13 @@ def config(task: str, overrides: list[str]):
                                                            "progress=false", *overrides])  # fmt: skip
 
 
+def study_policy(cfg, method: str, seed: int):
+    """``(demos, policy)`` of one (cell, method, seed) of the study, from its stage cache (built on first use)."""
+    cache = StageCache(RUNS / "cache")
+    demos = recipe.demo_stage(cfg, seed, cache)
+    return demos, recipe.pretrain_stage(cfg, method, seed, demos, recipe.fit_normalizer(cfg, demos), cache)
+
+
 def load(path: Path) -> dict:
     return json.loads(path.read_text()) if path.exists() else {}
 

@@ -38,15 +38,14 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != ROOT / "recipe
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from sample_efficiency import RUNS as STUDY_RUNS  # noqa: E402
-from sample_efficiency import config  # noqa: E402
+from sample_efficiency import config, study_policy  # noqa: E402
 
 from postbc import keys  # noqa: E402
 from postbc.envs.configs import config_pool  # noqa: E402
 from postbc.train.finetune_dsrl import GaussianNoisePolicy  # noqa: E402
 from postbc.transforms.noise_to_action import NoiseToAction  # noqa: E402
 from recipes import metaworld as recipe  # noqa: E402
-from recipes.common import StageCache, atomic_write_json  # noqa: E402
+from recipes.common import atomic_write_json  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "results" / "steerability"
 log = logging.getLogger("steerability")
@@ -79,9 +78,8 @@ def main(argv=None) -> None:
     cell = f"d{args.demos}_n{args.noise}"
     path = OUT / f"{args.task}_{cell}_seed{args.seed}_{args.split}{'' if args.sampler == 'uniform' else '_normal'}.json"
     cfg = config(args.task, [f"demos.num={args.demos}", f"demos.noise_std={args.noise}", *args.overrides])
-    cache = StageCache(STUDY_RUNS / "cache")
-    demos = recipe.demo_stage(cfg, args.seed, cache)
-    policy = recipe.pretrain_stage(cfg, "bc", args.seed, demos, recipe.fit_normalizer(cfg, demos), cache).eval()
+    _, policy = study_policy(cfg, "bc", args.seed)
+    policy.eval()
     h = int(cfg.policy.action_steps)
     ids = config_pool(recipe.task_name(cfg), args.split, args.configs)
     max_decisions = -(-int(cfg.env.max_episode_steps) // h)  # ceil: a cut chunk still counts as a decision
