@@ -1,14 +1,18 @@
 """The docs cannot rot: every tutorial script runs as written, and the site builds with warnings as errors.
 
-Each tutorial is executed once, in a fresh interpreter from the repository root, exactly as a reader
-would run it (``python docs/tutorials/<name>.py``); its own asserts check its claims (the generative
-families keep both modes, the finetuners lift the weak policy). The build runs Sphinx with ``-W``, so a
+Each tutorial is executed once from the repository root as its own ``__main__`` module, in fresh globals
+(``runpy.run_path``, what ``python docs/tutorials/<name>.py`` does), inside the test process: torch,
+tensordict and TorchRL are already imported there, which saves ~8 s of CPU per tutorial, and an import
+the script forgets still fails (its globals start empty). The global RNG and thread count are restored
+afterwards. The script's own asserts check its claims (the generative families keep both modes, the
+finetuners lift the weak policy). The build runs Sphinx with ``-W``, so a
 docstring that does not parse, a missing page or a broken internal link fails the test.
 """
 
 from __future__ import annotations
 
 import os
+import runpy
 import subprocess
 import sys
 from pathlib import Path
@@ -38,11 +42,24 @@ def test_every_tutorial_is_tested_and_in_the_docs():
         assert f"{{literalinclude}} {script.name}" in pages, f"no tutorial page shows {script.name}"
 
 
+@pytest.fixture
+def isolated_torch_state(monkeypatch):
+    """The tutorial runs from the repository root with one torch thread; RNG and threads restored after."""
+    import torch
+
+    rng, threads = torch.get_rng_state(), torch.get_num_threads()
+    monkeypatch.chdir(ROOT)
+    torch.set_num_threads(1)
+    yield
+    torch.set_rng_state(rng)
+    torch.set_num_threads(threads)
+
+
 @pytest.mark.parametrize("script", TUTORIALS, ids=[p.stem for p in TUTORIALS])
-def test_tutorial_runs(script: Path):
-    done = run([sys.executable, str(script.relative_to(ROOT))], timeout=300)
-    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
-    assert EXPECTED_OUTPUT[script.name] in done.stdout, done.stdout[-2000:]
+def test_tutorial_runs(script: Path, isolated_torch_state, capsys):
+    runpy.run_path(str(script.relative_to(ROOT)), run_name="__main__")
+    out = capsys.readouterr().out
+    assert EXPECTED_OUTPUT[script.name] in out, out[-2000:]
 
 
 def test_docs_build_without_warnings(tmp_path: Path):

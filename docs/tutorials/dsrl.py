@@ -33,7 +33,8 @@ centre = torch.where((torch.rand(n) < 0.15).unsqueeze(-1), target, -target)
 action = centre + 0.1 * torch.randn(n, 2)  # (n, 2)
 demos = TensorDict(observation=obs, action=action, episode=torch.arange(n), batch_size=[n])
 policy = DiffusionPolicy(2, 2, horizon=1, width=64, num_blocks=1)
-pretrain(DiffusionLoss(policy), demo_buffer(demos, batch_size=128, seed=0), steps=800, lr=2e-3, progress=False)
+buffer = demo_buffer(demos, batch_size=128, seed=0)
+pretrain(DiffusionLoss(policy), buffer, steps=800, lr=2e-3, ema=False, progress=False)
 
 
 # 2. The noise env: base env -> ExecuteChunk (a chunk per step) -> NoiseToAction (the action is w).
@@ -47,7 +48,7 @@ print("action spec (the noise box):", tuple(env.action_spec.shape), float(env.ac
 
 # 3. DSRL-SAC: TorchRL's SACLoss over the noise; gamma 0 because every episode is one decision.
 actor, qvalue, loss = make_dsrl_sac(env, hidden=64, num_layers=2, gamma=0.0, target_entropy=0.0, alpha_init=0.1)
-out = finetune_dsrl(env, eval_env, actor, loss, total_steps=600, warmup_steps=200, utd_ratio=1.0, batch_size=128,
-                    frames_per_batch=16, lr=1e-3, eval_every=300, eval_episodes=50, progress=False)  # fmt: skip
+out = finetune_dsrl(env, eval_env, actor, loss, total_steps=250, warmup_steps=50, utd_ratio=1.0, batch_size=128,
+                    frames_per_batch=16, lr=1e-3, eval_every=250, eval_episodes=50, progress=False)  # fmt: skip
 print("DSRL-SAC    ", " -> ".join(f"{p['success_rate']:.2f} @ {p['env_steps']}" for p in out["curve"]))
 assert out["curve"][-1]["success_rate"] > out["curve"][0]["success_rate"] + 0.2, out["curve"]

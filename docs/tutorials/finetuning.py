@@ -62,8 +62,8 @@ pretrain(DiffusionLoss(policy), buffer, steps=800, lr=3e-3, ema=False, progress=
 actor = DiffusionChainActor(policy, finetune_steps=8)  # finetunes a copy; `policy` stays the pretrained one
 critic = ValueOperator(MLP(in_features=2, out_features=1, num_cells=[64, 64]), in_keys=["observation"])
 collector = Collector(train_env(), actor, frames_per_batch=256, total_frames=-1, auto_register_policy_transforms=False)
-dppo = finetune_dppo(DPPOLoss(actor, critic, clip_epsilon=(0.05, 0.2)), collector, total_steps=2048,
-                     num_epochs=5, minibatch_size=64, actor_lr=1e-3, critic_lr=1e-3, gamma=0.9,
+dppo = finetune_dppo(DPPOLoss(actor, critic, clip_epsilon=(0.05, 0.2)), collector, total_steps=1024,
+                     num_epochs=8, minibatch_size=64, actor_lr=1e-3, critic_lr=1e-3, gamma=0.9,
                      eval_env=eval_env(), eval_every=1024, eval_episodes=50, progress=False)  # fmt: skip
 print("DPPO        ", " -> ".join(f"{p['success_rate']:.2f} @ {p['env_steps']}" for p in dppo["curve"]))
 
@@ -79,9 +79,9 @@ replay = offline_to_online_buffer(demo_steps, online_capacity=4096, batch_size=2
 q = ValueOperator(MLP(in_features=4, out_features=1, num_cells=[64, 64]), in_keys=["observation", "action"])
 v = ValueOperator(MLP(in_features=2, out_features=1, num_cells=[64, 64]), in_keys=["observation"])
 bon_actor, iql = make_best_of_n(policy, q, v, num_samples=16, action_steps=1)
-collector = Collector(train_env(), bon_actor, frames_per_batch=256, total_frames=-1,
+collector = Collector(train_env(), bon_actor, frames_per_batch=128, total_frames=-1,
                       auto_register_policy_transforms=False)  # fmt: skip
-bon = finetune_best_of_n(bon_actor, iql, collector, replay, total_steps=512, utd_ratio=1.0, lr=1e-3, gamma=0.9,
+bon = finetune_best_of_n(bon_actor, iql, collector, replay, total_steps=256, utd_ratio=1.0, lr=1e-3, gamma=0.9,
                          eval_env=eval_env(), eval_episodes=50, progress=False)  # fmt: skip
 print("Best-of-16  ", " -> ".join(f"{p['success_rate']:.2f} @ {p['env_steps']}" for p in bon["curve"]))
 
