@@ -78,6 +78,21 @@ def test_batches_without_updates_add_no_statistics():
     assert out["updates"] == 4 and out["history"][-1]["train/loss"] == 5.0
 
 
+class Counting(Recording):
+    """Batch k reports loss k, so a point's mean tells which batches it averaged."""
+
+    def train(self, batch, env_steps):
+        return {"updates": 1, "loss": float(batch["batch_id"][0])}
+
+
+def test_a_point_averages_every_batch_since_the_last_point_even_after_a_log():
+    # 12 env steps per batch; logs every 12 steps, points every 36: each log empties the log window first
+    out = _run(Counting(), total_steps=72, eval_every=36, log_every=12)
+    assert [p["env_steps"] for p in out["curve"]] == [0, 36, 72]
+    assert [p["loss"] for p in out["curve"][1:]] == [2.0, 5.0]  # means of batches 1-3 and 4-6
+    assert [h["train/loss"] for h in out["history"]] == [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]
+
+
 def test_stop_and_resume_train_the_pending_batch_and_match_the_uninterrupted_run(tmp_path):
     torch.manual_seed(0)
     full = Recording()

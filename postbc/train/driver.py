@@ -264,7 +264,7 @@ def run_finetuning(
     checkpoint_every = checkpoint_every if checkpoint_every is not None else eval_every
 
     state: dict[str, Any] = {"env_steps": 0, "iterations": 0, "updates": 0, "curve": [], "history": [],
-                             "wall_time_s": 0.0, "window": {}, "last_log": 0}  # fmt: skip
+                             "wall_time_s": 0.0, "window": {}, "point_window": {}, "last_log": 0}  # fmt: skip
     pending, resumed_from = None, None
     if checkpoint is not None and resume and os.path.exists(checkpoint):
         ckpt = load_checkpoint(checkpoint)
@@ -277,7 +277,8 @@ def run_finetuning(
         set_rng_state(ckpt["rng"])
         resumed_from = state["env_steps"]
         log.info("run_finetuning: resumed from %s at env step %d", checkpoint, resumed_from)
-    window = _Window(state["window"])
+    window = _Window(state["window"])  # since the last log
+    point_window = _Window(state.get("point_window", {}))  # since the last evaluation point
     t0, wall0 = time.perf_counter(), state["wall_time_s"]
     start_steps, start_updates = state["env_steps"], state["updates"]
     curve, history = state["curve"], state["history"]
@@ -285,6 +286,7 @@ def run_finetuning(
     def save(batch) -> None:
         state["wall_time_s"] = wall0 + time.perf_counter() - t0
         state["window"] = window.state()
+        state["point_window"] = point_window.state()
         save_checkpoint({"format": CHECKPOINT_FORMAT, "driver": state, "finetuner": finetuner.state_dict(),
                          "pending": batch, "rng": rng_state()}, checkpoint)  # fmt: skip
 
@@ -301,7 +303,10 @@ def run_finetuning(
 
     def evaluate_now() -> None:
         pretrained = not curve
-        means = {} if pretrained else flush_logs()
+        means = {} if pretrained else point_window.means()
+        if not pretrained:
+            flush_logs()
+        point_window.reset()
         policy = finetuner.evaluation_policy(pretrained)
         mode = ExplorationType.RANDOM if pretrained else finetuner.eval_exploration
         with set_exploration_type(mode):  # evaluate runs without gradients itself
@@ -359,7 +364,9 @@ def run_finetuning(
             stats = dict(finetuner.train(batch, state["env_steps"]))
             updates = int(stats.pop("updates", 0))
             state["updates"] += updates
-            window.add(stats, updates, ended_episodes(batch))
+            ended = ended_episodes(batch)
+            window.add(stats, updates, ended)
+            point_window.add(stats, updates, ended)
             if state["env_steps"] - state["last_log"] >= log_every:
                 flush_logs()
             last = curve[-1]["env_steps"] if curve else 0
