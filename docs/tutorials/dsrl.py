@@ -12,6 +12,7 @@ import math
 import torch
 from tensordict import TensorDict
 from torchrl.envs import TransformedEnv
+from torchrl.envs.utils import check_env_specs
 
 from postbc.data import demo_buffer
 from postbc.envs.bandit import ContextualBandit
@@ -45,6 +46,7 @@ def noise_env(configs, seed):
 
 env, eval_env = noise_env(range(1000, 2000), 0), noise_env(range(10_000, 10_200), 1)
 print("action spec (the noise box):", tuple(env.action_spec.shape), float(env.action_spec.space.high[0]))
+check_env_specs(env)  # the noise env's specs match what it returns
 
 # 3. DSRL-SAC: TorchRL's SACLoss over the noise; gamma 0 because every episode is one decision.
 actor, qvalue, loss = make_dsrl_sac(env, hidden=64, num_layers=2, gamma=0.0, target_entropy=0.0, alpha_init=0.1)
@@ -52,3 +54,7 @@ out = finetune_dsrl(env, eval_env, actor, loss, total_steps=250, warmup_steps=50
                     frames_per_batch=16, lr=1e-3, eval_every=250, eval_episodes=50, progress=False)  # fmt: skip
 print("DSRL-SAC    ", " -> ".join(f"{p['success_rate']:.2f} @ {p['env_steps']}" for p in out["curve"]))
 assert out["curve"][-1]["success_rate"] > out["curve"][0]["success_rate"] + 0.2, out["curve"]
+losses = {k: v for k, v in out["curve"][-1].items() if k.startswith("loss_")}
+assert losses and all(math.isfinite(v) for v in losses.values()), losses
+steps = env.rollout(8, actor, break_when_any_done=False)  # the trained actor's noise lies in the box
+assert all(env.action_spec.is_in(a) for a in steps["action"]), "a noise action outside the spec"

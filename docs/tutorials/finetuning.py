@@ -15,6 +15,7 @@ from tensordict import TensorDict
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import SerialEnv, TransformedEnv
+from torchrl.envs.utils import check_env_specs
 from torchrl.modules import MLP, ValueOperator
 
 from postbc.data import offline_to_online_buffer
@@ -85,5 +86,11 @@ bon = finetune_best_of_n(bon_actor, iql, collector, replay, total_steps=256, utd
                          eval_env=eval_env(), eval_episodes=50, progress=False)  # fmt: skip
 print("Best-of-16  ", " -> ".join(f"{p['success_rate']:.2f} @ {p['env_steps']}" for p in bon["curve"]))
 
-for name, out in (("DPPO", dppo), ("Best-of-N", bon)):
+check_env_specs(train_env())
+for name, out, act in (("DPPO", dppo, actor), ("Best-of-N", bon, bon_actor)):
     assert out["curve"][-1]["success_rate"] > out["curve"][0]["success_rate"] + 0.2, (name, out["curve"])
+    losses = {k: v for k, v in out["curve"][-1].items() if k.startswith("loss_")}
+    assert losses and all(math.isfinite(v) for v in losses.values()), (name, losses)
+    env = train_env()
+    steps = env.rollout(2, act, break_when_any_done=False)  # [16, 2]: the finetuned actor's chunks fit the spec
+    assert all(env.action_spec.is_in(steps["action"][:, t]) for t in range(2)), name

@@ -5,6 +5,8 @@ noisy hand-written controller on Gymnasium's Pendulum into a stock ``TensorDictR
 adds the posterior noise to *your* buffer and trains a diffusion policy on it; nothing else changes.
 """
 
+import math
+
 import torch
 from tensordict.nn import TensorDictModule
 from torchrl.collectors import Collector
@@ -48,6 +50,11 @@ annotated = ensemble.annotate(data, horizon=H)  # adds "action_chol" / "action_d
 
 # 3. Chunk the rows and put them in a stock buffer with the PostBC transform on it.
 rows = chunk_demos(annotated, horizon=H)  # "action" [N, H, A], "action_is_pad" [N, H], every chunk start kept
+episode, full = episode_ids(rows), ~rows["action_is_pad"].any(-1)  # full: a chunk of H real actions
+source = episode_ids(annotated)
+for e in source.unique():  # an episode of L transitions keeps all L - H + 1 full chunk starts (and L rows)
+    length = int((source == e).sum())
+    assert int((episode == e).sum()) == length and int(full[episode == e].sum()) == length - H + 1, int(e)
 buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(rows.shape[0]), batch_size=128,
                                 transform=PosteriorNoise(alpha=1.0, normalizer=normalizer, seed=0))
 buffer.extend(rows)
@@ -62,6 +69,7 @@ loss = DiffusionLoss(policy)
 loss.set_keys(action="action_target")
 stats = pretrain(loss, buffer, steps=200, lr=1e-3, progress=False)
 print(f"pretraining loss after 200 steps: {stats['loss_diffusion']:.3f}")
+assert math.isfinite(stats["loss_diffusion"])
 
 # 5. Run it in a plain (batched) TorchRL env: TorchRL's MultiStepActorWrapper serves the chunk one action
 #    per step and replans every 2 actions (InitTracker tells it where episodes start).
@@ -72,3 +80,4 @@ rollout = run_env.rollout(50, actor, break_when_any_done=False)
 print(f"rollout {tuple(rollout.batch_size)}, action {tuple(rollout['action'].shape)}, "
       f"mean reward {rollout['next', 'reward'].mean().item():.2f}")
 assert rollout["action"].shape == (2, 50, 1)
+assert all(run_env.action_spec.is_in(rollout["action"][:, t]) for t in range(50)), "an action outside the spec"
