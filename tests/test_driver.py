@@ -93,6 +93,22 @@ def test_a_point_averages_every_batch_since_the_last_point_even_after_a_log():
     assert [h["train/loss"] for h in out["history"]] == [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]
 
 
+class Diverging(Recording):
+    """The third batch's update diverges."""
+
+    def train(self, batch, env_steps):
+        super().train(batch, env_steps)
+        return {"updates": 2, "loss_actor": float("nan") if int(batch["batch_id"][0]) == 3 else 1.0}
+
+
+def test_a_non_finite_loss_stops_the_run_and_the_last_checkpoint_is_the_state_before_it(tmp_path):
+    path = tmp_path / "ft.pt"
+    with pytest.raises(FloatingPointError, match=r"loss_actor.*env step 36 \(after 4 updates\).*ft\.pt keeps"):
+        _run(Diverging(), total_steps=72, eval_every=12, checkpoint=path)
+    saved = torch.load(path, weights_only=False)
+    assert saved["driver"]["env_steps"] == 36 and saved["finetuner"]["trained"] == [1, 2]  # batch 3 pending
+
+
 def test_stop_and_resume_train_the_pending_batch_and_match_the_uninterrupted_run(tmp_path):
     torch.manual_seed(0)
     full = Recording()

@@ -212,6 +212,16 @@ class _Window:
         return {"sums": self.sums, "counts": self.counts, "ended": self.ended, "succeeded": self.succeeded}
 
 
+def _check_finite(stats: dict[str, float], state: dict, checkpoint) -> None:
+    """Stop on a non-finite loss or gradient norm, before a later checkpoint can store what it broke."""
+    bad = {k: v for k, v in stats.items() if k.startswith(("loss", "grad_norm")) and v is not None
+           and not math.isfinite(float(v))}  # fmt: skip
+    if bad:
+        kept = f"; {checkpoint} keeps the state before this batch" if checkpoint is not None else ""
+        raise FloatingPointError(f"run_finetuning: non-finite {bad} training on the batch that ended at env step "
+                                 f"{state['env_steps']} (after {state['updates']} updates){kept}")
+
+
 def run_finetuning(
     finetuner: Finetuner,
     *,
@@ -363,6 +373,7 @@ def run_finetuning(
                 batch, pending = pending, None
             stats = dict(finetuner.train(batch, state["env_steps"]))
             updates = int(stats.pop("updates", 0))
+            _check_finite(stats, state, checkpoint)
             state["updates"] += updates
             ended = ended_episodes(batch)
             window.add(stats, updates, ended)
