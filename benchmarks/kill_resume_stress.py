@@ -39,17 +39,32 @@ OUT = ROOT / "benchmarks" / "results" / "kill_resume_stress.json"
 TEMPORARY = re.compile(r"^\..+\.pid\d+\.")
 
 
+METHODS = ("bc", "postbc")  # the run's pretraining methods, in the order the recipe runs them
+
+
 def stage_reached(run_dir: Path, cache: Path) -> str:
-    """The furthest stage with a file on disk."""
+    """The stage the kill interrupted, from the files on disk: "<method>: <stage>" ("+ claim" while a cache
+    stage's builder held its claim file without having written ``DONE``)."""
     done = {s.name: sum((d / "DONE").exists() for d in s.iterdir()) for s in cache.iterdir()} if cache.exists() else {}
-    if (run_dir / "results.json").exists():
-        return "results"
-    if any((run_dir / "checkpoints").glob("*.pt")) if (run_dir / "checkpoints").exists() else False:
-        return "finetune"
-    for stage in ("pretrain", "ensemble", "demos"):
-        if done.get(stage):
-            return f"after {stage} ({done[stage]} done)"
-    return "before demos"
+    claimed = cache.exists() and any((d / "CLAIM").exists() and not (d / "DONE").exists()
+                                     for s in cache.iterdir() for d in s.iterdir())  # fmt: skip
+    results = run_dir / "results.json"
+    finished = json.loads(results.read_text())["runs"] if results.exists() else {}
+    pending = [m for m in METHODS if m not in finished]
+    if not pending:
+        return "all results written"
+    method = pending[0]
+    if (run_dir / "checkpoints" / f"{method}_seed0.pt").exists():
+        stage = "finetuning"
+    elif not done.get("demos"):
+        stage = "demos"
+    elif method == "postbc" and not done.get("ensemble"):
+        stage = "ensemble"
+    elif done.get("pretrain", 0) < METHODS.index(method) + 1:  # one pretrain stage per method so far
+        stage = "pretraining"
+    else:
+        stage = "finetuning (before its first checkpoint)"
+    return f"{method}: {stage}{' + claim' if claimed else ''}"
 
 
 def leftovers(root: Path) -> list[str]:
