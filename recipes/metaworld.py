@@ -43,7 +43,7 @@ from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import CatTensors, ObservationNorm, RewardScaling, StepCounter, UnaryTransform
 from torchrl.modules import MLP, ValueOperator
-from torchrl.record.loggers import CSVLogger
+from torchrl.record.loggers import get_logger
 
 # run as a script: this file is named like the `metaworld` package, so drop its own folder from the
 # import path (else `import metaworld` inside postbc.envs would import this recipe) and add the repo root
@@ -319,13 +319,10 @@ def pretrain_stage(cfg, method: str, seed: int, demos, normalizer, cache: StageC
 
 
 def make_logger(cfg, run_dir: Path, name: str):
-    if cfg.logger.backend == "csv":
-        return CSVLogger(exp_name=name, log_dir=str(run_dir / "logs"))
-    if cfg.logger.backend == "wandb":
-        from torchrl.record.loggers import WandbLogger
-
-        return WandbLogger(exp_name=name, offline=True, save_dir=str(run_dir / "logs"), project=cfg.logger.project)
-    return None
+    """TorchRL's logger factory for ``logger.backend`` under ``run_dir/logs`` (wandb offline); None for "none"."""
+    backend = "" if cfg.logger.backend == "none" else str(cfg.logger.backend)
+    wandb = {"offline": True, "project": str(cfg.logger.project)}
+    return get_logger(backend, logger_name=str(run_dir / "logs"), experiment_name=name, wandb_kwargs=wandb)
 
 
 def eval_point(cfg, policy, seed: int, env_steps: int = 0) -> dict:
