@@ -69,6 +69,7 @@ from recipes.common import (  # noqa: E402
     ratio_ci,
     steps_to_threshold,
     stratified_bootstrap_ci,
+    stream_seed,
 )
 
 OUT = ROOT / "benchmarks" / "results" / "sample_efficiency"
@@ -287,9 +288,9 @@ def coverage(args) -> dict:
                 demos = recipe.demo_stage(cfg, seed, cache)
                 policy = recipe.pretrain_stage(cfg, method, seed, demos, recipe.fit_normalizer(cfg, demos), cache)
                 ids = config_pool(recipe.task_name(cfg), "eval", args.configs)
-                env = recipe.make_base_env(cfg, ids, 20_000 + seed)  # every id visited once per cycle
-                torch.manual_seed(20_000 + seed)
-                out = evaluate(policy, env, args.configs * args.rollouts, seed=20_000 + seed,
+                env = recipe.make_base_env(cfg, ids, stream_seed("pass_at_k", seed))  # every id visited once per cycle
+                torch.manual_seed(stream_seed("pass_at_k", seed))
+                out = evaluate(policy, env, args.configs * args.rollouts, seed=stream_seed("pass_at_k", seed),
                                action_steps=int(cfg.policy.action_steps), progress=False)  # fmt: skip
                 per_config: dict[int, list[bool]] = {}
                 for c, ok in zip(out["config_ids"], out["successes"], strict=True):

@@ -12,6 +12,7 @@ so it is importable without Hydra.
   re-exported here for the recipes.
 * :func:`plot_curves`: success vs env steps, mean and 95% CI over seeds, one line per method.
 * :class:`SparseSuccessReward`: the -1 / 0 success reward of DSRL and PostBC (per base-env step).
+* :func:`stream_seed`: the seed of one named random stream of a run (training envs, evaluation, ...).
 """
 
 from __future__ import annotations
@@ -38,6 +39,24 @@ from postbc.files import remove_stale_temporaries, temp_prefix
 from postbc.metrics import curve_auc, iqm, ratio_ci, steps_to_threshold, stratified_bootstrap_ci  # noqa: F401
 
 # ------------------------------------------------------------------------------ atomic files
+
+
+SEED_STREAMS = {"run": 0, "finetune_env": 1_000, "eval": 10_000, "pass_at_k": 20_000}  # offsets of a run's seed
+
+
+def stream_seed(stream: str, seed: int) -> int:
+    """The seed of a run's named random stream: the run seed plus the stream's offset in :data:`SEED_STREAMS`.
+
+    Streams never overlap for run seeds below 1000, so the finetuning envs, the held-out evaluation and the
+    pass@k rollouts of one run draw independent configurations and noise.
+
+    Example:
+        >>> stream_seed("eval", 3)
+        10003
+    """
+    if stream not in SEED_STREAMS:
+        raise KeyError(f"stream_seed: unknown stream {stream!r}; one of {sorted(SEED_STREAMS)}")
+    return SEED_STREAMS[stream] + int(seed)
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> Path:

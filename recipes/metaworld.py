@@ -81,6 +81,7 @@ from recipes.common import (  # noqa: E402
     markdown_table,
     plot_curves,
     stratified_bootstrap_ci,
+    stream_seed,
 )
 
 log = logging.getLogger("recipes.metaworld")
@@ -327,9 +328,10 @@ def make_logger(cfg, run_dir: Path, name: str):
 
 def eval_point(cfg, policy, seed: int, env_steps: int = 0) -> dict:
     """The pretrained policy on the held-out "eval" pool (the curve's first point)."""
-    torch.manual_seed(10_000 + seed)
-    env = make_base_env(cfg, cfg.eval.split, 10_000 + seed)
-    res = evaluate(policy, env, int(cfg.eval.episodes), seed=10_000 + seed, action_steps=int(cfg.policy.action_steps),
+    eval_seed = stream_seed("eval", seed)
+    torch.manual_seed(eval_seed)
+    env = make_base_env(cfg, cfg.eval.split, eval_seed)
+    res = evaluate(policy, env, int(cfg.eval.episodes), seed=eval_seed, action_steps=int(cfg.policy.action_steps),
                    progress=False)  # fmt: skip
     return {"env_steps": env_steps, "success_rate": res["success_rate"], "success_ci": list(res["success_ci"])}
 
@@ -414,7 +416,7 @@ def sac_loop(cfg, env, eval_env, actor, loss, seed: int, ckpt: Path, logger, dem
         utd_ratio=float(d.utd_ratio), batch_size=int(cfg.replay_buffer.batch_size),
         buffer_size=int(cfg.replay_buffer.size), frames_per_batch=int(d.frames_per_batch), lr=float(cfg.optim.lr),
         alpha_lr=float(d.alpha_lr), tau=float(d.tau), eval_every=every, eval_episodes=int(cfg.eval.episodes),
-        eval_seed=10_000 + seed, logger=logger, checkpoint=ckpt, checkpoint_every=every, resume=True,
+        eval_seed=stream_seed("eval", seed), logger=logger, checkpoint=ckpt, checkpoint_every=every, resume=True,
         progress=bool(cfg.progress), seed=seed, demos=demos, demo_fraction=float(d.na_demo_fraction),
     )  # fmt: skip
 
@@ -424,7 +426,8 @@ def sac_from_scratch(cfg, seed: int, ckpt: Path, logger) -> dict:
     from postbc.losses.dsrl import make_chunk_sac
 
     d = cfg.finetune.dsrl
-    env, eval_env = make_chunk_env(cfg, "finetune", 1000 + seed), make_chunk_env(cfg, cfg.eval.split, 10_000 + seed)
+    env = make_chunk_env(cfg, "finetune", stream_seed("finetune_env", seed))
+    eval_env = make_chunk_env(cfg, cfg.eval.split, stream_seed("eval", seed))
     obs_key = append_finetune_tail(cfg, env, keys.OBSERVATION)  # the same time-limit semantics as DSRL-SAC
     append_finetune_tail(cfg, eval_env, keys.OBSERVATION)
     actor, _, loss = make_chunk_sac(env, hidden=int(d.hidden), num_layers=int(d.num_layers), gamma=float(cfg.env.gamma),
@@ -497,7 +500,7 @@ def best_of_n_stage(cfg, policy, seed: int, ckpt: Path, logger, demos=None) -> d
     Best-of-N decision, and ranks the N candidates by the minimum over its heads (``LossQEnsemble``).
     """
     f, b, h = cfg.finetune, cfg.finetune.best_of_n, int(cfg.policy.action_steps)
-    budget, eval_seed = int(f.env_steps), 10_000 + seed
+    budget, eval_seed = int(f.env_steps), stream_seed("eval", seed)
     key, timed = best_of_n_critic_key(cfg), b.time_limit == "terminal"
 
     def env_for(split, s, base: bool = False):
@@ -509,7 +512,8 @@ def best_of_n_stage(cfg, policy, seed: int, ckpt: Path, logger, demos=None) -> d
     actor, loss = make_best_of_n(policy, q, v, int(b.num_samples), num_qvalue_nets=int(b.num_qvalue_nets),
                                  expectile=float(b.expectile), aggregate=str(b.aggregate), action_steps=h,
                                  critic_observation_key=key, bootstrap_truncated=not timed)  # fmt: skip
-    collector = Collector(env_for("finetune", 1000 + seed), actor, frames_per_batch=int(f.frames_per_batch),
+    collector = Collector(env_for("finetune", stream_seed("finetune_env", seed)), actor,
+                          frames_per_batch=int(f.frames_per_batch),
                           total_frames=-1, auto_register_policy_transforms=False)  # fmt: skip
     size, batch = int(cfg.replay_buffer.size), int(cfg.replay_buffer.batch_size)
     if demos is not None and float(b.demo_fraction) > 0:
@@ -533,7 +537,7 @@ def finetune_stage(cfg, policy, seed: int, ckpt: Path, logger, demos=None) -> di
     """
     f, h = cfg.finetune, int(cfg.policy.action_steps)
     method, budget = f.method, int(f.env_steps)
-    eval_seed = 10_000 + seed
+    eval_seed = stream_seed("eval", seed)
     if method == "none" or budget <= 0:
         return {"curve": [eval_point(cfg, policy, seed)]}
     torch.manual_seed(seed)
@@ -558,7 +562,8 @@ def finetune_stage(cfg, policy, seed: int, ckpt: Path, logger, demos=None) -> di
                 env.append_transform(normalized_observation(policy.normalizer))
             return env, append_finetune_tail(cfg, env, NORMALIZED_OBSERVATION if d.normalize_obs else keys.OBSERVATION)
 
-        (env, obs_key), (eval_env, _) = noise_env("finetune", 1000 + seed), noise_env(cfg.eval.split, eval_seed)
+        (env, obs_key) = noise_env("finetune", stream_seed("finetune_env", seed))
+        (eval_env, _) = noise_env(cfg.eval.split, eval_seed)
         target = None if d.target_entropy is None else float(d.target_entropy)
         if method == "dsrl":
             actor, _, loss = make_dsrl_sac(env, hidden=int(d.hidden), num_layers=int(d.num_layers),
@@ -581,7 +586,7 @@ def finetune_stage(cfg, policy, seed: int, ckpt: Path, logger, demos=None) -> di
     p = f.dppo
     actor, _, loss = make_dppo(policy, finetune_steps=int(p.finetune_steps), action_steps=h,
                                critic_width=int(p.critic_width))  # fmt: skip
-    env = make_chunk_env(cfg, "finetune", 1000 + seed)
+    env = make_chunk_env(cfg, "finetune", stream_seed("finetune_env", seed))
     append_reward_scale(env, float(p.reward_scale))
     collector = Collector(env, actor, frames_per_batch=int(f.frames_per_batch), total_frames=-1,
                           auto_register_policy_transforms=False)  # fmt: skip
