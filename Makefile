@@ -30,7 +30,7 @@ test: lint
 docs: $(STAMP)  # the documentation site, offline, warnings as errors -> site/index.html
 	$(PY) -m sphinx -W --keep-going -q -b html docs site
 
-docs-check: docs  # screenshots of the built site in headless Chromium -> site/screenshots/ (not in `make test`)
+docs-check: docs  # screenshots of the built site in headless Chromium -> docs/screenshots/ (committed; not in `make test`)
 	$(PY) docs/screenshots.py
 
 stress: $(STAMP)  # kill -9 a tiny recipe run 20 times across its stages, resuming each time (~15 min; not in `make test`)
