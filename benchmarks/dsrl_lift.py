@@ -126,6 +126,13 @@ def run(args) -> dict:
     return result
 
 
+def run_results(out_dir: Path) -> list[tuple[Path, dict]]:
+    """The (path, result) of every finetuning run in ``out_dir``, by name; summaries and the other benchmarks'
+    files there (e.g. ``pretrained_spread_*.json``) have no curve and are skipped."""
+    found = ((p, json.loads(p.read_text())) for p in sorted(out_dir.glob("*.json")))
+    return [(p, r) for p, r in found if "curve" in r]
+
+
 def final_success(curve: list[dict]) -> float:
     """Mean success of the last two evaluation points (the issue's 'final')."""
     return float(np.mean([p["success_rate"] for p in curve[-2:]]))
@@ -180,10 +187,7 @@ def report_best_of_n() -> dict:
     with a 95% t-interval over the pooled episode pairs.
     """
     runs: dict[str, list[dict]] = {}
-    for path in sorted(BON_OUT.glob("*.json")):
-        if path.name == "summary.json":
-            continue
-        r = json.loads(path.read_text())
+    for _, r in run_results(BON_OUT):
         if r["split"] == "eval" and not r["tag"]:
             runs.setdefault(f"{r['task']} {r['cell']}", []).append(r)
     summary = {}
@@ -220,10 +224,7 @@ def run_target(method: str, pretrained: float) -> float | None:
 def report(args) -> None:
     out_dir = out_dirs(args.method)[0]
     rows, panels = [], {}
-    for path in sorted(out_dir.glob("*.json")):
-        if path.name == "summary.json":
-            continue
-        r = json.loads(path.read_text())
+    for path, r in run_results(out_dir):
         pre, fin = r["curve"][0]["success_rate"], final_success(r["curve"])
         target = run_target(args.method, pre)
         rows.append({"run": path.stem, "split": r["split"], "pretrained": f"{pre:.2f}",
@@ -254,9 +255,8 @@ def report_dppo() -> dict:
     Reported (eval pool) runs only, grouped by tag (the untagged runs are the first configuration).
     """
     groups: dict[str, list[dict]] = {}
-    for path in sorted(out_dirs("dppo")[0].glob("*.json")):
-        r = json.loads(path.read_text())
-        if path.name != "summary.json" and r["split"] == "eval":
+    for _, r in run_results(out_dirs("dppo")[0]):
+        if r["split"] == "eval":
             groups.setdefault(f"{r['task']} {r['cell']} {r['tag'] or 'v1'}", []).append(r)
     summary = {}
     for name, rs in groups.items():
