@@ -30,7 +30,7 @@ from sample_efficiency import study_policy  # noqa: E402
 from postbc.evaluate import evaluate  # noqa: E402
 from postbc.losses.dppo import make_dppo  # noqa: E402
 from recipes import metaworld as recipe  # noqa: E402
-from recipes.common import atomic_write_json  # noqa: E402
+from recipes.common import atomic_write_json, stream_seed  # noqa: E402
 
 
 def main(argv=None) -> dict:
@@ -48,7 +48,7 @@ def main(argv=None) -> dict:
     _, policy = study_policy(cfg, "bc", args.seed)
     p = cfg.finetune.dppo
     actor, _, _ = make_dppo(policy, finetune_steps=int(p.finetune_steps), action_steps=int(cfg.policy.action_steps))
-    eval_seed = 10_000 + args.seed  # the finetuning stage's evaluation seed
+    eval_seed = stream_seed("eval", args.seed)  # the finetuning stage's evaluation seed
     views = {"policy_sampled": actor.policy, "chain_deterministic": actor.chunk_policy(deterministic=True),
              "chain_stochastic": actor.chunk_policy(deterministic=False)}  # fmt: skip
     out = {"task": args.task, "cell": f"d{args.demos}_n{args.noise}", "seed": args.seed, "split": args.split,
