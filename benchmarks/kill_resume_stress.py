@@ -84,7 +84,7 @@ def main(argv=None) -> None:
 
         def command(run_dir: Path, resume: bool) -> list[str]:
             return [sys.executable, str(ROOT / "recipes" / "metaworld.py"), *TINY, f"run_dir={run_dir}",
-                    f"cache_dir={run_dir}_cache", "pretrain.method=[bc,postbc]", "finetune.method=best_of_n",
+                    f"cache_dir={run_dir}_cache", f"pretrain.method=[{','.join(METHODS)}]", "finetune.method=best_of_n",
                     "finetune.env_steps=160", *(["resume=true"] if resume else [])]  # fmt: skip
 
         t0 = time.perf_counter()
