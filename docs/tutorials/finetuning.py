@@ -86,11 +86,11 @@ bon = finetune_best_of_n(bon_actor, iql, collector, replay, total_steps=256, utd
                          eval_env=eval_env(), eval_episodes=50, progress=False)  # fmt: skip
 print("Best-of-16  ", " -> ".join(f"{p['success_rate']:.2f} @ {p['env_steps']}" for p in bon["curve"]))
 
-check_env_specs(train_env())
+env = train_env()
+check_env_specs(env)
 for name, out, act in (("DPPO", dppo, actor), ("Best-of-N", bon, bon_actor)):
     assert out["curve"][-1]["success_rate"] > out["curve"][0]["success_rate"] + 0.2, (name, out["curve"])
     losses = {k: v for k, v in out["curve"][-1].items() if k.startswith("loss_")}
     assert losses and all(math.isfinite(v) for v in losses.values()), (name, losses)
-    env = train_env()
     steps = env.rollout(2, act, break_when_any_done=False)  # [16, 2]: the finetuned actor's chunks fit the spec
     assert all(env.action_spec.is_in(steps["action"][:, t]) for t in range(2)), name

@@ -39,7 +39,7 @@ families["BeT"][0].fit_bins(buffer[:]["action"], buffer[:]["action_is_pad"], see
 probe = TensorDict(observation=torch.zeros(1, 2), batch_size=[1])  # one state, many samples
 for name, (policy, loss_cls) in families.items():
     pretrain(loss_cls(policy), buffer, steps=200, lr=3e-3, progress=False)
-    first = policy.sample(probe, 200)[:, 0, 0, 0]  # (200,): x of the first action of each sampled chunk
+    first = policy.sample(probe, 1000)[:, 0, 0, 0]  # (1000,): x of the first action of each sampled chunk
     left, right = (first < -0.3).float().mean().item(), (first > 0.3).float().mean().item()
     print(f"{name:18s} left {left:.2f}  right {right:.2f}  between {1 - left - right:.2f}")
     if name != "regression (MSE)":  # both modes kept, little mass between them (uniform in the box: 0.30)
