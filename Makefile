@@ -34,7 +34,7 @@ docs-check: docs  # screenshots of the built site in headless Chromium -> docs/s
 	$(PY) docs/screenshots.py
 
 stress: $(STAMP)  # kill -9 a tiny recipe run 20 times across its stages, resuming each time (~15 min; not in `make test`)
-	$(PY) benchmarks/kill_resume_stress.py --kills 20 --seed 0
+	$(PY) -m benchmarks.kill_resume_stress --kills 20 --seed 0
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache site

@@ -15,7 +15,7 @@ cut at ``--max-episode-steps``.
 
 Usage (about 10-15 minutes on a loaded 2-core CPU):
 
-    .venv/bin/python benchmarks/diffusion_vs_torchrl.py \
+    .venv/bin/python -m benchmarks.diffusion_vs_torchrl \
         --out benchmarks/results/diffusion_vs_torchrl.json
 
 Results are written after each stage, so a stopped run keeps what it measured.
@@ -140,7 +140,7 @@ def main() -> None:
 
     results: dict = {
         "benchmark": "diffusion_vs_torchrl",
-        "command": "python benchmarks/diffusion_vs_torchrl.py "
+        "command": "python -m benchmarks.diffusion_vs_torchrl "
         + " ".join(f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items()),
         "machine": {
             "platform": platform.platform(),

@@ -8,29 +8,24 @@ with the std floor). Only the policies' sampling noise differs between the three
 
 Run::
 
-    .venv/bin/python benchmarks/dppo_pretrained_spread.py --task push-v3 --noise 0.3 --seed 100 --split finetune
+    .venv/bin/python -m benchmarks.dppo_pretrained_spread --task push-v3 --noise 0.3 --seed 100 --split finetune
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
+import dsrl_lift as lift
 import torch
 
+from benchmarks.sample_efficiency import study_policy
+from postbc.evaluate import evaluate
+from postbc.losses.dppo import make_dppo
+from recipes import metaworld_recipe as recipe
+from recipes.common import atomic_write_json, stream_seed
+
 ROOT = Path(__file__).resolve().parent.parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != ROOT / "recipes"]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "benchmarks"))
-
-import dsrl_lift as lift  # noqa: E402
-from sample_efficiency import study_policy  # noqa: E402
-
-from postbc.evaluate import evaluate  # noqa: E402
-from postbc.losses.dppo import make_dppo  # noqa: E402
-from recipes import metaworld as recipe  # noqa: E402
-from recipes.common import atomic_write_json, stream_seed  # noqa: E402
 
 
 def main(argv=None) -> dict:

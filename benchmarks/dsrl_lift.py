@@ -7,7 +7,7 @@ sparse ``success - 1`` reward; 150-step episodes; 40 evaluation episodes per poi
 the budget counts every env step (warm-up included); the diffusion weights stay frozen. Tuning seeds
 (>= 100) evaluate on the "finetune" pool, reported seeds (0-2) on the held-out "eval" pool.
 
-``run`` trains one (task, cell, seed) with ``recipes/metaworld.py``'s own finetuning stage and writes
+``run`` trains one (task, cell, seed) with ``recipes/metaworld_recipe.py``'s own finetuning stage and writes
 ``benchmarks/results/dsrl_lift/<task>_<cell>_seed<k>[_<tag>].json`` (``best_of_n_lift/`` for
 ``--method best_of_n``, ``dppo_lift/`` for ``dppo``, ``sac_scratch/`` for ``sac``, SAC from
 scratch): the curve with its training diagnostics and per-episode successes, wall
@@ -19,10 +19,10 @@ replay buffer.
 
 Run (2 CPU cores: one run per core)::
 
-    .venv/bin/python benchmarks/dsrl_lift.py run --task push-v3 --demos 5 --noise 0.3 --seed 100 --split finetune
-    .venv/bin/python benchmarks/dsrl_lift.py run --task pick-place-v3 --demos 5 --noise 0.1 --seed 0
-    .venv/bin/python benchmarks/dsrl_lift.py report
-    .venv/bin/python benchmarks/dsrl_lift.py critic push-v3_d5_n0.3_seed100_D
+    .venv/bin/python -m benchmarks.dsrl_lift run --task push-v3 --demos 5 --noise 0.3 --seed 100 --split finetune
+    .venv/bin/python -m benchmarks.dsrl_lift run --task pick-place-v3 --demos 5 --noise 0.1 --seed 0
+    .venv/bin/python -m benchmarks.dsrl_lift report
+    .venv/bin/python -m benchmarks.dsrl_lift critic push-v3_d5_n0.3_seed100_D
 
 Recipe overrides (``key=value``, e.g. ``finetune.dsrl.utd_ratio=0.5``) go after the options.
 """
@@ -32,22 +32,17 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from benchmarks.sample_efficiency import config, study_policy
+from recipes import metaworld_recipe as recipe
+from recipes.common import atomic_write_json, markdown_table, plot_curve_panels
+
 ROOT = Path(__file__).resolve().parent.parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != ROOT / "recipes"]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "benchmarks"))
-
-from sample_efficiency import config, study_policy  # noqa: E402
-
-from recipes import metaworld as recipe  # noqa: E402
-from recipes.common import atomic_write_json, markdown_table, plot_curve_panels  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "results" / "dsrl_lift"
 RUNS = ROOT / "runs" / "dsrl_lift"

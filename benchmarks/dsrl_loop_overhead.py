@@ -17,8 +17,8 @@ it also times the same update (loss, backward, Adam) under ``torch.compile``, be
 
 Run::
 
-    .venv/bin/python benchmarks/dsrl_loop_overhead.py --out benchmarks/results/dsrl_loop_overhead.json
-    .venv/bin/python benchmarks/dsrl_loop_overhead.py --method na --utd 0.1 \
+    .venv/bin/python -m benchmarks.dsrl_loop_overhead --out benchmarks/results/dsrl_loop_overhead.json
+    .venv/bin/python -m benchmarks.dsrl_loop_overhead --method na --utd 0.1 \
         --out benchmarks/results/dsrl_loop_overhead_na.json
 """
 
@@ -27,25 +27,20 @@ from __future__ import annotations
 import argparse
 import functools
 import json
-import sys
 import time
 from pathlib import Path
 
 import torch
 
+from benchmarks.sample_efficiency import config
+from postbc.data import Normalizer
+from postbc.losses.dsrl import make_dsrl_na, make_dsrl_sac
+from postbc.modules.diffusion import DiffusionPolicy
+from postbc.train.finetune_dsrl import DSRLUpdater, finetune_dsrl, make_replay_buffer
+from postbc.transforms.noise_to_action import NoiseToAction
+from recipes import metaworld_recipe as recipe
+
 ROOT = Path(__file__).resolve().parent.parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != ROOT / "recipes"]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "benchmarks"))
-
-from sample_efficiency import config  # noqa: E402
-
-from postbc.data import Normalizer  # noqa: E402
-from postbc.losses.dsrl import make_dsrl_na, make_dsrl_sac  # noqa: E402
-from postbc.modules.diffusion import DiffusionPolicy  # noqa: E402
-from postbc.train.finetune_dsrl import DSRLUpdater, finetune_dsrl, make_replay_buffer  # noqa: E402
-from postbc.transforms.noise_to_action import NoiseToAction  # noqa: E402
-from recipes import metaworld as recipe  # noqa: E402
 
 
 def per_call(fn, n: int) -> float:

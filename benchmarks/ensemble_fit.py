@@ -15,7 +15,7 @@ tracemalloc, so RSS is the honest measure; ru_maxrss is not, it is inherited fro
 Also times the library defaults (PosteriorEnsemble K=32, 256x3, chunk 4x4, trajectory bootstrap,
 batch 256) on 50k transitions, from two short fits, extrapolated to ``fit``'s default 10k steps.
 
-Run:  .venv/bin/python benchmarks/ensemble_fit.py [--threads 1] [--steps 50] [--rounds 10]
+Run:  .venv/bin/python -m benchmarks.ensemble_fit [--threads 1] [--steps 50] [--rounds 10]
       (writes benchmarks/results/ensemble_fit.json)
 """
 
@@ -34,9 +34,7 @@ import time
 import torch
 from torch import nn
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from postbc.posterior.ensemble import StackedMLP  # noqa: E402
+from postbc.posterior.ensemble import StackedMLP
 
 OBS, ACT, BATCH, N_DATA = 39, 16, 256, 50_000
 
@@ -245,7 +243,7 @@ def main():
     print(json.dumps(defaults), flush=True)
     result = {
         "benchmark": "ensemble_fit",
-        "command": " ".join(["benchmarks/ensemble_fit.py", *sys.argv[1:]]),
+        "command": " ".join(["python -m benchmarks.ensemble_fit", *sys.argv[1:]]),
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, shared with other jobs",
         "loadavg_before_after": [load_before, os.getloadavg()],
         "torch": torch.__version__,

@@ -7,7 +7,7 @@ time included (torchrl rollout loop, one process, 1 thread).
 
 Run (a few minutes on 2 CPU cores)::
 
-    RL_LOGGING_LEVEL=WARNING .venv/bin/python benchmarks/expert_success.py
+    RL_LOGGING_LEVEL=WARNING .venv/bin/python -m benchmarks.expert_success
 
 Writes benchmarks/results/expert_success.json (rewritten after every env, so a stopped run keeps
 what it finished; ``--resume`` skips entries already there).

@@ -18,7 +18,7 @@ Measured per method (env steps = base Meta-World steps, 4 per chunk decision):
 
 Run (about 5 minutes on 2 shared cores)::
 
-    RL_LOGGING_LEVEL=WARNING .venv/bin/python benchmarks/finetune_throughput_dppo_bon.py
+    RL_LOGGING_LEVEL=WARNING .venv/bin/python -m benchmarks.finetune_throughput_dppo_bon
 
 Writes benchmarks/results/finetune_throughput_dppo_bon.json.
 """

@@ -15,7 +15,7 @@ batched over 4 envs (NoiseToAction outside a SerialEnv) against 4 single-env dec
 
 Run (about 3 minutes; ``--steps 200 --updates 20 --threads 1`` are the defaults)::
 
-    RL_WARNINGS=0 RL_LOGGING_LEVEL=WARNING .venv/bin/python benchmarks/finetune_throughput_dsrl.py
+    RL_WARNINGS=0 RL_LOGGING_LEVEL=WARNING .venv/bin/python -m benchmarks.finetune_throughput_dsrl
 
 Writes ``benchmarks/results/finetune_throughput_dsrl.json`` and one cProfile text per algorithm.
 

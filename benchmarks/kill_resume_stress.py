@@ -1,6 +1,6 @@
 """kill -9 a tiny recipe run at seeded points across its stages, resume after each kill, check the end.
 
-The run (``recipes/metaworld.py`` on the test suite's tiny config: BC and PostBC, Best-of-N
+The run (``recipes/metaworld_recipe.py`` on the test suite's tiny config: BC and PostBC, Best-of-N
 finetuning) is first timed unkilled (T seconds). Then it is started, killed with SIGKILL after a
 delay drawn uniformly in [0.5, T] s from a seeded generator, and restarted with ``resume=true``,
 ``--kills`` times; a run that finishes before its kill is followed by a fresh run directory and a
@@ -12,7 +12,7 @@ every stage directory with its ``DONE`` marker. Results: ``benchmarks/results/ki
 
 Run (``make stress``; not part of ``make test``)::
 
-    .venv/bin/python benchmarks/kill_resume_stress.py --kills 20 --seed 0
+    .venv/bin/python -m benchmarks.kill_resume_stress --kills 20 --seed 0
 """
 
 from __future__ import annotations
@@ -29,11 +29,10 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+from recipes.common import atomic_write_json
+from tests.test_recipes import TINY  # the test suite's tiny config
 
-from recipes.common import atomic_write_json  # noqa: E402
-from tests.test_recipes import TINY  # noqa: E402  (the test suite's tiny config)
+ROOT = Path(__file__).resolve().parent.parent
 
 OUT = ROOT / "benchmarks" / "results" / "kill_resume_stress.json"
 TEMPORARY = re.compile(r"^\..+\.pid\d+\.")
@@ -83,7 +82,7 @@ def main(argv=None) -> None:
         tmp = Path(tmp)
 
         def command(run_dir: Path, resume: bool) -> list[str]:
-            return [sys.executable, str(ROOT / "recipes" / "metaworld.py"), *TINY, f"run_dir={run_dir}",
+            return [sys.executable, "-m", "recipes.metaworld_recipe", *TINY, f"run_dir={run_dir}",
                     f"cache_dir={run_dir}_cache", f"pretrain.method=[{','.join(METHODS)}]", "finetune.method=best_of_n",
                     "finetune.env_steps=160", *(["resume=true"] if resume else [])]  # fmt: skip
 

@@ -10,8 +10,8 @@ Writes ``benchmarks/results/ladder_mutants.json`` (per mutant: caught, the first
 
 Run::
 
-    .venv/bin/python benchmarks/ladder_mutants.py              # every mutant
-    .venv/bin/python benchmarks/ladder_mutants.py --only sac_gamma_not_gamma_h --no-baseline
+    .venv/bin/python -m benchmarks.ladder_mutants              # every mutant
+    .venv/bin/python -m benchmarks.ladder_mutants --only sac_gamma_not_gamma_h --no-baseline
 """
 
 from __future__ import annotations

@@ -10,7 +10,7 @@ Variants are interleaved in rounds (BC, PostBC-chol, PostBC-deviations, sigma-BC
 per-step time is the median over rounds. Also reported: ``rb.sample()`` alone, with and without the
 transform, which isolates the transform's own cost from the (noisy, shared-machine) training step.
 
-Run:  .venv/bin/python benchmarks/noise_overhead.py [--threads 1] [--rounds 15] [--steps 20]
+Run:  .venv/bin/python -m benchmarks.noise_overhead [--threads 1] [--rounds 15] [--steps 20]
 """
 
 from __future__ import annotations
@@ -26,11 +26,9 @@ import time
 import torch
 from tensordict import TensorDict
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from postbc.data.buffers import demo_buffer  # noqa: E402
-from postbc.data.normalizer import Normalizer  # noqa: E402
-from postbc.transforms.posterior_noise import IsotropicNoise, PosteriorNoise  # noqa: E402
+from postbc.data.buffers import demo_buffer
+from postbc.data.normalizer import Normalizer
+from postbc.transforms.posterior_noise import IsotropicNoise, PosteriorNoise
 
 N, OBS, A, H, BATCH = 5000, 39, 4, 4, 256
 D = H * A
@@ -151,7 +149,7 @@ def main():
         print(json.dumps(rows[-1]), flush=True)
     result = {
         "benchmark": "noise_overhead",
-        "command": " ".join(["benchmarks/noise_overhead.py", *sys.argv[1:]]),
+        "command": " ".join(["python -m benchmarks.noise_overhead", *sys.argv[1:]]),
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, shared with other jobs",
         "loadavg_before_after": [load_before, os.getloadavg()],
         "torch": torch.__version__,

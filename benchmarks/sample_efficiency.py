@@ -15,7 +15,7 @@ executes it. Five phases, all resumable (results are written after every unit of
   the value with the highest AUC is written to ``tune_<task>.json`` and used by ``main`` and ``coverage``.
 * ``main``: for the kept cells (or ``--cells``), seeds outer (each seed a new demo subset, shared by
   all methods): BC, sigma-BC and PostBC finetuned with each of ``--finetuners`` (Best-of-N, DSRL-SAC),
-  plus SAC from scratch with ``--scratch`` (``recipes/metaworld.py``'s own stages, cached).
+  plus SAC from scratch with ``--scratch`` (``recipes/metaworld_recipe.py``'s own stages, cached).
 * ``coverage``: k rollouts of each main-run pretrained policy per held-out config: success@1 and the
   unbiased pass@j (does the policy's distribution hold a success for a config at all?).
 * ``report``: per finetuner, the normalized area under the success curve (AUC) and env steps to reach
@@ -25,11 +25,11 @@ executes it. Five phases, all resumable (results are written after every unit of
 
 Run (2 CPU cores, one thread per process; ``recipes/README.md`` has the exact commands of each study)::
 
-    .venv/bin/python benchmarks/sample_efficiency.py pilot --task push-v3
-    .venv/bin/python benchmarks/sample_efficiency.py tune finetune.env_steps=4000 --task push-v3 --cells d5_n0.3
-    .venv/bin/python benchmarks/sample_efficiency.py main finetune.env_steps=4000 --task push-v3 --seeds 0 1 2 --scratch
-    .venv/bin/python benchmarks/sample_efficiency.py coverage --task push-v3 --seeds 0 1 2
-    .venv/bin/python benchmarks/sample_efficiency.py report --task push-v3
+    .venv/bin/python -m benchmarks.sample_efficiency pilot --task push-v3
+    .venv/bin/python -m benchmarks.sample_efficiency tune finetune.env_steps=4000 --task push-v3 --cells d5_n0.3
+    .venv/bin/python -m benchmarks.sample_efficiency main finetune.env_steps=4000 --task push-v3 --seeds 0 1 2 --scratch
+    .venv/bin/python -m benchmarks.sample_efficiency coverage --task push-v3 --seeds 0 1 2
+    .venv/bin/python -m benchmarks.sample_efficiency report --task push-v3
 
 Recipe overrides (``key=value``) go right after the phase name (the list options would swallow them).
 Writes ``benchmarks/results/sample_efficiency/{pilot,tune,coverage,main}_<task>.json``, the recipe runs
@@ -42,7 +42,6 @@ import argparse
 import json
 import logging
 import os
-import sys
 import time
 from pathlib import Path
 
@@ -51,16 +50,12 @@ import torch
 from hydra import compose, initialize_config_dir
 from tensordict import TensorDict
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != ROOT / "recipes"]
-sys.path.insert(0, str(ROOT))
-
-from postbc import keys  # noqa: E402
-from postbc.envs import config_pool, make_expert  # noqa: E402
-from postbc.evaluate import evaluate  # noqa: E402
-from postbc.metrics import pass_at  # noqa: E402
-from recipes import metaworld as recipe  # noqa: E402
-from recipes.common import (  # noqa: E402
+from postbc import keys
+from postbc.envs import config_pool, make_expert
+from postbc.evaluate import evaluate
+from postbc.metrics import pass_at
+from recipes import metaworld_recipe as recipe
+from recipes.common import (
     StageCache,
     atomic_write_json,
     iqm,
@@ -71,6 +66,8 @@ from recipes.common import (  # noqa: E402
     stratified_bootstrap_ci,
     stream_seed,
 )
+
+ROOT = Path(__file__).resolve().parent.parent
 
 OUT = ROOT / "benchmarks" / "results" / "sample_efficiency"
 RUNS = ROOT / "runs" / "sample_efficiency"

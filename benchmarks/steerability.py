@@ -17,7 +17,7 @@ pretrained policy's own distribution (w ~ N(0, I)) is measured the same way with
 
 Run (one per core)::
 
-    .venv/bin/python benchmarks/steerability.py --task push-v3 --demos 5 --noise 0.3 --seed 100 --split finetune
+    .venv/bin/python -m benchmarks.steerability --task push-v3 --demos 5 --noise 0.3 --seed 100 --split finetune
 """
 
 from __future__ import annotations
@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import sys
 import time
 from pathlib import Path
 
@@ -33,19 +32,15 @@ import torch
 from torchrl.envs.utils import RandomPolicy
 from tqdm import tqdm
 
+from benchmarks.sample_efficiency import config, study_policy
+from postbc import keys
+from postbc.envs.configs import config_pool
+from postbc.train.finetune_dsrl import GaussianNoisePolicy
+from postbc.transforms.noise_to_action import NoiseToAction
+from recipes import metaworld_recipe as recipe
+from recipes.common import atomic_write_json
+
 ROOT = Path(__file__).resolve().parent.parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != ROOT / "recipes"]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "benchmarks"))
-
-from sample_efficiency import config, study_policy  # noqa: E402
-
-from postbc import keys  # noqa: E402
-from postbc.envs.configs import config_pool  # noqa: E402
-from postbc.train.finetune_dsrl import GaussianNoisePolicy  # noqa: E402
-from postbc.transforms.noise_to_action import NoiseToAction  # noqa: E402
-from recipes import metaworld as recipe  # noqa: E402
-from recipes.common import atomic_write_json  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "results" / "steerability"
 log = logging.getLogger("steerability")

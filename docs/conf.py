@@ -4,12 +4,6 @@ Sphinx because the docstrings are reStructuredText (roles such as :func:, doctes
 TorchRL, which autodoc + napoleon render as written; the hand-written pages are Markdown (MyST).
 """
 
-import sys
-from pathlib import Path
-
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-
 project = "postbc"
 author = "postbc developers"
 extensions = ["myst_parser", "sphinx.ext.autodoc", "sphinx.ext.napoleon", "sphinx.ext.mathjax"]

@@ -205,7 +205,7 @@ CASES = [
 
 
 def recipe_config(override: str):
-    from recipes import metaworld as recipe
+    from recipes import metaworld_recipe as recipe
     from tests.test_recipes import compose_cfg
 
     return recipe.check_config(compose_cfg([override]))

@@ -1,4 +1,4 @@
-"""Crash safety of ``recipes/metaworld.py``: SIGKILL a tiny run once in each stage, resume, verify the files.
+"""Crash safety of ``recipes/metaworld_recipe.py``: SIGKILL a tiny run once in each stage, resume, verify the files.
 
 One run (BC, Best-of-N, 320 env steps in rounds of 8 decisions) is killed with SIGKILL at three fixed
 points, each followed by ``resume=true``: while its demos are being collected (the stage's claim file is
@@ -34,7 +34,7 @@ def _in_progress(stage_dir: Path, marker: str) -> bool:
 
 def test_sigkill_in_each_stage_then_resume_completes(tmp_path: Path):
     run_dir, cache = tmp_path / "run", tmp_path / "cache"
-    args = [sys.executable, str(ROOT / "recipes" / "metaworld.py"), *TINY, f"run_dir={run_dir}", f"cache_dir={cache}",
+    args = [sys.executable, "-m", "recipes.metaworld_recipe", *TINY, f"run_dir={run_dir}", f"cache_dir={cache}",
             "pretrain.method=bc", "finetune.method=best_of_n", "finetune.env_steps=320"]  # fmt: skip
     env = {**os.environ, "RL_LOGGING_LEVEL": "WARNING"}
     ckpt = run_dir / "checkpoints" / "bc_seed0.pt"

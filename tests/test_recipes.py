@@ -50,7 +50,7 @@ def test_statistics():
 
 
 def test_recipe_runs_caches_stages_and_validates(tmp_path):
-    from recipes import metaworld as recipe
+    from recipes import metaworld_recipe as recipe
 
     with pytest.raises(ValueError, match="pretrain.method"):
         recipe.check_config(compose_cfg(["pretrain.method=[bc,gail]"]))
@@ -84,7 +84,7 @@ def test_recipe_runs_caches_stages_and_validates(tmp_path):
 
 
 def test_sac_from_scratch_needs_no_demos(tmp_path):
-    from recipes import metaworld as recipe
+    from recipes import metaworld_recipe as recipe
 
     cache = tmp_path / "cache"
     cfg = compose_cfg([*TINY, f"cache_dir={cache}", f"run_dir={tmp_path / 'sac'}", "pretrain.method=scratch",
@@ -99,7 +99,7 @@ def test_sac_from_scratch_needs_no_demos(tmp_path):
 
 def test_recipe_dppo_runs_with_critic_warmup(tmp_path):
     """The recipe's DPPO stage end to end on a tiny config: points at 0 and at each crossing of the schedule."""
-    from recipes import metaworld as recipe
+    from recipes import metaworld_recipe as recipe
 
     cfg = compose_cfg([*TINY, f"cache_dir={tmp_path / 'cache'}", f"run_dir={tmp_path / 'run'}", "pretrain.method=bc",
                        "finetune.method=dppo", "finetune.env_steps=200", "finetune.dppo.minibatch_size=8",
@@ -164,7 +164,7 @@ def test_recipe_dsrl_na_learns_from_demo_chunks(tmp_path, monkeypatch):
     """DSRL-NA with ``na_demo_fraction``: the demos reach the loop in the noise env's keys, and it runs."""
     import importlib
 
-    from recipes import metaworld as recipe
+    from recipes import metaworld_recipe as recipe
 
     loop = importlib.import_module("postbc.train.finetune_dsrl")  # the module (the package exports the function)
     passed = {}
@@ -190,7 +190,7 @@ def test_recipe_dsrl_na_learns_from_demo_chunks(tmp_path, monkeypatch):
 
 def test_recipe_best_of_n_with_terminal_time_limit_cuts(tmp_path, monkeypatch):
     """``finetune.best_of_n.time_limit=terminal``: a cut ends IQL's target and the critic reads the time, demos too."""
-    from recipes import metaworld as recipe
+    from recipes import metaworld_recipe as recipe
 
     passed = {}
     real = recipe.finetune_best_of_n

@@ -1,5 +1,5 @@
 # BC vs sigma-BC vs PostBC on one Meta-World v3 task: demos -> (ensemble) -> pretrain -> finetune -> evaluate.
-# Run: .venv/bin/python recipes/metaworld.py [key=value ...]   (Hydra overrides, e.g. pretrain.method=[bc,postbc])
+# Run: .venv/bin/python -m recipes.metaworld_recipe [key=value ...]   (Hydra overrides, e.g. pretrain.method=[bc,postbc])
 run_dir: runs/metaworld/${env.task}_d${demos.num}_n${demos.noise_std}  # outputs of this run (config, commit, seeds, results)
 cache_dir: runs/metaworld/cache      # stage cache (demos, ensembles + annotations, pretrained checkpoints), shared by runs
 resume: false                        # true: continue a killed run in run_dir (cached stages + finetuning checkpoints)

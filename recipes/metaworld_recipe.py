@@ -20,9 +20,11 @@ into ``run_dir``. ``resume=true`` continues a killed run. Outputs in ``run_dir``
 
 Run::
 
-    .venv/bin/python recipes/metaworld.py                                 # defaults (push-v3, 5 demos)
-    .venv/bin/python recipes/metaworld.py demos.num=3 pretrain.method=[bc,postbc] finetune.method=none
-    .venv/bin/python recipes/metaworld.py resume=true                     # continue a killed run
+    .venv/bin/python -m recipes.metaworld_recipe                          # defaults (push-v3, 5 demos)
+    .venv/bin/python -m recipes.metaworld_recipe demos.num=3 pretrain.method=[bc,postbc] finetune.method=none
+    .venv/bin/python -m recipes.metaworld_recipe resume=true              # continue a killed run
+
+(from the repository root: the recipes are modules of the ``recipes`` package, run with ``-m``).
 """
 
 from __future__ import annotations
@@ -30,7 +32,6 @@ from __future__ import annotations
 import functools
 import logging
 import os
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -45,14 +46,8 @@ from torchrl.envs import CatTensors, ObservationNorm, RewardScaling, StepCounter
 from torchrl.modules import MLP, ValueOperator
 from torchrl.record.loggers import get_logger
 
-# run as a script: this file is named like the `metaworld` package, so drop its own folder from the
-# import path (else `import metaworld` inside postbc.envs would import this recipe) and add the repo root
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
-sys.path.insert(0, str(_HERE.parent))
-
-from postbc import keys  # noqa: E402
-from postbc.data import (  # noqa: E402
+from postbc import keys
+from postbc.data import (
     Normalizer,
     chunk_transitions,
     collect_demos,
@@ -61,16 +56,16 @@ from postbc.data import (  # noqa: E402
     offline_to_online_buffer,
     save_demos,
 )
-from postbc.envs import make_env, make_expert  # noqa: E402
-from postbc.evaluate import evaluate  # noqa: E402
-from postbc.losses.diffusion import DiffusionLoss  # noqa: E402
-from postbc.losses.flow import FlowMatchingLoss  # noqa: E402
-from postbc.modules.diffusion import DiffusionPolicy  # noqa: E402
-from postbc.modules.flow import FlowPolicy  # noqa: E402
-from postbc.posterior import PosteriorEnsemble  # noqa: E402
-from postbc.train import finetune_best_of_n, make_best_of_n, pretrain  # noqa: E402
-from postbc.transforms import ExecuteChunk, IsotropicNoise, PosteriorNoise  # noqa: E402
-from recipes.common import (  # noqa: E402
+from postbc.envs import make_env, make_expert
+from postbc.evaluate import evaluate
+from postbc.losses.diffusion import DiffusionLoss
+from postbc.losses.flow import FlowMatchingLoss
+from postbc.modules.diffusion import DiffusionPolicy
+from postbc.modules.flow import FlowPolicy
+from postbc.posterior import PosteriorEnsemble
+from postbc.train import finetune_best_of_n, make_best_of_n, pretrain
+from postbc.transforms import ExecuteChunk, IsotropicNoise, PosteriorNoise
+from recipes.common import (
     SparseSuccessReward,
     StageCache,
     atomic_save,
@@ -84,7 +79,7 @@ from recipes.common import (  # noqa: E402
     stream_seed,
 )
 
-log = logging.getLogger("recipes.metaworld")
+log = logging.getLogger("recipes.metaworld_recipe")
 PRETRAIN_METHODS = ("bc", "sigma_bc", "postbc", "scratch")  # scratch: no pretraining (only with finetune.method=sac)
 FINETUNE_METHODS = ("dsrl", "dsrl_na", "dppo", "best_of_n", "sac", "none")  # sac: from scratch, no policy
 FAMILIES = ("diffusion", "flow")
