@@ -16,7 +16,7 @@ from torchrl.modules.tensordict_module.actors import MultiStepActorWrapper
 
 from postbc.data import Normalizer, chunk_demos, episode_ids
 from postbc.losses import DiffusionLoss
-from postbc.modules import DiffusionPolicy
+from postbc.modules import ChunkQueueActor, DiffusionPolicy
 from postbc.posterior import PosteriorEnsemble
 from postbc.train import pretrain
 from postbc.transforms import PosteriorNoise
@@ -81,3 +81,11 @@ print(f"rollout {tuple(rollout.batch_size)}, action {tuple(rollout['action'].sha
       f"mean reward {rollout['next', 'reward'].mean().item():.2f}")
 assert rollout["action"].shape == (2, 50, 1)
 assert all(run_env.action_spec.is_in(rollout["action"][:, t]) for t in range(50)), "an action outside the spec"
+
+# 6. The same queue on a single, unbatched env (a bare GymEnv, batch_size []): TorchRL's wrapper needs a
+#    batch dimension, postbc's ChunkQueueActor (that wrapper, extended) runs the step as a batch of one.
+single_env = TransformedEnv(GymEnv("Pendulum-v1"), InitTracker())
+single_env.set_seed(2)
+single = single_env.rollout(20, ChunkQueueActor(policy, n_steps=H, replan_interval=2, action_keys=["action"]))
+assert single["action"].shape == (20, 1)
+assert all(single_env.action_spec.is_in(a) for a in single["action"]), "an action outside the spec"

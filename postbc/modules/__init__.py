@@ -10,6 +10,7 @@ from postbc.modules.backbones import DenoisingMLP, ResidualMLP, SinusoidalTimeEm
 from postbc.modules.base import GBCPolicy
 from postbc.modules.best_of_n import BestOfNActor
 from postbc.modules.bet import BeTPolicy
+from postbc.modules.chunk_queue import ChunkQueueActor
 from postbc.modules.diffusion import DiffusionPolicy
 from postbc.modules.dppo import ChainDistribution, ChunkPolicy, DiffusionChainActor
 from postbc.modules.flow import FlowPolicy
@@ -34,6 +35,7 @@ __all__ = [
     "BeTPolicy",
     "BestOfNActor",
     "CausalTransformer",
+    "ChunkQueueActor",
     "ChainDistribution",
     "ChunkPolicy",
     "DenoisingMLP",
