@@ -1,1 +1,4 @@
-"""Benchmarks run by hand from the repository root (``python -m benchmarks.<name>``); results in ``benchmarks/results/``."""
+"""Benchmarks, run by hand from the repository root: ``python -m benchmarks.<name>``.
+
+Results go to ``benchmarks/results/``.
+"""

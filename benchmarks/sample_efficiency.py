@@ -82,10 +82,11 @@ log = logging.getLogger("sample_efficiency")
 
 
 def config(task: str, overrides: list[str]):
-    """The recipe's own config, composed with Hydra's API (no run directory side effects)."""
+    """The recipe's own config, composed with Hydra's API (no run directory side effects), typed and checked."""
     with initialize_config_dir(config_dir=str(ROOT / "recipes" / "configs"), version_base=None):
-        return compose(config_name="metaworld", overrides=[f"env.task={task}", f"cache_dir={RUNS / 'cache'}",
-                                                           "progress=false", *overrides])  # fmt: skip
+        cfg = compose(config_name="metaworld", overrides=[f"env.task={task}", f"cache_dir={RUNS / 'cache'}",
+                                                          "progress=false", *overrides])  # fmt: skip
+    return recipe.check_config(cfg)
 
 
 def study_policy(cfg, method: str, seed: int):

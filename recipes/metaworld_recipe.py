@@ -78,6 +78,7 @@ from recipes.common import (
     stratified_bootstrap_ci,
     stream_seed,
 )
+from recipes.metaworld_schema import typed_config
 
 log = logging.getLogger("recipes.metaworld_recipe")
 PRETRAIN_METHODS = ("bc", "sigma_bc", "postbc", "scratch")  # scratch: no pretraining (only with finetune.method=sac)
@@ -94,8 +95,13 @@ def as_list(x) -> list:
     return list(x) if isinstance(x, (list, tuple)) or OmegaConf.is_list(x) else [x]
 
 
-def check_config(cfg) -> None:
-    """Validate the config up front (switches, lists, ranges), every message naming its key."""
+def check_config(cfg) -> DictConfig:
+    """The config typed and validated up front, every message naming its key; returns the typed config.
+
+    Types and key names come from the schema (:func:`recipes.metaworld_schema.typed_config`), then the
+    switches, lists and ranges are checked here.
+    """
+    cfg = typed_config(cfg)
     _check_numbers(cfg)
     methods = as_list(cfg.pretrain.method)
     if not methods:
@@ -123,15 +129,16 @@ def check_config(cfg) -> None:
         if limit == "terminal" and cfg.env.max_episode_steps >= MW_EPISODE_LIMIT:
             raise ValueError(f"finetune.{name}.time_limit=terminal needs the recipe's step counter, i.e. "
                              f"env.max_episode_steps < {MW_EPISODE_LIMIT}, got {cfg.env.max_episode_steps}")
+    return cfg
 
 
 def _check_numbers(cfg) -> None:
-    """Types and ranges of the numeric settings and the seed list, before any stage runs."""
+    """Ranges of the numeric settings (typed by the schema) and the seed list, before any stage runs."""
     seeds = cfg.seeds
-    if not OmegaConf.is_list(seeds) or len(seeds) == 0:
+    if len(seeds) == 0:
         raise ValueError(f"seeds: need a non-empty list of integers, got {seeds!r}")
     for s in seeds:
-        if not isinstance(s, int) or isinstance(s, bool) or s < 0:
+        if s < 0:
             raise ValueError(f"seeds: every seed must be an integer >= 0, got {s!r}")
     positive_ints = ["demos.num", "eval.episodes", "eval.points", "posterior.steps", "posterior.num_members",
                      "pretrain.steps", "policy.horizon", "policy.action_steps", "replay_buffer.batch_size",
@@ -639,7 +646,7 @@ def summarize(results: dict[str, Any]) -> tuple[str, list[dict]]:
 
 def run(cfg: DictConfig) -> dict[str, Any]:
     """The whole recipe for an already composed config; returns (and writes) ``results.json``."""
-    check_config(cfg)
+    cfg = check_config(cfg)
     torch.set_num_threads(int(cfg.threads))
     methods, seeds = as_list(cfg.pretrain.method), [int(s) for s in as_list(cfg.seeds)]
     run_dir = make_run_dir(cfg.run_dir, config_yaml=OmegaConf.to_yaml(cfg, resolve=True), seeds=seeds,

@@ -216,3 +216,24 @@ def test_recipe_best_of_n_with_terminal_time_limit_cuts(tmp_path, monkeypatch):
     assert row["curve"][-1]["env_steps"] >= 64
     with pytest.raises(ValueError, match="finetune.best_of_n.time_limit"):
         recipe.check_config(compose_cfg(["finetune.best_of_n.time_limit=never"]))
+
+
+def test_the_schema_types_every_key_of_the_yaml_and_changes_no_default():
+    """``typed_config`` keeps every default value and its Python type; a wrong type or an unknown key fails."""
+    from omegaconf import OmegaConf
+
+    from recipes.metaworld_schema import typed_config
+
+    cfg = compose_cfg([])
+    plain = OmegaConf.to_container(cfg, resolve=True)
+    typed = OmegaConf.to_container(typed_config(cfg), resolve=True)
+
+    def leaves(d, prefix=""):
+        for k, v in d.items():
+            yield from leaves(v, f"{prefix}{k}.") if isinstance(v, dict) else [(prefix + k, v)]
+
+    assert {k: (v, type(v)) for k, v in leaves(plain)} == {k: (v, type(v)) for k, v in leaves(typed)}
+    with pytest.raises(ValueError, match=r"policy.width: Value 'wide' of type 'str' could not be converted"):
+        typed_config(compose_cfg(["policy.width=wide"]))
+    with pytest.raises(ValueError, match=r"finetune.dsrl.hiden: Key 'hiden' not in 'DSRLConfig'"):
+        typed_config(compose_cfg(["+finetune.dsrl.hiden=64"]))
