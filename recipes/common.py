@@ -11,7 +11,8 @@ so it is importable without Hydra.
 * the statistics (IQM, bootstrap CIs, AUC, steps to threshold) live in :mod:`postbc.metrics`; they are
   re-exported here for the recipes.
 * :func:`plot_curves`: success vs env steps, mean and 95% CI over seeds, one line per method.
-* :class:`SparseSuccessReward`: the -1 / 0 success reward of DSRL and PostBC (per base-env step).
+* :class:`SparseSuccessReward`: the -1 / 0 success reward of DSRL and PostBC per base-env step (TorchRL's
+  ``SuccessReward`` shifted by -1).
 * :func:`stream_seed`: the seed of one named random stream of a run (training envs, evaluation, ...).
 """
 
@@ -31,8 +32,8 @@ from typing import Any
 
 import numpy as np
 import torch
-from tensordict import TensorDictBase
-from torchrl.envs.transforms import Transform
+from torchrl.data import Bounded, TensorSpec
+from torchrl.envs.transforms import SuccessReward
 
 from postbc import keys
 from postbc.files import remove_stale_temporaries, temp_prefix
@@ -234,22 +235,35 @@ class StageCache:
 # ------------------------------------------------------------------------------ env reward
 
 
-class SparseSuccessReward(Transform):
-    """Replace the env reward by ``success - 1`` (-1 per step until success, 0 at success), per base step.
+class SparseSuccessReward(SuccessReward):
+    """The -1 / 0 success reward of DSRL and PostBC per base-env step: TorchRL's ``SuccessReward`` minus 1.
 
-    Append it before :class:`~postbc.transforms.ExecuteChunk` so that it sees every sub-step.
-    Keys read: ("next", "success"); written: ("next", "reward") (dtype and shape kept).
+    TorchRL's transform writes ``1`` at success and ``0`` otherwise, with a ``Bounded`` reward spec; this
+    one shifts both by -1. (Composing it with ``RewardScaling(loc=-1)`` instead fails in TorchRL 0.14:
+    ``RewardScaling`` does not transform a ``Bounded`` reward spec.) Append it before
+    :class:`~postbc.transforms.ExecuteChunk` so that it sees every sub-step.
+    Keys read: ("next", ``success_key``); written: ("next", ``reward_key``).
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({"success": torch.tensor([[True], [False]])}, batch_size=[2])
+        >>> SparseSuccessReward()(td)["reward"].squeeze(-1).tolist()
+        [0.0, -1.0]
     """
 
     def __init__(self, success_key=keys.SUCCESS, reward_key=keys.REWARD) -> None:
-        super().__init__(in_keys=[], out_keys=[])
-        self.success_key, self.reward_key = success_key, reward_key
+        super().__init__(success_key, reward_key, scale=1.0)
 
-    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        reward = next_tensordict.get(self.reward_key)
-        success = next_tensordict.get(self.success_key).to(reward.dtype).reshape(reward.shape)
-        next_tensordict.set(self.reward_key, success - 1.0)
-        return next_tensordict
+    def _apply_transform(self, success: torch.Tensor) -> torch.Tensor:
+        return super()._apply_transform(success) - 1.0
+
+    def transform_reward_spec(self, reward_spec: TensorSpec) -> TensorSpec:
+        reward_spec = super().transform_reward_spec(reward_spec)
+        key = self.out_keys[0]
+        leaf = reward_spec[key]
+        reward_spec[key] = Bounded(low=-1.0, high=0.0, shape=leaf.shape, device=leaf.device, dtype=leaf.dtype)
+        return reward_spec
 
 
 # ------------------------------------------------------------------------------ statistics

@@ -70,3 +70,15 @@ def test_wrong_action_size_names_the_shape():
 def test_in_a_replay_buffer_it_refuses():
     with pytest.raises(RuntimeError, match="env transform"):
         ExecuteChunk(2)(torch.zeros(1))
+
+
+def test_a_bounded_reward_spec_widens_to_the_chunk_sum():
+    """A per-step reward in [-1, 0] (e.g. a sparse success reward) sums to [-(1 + g + g^2), 0] over a chunk."""
+    from torchrl.envs import GymEnv, RewardClipping
+
+    env = TransformedEnv(GymEnv("Pendulum-v1"), RewardClipping(-1.0, 0.0))
+    env.append_transform(StepCounter(max_steps=12))
+    env.append_transform(ExecuteChunk(3, 0.5))
+    spec = env.full_reward_spec["reward"]
+    assert spec.space.low.item() == pytest.approx(-1.75) and spec.space.high.item() == 0.0
+    check_env_specs(env)  # the chunk rewards (-1.75 when every step is clipped) lie inside the spec

@@ -237,3 +237,20 @@ def test_the_schema_types_every_key_of_the_yaml_and_changes_no_default():
         typed_config(compose_cfg(["policy.width=wide"]))
     with pytest.raises(ValueError, match=r"finetune.dsrl.hiden: Key 'hiden' not in 'DSRLConfig'"):
         typed_config(compose_cfg(["+finetune.dsrl.hiden=64"]))
+
+
+def test_the_sparse_reward_is_success_minus_one_on_meta_world_and_its_specs_hold():
+    """The recipe's base env pays ``success - 1`` per step; its chunk env's reward spec covers the chunk sums."""
+    from torchrl.envs import check_env_specs
+
+    from postbc.envs import make_expert
+    from recipes import metaworld_recipe as recipe
+
+    cfg = recipe.check_config(compose_cfg([]))
+    env = recipe.make_base_env(cfg, "eval", 0)
+    check_env_specs(env)
+    rollout = env.rollout(150, make_expert("metaworld/push-v3", noise_std=0.0, seed=0), break_when_any_done=True)
+    success = rollout["next", "success"]
+    assert bool(success[-1]) and not bool(success[:-1].any())  # the noiseless expert ends the episode in success
+    assert torch.equal(rollout["next", "reward"], success.to(torch.float32) - 1)  # -1 per step, 0 at success
+    check_env_specs(recipe.make_chunk_env(cfg, "eval", 0))

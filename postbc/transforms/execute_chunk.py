@@ -91,6 +91,18 @@ class ExecuteChunk(Transform):
         input_spec["full_action_spec"] = action_spec
         return input_spec
 
+    def transform_reward_spec(self, reward_spec: Composite) -> Composite:
+        """A bounded per-step reward ``[lo, hi]`` becomes the range of its discounted sum over 1 ... h steps."""
+        leaf = reward_spec[self.reward_key]
+        if isinstance(leaf, Bounded):
+            low, high = leaf.space.low, leaf.space.high
+            total = sum(self.gamma**k for k in range(self.action_steps))  # the weight of h equal rewards
+            reward_spec[self.reward_key] = Bounded(
+                low=torch.where(low < 0, low * total, low), high=torch.where(high > 0, high * total, high),
+                shape=leaf.shape, dtype=leaf.dtype, device=leaf.device,
+            )  # fmt: skip
+        return reward_spec
+
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         observation_spec[self.executed_key] = Unbounded(
             shape=(1,), dtype=torch.int64, device=observation_spec.device
