@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from torchrl.data import Bounded, TensorSpec
+from torchrl.data import TensorSpec, Unbounded
 from torchrl.envs.transforms import SuccessReward
 
 from postbc import keys
@@ -238,10 +238,11 @@ class StageCache:
 class SparseSuccessReward(SuccessReward):
     """The -1 / 0 success reward of DSRL and PostBC per base-env step: TorchRL's ``SuccessReward`` minus 1.
 
-    TorchRL's transform writes ``1`` at success and ``0`` otherwise, with a ``Bounded`` reward spec; this
-    one shifts both by -1. (Composing it with ``RewardScaling(loc=-1)`` instead fails in TorchRL 0.14:
-    ``RewardScaling`` does not transform a ``Bounded`` reward spec.) Append it before
-    :class:`~postbc.transforms.ExecuteChunk` so that it sees every sub-step.
+    TorchRL's transform writes ``1`` at success and ``0`` otherwise; this one writes ``success - 1``. Its
+    reward spec stays ``Unbounded``: TorchRL 0.14's ``RewardScaling`` (the recipes' reward scale, and the
+    obvious way to shift ``SuccessReward`` by -1) cannot transform the ``Bounded`` spec that
+    ``SuccessReward`` declares. Append it before :class:`~postbc.transforms.ExecuteChunk` so that it sees
+    every sub-step.
     Keys read: ("next", ``success_key``); written: ("next", ``reward_key``).
 
     Example:
@@ -259,10 +260,10 @@ class SparseSuccessReward(SuccessReward):
         return super()._apply_transform(success) - 1.0
 
     def transform_reward_spec(self, reward_spec: TensorSpec) -> TensorSpec:
-        reward_spec = super().transform_reward_spec(reward_spec)
+        reward_spec = super().transform_reward_spec(reward_spec)  # shape and dtype of the success entry
         key = self.out_keys[0]
         leaf = reward_spec[key]
-        reward_spec[key] = Bounded(low=-1.0, high=0.0, shape=leaf.shape, device=leaf.device, dtype=leaf.dtype)
+        reward_spec[key] = Unbounded(shape=leaf.shape, device=leaf.device, dtype=leaf.dtype)
         return reward_spec
 
 
