@@ -147,6 +147,9 @@ def _check_numbers(cfg) -> None:
         value = OmegaConf.select(cfg, key)
         if not isinstance(value, int) or isinstance(value, bool) or value < 1:
             raise ValueError(f"{key}: need an integer >= 1, got {value!r}")
+    if cfg.finetune.dsrl.mc_prefit_updates < 0:
+        raise ValueError(f"finetune.dsrl.mc_prefit_updates: need an integer >= 0 (0: none), "
+                         f"got {cfg.finetune.dsrl.mc_prefit_updates}")  # fmt: skip
     if not isinstance(cfg.finetune.env_steps, int) or cfg.finetune.env_steps < 0:
         raise ValueError(f"finetune.env_steps: need an integer >= 0 (0: no finetuning), got {cfg.finetune.env_steps!r}")
     finite_nonneg = ["posterior.alpha", "pretrain.sigma", "demos.noise_std"]
@@ -409,6 +412,7 @@ def sac_loop(cfg, env, eval_env, actor, loss, seed: int, ckpt: Path, logger, dem
 
     ``demos`` (DSRL-NA's demo transitions) take ``finetune.dsrl.na_demo_fraction`` of every batch.
     """
+    from postbc.losses.dsrl import DSRLNALoss
     from postbc.train.finetune_dsrl import finetune_dsrl
 
     f, d = cfg.finetune, cfg.finetune.dsrl
@@ -420,6 +424,7 @@ def sac_loop(cfg, env, eval_env, actor, loss, seed: int, ckpt: Path, logger, dem
         alpha_lr=float(d.alpha_lr), tau=float(d.tau), eval_every=every, eval_episodes=int(cfg.eval.episodes),
         eval_seed=stream_seed("eval", seed), logger=logger, checkpoint=ckpt, checkpoint_every=every, resume=True,
         progress=bool(cfg.progress), seed=seed, demos=demos, demo_fraction=float(d.na_demo_fraction),
+        mc_prefit_updates=int(d.mc_prefit_updates) if isinstance(loss, DSRLNALoss) else 0,
     )  # fmt: skip
 
 

@@ -106,6 +106,7 @@ class DSRLConfig:
     normalize_obs: bool = MISSING
     noise_bound: float = MISSING
     na_demo_fraction: float = MISSING
+    mc_prefit_updates: int = MISSING
     time_limit: str = MISSING
 
 

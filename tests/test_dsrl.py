@@ -516,3 +516,55 @@ def test_na_networks_read_their_key_and_the_policy_decodes_from_its_own():
         out_shifted = loss(shifted)
     assert torch.equal(out["q_action"], out_shifted["q_action"])  # the critics never read "observation"
     assert not torch.equal(out["td_target"], out_shifted["td_target"])  # the next chunk is decoded from it
+
+
+# ------------------------------------------------------------------------------------ the value-scale pre-fit
+def _returns_of_one_bandit_episode(gamma, max_steps=4):
+    """Every return a 1-step-chunk bandit episode can have: -(1 + g + ... + g^{m-1}), m = 0 ... max_steps."""
+    return torch.tensor([-sum(gamma**i for i in range(m)) for m in range(max_steps + 1)])
+
+
+@pytest.mark.parametrize("num_envs", [1, 2])
+def test_mc_prefit_fits_the_warmup_returns_and_copies_the_targets(num_envs):
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(2, 2, horizon=1, width=16, num_blocks=1)
+    def bandit(seed):  # a wide disc: successes end episodes at every length, so the envs fall out of step
+        return TransformedEnv(ContextualBandit(max_steps=4, radius=0.9, seed=seed), ExecuteChunk(1))
+
+    if num_envs == 1:
+        env = bandit(0).append_transform(NoiseToAction(policy))
+    else:  # the collector's batches interleave the envs: the returns must follow each env's own episodes
+        env = TransformedEnv(SerialEnv(num_envs, [lambda s=s: bandit(s) for s in range(num_envs)]), NoiseToAction(policy))
+    actor, _, _, loss = make_dsrl_na(env, hidden=32, num_layers=2, gamma=0.9)
+    finetuner = DSRLFinetuner(env, actor, loss, warmup_steps=300, utd_ratio=0.0, batch_size=64,
+                              frames_per_batch=3, mc_prefit_updates=400)  # fmt: skip
+    finetuner.start(0)
+    env_steps = 0
+    while env_steps < 300:
+        batch = finetuner.collect()
+        env_steps += int(batch["next", "executed_steps"].sum())
+        stats = finetuner.train(batch, env_steps)
+    finetuner.close()
+    rows, returns = finetuner._warmup_returns()
+    possible = _returns_of_one_bandit_episode(0.9)
+    assert rows.numel() > 200 and torch.isclose(returns[:, None], possible).any(1).all()  # no chain across envs
+    assert returns.min() < -2 and returns.max() == 0  # both truncated and successful episodes
+    assert finetuner.counters["mc_prefit"] == 400 and "loss_mc_prefit" in stats
+    q = loss._q_action(rows["observation"], rows["next", "executed_chunk"], loss.action_qvalue_network_params)
+    assert (q.mean(1) - returns.mean()).abs().max() < 0.15  # each member at the returns' level (init: ~0)
+    assert float(((q.detach() - returns) ** 2).mean()) < float(((returns - returns.mean()) ** 2).mean())
+    for a, t in zip(loss.action_qvalue_network_params.values(True, True),
+                    loss.target_action_qvalue_network_params.values(True, True)):  # fmt: skip
+        assert torch.equal(a.detach(), t.detach())  # the targets start where the pre-fit ended
+
+
+def test_mc_prefit_needs_the_na_loss_and_a_warmup():
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(2, 2, horizon=1, width=16, num_blocks=1)
+    env = noise_env(policy, 1)
+    actor, _, loss = make_dsrl_sac(env, hidden=16, num_layers=1)
+    with pytest.raises(ValueError, match="mc_prefit_updates needs DSRLNALoss"):
+        DSRLFinetuner(env, actor, loss, warmup_steps=8, mc_prefit_updates=10)
+    actor, _, _, na = make_dsrl_na(env, hidden=16, num_layers=1)
+    with pytest.raises(ValueError, match="give warmup_steps > 0"):
+        DSRLFinetuner(env, actor, na, warmup_steps=0, mc_prefit_updates=10)

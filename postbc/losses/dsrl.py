@@ -607,6 +607,25 @@ class DSRLNALoss(LossModule):
             discount = torch.pow(torch.as_tensor(self.gamma, dtype=next_q.dtype), steps.to(next_q.dtype))
             return reward.to(next_q.dtype) + discount * (~terminated.bool()).to(next_q.dtype) * next_q
 
+    def return_regression_loss(self, tensordict: TensorDictBase, returns: torch.Tensor) -> torch.Tensor:
+        """``Q^A`` regressed on Monte Carlo returns ``[*B]`` of the executed chunks (a value-scale pre-fit).
+
+        Summed over the ensemble, averaged over the batch, like ``loss_qvalue_action``. After such a
+        pre-fit, copy the critics into their targets (:meth:`sync_target_critics`) so that the first TD
+        targets bootstrap from the fitted values, not from the initial ones.
+        """
+        k, nxt = self.tensor_keys, keys.NEXT
+        observation = self._get(tensordict, k.observation)
+        chunk = self._get(tensordict, (nxt, k.executed_chunk))
+        q_pred = self._q_action(observation, chunk, self.action_qvalue_network_params)  # (K, *B)
+        target = returns.to(q_pred.dtype).expand_as(q_pred)
+        return distance_loss(q_pred, target, loss_function=self.loss_function).sum(0).mean()
+
+    @torch.no_grad()
+    def sync_target_critics(self) -> None:
+        """Copy ``Q^A``'s parameters into its target copy (a hard target update)."""
+        self.target_action_qvalue_network_params.update_(self.action_qvalue_network_params.detach())
+
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         k, nxt = self.tensor_keys, keys.NEXT
         observation = self._get(tensordict, k.observation)

@@ -237,6 +237,32 @@ def make_replay_buffer(size: int, batch_size: int, *, seed: int = 0) -> TensorDi
     )
 
 
+def discounted_returns(
+    reward: torch.Tensor, steps: torch.Tensor, done: torch.Tensor, gamma: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Monte Carlo returns of consecutive chunk transitions of one env: ``G_t = r_t + gamma^{h_t} (1 - d_t) G_{t+1}``.
+
+    ``reward``, ``steps`` (executed base steps ``h_t``) and ``done`` are ``[T]`` in the order collected.
+    Returns ``(G, complete)`` ``[T]``: ``complete`` marks the rows whose episode ended inside the data
+    (the rows after the last ``done`` have no full return). A cut that bootstraps (truncation without
+    termination) ends the sum too, so its return misses the tail beyond the cut.
+
+    Example:
+        >>> r, h, d = torch.tensor([-1.0, -1.0, 0.0, -1.0]), torch.ones(4), torch.tensor([0, 0, 1, 0]).bool()
+        >>> discounted_returns(r, h, d, 0.5)
+        (tensor([-1.5000, -1.0000,  0.0000, -1.0000]), tensor([ True,  True,  True, False]))
+    """
+    returns = torch.zeros_like(reward)
+    complete = torch.zeros_like(done, dtype=torch.bool)
+    running, ended = torch.zeros((), dtype=reward.dtype), False
+    for t in range(reward.shape[0] - 1, -1, -1):
+        if bool(done[t]):
+            running, ended = torch.zeros((), dtype=reward.dtype), True
+        running = reward[t] + gamma ** float(steps[t]) * running
+        returns[t], complete[t] = running, ended
+    return returns, complete
+
+
 def _env_keys(env) -> list:
     """The keys of one env transition (what the replay buffer stores)."""
     return list(env.fake_tensordict().keys(include_nested=True, leaves_only=True))
@@ -272,13 +298,19 @@ class DSRLFinetuner(Finetuner):
         seed: int = 0,
         demos=None,
         demo_fraction: float = 0.25,
+        mc_prefit_updates: int = 0,
     ) -> None:
-        if utd_ratio < 0 or warmup_steps < 0:
-            raise ValueError("finetune_dsrl: utd_ratio and warmup_steps must be >= 0")
+        if utd_ratio < 0 or warmup_steps < 0 or mc_prefit_updates < 0:
+            raise ValueError("finetune_dsrl: utd_ratio, warmup_steps and mc_prefit_updates must be >= 0")
+        if mc_prefit_updates and not isinstance(loss, DSRLNALoss):
+            raise ValueError("finetune_dsrl: mc_prefit_updates needs DSRLNALoss (it regresses the action critics Q^A)")
+        if mc_prefit_updates and not warmup_steps:
+            raise ValueError("finetune_dsrl: mc_prefit_updates fits the warm-up's returns; give warmup_steps > 0")
         self.env = env() if callable(env) and not isinstance(env, nn.Module) else env
         self.actor, self.loss = actor, loss
         self.warmup_steps, self.utd_ratio, self.seed = int(warmup_steps), float(utd_ratio), int(seed)
         self.frames_per_batch = int(frames_per_batch)
+        self.mc_prefit_updates, self.batch_size = int(mc_prefit_updates), int(batch_size)
         self.env_keys = _env_keys(self.env)
         if demos is None:
             self.buffer = make_replay_buffer(buffer_size, batch_size, seed=seed)
@@ -296,7 +328,7 @@ class DSRLFinetuner(Finetuner):
         else:  # plain SAC (e.g. from scratch on the chunk env): uniform over the action box
             self.warmup_policy = RandomPolicy(self.env.full_action_spec)
         self.behaviour = _BehaviourPolicy(actor, self.warmup_policy)
-        self.counters: dict[str, Any] = {"decisions": 0, "owed": 0.0}
+        self.counters: dict[str, Any] = {"decisions": 0, "owed": 0.0, "mc_prefit": 0}
         self.collector = self.iterator = None
 
     def start(self, env_steps: int) -> None:
@@ -324,6 +356,9 @@ class DSRLFinetuner(Finetuner):
         self.behaviour.warmup = False
         prefit_updates = int(self.utd_ratio * self.warmup_steps)
         sums: dict[str, float] = {}
+        if self.mc_prefit_updates and not self.counters.get("mc_prefit", 0):
+            sums["loss_mc_prefit"] = self._mc_prefit()
+            self.counters["mc_prefit"] = self.mc_prefit_updates
         n = 0
         while self.counters["owed"] >= 1.0:
             # the warm-up's own updates fit the critic alone (to the pretrained policy's values)
@@ -332,7 +367,53 @@ class DSRLFinetuner(Finetuner):
             n += 1
             for k, v in stats.items():
                 sums[k] = sums.get(k, 0.0) + v
-        return {"updates": n, **{k: v / n for k, v in sums.items()}}
+        return {"updates": n, **{k: v / n if k != "loss_mc_prefit" else v for k, v in sums.items()}}
+
+    def _warmup_returns(self) -> tuple[TensorDictBase, torch.Tensor]:
+        """The warm-up's transitions with complete episodes, and their Monte Carlo returns ``[N]``."""
+        online = getattr(self.buffer, "online_buffer", self.buffer)
+        rows = online.storage.get(torch.arange(len(online)))  # (T,) in the order collected
+        num_envs, fpb = max(1, self.env.batch_size.numel()), self.frames_per_batch
+        # each collection stored [num_envs, fpb] env-major: regroup into one stream per env
+        streams = rows.reshape(-1, num_envs, fpb).transpose(0, 1).contiguous().reshape(num_envs, -1)  # (E, T/E)
+        nxt, k = keys.NEXT, self.loss.tensor_keys
+        # episode ends: "done"; a buffer reduced to the loss's keys (demos mixed in) keeps only "terminated"
+        end_key = (nxt, keys.DONE) if (nxt, keys.DONE) in rows.keys(True) else (nxt, k.terminated)
+        kept, returns = [], []
+        for stream in streams.unbind(0):  # (T/E,) one env's transitions in order
+            g, complete = discounted_returns(
+                stream.get((nxt, k.reward)).reshape(-1), stream.get((nxt, k.executed_steps)).reshape(-1),
+                stream.get(end_key).reshape(-1), self.loss.gamma,
+            )  # fmt: skip
+            kept.append(stream[complete])
+            returns.append(g[complete])
+        return torch.cat(kept), torch.cat(returns)
+
+    def _mc_prefit(self) -> float:
+        """``mc_prefit_updates`` regressions of ``Q^A`` on the warm-up's Monte Carlo returns, then a hard target copy.
+
+        TD alone moves the critics' level towards the returns by about ``tau * (1 - gamma_eff)`` per update
+        (target copy rate times the per-decision contraction): ~1e-4 with ``tau`` 0.01 and ~40-decision
+        episodes, i.e. ~10^4 updates per e-fold, more than a 50k-step run at UTD 0.1 makes. Fitting the
+        behaviour policy's own returns first starts TD at the right scale and ranking.
+        """
+        rows, returns = self._warmup_returns()
+        if rows.numel() == 0:
+            raise RuntimeError("finetune_dsrl: mc_prefit_updates, but no warm-up episode ended; raise warmup_steps")
+        critic = self.updater.optimizers["critic"]
+        gen = torch.Generator().manual_seed(self.seed)
+        total = 0.0
+        for _ in range(self.mc_prefit_updates):
+            idx = torch.randint(rows.numel(), (self.batch_size,), generator=gen)
+            loss = self.loss.return_regression_loss(rows[idx], returns[idx])
+            critic.zero_grad(set_to_none=True)
+            loss.backward()
+            if self.updater.max_grad_norm is not None:
+                torch.nn.utils.clip_grad_norm_(self.updater.groups["critic"], self.updater.max_grad_norm)
+            critic.step()
+            total += float(loss.detach())
+        self.loss.sync_target_critics()
+        return total / self.mc_prefit_updates
 
     def evaluation_policy(self, pretrained: bool):
         # the curve's first point is the pretrained policy itself (w ~ N(0, I), clipped), sampled
@@ -390,6 +471,7 @@ def finetune_dsrl(
     seed: int = 0,
     demos=None,
     demo_fraction: float = 0.25,
+    mc_prefit_updates: int = 0,
 ) -> dict[str, Any]:
     """DSRL finetuning of ``actor`` on ``env`` for ``total_steps`` base-env steps.
 
@@ -417,6 +499,9 @@ def finetune_dsrl(
             draws ``demo_fraction`` of its rows from them (TorchRL's ``OfflineToOnlineReplayBuffer``),
             so the action critic ``Q^A`` learns from the executed demo chunks too. Collected
             transitions are reduced to the demos' keys.
+        mc_prefit_updates: DSRL-NA only: when the warm-up ends, this many regressions of ``Q^A`` on the
+            Monte Carlo returns of the warm-up's complete episodes, then a hard copy into the target
+            critics, before the warm-up's own TD updates (0: none). See :meth:`DSRLFinetuner._mc_prefit`.
 
     Returns:
         :func:`~postbc.train.driver.run_finetuning`'s dict; its points also carry "decisions" and the
@@ -427,6 +512,7 @@ def finetune_dsrl(
         env, actor, loss, warmup_steps=warmup_steps, utd_ratio=utd_ratio, batch_size=batch_size,
         buffer_size=buffer_size, frames_per_batch=frames_per_batch, lr=lr, alpha_lr=alpha_lr, tau=tau,
         max_grad_norm=max_grad_norm, seed=seed, demos=demos, demo_fraction=demo_fraction,
+        mc_prefit_updates=mc_prefit_updates,
     )  # fmt: skip
     out = run_finetuning(
         finetuner, total_steps=total_steps, eval_env=eval_env, eval_every=eval_every, eval_episodes=eval_episodes,
