@@ -534,7 +534,8 @@ def test_mc_prefit_fits_the_warmup_returns_and_copies_the_targets(num_envs):
     if num_envs == 1:
         env = bandit(0).append_transform(NoiseToAction(policy))
     else:  # the collector's batches interleave the envs: the returns must follow each env's own episodes
-        env = TransformedEnv(SerialEnv(num_envs, [lambda s=s: bandit(s) for s in range(num_envs)]), NoiseToAction(policy))
+        env = TransformedEnv(SerialEnv(num_envs, [lambda s=s: bandit(s) for s in range(num_envs)]),
+                             NoiseToAction(policy))  # fmt: skip
     actor, _, _, loss = make_dsrl_na(env, hidden=32, num_layers=2, gamma=0.9)
     finetuner = DSRLFinetuner(env, actor, loss, warmup_steps=300, utd_ratio=0.0, batch_size=64,
                               frames_per_batch=3, mc_prefit_updates=400)  # fmt: skip
