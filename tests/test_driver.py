@@ -143,3 +143,17 @@ def test_foreign_checkpoint_and_bad_arguments_are_refused(tmp_path):
         _run(Recording(), total_steps=0)
     with pytest.raises(ValueError, match="eval_every"):
         _run(Recording(), total_steps=12, eval_every=0)
+
+
+def test_evaluations_draw_from_their_own_seed_and_leave_the_training_stream_alone():
+    """A point's draws depend on eval_seed only (not on what ran before), and training never sees them."""
+    runs = []
+    for global_seed, episodes in [(0, 5), (1, 5), (0, 1)]:
+        torch.manual_seed(global_seed)
+        finetuner = Recording()
+        out = _run(finetuner, total_steps=24, eval_every=12, eval_seed=7, eval_episodes=episodes)
+        runs.append((out["curve"], finetuner.total))
+    (curve_a, total_a), (curve_b, _), (_, total_c) = runs
+    assert [p["mean_return"] for p in curve_a] == [p["mean_return"] for p in curve_b]  # another global seed
+    assert len({p["mean_return"] for p in curve_a}) == 1  # every point: the same draws on the same configs
+    assert torch.equal(total_a, total_c)  # fewer evaluation draws, the same training

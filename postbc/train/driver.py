@@ -247,7 +247,8 @@ def run_finetuning(
         eval_env: the held-out env every evaluation runs on (``None``: no evaluation).
         eval_every: evaluate after the first batch reaching each multiple of this many env steps (and at 0
             and at the end); ``None``: at 0 and at the end only.
-        eval_episodes, eval_seed: episodes per evaluation and the eval env's seed (the same at every point).
+        eval_episodes, eval_seed: episodes per evaluation and the seed of the eval env and of the evaluation's
+            random draws (torch's generator, inside ``fork_rng``), the same at every point.
         logger: a TorchRL logger (``log_scalar(name, value, step=env_steps)``).
         log_every: env steps between two logs of the update statistics' window means.
         checkpoint: path of the checkpoint; written (atomically) after the collection that reaches each
@@ -319,7 +320,11 @@ def run_finetuning(
         point_window.reset()
         policy = finetuner.evaluation_policy(pretrained)
         mode = ExplorationType.RANDOM if pretrained else finetuner.eval_exploration
-        with set_exploration_type(mode):  # evaluate runs without gradients itself
+        # evaluate runs without gradients itself; its random draws (a sampled policy's noise) come from torch's
+        # generator seeded with eval_seed inside fork_rng: every point sees the same draws for the same configs
+        # whatever ran before it, and the training stream continues as if no evaluation had run
+        with torch.random.fork_rng(devices=[]), set_exploration_type(mode):
+            torch.manual_seed(eval_seed)
             res = evaluate(policy, eval_env, eval_episodes, seed=eval_seed, action_steps=finetuner.eval_action_steps,
                            progress=False)  # fmt: skip
         point = {
