@@ -44,6 +44,7 @@ from postbc.data.buffers import demo_buffer
 from postbc.data.demos import collect_demos
 from postbc.envs import config_pool, make_env, make_expert
 from postbc.evaluate import evaluate
+from postbc.files import atomic_write
 from postbc.losses import DiffusionLoss
 from postbc.modules import DiffusionPolicy, ResidualMLP
 from postbc.train import pretrain
@@ -153,11 +154,7 @@ def main() -> None:
     }
 
     def save() -> None:
-        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-        tmp = args.out + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump(results, f, indent=2)
-        os.replace(tmp, args.out)
+        atomic_write(args.out, lambda f: json.dump(results, f, indent=2), binary=False)
 
     # ---------------------------------------------------------------- demos (held-out eval configs later)
     t0 = time.perf_counter()

@@ -1,7 +1,7 @@
-"""Temporary files that name their writer, so that what a killed process left behind can be removed.
+"""Atomic writes, through temporary files that name their writer (so what a killed process left can be removed).
 
-Every atomic write in postbc (checkpoints, demo sets, run files) first writes a temporary sibling
-named ``.<name>.pid<PID>.<random>`` and renames it into place. A ``kill -9`` between the two leaves
+Every atomic write in postbc (checkpoints, demo sets, run files, plots; :func:`atomic_write`) first writes a
+temporary sibling named ``.<name>.pid<PID>.<random>`` and renames it into place. A ``kill -9`` between the two leaves
 that sibling behind; :func:`remove_stale_temporaries`, called by the next write into the same
 folder, deletes the ones whose writer process is gone (never a live writer's). Liveness is checked
 on this host: folders that processes on several hosts write at once are not supported.
@@ -21,7 +21,10 @@ from __future__ import annotations
 import os
 import re
 import shutil
+import tempfile
+from collections.abc import Callable
 from pathlib import Path
+from typing import IO
 
 _TEMP = re.compile(r"^\..+\.pid(\d+)\.")
 
@@ -60,3 +63,32 @@ def remove_stale_temporaries(directory: str | os.PathLike) -> int:
         except FileNotFoundError:  # another process removed it first
             pass
     return removed
+
+
+def atomic_write(path: str | os.PathLike, write: Callable[[IO], object], *, binary: bool = True) -> Path:
+    """Write a file atomically: ``write(f)`` into a temporary sibling, fsync, then ``os.replace`` it into place.
+
+    A crash at any point leaves either the old file or the new one, never a half-written one; the
+    temporary of a killed writer is removed by the next write into the folder. Creates the folder.
+
+    Example:
+        >>> import json, tempfile, pathlib
+        >>> d = pathlib.Path(tempfile.mkdtemp())
+        >>> atomic_write(d / "run.json", lambda f: json.dump({"a": 1}, f), binary=False).read_text()
+        '{"a": 1}'
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(path.parent)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=temp_prefix(path.name), suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb" if binary else "w") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path

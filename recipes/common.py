@@ -24,7 +24,6 @@ import json
 import os
 import socket
 import subprocess
-import tempfile
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -36,7 +35,7 @@ from torchrl.data import TensorSpec, Unbounded
 from torchrl.envs.transforms import SuccessReward
 
 from postbc import keys
-from postbc.files import remove_stale_temporaries, temp_prefix
+from postbc.files import atomic_write
 from postbc.metrics import curve_auc, iqm, ratio_ci, steps_to_threshold, stratified_bootstrap_ci  # noqa: F401
 
 # ------------------------------------------------------------------------------ atomic files
@@ -61,22 +60,8 @@ def stream_seed(stream: str, seed: int) -> int:
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
-    """Write ``text`` to ``path`` atomically (temp file in the same folder + ``os.replace``)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    remove_stale_temporaries(path.parent)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=temp_prefix(path.name), suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    """Write ``text`` to ``path`` atomically (:func:`postbc.files.atomic_write`)."""
+    return atomic_write(path, lambda f: f.write(text), binary=False)
 
 
 def atomic_write_json(path: str | os.PathLike, obj: Any) -> Path:
@@ -333,10 +318,6 @@ def plot_curve_panels(
     for ax, (title, curves) in zip(axes[0], panels.items(), strict=True):
         _draw_curves(ax, curves, title)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp.png")
-    fig.savefig(tmp, dpi=120)
+    path = atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=120))
     plt.close(fig)
-    os.replace(tmp, path)
     return path
