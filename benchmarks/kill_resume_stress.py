@@ -49,7 +49,7 @@ def stage_reached(run_dir: Path, cache: Path) -> str:
                                      for s in cache.iterdir() for d in s.iterdir())  # fmt: skip
     results = run_dir / "results.json"
     finished = json.loads(results.read_text())["runs"] if results.exists() else {}
-    pending = [m for m in METHODS if m not in finished]
+    pending = [m for m in METHODS if not finished.get(m)]  # the file lists every method from the first write on
     if not pending:
         return "all results written"
     method = pending[0]
