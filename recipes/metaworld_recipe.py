@@ -140,26 +140,22 @@ def _check_numbers(cfg) -> None:
     for s in seeds:
         if s < 0:
             raise ValueError(f"seeds: every seed must be an integer >= 0, got {s!r}")
-    positive_ints = ["demos.num", "eval.episodes", "eval.points", "posterior.steps", "posterior.num_members",
-                     "pretrain.steps", "policy.horizon", "policy.action_steps", "replay_buffer.batch_size",
-                     "replay_buffer.size", "env.max_episode_steps", "finetune.frames_per_batch"]  # fmt: skip
-    for key in positive_ints:
+    # the schema has typed every value already: what is left are the ranges
+    positive = ["demos.num", "eval.episodes", "eval.points", "posterior.steps", "posterior.num_members",
+                "pretrain.steps", "policy.horizon", "policy.action_steps", "replay_buffer.batch_size",
+                "replay_buffer.size", "env.max_episode_steps", "finetune.frames_per_batch"]  # fmt: skip
+    at_least = {**dict.fromkeys(positive, 1), "finetune.env_steps": 0, "finetune.dsrl.mc_prefit_updates": 0}
+    for key, low in at_least.items():
         value = OmegaConf.select(cfg, key)
-        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-            raise ValueError(f"{key}: need an integer >= 1, got {value!r}")
-    if cfg.finetune.dsrl.mc_prefit_updates < 0:
-        raise ValueError(f"finetune.dsrl.mc_prefit_updates: need an integer >= 0 (0: none), "
-                         f"got {cfg.finetune.dsrl.mc_prefit_updates}")  # fmt: skip
-    if not isinstance(cfg.finetune.env_steps, int) or cfg.finetune.env_steps < 0:
-        raise ValueError(f"finetune.env_steps: need an integer >= 0 (0: no finetuning), got {cfg.finetune.env_steps!r}")
-    finite_nonneg = ["posterior.alpha", "pretrain.sigma", "demos.noise_std"]
-    for key in finite_nonneg:
+        if value < low:
+            raise ValueError(f"{key}: need an integer >= {low}, got {value!r}")
+    for key in ("posterior.alpha", "pretrain.sigma", "demos.noise_std"):
         value = OmegaConf.select(cfg, key)
-        if value is not None and not (isinstance(value, (int, float)) and 0 <= value < float("inf")):
+        if not 0 <= value < float("inf"):  # NaN fails too
             raise ValueError(f"{key}: need a finite number >= 0, got {value!r}")
     for key in ("optim.lr", "finetune.dppo.actor_lr", "finetune.dppo.critic_lr", "finetune.dppo.reward_scale"):
         value = OmegaConf.select(cfg, key)
-        if not (isinstance(value, (int, float)) and not isinstance(value, bool) and 0 < value < float("inf")):
+        if not 0 < value < float("inf"):
             raise ValueError(f"{key}: need a finite number > 0, got {value!r}")
     if cfg.policy.action_steps > cfg.policy.horizon:
         raise ValueError(f"policy.action_steps ({cfg.policy.action_steps}) must be <= policy.horizon "
