@@ -199,20 +199,26 @@ class DSRLUpdater:
         out = self.loss(batch)
         skipped = ("loss_actor", "loss_alpha") if critic_only else ()
         total = sum(v for k, v in out.items() if k.startswith("loss_") and k not in skipped)
-        for opt in self.optimizers.values():
-            opt.zero_grad(set_to_none=True)
-        total.backward()
         stats = {k: float(v.detach()) for k, v in out.items() if torch.is_tensor(v) and v.numel() == 1}
-        for name in self.optimizers:
-            norm = torch.nn.utils.clip_grad_norm_(
-                self.groups[name], self.max_grad_norm if self.max_grad_norm is not None else float("inf")
-            )
-            stats[f"grad_norm_{name}"] = float(norm)
-        for opt in self.optimizers.values():
-            opt.step()  # parameters without a gradient (the actor's during a pre-fit) are skipped
+        stats.update(self.apply_gradients(total))
         self.target_updater.step()
         self.num_updates += 1
         return stats
+
+    def apply_gradients(self, total: torch.Tensor, groups: tuple[str, ...] | None = None) -> dict[str, float]:
+        """Backpropagate ``total`` and step the optimizers of ``groups`` (all: None), clipping each group's norm.
+
+        Targets and ``num_updates`` are left alone (:meth:`update` moves them). Returns ``grad_norm_<group>``.
+        """
+        names = list(self.optimizers) if groups is None else list(groups)
+        for name in names:
+            self.optimizers[name].zero_grad(set_to_none=True)
+        total.backward()
+        limit = self.max_grad_norm if self.max_grad_norm is not None else float("inf")
+        norms = {f"grad_norm_{n}": float(torch.nn.utils.clip_grad_norm_(self.groups[n], limit)) for n in names}
+        for name in names:
+            self.optimizers[name].step()  # parameters without a gradient (the actor's during a pre-fit) are skipped
+        return norms
 
     def state_dict(self) -> dict[str, Any]:
         return {"optimizers": {k: v.state_dict() for k, v in self.optimizers.items()}, "num_updates": self.num_updates}
@@ -356,8 +362,9 @@ class DSRLFinetuner(Finetuner):
         self.behaviour.warmup = False
         prefit_updates = int(self.utd_ratio * self.warmup_steps)
         sums: dict[str, float] = {}
-        if self.mc_prefit_updates and not self.counters.get("mc_prefit", 0):
-            sums["loss_mc_prefit"] = self._mc_prefit()
+        prefit: dict[str, float] = {}
+        if self.mc_prefit_updates and not self.counters.get("mc_prefit", 0):  # .get: checkpoints from before it
+            prefit["loss_mc_prefit"] = self._mc_prefit()
             self.counters["mc_prefit"] = self.mc_prefit_updates
         n = 0
         while self.counters["owed"] >= 1.0:
@@ -367,7 +374,7 @@ class DSRLFinetuner(Finetuner):
             n += 1
             for k, v in stats.items():
                 sums[k] = sums.get(k, 0.0) + v
-        return {"updates": n, **{k: v / n if k != "loss_mc_prefit" else v for k, v in sums.items()}}
+        return {"updates": n, **{k: v / n for k, v in sums.items()}, **prefit}
 
     def _warmup_returns(self) -> tuple[TensorDictBase, torch.Tensor]:
         """The warm-up's transitions with complete episodes, and their Monte Carlo returns ``[N]``."""
@@ -400,17 +407,12 @@ class DSRLFinetuner(Finetuner):
         rows, returns = self._warmup_returns()
         if rows.numel() == 0:
             raise RuntimeError("finetune_dsrl: mc_prefit_updates, but no warm-up episode ended; raise warmup_steps")
-        critic = self.updater.optimizers["critic"]
         gen = torch.Generator().manual_seed(self.seed)
         total = 0.0
         for _ in range(self.mc_prefit_updates):
             idx = torch.randint(rows.numel(), (self.batch_size,), generator=gen)
             loss = self.loss.return_regression_loss(rows[idx], returns[idx])
-            critic.zero_grad(set_to_none=True)
-            loss.backward()
-            if self.updater.max_grad_norm is not None:
-                torch.nn.utils.clip_grad_norm_(self.updater.groups["critic"], self.updater.max_grad_norm)
-            critic.step()
+            self.updater.apply_gradients(loss, ("critic",))
             total += float(loss.detach())
         self.loss.sync_target_critics()
         return total / self.mc_prefit_updates
