@@ -24,7 +24,8 @@ TUTORIALS = sorted((ROOT / "docs" / "tutorials").glob("*.py"))
 EXPECTED_OUTPUT = {  # a line each tutorial prints when it reaches its end
     "own_data.py": "rollout (2, 50)",
     "policies.py": "tokens",
-    "finetuning.py": "Best-of-16",
+    "dppo.py": "DPPO",
+    "best_of_n.py": "Best-of-16",
     "dsrl.py": "DSRL-SAC",
 }
 

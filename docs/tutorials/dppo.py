@@ -1,11 +1,13 @@
-"""Finetune a weak pretrained diffusion policy with DPPO and with Q-ranked Best-of-N, on TorchRL pieces.
+"""Finetune a weak pretrained diffusion policy with DPPO: PPO over its denoising chain, on TorchRL pieces.
 
 The contextual bandit (``postbc.envs.bandit``) shows a context on the unit circle; an action that lands
 in a small disc succeeds. The demonstrator hits the disc only 15% of the time and otherwise goes to the
 opposite side, so the pretrained policy succeeds 1-5% of the time: a weak policy with the right mode in
-its support, which is what finetuning needs. Both finetuners take the policy unchanged and run on a
-stock TorchRL ``Collector`` over an env with :class:`~postbc.transforms.ExecuteChunk` (one env step
-executes a whole chunk); the shared driver owns the env-step budget, evaluation and checkpoints.
+its support, which is what finetuning needs. ``DiffusionChainActor`` exposes the denoising chain as a
+per-step Gaussian policy (so TorchRL's ``ClipPPOLoss`` machinery applies, through its subclass
+``DPPOLoss``); a stock TorchRL ``Collector`` runs it on an env with :class:`~postbc.transforms.ExecuteChunk`
+(one env step executes a whole chunk), and the shared driver owns the env-step budget, evaluation and
+checkpoints.
 """
 
 import math
@@ -18,14 +20,12 @@ from torchrl.envs import SerialEnv, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 from torchrl.modules import MLP, ValueOperator
 
-from postbc.data import offline_to_online_buffer
 from postbc.envs.bandit import ContextualBandit
 from postbc.losses import DiffusionLoss
 from postbc.losses.dppo import DPPOLoss
 from postbc.modules import DiffusionPolicy
 from postbc.modules.dppo import DiffusionChainActor
 from postbc.train import pretrain
-from postbc.train.finetune_best_of_n import finetune_best_of_n, make_best_of_n
 from postbc.train.finetune_dppo import finetune_dppo
 from postbc.transforms import ExecuteChunk
 
@@ -63,34 +63,16 @@ pretrain(DiffusionLoss(policy), buffer, steps=800, lr=3e-3, ema=False, progress=
 actor = DiffusionChainActor(policy, finetune_steps=8)  # finetunes a copy; `policy` stays the pretrained one
 critic = ValueOperator(MLP(in_features=2, out_features=1, num_cells=[64, 64]), in_keys=["observation"])
 collector = Collector(train_env(), actor, frames_per_batch=256, total_frames=-1, auto_register_policy_transforms=False)
-dppo = finetune_dppo(DPPOLoss(actor, critic, clip_epsilon=(0.05, 0.2)), collector, total_steps=1024,
+dppo = finetune_dppo(DPPOLoss(actor, critic, clip_epsilon=(0.1, 0.2)), collector, total_steps=768,
                      num_epochs=8, minibatch_size=64, actor_lr=1e-3, critic_lr=1e-3, gamma=0.9,
-                     eval_env=eval_env(), eval_every=1024, eval_episodes=50, progress=False)  # fmt: skip
+                     eval_env=eval_env(), eval_every=768, eval_episodes=50, progress=False)  # fmt: skip
 print("DPPO        ", " -> ".join(f"{p['success_rate']:.2f} @ {p['env_steps']}" for p in dppo["curve"]))
 
-# 3. Best-of-N: sample N chunks from the frozen policy, execute the one two IQL Q heads rank highest
-#    (their minimum). The critic (TorchRL's IQLLoss) learns from the collected chunks and from the demos,
-#    labelled by the env's reward: a quarter of every batch (postbc's offline-to-online buffer).
-success = ContextualBandit(radius=RADIUS).is_success(obs, action)  # (n, 1)
-ones = torch.ones(n, 1, dtype=torch.long)
-demo_steps = TensorDict({"observation": obs, "action": action, ("next", "observation"): obs,
-                         ("next", "reward"): success.float() - 1, ("next", "done"): ones.bool(),
-                         ("next", "terminated"): success, ("next", "executed_steps"): ones}, batch_size=[n])
-replay = offline_to_online_buffer(demo_steps, online_capacity=4096, batch_size=256, offline_fraction=0.25)
-q = ValueOperator(MLP(in_features=4, out_features=1, num_cells=[64, 64]), in_keys=["observation", "action"])
-v = ValueOperator(MLP(in_features=2, out_features=1, num_cells=[64, 64]), in_keys=["observation"])
-bon_actor, iql = make_best_of_n(policy, q, v, num_samples=16, action_steps=1)
-collector = Collector(train_env(), bon_actor, frames_per_batch=128, total_frames=-1,
-                      auto_register_policy_transforms=False)  # fmt: skip
-bon = finetune_best_of_n(bon_actor, iql, collector, replay, total_steps=256, utd_ratio=1.0, lr=1e-3, gamma=0.9,
-                         eval_env=eval_env(), eval_episodes=50, progress=False)  # fmt: skip
-print("Best-of-16  ", " -> ".join(f"{p['success_rate']:.2f} @ {p['env_steps']}" for p in bon["curve"]))
-
+# 3. What a wrong integration would fail: the lift, finite losses, chunks inside the env's action spec.
 env = train_env()
 check_env_specs(env)
-for name, out, act in (("DPPO", dppo, actor), ("Best-of-N", bon, bon_actor)):
-    assert out["curve"][-1]["success_rate"] > out["curve"][0]["success_rate"] + 0.2, (name, out["curve"])
-    losses = {k: v for k, v in out["curve"][-1].items() if k.startswith("loss_")}
-    assert losses and all(math.isfinite(v) for v in losses.values()), (name, losses)
-    steps = env.rollout(2, act, break_when_any_done=False)  # [16, 2]: the finetuned actor's chunks fit the spec
-    assert all(env.action_spec.is_in(steps["action"][:, t]) for t in range(2)), name
+assert dppo["curve"][-1]["success_rate"] > dppo["curve"][0]["success_rate"] + 0.2, dppo["curve"]
+losses = {k: v for k, v in dppo["curve"][-1].items() if k.startswith("loss_")}
+assert losses and all(math.isfinite(v) for v in losses.values()), losses
+steps = env.rollout(2, actor, break_when_any_done=False)  # [16, 2]: the finetuned actor's chunks fit the spec
+assert all(env.action_spec.is_in(steps["action"][:, t]) for t in range(2))
