@@ -53,6 +53,7 @@ from postbc.posterior import PosteriorEnsemble
 from postbc.train import finetune_best_of_n, make_best_of_n, pretrain
 from postbc.transforms import ExecuteChunk
 from postbc.transforms.posterior_noise import IsotropicNoise, PosteriorNoise
+from recipes.common import atomic_write_json
 
 METHODS = ("bc", "sigma_bc", "postbc")
 HALVES = ("dense", "sparse")
@@ -182,9 +183,7 @@ def run_seed(seed: int, args) -> dict:
 def _worker(job):
     seed, args, out = job
     result = run_seed(seed, args)
-    tmp = out / f".seed_{seed:03d}.json.tmp"
-    tmp.write_text(json.dumps(result, indent=1))
-    tmp.replace(out / f"seed_{seed:03d}.json")  # atomic: a killed run leaves no half-written result
+    atomic_write_json(out / f"seed_{seed:03d}.json", result)  # a killed run leaves no half-written result
     return seed, result["seconds"]
 
 
@@ -315,7 +314,7 @@ def parse_args(argv=None):
 def main(argv=None) -> dict:
     args = parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "config.json").write_text(json.dumps({k: str(v) for k, v in vars(args).items()}, indent=1))
+    atomic_write_json(args.out / "config.json", {k: str(v) for k, v in vars(args).items()})
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     todo = [s for s in seeds if not (args.out / f"seed_{s:03d}.json").exists()]
     start = time.perf_counter()
@@ -332,7 +331,7 @@ def main(argv=None) -> dict:
     summary = summarize(results, args.best_of)
     summary["config"] = {k: str(v) for k, v in vars(args).items()}
     summary["wall_seconds_this_call"] = time.perf_counter() - start
-    (args.out / "results.json").write_text(json.dumps(summary, indent=1))
+    atomic_write_json(args.out / "results.json", summary)
     plot(summary, args.best_of, args.out / "coverage.png")
     print(format_summary(summary, args.best_of))
     print(f"results: {args.out / 'results.json'}, plot: {args.out / 'coverage.png'}")
