@@ -1,12 +1,13 @@
 """Crash safety of ``recipes/metaworld_recipe.py``: SIGKILL a tiny run once in each stage, resume, verify the files.
 
-One run (BC, Best-of-N, 320 env steps in rounds of 8 decisions) is killed with SIGKILL at three fixed
+One run (BC, Best-of-N, 160 env steps in rounds of 8 decisions) is killed with SIGKILL at three fixed
 points, each followed by ``resume=true``: while its demos are being collected (the stage's claim file is
 written, its ``DONE`` marker is not), inside pretraining (after the first pretraining checkpoint), and
 inside finetuning (after the first finetuning checkpoint, in the next critic fit). The last resume must
 complete the run: a valid ``results.json`` with the full curve (pretrained + a point at each crossing of
-80 env steps), every stage directory with its ``DONE`` marker, the finetuning checkpoint of the last
-round, and no temporary files left behind. (``make stress`` kills at 20 random points instead.)
+40 env steps), every stage directory with its ``DONE`` marker, the finetuning checkpoint of the last
+round, and no temporary files left behind. (``make stress`` kills 20 times, at seeded delays inside each of the
+six stages in turn.)
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ def _in_progress(stage_dir: Path, marker: str) -> bool:
 def test_sigkill_in_each_stage_then_resume_completes(tmp_path: Path):
     run_dir, cache = tmp_path / "run", tmp_path / "cache"
     args = [sys.executable, "-m", "recipes.metaworld_recipe", *TINY, f"run_dir={run_dir}", f"cache_dir={cache}",
-            "pretrain.method=bc", "finetune.method=best_of_n", "finetune.env_steps=320"]  # fmt: skip
+            "pretrain.method=bc", "finetune.method=best_of_n", "finetune.env_steps=160"]  # fmt: skip
     env = {**os.environ, "RL_LOGGING_LEVEL": "WARNING"}
     ckpt = run_dir / "checkpoints" / "bc_seed0.pt"
     kill_points = {  # stage -> "the run is inside it now"
@@ -66,8 +67,8 @@ def test_sigkill_in_each_stage_then_resume_completes(tmp_path: Path):
     results = json.loads((run_dir / "results.json").read_text())
     curve = results["runs"]["bc"]["0"]["curve"]
     steps = [p["env_steps"] for p in curve]
-    assert steps[0] == 0 and steps == sorted(set(steps)) and steps[-1] >= 320, steps
-    assert [s // 80 for s in steps[1:5]] == [1, 2, 3, 4], steps  # one point per crossing of 80 env steps
+    assert steps[0] == 0 and steps == sorted(set(steps)) and steps[-1] >= 160, steps
+    assert [s // 40 for s in steps[1:5]] == [1, 2, 3, 4], steps  # one point per crossing of 40 env steps
     state = torch.load(ckpt, weights_only=False)  # written at the end of the run
     assert state["driver"]["env_steps"] == steps[-1] and state["pending"] is None
     assert state["finetuner"]["rounds"] > rounds_at_kill
