@@ -43,22 +43,17 @@ def eval_env():  # held-out contexts
 
 
 # 1. A weak pretrained policy: 15% of the demos in the disc, the rest at the opposite point.
-n = 2000
-theta = torch.rand(n) * 2 * math.pi
-obs = torch.stack([theta.cos(), theta.sin()], -1)  # (n, 2)
-target = ContextualBandit(radius=RADIUS).target(obs)  # (n, 2)
-good = (torch.rand(n) < 0.15).unsqueeze(-1)  # (n, 1)
-action = torch.where(good, target + 0.05 * torch.randn(n, 2), -target + 0.05 * torch.randn(n, 2)).clamp(-1, 1)
-demos = TensorDict(observation=obs, action=action.unsqueeze(1), batch_size=[n])  # action [n, H=1, A=2]
+demos = ContextualBandit(radius=RADIUS).weak_demos(2000, good_fraction=0.15, noise=0.05)  # action [n, 2]
+obs, action, n = demos["observation"], demos["action"], demos.shape[0]
 buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(n), batch_size=256)
-buffer.extend(demos)
+buffer.extend(TensorDict(observation=obs, action=action.unsqueeze(1), batch_size=[n]))  # action [n, H=1, A=2]
 policy = DiffusionPolicy(2, 2, horizon=1, width=64, num_blocks=2, num_inference_steps=8)
 pretrain(DiffusionLoss(policy), buffer, steps=800, lr=3e-3, ema=False, progress=False)
 
 # 2. Best-of-N: sample N chunks from the frozen policy, execute the one two IQL Q heads rank highest
 #    (their minimum). The critic (TorchRL's IQLLoss) learns from the collected chunks and from the demos,
 #    labelled by the env's reward: a quarter of every batch (postbc's offline-to-online buffer).
-success = ContextualBandit(radius=RADIUS).is_success(obs, action)  # (n, 1)
+success = demos["success"]  # (n, 1)
 ones = torch.ones(n, 1, dtype=torch.long)
 demo_steps = TensorDict({"observation": obs, "action": action, ("next", "observation"): obs,
                          ("next", "reward"): success.float() - 1, ("next", "done"): ones.bool(),

@@ -10,7 +10,6 @@ pretrained policy's own noise ``w ~ N(0, I)``, then trains and evaluates on held
 import math
 
 import torch
-from tensordict import TensorDict
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
@@ -26,13 +25,7 @@ torch.manual_seed(0)
 RADIUS = 0.25
 
 # 1. A weak policy: 85% of the demos at the mirror image of the rewarding disc, 15% inside it.
-n = 400
-theta = torch.rand(n) * 2 * math.pi
-obs = torch.stack([theta.cos(), theta.sin()], -1)  # (n, 2)
-target = ContextualBandit(radius=RADIUS).target(obs)  # (n, 2)
-centre = torch.where((torch.rand(n) < 0.15).unsqueeze(-1), target, -target)
-action = centre + 0.1 * torch.randn(n, 2)  # (n, 2)
-demos = TensorDict(observation=obs, action=action, episode=torch.arange(n), batch_size=[n])
+demos = ContextualBandit(radius=RADIUS).weak_demos(400, good_fraction=0.15, noise=0.1)  # one step per episode
 policy = DiffusionPolicy(2, 2, horizon=1, width=64, num_blocks=1)
 buffer = demo_buffer(demos, batch_size=128, seed=0)
 pretrain(DiffusionLoss(policy), buffer, steps=800, lr=2e-3, ema=False, progress=False)

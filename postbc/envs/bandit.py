@@ -91,6 +91,33 @@ class ContextualBandit(EnvBase):
     def is_success(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         return (action - self.target(observation)).norm(dim=-1, keepdim=True) <= self.radius
 
+    def weak_demos(self, n: int, *, good_fraction: float = 0.15, noise: float = 0.05,
+                   generator: torch.Generator | None = None) -> TensorDict:  # fmt: skip
+        """``n`` one-step demos of a weak demonstrator, the finetuning tutorials' and ladders' starting point.
+
+        Contexts are uniform on the circle. With probability ``good_fraction`` the demonstrator aims at the
+        rewarding disc's centre, otherwise at its mirror image ``-target`` (a wrong mode); Gaussian noise of
+        std ``noise`` is added and actions are clipped to the box. A policy cloned from these succeeds rarely
+        but keeps the right mode in its support, which is what a finetuner needs. Draws from ``generator``
+        (torch's global generator if None).
+
+        Returns ``observation`` [n, 2], ``action`` [n, 2], ``success`` bool [n, 1] (the action lands in the
+        disc) and ``episode`` [n] (one episode per demo).
+
+        Example:
+            >>> demos = ContextualBandit(radius=0.15).weak_demos(1000, generator=torch.Generator().manual_seed(0))
+            >>> demos["action"].shape, 0.1 < demos["success"].float().mean().item() < 0.2
+            (torch.Size([1000, 2]), True)
+        """
+        theta = torch.rand(n, generator=generator) * 2 * math.pi
+        obs = torch.stack([theta.cos(), theta.sin()], -1)  # (n, 2)
+        target = self.target(obs)  # (n, 2)
+        good = (torch.rand(n, generator=generator) < good_fraction).unsqueeze(-1)  # (n, 1)
+        centre = torch.where(good, target, -target)  # (n, 2)
+        action = (centre + noise * torch.randn(n, 2, generator=generator)).clamp(-1, 1)  # (n, 2)
+        return TensorDict(observation=obs, action=action, success=self.is_success(obs, action),
+                          episode=torch.arange(n), batch_size=[n])  # fmt: skip
+
     def _next_config(self) -> int:
         if self.configs is None:
             return int(torch.randint(2**31 - 1, (), generator=self._rng).item())
