@@ -1,14 +1,18 @@
-"""kill -9 a tiny recipe run at seeded points across its stages, resume after each kill, check the end.
+"""kill -9 a tiny recipe run inside each of its stages in turn, resume after each kill, check the end.
 
 The run (``recipes/metaworld_recipe.py`` on the test suite's tiny config: BC and PostBC, Best-of-N
-finetuning) is first timed unkilled (T seconds). Then it is started, killed with SIGKILL after a
-delay drawn uniformly in [0.5, T] s from a seeded generator, and restarted with ``resume=true``,
-``--kills`` times; a run that finishes before its kill is followed by a fresh run directory and a
-fresh stage cache, so the kills keep landing in every stage. Each kill is logged with its delay and
-the stage the run had reached (from the files on disk: demos, ensemble, pretrain weights,
-finetuning checkpoint). A last ``resume=true`` must then
-complete: ``results.json`` valid with a curve per method, no temporary file of a dead writer left,
-every stage directory with its ``DONE`` marker. Results: ``benchmarks/results/kill_resume_stress.json``.
+finetuning) has six stages in order: demos, BC pretraining, BC finetuning, the PostBC ensemble, PostBC
+pretraining, PostBC finetuning. An unkilled run is first timed, stage by stage. Kill ``i`` targets stage
+``i mod 6``: the run is started (``resume=true`` after the first start), watched until it is inside that
+stage, then killed with SIGKILL after a delay drawn uniformly in [0, 0.9 x that stage's duration] from
+a seeded generator. "Inside" is read from the files the killed process itself wrote: for the cached
+stages its claim file (``CLAIM`` with its pid, no ``DONE`` yet), so every such kill lands while the
+claim is held; for finetuning a checkpoint it wrote. When the next target lies behind the run (after
+a PostBC finetuning kill), the run is resumed to completion and checked, and a fresh run directory
+with a fresh stage cache takes over. Each kill is logged with its target, delay and the stage found
+on disk at the kill. Every run must complete with ``results.json`` valid (a curve per method), no
+temporary file of a dead writer left, every stage directory with its ``DONE`` marker. Results:
+``benchmarks/results/kill_resume_stress.json``.
 
 Run (``make stress``; not part of ``make test``)::
 
@@ -39,35 +43,107 @@ TEMPORARY = re.compile(r"^\..+\.pid\d+\.")
 
 
 METHODS = ("bc", "postbc")  # the run's pretraining methods, in the order the recipe runs them
+STAGES = ("demos", "bc: pretraining", "bc: finetuning", "postbc: ensemble", "postbc: pretraining",
+          "postbc: finetuning")  # fmt: skip
+CACHED = {"demos": "demos", "postbc: ensemble": "ensemble", "bc: pretraining": "pretrain",
+          "postbc: pretraining": "pretrain"}  # fmt: skip
+POLL_S = 0.01
 
 
 def stage_reached(run_dir: Path, cache: Path) -> str:
-    """The stage the kill interrupted, from the files on disk: "<method>: <stage>" ("+ claim" while a cache
+    """The stage a run has reached, from the files on disk: "demos" or "<method>: <stage>" ("+ claim" while a cache
     stage's builder held its claim file without having written ``DONE``)."""
     done = {s.name: sum((d / "DONE").exists() for d in s.iterdir()) for s in cache.iterdir()} if cache.exists() else {}
     claimed = cache.exists() and any((d / "CLAIM").exists() and not (d / "DONE").exists()
                                      for s in cache.iterdir() for d in s.iterdir())  # fmt: skip
-    results = run_dir / "results.json"
-    finished = json.loads(results.read_text())["runs"] if results.exists() else {}
-    pending = [m for m in METHODS if not finished.get(m)]  # the file lists every method from the first write on
+    finished = finished_methods(run_dir)
+    pending = [m for m in METHODS if m not in finished]
     if not pending:
         return "all results written"
     method = pending[0]
-    if (run_dir / "checkpoints" / f"{method}_seed0.pt").exists():
-        stage = "finetuning"
-    elif not done.get("demos"):
+    if not done.get("demos"):
         stage = "demos"
     elif method == "postbc" and not done.get("ensemble"):
         stage = "ensemble"
     elif done.get("pretrain", 0) < METHODS.index(method) + 1:  # one pretrain stage per method so far
         stage = "pretraining"
+    elif (run_dir / "checkpoints" / f"{method}_seed0.pt").exists():
+        stage = "finetuning"
     else:
         stage = "finetuning (before its first checkpoint)"
-    return f"{method}: {stage}{' + claim' if claimed else ''}"
+    label = stage if stage == "demos" else f"{method}: {stage}"  # the demos serve every method
+    return f"{label}{' + claim' if claimed else ''}"
+
+
+def finished_methods(run_dir: Path) -> set[str]:
+    """Methods with a row in ``results.json`` (the file lists every method from its first write on)."""
+    results = run_dir / "results.json"
+    return {m for m, r in json.loads(results.read_text())["runs"].items() if r} if results.exists() else set()
+
+
+def normalized(label: str) -> str:
+    """A :func:`stage_reached` label as one of STAGES (or "all results written")."""
+    return label.replace(" + claim", "").replace(" (before its first checkpoint)", "")
+
+
+def position(run_dir: Path, cache: Path) -> int:
+    """Index in STAGES of the stage the run is at (len(STAGES) once every result is written)."""
+    label = normalized(stage_reached(run_dir, cache))
+    return len(STAGES) if label == "all results written" else STAGES.index(label)
+
+
+def inside(stage: str, pid: int, started: float, run_dir: Path, cache: Path) -> bool:
+    """Process ``pid`` (started at ``started``) is inside ``stage``, by the files it wrote itself."""
+    if stage in CACHED:
+        root = cache / CACHED[stage]
+        for d in root.iterdir() if root.exists() else ():
+            try:
+                claim = json.loads((d / "CLAIM").read_text() or "{}")
+            except (OSError, json.JSONDecodeError):  # not written yet, or mid-write
+                continue
+            if claim.get("pid") == pid and not (d / "DONE").exists():
+                return position(run_dir, cache) == STAGES.index(stage)
+        return False
+    method = stage.split(":")[0]
+    ckpt = run_dir / "checkpoints" / f"{method}_seed0.pt"
+    try:
+        fresh = ckpt.stat().st_mtime >= started
+    except OSError:
+        return False
+    return fresh and method not in finished_methods(run_dir)
+
+
+def time_stages(command: list[str], env: dict, run_dir: Path) -> tuple[float, dict[str, float]]:
+    """Wall time of an unkilled run and the seconds it spent inside each stage."""
+    cache = Path(f"{run_dir}_cache")
+    seen: dict[str, list[float]] = {}
+    t0 = time.time()
+    proc = subprocess.Popen(command, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    while proc.poll() is None:
+        now = time.time()
+        for stage in STAGES:
+            if inside(stage, proc.pid, t0, run_dir, cache):
+                seen.setdefault(stage, [now, now])[1] = now
+        time.sleep(POLL_S)
+    if proc.returncode != 0:
+        raise SystemExit(f"the unkilled run exited {proc.returncode}: {command}")
+    missing = [s for s in STAGES if s not in seen]
+    if missing:
+        raise SystemExit(f"the unkilled run was never seen inside {missing}")
+    return time.time() - t0, {s: b - a for s, (a, b) in seen.items()}
 
 
 def leftovers(root: Path) -> list[str]:
     return sorted(str(p.relative_to(root)) for p in root.rglob("*") if TEMPORARY.match(p.name))
+
+
+def check_complete(run_dir: Path) -> dict[str, int]:
+    """A finished run: a curve of >= 2 points per method in ``results.json``; returns the points per method."""
+    results = json.loads((run_dir / "results.json").read_text())
+    curves = {m: len(r["0"]["curve"]) for m, r in results["runs"].items()}
+    if sorted(curves) != sorted(METHODS) or min(curves.values()) < 2:
+        raise SystemExit(f"{run_dir}: incomplete results {curves}")
+    return curves
 
 
 def main(argv=None) -> None:
@@ -77,7 +153,7 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     rng = random.Random(args.seed)
     env = {**os.environ, "RL_LOGGING_LEVEL": "WARNING", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    log, runs = [], 0
+    log, completed = [], []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
 
@@ -86,44 +162,64 @@ def main(argv=None) -> None:
                     f"cache_dir={run_dir}_cache", f"pretrain.method=[{','.join(METHODS)}]", "finetune.method=best_of_n",
                     "finetune.env_steps=160", *(["resume=true"] if resume else [])]  # fmt: skip
 
-        t0 = time.perf_counter()
-        subprocess.run(command(tmp / "timing", False), cwd=ROOT, env=env, check=True, capture_output=True)
-        max_delay = time.perf_counter() - t0
-        print(f"an unkilled run takes {max_delay:.1f} s", flush=True)
-        run_dir, resume = tmp / f"run{runs}", False
+        def finish(run_dir: Path, resume: bool) -> None:
+            done = subprocess.run(command(run_dir, resume), cwd=ROOT, env=env, capture_output=True, text=True)
+            if done.returncode != 0:
+                raise SystemExit(f"{run_dir}: the resume to completion failed:\n{done.stderr[-3000:]}")
+            completed.append({"run": run_dir.name, "curve_points": check_complete(run_dir)})
+
+        total_s, durations = time_stages(command(tmp / "timing", False), env, tmp / "timing")
+        print(f"an unkilled run takes {total_s:.1f} s; inside each stage: "
+              + ", ".join(f"{s} {d:.1f} s" for s, d in durations.items()), flush=True)  # fmt: skip
+        runs, run_dir, resume = 0, tmp / "run0", False
         while len(log) < args.kills:
+            target = STAGES[len(log) % len(STAGES)]
             cache = Path(f"{run_dir}_cache")
-            delay = rng.uniform(0.5, max_delay)
+            if position(run_dir, cache) > STAGES.index(target):  # the run is past the target: finish it, start anew
+                finish(run_dir, resume)
+                runs += 1
+                run_dir, resume = tmp / f"run{runs}", False
+                continue
+            delay = rng.uniform(0.0, 0.9 * durations[target])
+            started = time.time()
             proc = subprocess.Popen(command(run_dir, resume), cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
                                     stderr=subprocess.DEVNULL)  # fmt: skip
+            while proc.poll() is None and not inside(target, proc.pid, started, run_dir, cache):
+                if time.time() - started > 600:
+                    proc.kill()
+                    raise SystemExit(f"run {runs} did not reach {target} within 600 s: {command(run_dir, resume)}")
+                time.sleep(POLL_S)
+            entered = time.time()
             try:
                 proc.wait(timeout=delay)
             except subprocess.TimeoutExpired:
                 proc.send_signal(signal.SIGKILL)
                 proc.wait()
-                log.append({"kill": len(log), "run": runs, "delay_s": round(delay, 2),
+                log.append({"kill": len(log), "run": runs, "target": target, "delay_s": round(delay, 2),
+                            "entered_after_s": round(entered - started, 2),
                             "stage": stage_reached(run_dir, cache)})  # fmt: skip
-                print(f"kill {len(log):2d}: run {runs}, after {delay:5.2f} s, {log[-1]['stage']}", flush=True)
+                print(f"kill {len(log):2d}: run {runs}, target {target}, {delay:5.2f} s after entering it, "
+                      f"on disk: {log[-1]['stage']}", flush=True)  # fmt: skip
                 resume = True
                 continue
             if proc.returncode != 0:
-                raise SystemExit(f"run {runs} exited {proc.returncode} after a resume: {command(run_dir, resume)}")
-            runs += 1  # finished before its kill: a fresh run directory (the cache stays)
+                raise SystemExit(f"run {runs} exited {proc.returncode}: {command(run_dir, resume)}")
+            completed.append({"run": run_dir.name, "curve_points": check_complete(run_dir)})  # ended before its kill
+            runs += 1
             run_dir, resume = tmp / f"run{runs}", False
-        final = subprocess.run(command(run_dir, resume), cwd=ROOT, env=env, capture_output=True, text=True)
-        if final.returncode != 0:
-            raise SystemExit(f"the final resume failed:\n{final.stderr[-3000:]}")
-        cache = Path(f"{run_dir}_cache")
-        results = json.loads((run_dir / "results.json").read_text())
-        curves = {m: len(r["0"]["curve"]) for m, r in results["runs"].items()}
+        finish(run_dir, resume)
         stray = leftovers(tmp)
         unfinished = [str(d.relative_to(tmp)) for c in tmp.glob("*_cache") for st in c.iterdir()
                       for d in st.iterdir() if not (d / "DONE").exists()]  # fmt: skip
-        passed = not stray and not unfinished and all(n >= 2 for n in curves.values())
-        out = {"kills": log, "completed_runs": runs + 1, "curve_points": curves, "stray_temporaries": stray,
-               "stage_dirs_without_done": unfinished, "seed": args.seed, "unkilled_run_s": round(max_delay, 1),
-               "passed": passed, "finished": time.ctime()}  # fmt: skip
-    print(json.dumps({k: v for k, v in out.items() if k != "kills"}, indent=1))
+        targets = {s: sum(k["target"] == s for k in log) for s in STAGES}
+        landed = {s: sum(normalized(k["stage"]) == s for k in log) for s in (*STAGES, "all results written")}
+        out = {"kills": log, "kills_per_target": targets, "kills_landed_per_stage": landed,
+               "kills_with_claim_held": sum(k["stage"].endswith("+ claim") for k in log),
+               "completed_runs": completed, "stray_temporaries": stray, "stage_dirs_without_done": unfinished,
+               "seed": args.seed, "unkilled_run_s": round(total_s, 1),
+               "stage_seconds": {s: round(d, 2) for s, d in durations.items()},
+               "passed": not stray and not unfinished, "finished": time.ctime()}  # fmt: skip
+    print(json.dumps({k: v for k, v in out.items() if k not in ("kills", "completed_runs")}, indent=1))
     atomic_write_json(OUT, out)
     if not out["passed"]:
         raise SystemExit("kill/resume stress failed (see the JSON)")
