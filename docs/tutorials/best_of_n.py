@@ -64,7 +64,7 @@ v = ValueOperator(MLP(in_features=2, out_features=1, num_cells=[64, 64]), in_key
 bon_actor, iql = make_best_of_n(policy, q, v, num_samples=16, action_steps=1)
 collector = Collector(train_env(), bon_actor, frames_per_batch=128, total_frames=-1,
                       auto_register_policy_transforms=False)  # fmt: skip
-bon = finetune_best_of_n(bon_actor, iql, collector, replay, total_steps=256, utd_ratio=1.0, lr=1e-3, gamma=0.9,
+bon = finetune_best_of_n(bon_actor, iql, collector, replay, total_steps=256, utd_ratio=0.5, lr=1e-3, gamma=0.9,
                          eval_env=eval_env(), eval_episodes=50, progress=False)  # fmt: skip
 print("Best-of-16  ", " -> ".join(f"{p['success_rate']:.2f} @ {p['env_steps']}" for p in bon["curve"]))
 
