@@ -105,9 +105,13 @@ class ContextualBandit(EnvBase):
         disc) and ``episode`` [n] (one episode per demo).
 
         Example:
-            >>> demos = ContextualBandit(radius=0.15).weak_demos(1000, generator=torch.Generator().manual_seed(0))
+            >>> bandit = ContextualBandit(radius=0.15)
+            >>> demos = bandit.weak_demos(1000, generator=torch.Generator().manual_seed(0))
             >>> demos["action"].shape, 0.1 < demos["success"].float().mean().item() < 0.2
             (torch.Size([1000, 2]), True)
+            >>> wrong = ~demos["success"].squeeze(-1)  # the rest sits at the mirrored point, not anywhere
+            >>> (demos["action"][wrong] + bandit.target(demos["observation"][wrong])).norm(dim=-1).median() < 0.1
+            tensor(True)
         """
         theta = torch.rand(n, generator=generator) * 2 * math.pi
         obs = torch.stack([theta.cos(), theta.sin()], -1)  # (n, 2)
