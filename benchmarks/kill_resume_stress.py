@@ -50,29 +50,28 @@ CACHED = {"demos": "demos", "postbc: ensemble": "ensemble", "bc: pretraining": "
 POLL_S = 0.01
 
 
-def stage_reached(run_dir: Path, cache: Path) -> str:
-    """The stage a run has reached, from the files on disk: "demos" or "<method>: <stage>" ("+ claim" while a cache
-    stage's builder held its claim file without having written ``DONE``)."""
+def stage_reached(run_dir: Path, cache: Path) -> tuple[str, str]:
+    """``(stage, label)``: the stage a run has reached from the files on disk, one of STAGES or "all results
+    written", and the log's label for it, which adds " (before its first checkpoint)" to a finetuning stage whose
+    checkpoint does not exist yet and " + claim" while a cache stage's builder holds its claim without ``DONE``."""
     done = {s.name: sum((d / "DONE").exists() for d in s.iterdir()) for s in cache.iterdir()} if cache.exists() else {}
     claimed = cache.exists() and any((d / "CLAIM").exists() and not (d / "DONE").exists()
                                      for s in cache.iterdir() for d in s.iterdir())  # fmt: skip
-    finished = finished_methods(run_dir)
-    pending = [m for m in METHODS if m not in finished]
+    pending = [m for m in METHODS if m not in finished_methods(run_dir)]
     if not pending:
-        return "all results written"
-    method = pending[0]
+        return "all results written", "all results written"
+    method, note = pending[0], ""
     if not done.get("demos"):
-        stage = "demos"
+        stage = "demos"  # the demos serve every method
     elif method == "postbc" and not done.get("ensemble"):
-        stage = "ensemble"
+        stage = f"{method}: ensemble"
     elif done.get("pretrain", 0) < METHODS.index(method) + 1:  # one pretrain stage per method so far
-        stage = "pretraining"
-    elif (run_dir / "checkpoints" / f"{method}_seed0.pt").exists():
-        stage = "finetuning"
+        stage = f"{method}: pretraining"
     else:
-        stage = "finetuning (before its first checkpoint)"
-    label = stage if stage == "demos" else f"{method}: {stage}"  # the demos serve every method
-    return f"{label}{' + claim' if claimed else ''}"
+        stage = f"{method}: finetuning"
+        if not (run_dir / "checkpoints" / f"{method}_seed0.pt").exists():
+            note = " (before its first checkpoint)"
+    return stage, f"{stage}{note}{' + claim' if claimed else ''}"
 
 
 def finished_methods(run_dir: Path) -> set[str]:
@@ -81,15 +80,10 @@ def finished_methods(run_dir: Path) -> set[str]:
     return {m for m, r in json.loads(results.read_text())["runs"].items() if r} if results.exists() else set()
 
 
-def normalized(label: str) -> str:
-    """A :func:`stage_reached` label as one of STAGES (or "all results written")."""
-    return label.replace(" + claim", "").replace(" (before its first checkpoint)", "")
-
-
 def position(run_dir: Path, cache: Path) -> int:
     """Index in STAGES of the stage the run is at (len(STAGES) once every result is written)."""
-    label = normalized(stage_reached(run_dir, cache))
-    return len(STAGES) if label == "all results written" else STAGES.index(label)
+    stage, _ = stage_reached(run_dir, cache)
+    return STAGES.index(stage) if stage in STAGES else len(STAGES)
 
 
 def inside(stage: str, pid: int, started: float, run_dir: Path, cache: Path) -> bool:
@@ -154,6 +148,7 @@ def main(argv=None) -> None:
     rng = random.Random(args.seed)
     env = {**os.environ, "RL_LOGGING_LEVEL": "WARNING", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     log, completed = [], []
+    landed = dict.fromkeys((*STAGES, "all results written"), 0)  # kills per stage found on disk
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
 
@@ -195,9 +190,10 @@ def main(argv=None) -> None:
             except subprocess.TimeoutExpired:
                 proc.send_signal(signal.SIGKILL)
                 proc.wait()
+                stage, label = stage_reached(run_dir, cache)
+                landed[stage] += 1
                 log.append({"kill": len(log), "run": runs, "target": target, "delay_s": round(delay, 2),
-                            "entered_after_s": round(entered - started, 2),
-                            "stage": stage_reached(run_dir, cache)})  # fmt: skip
+                            "entered_after_s": round(entered - started, 2), "stage": label})  # fmt: skip
                 print(f"kill {len(log):2d}: run {runs}, target {target}, {delay:5.2f} s after entering it, "
                       f"on disk: {log[-1]['stage']}", flush=True)  # fmt: skip
                 resume = True
@@ -212,7 +208,6 @@ def main(argv=None) -> None:
         unfinished = [str(d.relative_to(tmp)) for c in tmp.glob("*_cache") for st in c.iterdir()
                       for d in st.iterdir() if not (d / "DONE").exists()]  # fmt: skip
         targets = {s: sum(k["target"] == s for k in log) for s in STAGES}
-        landed = {s: sum(normalized(k["stage"]) == s for k in log) for s in (*STAGES, "all results written")}
         out = {"kills": log, "kills_per_target": targets, "kills_landed_per_stage": landed,
                "kills_with_claim_held": sum(k["stage"].endswith("+ claim") for k in log),
                "completed_runs": completed, "stray_temporaries": stray, "stage_dirs_without_done": unfinished,
