@@ -30,6 +30,7 @@ Run::
 from __future__ import annotations
 
 import functools
+import hashlib
 import logging
 import os
 from pathlib import Path
@@ -55,7 +56,9 @@ from postbc.data import (
     load_demos,
     offline_to_online_buffer,
     save_demos,
+    select_episodes,
 )
+from postbc.data.formats import read_demos
 from postbc.envs import make_env, make_expert
 from postbc.evaluate import evaluate
 from postbc.losses.diffusion import DiffusionLoss
@@ -193,7 +196,12 @@ def demo_inputs(cfg, seed: int) -> dict:
 
 
 def demo_stage(cfg, seed: int, cache: StageCache):
-    """Successful noisy-expert demos on the "demo" pool; ``seed`` shuffles which configurations are drawn."""
+    """Successful noisy-expert demos on the "demo" pool; ``seed`` shuffles which configurations are drawn.
+
+    With ``demos.source`` the demos come from that file instead (:func:`file_demo_stage`).
+    """
+    if cfg.demos.source is not None:
+        return file_demo_stage(cfg, seed, cache)
 
     def build():
         env = make_base_env(cfg, "demo", seed, reward=False)
@@ -206,6 +214,69 @@ def demo_stage(cfg, seed: int, cache: StageCache):
 
     demos, _ = cache.get("demos", demo_inputs(cfg, seed), build, save, lambda d: load_demos(d / "demos"))
     return demos
+
+
+def file_demo_inputs(cfg, seed: int) -> dict:
+    d = cfg.demos
+    return {"source": str(Path(d.source).resolve()), "fingerprint": source_fingerprint(d.source),
+            "format": d.format, "observation_keys": None if d.observation_keys is None else list(d.observation_keys),
+            "filter_key": d.filter_key, "num": int(d.num), "only_success": bool(d.only_success),
+            "task": cfg.env.task, "seed": int(seed)}  # fmt: skip
+
+
+def file_demo_stage(cfg, seed: int, cache: StageCache):
+    """``demos.num`` episodes of the user's file ``demos.source``, drawn without replacement by ``seed``.
+
+    With ``demos.only_success`` and a success record in the file, only successful episodes are drawn.
+    The file's observation and action sizes must match ``env.task``'s, which finetunes and evaluates.
+    """
+    d = cfg.demos
+
+    def build():
+        options = {k: v for k, v in (("observation_keys", d.observation_keys), ("filter_key", d.filter_key))
+                   if v is not None}  # fmt: skip
+        demos = read_demos(d.source, format=d.format, **({k: list(v) if k == "observation_keys" else v
+                                                           for k, v in options.items()}))  # fmt: skip
+        check_demo_sizes(cfg, demos, d.source)
+        episodes = torch.unique(demos[keys.EPISODE])
+        if d.only_success and (keys.NEXT, keys.SUCCESS) in demos.keys(True):
+            solved = torch.zeros(int(episodes.max()) + 1, dtype=torch.bool).index_put_(
+                (demos[keys.EPISODE],), demos[keys.NEXT, keys.SUCCESS].reshape(-1), accumulate=True)
+            episodes = solved.nonzero().reshape(-1)
+        if len(episodes) < int(d.num):
+            raise ValueError(f"demos.source {d.source}: {len(episodes)} {'successful ' if d.only_success else ''}"
+                             f"episodes, demos.num={int(d.num)} asked")  # fmt: skip
+        order = torch.randperm(len(episodes), generator=torch.Generator().manual_seed(int(seed)))[: int(d.num)]
+        return select_episodes(demos, episodes[order].tolist())
+
+    def save(demos, path: Path):
+        save_demos(demos, path / "demos", metadata=file_demo_inputs(cfg, seed), overwrite=True)
+
+    demos, _ = cache.get("demos", file_demo_inputs(cfg, seed), build, save, lambda p: load_demos(p / "demos"))
+    return demos
+
+
+def source_fingerprint(source) -> str:
+    """A hash of a demo file's (or every file of a demo folder's) bytes, so that an edited file is read again."""
+    path = Path(source)
+    if not path.exists():
+        raise FileNotFoundError(f"demos.source: {path} does not exist")
+    digest = hashlib.blake2b(digest_size=16)
+    for file in sorted(p for p in ([path] if path.is_file() else path.rglob("*")) if p.is_file()):
+        digest.update(str(file.relative_to(path if path.is_dir() else path.parent)).encode())
+        digest.update(file.read_bytes())
+    return digest.hexdigest()
+
+
+def check_demo_sizes(cfg, demos, source) -> None:
+    """The demos' observation and action sizes against ``env.task``'s (the env that evaluates)."""
+    env = make_env(task_name(cfg), seed=0, configs="demo")
+    want = {"observation": int(env.observation_spec[keys.OBSERVATION].shape[-1]),
+            "action": int(env.action_spec.shape[-1])}  # fmt: skip
+    have = {"observation": int(demos[keys.OBSERVATION].shape[-1]), "action": int(demos[keys.ACTION].shape[-1])}
+    if want != have:
+        raise ValueError(f"demos.source {source}: sizes {have}, but env.task {task_name(cfg)} has {want}; "
+                         "pick demos.observation_keys so that the observation matches the env's")  # fmt: skip
 
 
 @functools.cache

@@ -23,7 +23,7 @@ Example:
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Optional
 
 from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
@@ -42,6 +42,10 @@ class DemosConfig:
     num: int = MISSING
     noise_std: float = MISSING
     only_success: bool = MISSING
+    source: Optional[str] = None  # noqa: UP045 (OmegaConf reads typing.Optional, not `X | None`)
+    format: str = "auto"
+    observation_keys: Optional[list[str]] = None  # noqa: UP045
+    filter_key: Optional[str] = None  # noqa: UP045
 
 
 @dataclass

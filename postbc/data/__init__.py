@@ -18,6 +18,7 @@ from postbc.data.demos import (
     load_demos,
     read_header,
     save_demos,
+    select_episodes,
 )
 from postbc.data.normalizer import Normalizer
 
@@ -39,5 +40,6 @@ __all__ = [
     "offline_to_online_buffer",
     "read_header",
     "save_demos",
+    "select_episodes",
     "unflatten_chunk",
 ]

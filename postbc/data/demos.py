@@ -133,6 +133,33 @@ def collect_demos(
     return torch.cat(episodes, 0)
 
 
+def select_episodes(demos: TensorDictBase, episodes) -> TensorDict:
+    """The rows of the given episodes, in the order given, renumbered ``0..k-1`` (a demo subset for one seed).
+
+    >>> demos = TensorDict(episode=torch.tensor([0, 0, 1, 2, 2, 2]), batch_size=[6])
+    >>> select_episodes(demos, [2, 0])["episode"].tolist()
+    [0, 0, 0, 1, 1]
+    >>> select_episodes(demos, [3])
+    Traceback (most recent call last):
+    ...
+    ValueError: select_episodes: episode 3 is not in the demos (episodes 0..2)
+    """
+    episode = demos.get(keys.EPISODE).reshape(-1)
+    known = torch.unique(episode)
+    parts = []
+    for new, old in enumerate(int(e) for e in episodes):
+        rows = (episode == old).nonzero().reshape(-1)
+        if rows.numel() == 0:
+            raise ValueError(f"select_episodes: episode {old} is not in the demos (episodes "
+                             f"{int(known.min())}..{int(known.max())})")  # fmt: skip
+        part = demos[rows].clone()
+        part.set(keys.EPISODE, torch.full_like(part.get(keys.EPISODE), new))
+        parts.append(part)
+    if not parts:
+        raise ValueError("select_episodes: no episodes selected")
+    return torch.cat(parts, 0)
+
+
 def _episode_success(rollout: TensorDictBase) -> bool:
     key = (keys.NEXT, keys.SUCCESS)
     return key in rollout.keys(include_nested=True) and bool(rollout.get(key).any())

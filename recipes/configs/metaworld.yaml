@@ -18,6 +18,10 @@ demos:
   num: 5                             # successful expert demonstrations (from the "demo" config pool)
   noise_std: 0.1                     # std of the Gaussian noise added to the scripted expert's actions
   only_success: true                 # keep successful episodes only
+  source: null                       # a demo file or folder to learn from instead of the scripted expert (robomimic .hdf5, LeRobot or Minari folder, postbc demo folder); env.task is then the env that finetunes and evaluates, and each seed draws demos.num of its episodes
+  format: auto                       # auto (from what the source is) | robomimic | lerobot | minari | postbc
+  observation_keys: null             # the file's observation keys concatenated into "observation", in order (null: the reader's default)
+  filter_key: null                   # robomimic: read only the demos of mask/<filter_key> (e.g. train, or MH's better / okay / worse)
 
 policy:
   family: diffusion                  # diffusion (DDIM, epsilon prediction) or flow (rectified flow, Euler)
