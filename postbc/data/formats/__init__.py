@@ -38,6 +38,7 @@ from tensordict import TensorDict
 
 from postbc.data.demos import DemoFileError, load_demos
 from postbc.data.formats._episodes import demos_to_episodes, episodes_to_demos
+from postbc.data.formats.lerobot import read_lerobot, write_lerobot
 from postbc.data.formats.robomimic import (
     read_robomimic,
     robomimic_env_args,
@@ -105,7 +106,7 @@ def read_demos(source: str | os.PathLike, *, format: str = "auto", **options) ->
             raise ValueError(f"postbc demo folders take no reader options, got {sorted(options)}")
         return load_demos(source)
     if format == "lerobot":
-        return importlib.import_module("postbc.data.formats.lerobot").read_lerobot(source, **options)
+        return read_lerobot(source, **options)
     dataset_id, root = _minari_location(Path(source))
     return importlib.import_module("postbc.data.formats.minari").read_minari(dataset_id, root=root, **options)
 
@@ -116,8 +117,10 @@ __all__ = [
     "detect_format",
     "episodes_to_demos",
     "read_demos",
+    "read_lerobot",
     "read_robomimic",
     "robomimic_env_args",
     "robomimic_observation_keys",
+    "write_lerobot",
     "write_robomimic",
 ]
