@@ -29,7 +29,6 @@ Example:
 
 from __future__ import annotations
 
-import importlib
 import json
 import os
 from pathlib import Path
@@ -39,6 +38,7 @@ from tensordict import TensorDict
 from postbc.data.demos import DemoFileError, load_demos
 from postbc.data.formats._episodes import demos_to_episodes, episodes_to_demos
 from postbc.data.formats.lerobot import read_lerobot, write_lerobot
+from postbc.data.formats.minari import read_minari, write_minari
 from postbc.data.formats.robomimic import (
     read_robomimic,
     robomimic_env_args,
@@ -108,7 +108,7 @@ def read_demos(source: str | os.PathLike, *, format: str = "auto", **options) ->
     if format == "lerobot":
         return read_lerobot(source, **options)
     dataset_id, root = _minari_location(Path(source))
-    return importlib.import_module("postbc.data.formats.minari").read_minari(dataset_id, root=root, **options)
+    return read_minari(dataset_id, root=root, **options)
 
 
 __all__ = [
@@ -118,9 +118,11 @@ __all__ = [
     "episodes_to_demos",
     "read_demos",
     "read_lerobot",
+    "read_minari",
     "read_robomimic",
     "robomimic_env_args",
     "robomimic_observation_keys",
     "write_lerobot",
+    "write_minari",
     "write_robomimic",
 ]

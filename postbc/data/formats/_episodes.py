@@ -168,6 +168,8 @@ def demos_to_episodes(demos: TensorDictBase) -> list[dict[str, np.ndarray]]:
     missing = [k for k in need if k not in demos.keys(include_nested=True)]
     if missing:
         raise ValueError(f"demos lack {missing}")
+    if demos.shape[0] == 0:
+        raise ValueError("demos have no rows")
     episode = demos.get(keys.EPISODE).reshape(-1)
     starts = torch.cat([torch.tensor([True]), episode[1:] != episode[:-1]]).nonzero().reshape(-1)
     if torch.unique(episode).numel() != starts.numel():
