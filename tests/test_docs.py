@@ -23,6 +23,7 @@ ROOT = Path(__file__).resolve().parent.parent
 TUTORIALS = sorted((ROOT / "docs" / "tutorials").glob("*.py"))
 EXPECTED_OUTPUT = {  # a line each tutorial prints when it reaches its end
     "own_data.py": "rollout (2, 50)",
+    "file_formats.py": "PostBC from reach.hdf5",
     "policies.py": "tokens",
     "dppo.py": "DPPO",
     "best_of_n.py": "Best-of-16",
