@@ -91,7 +91,8 @@ MW_EPISODE_LIMIT = 500
 
 
 def task_name(cfg) -> str:
-    return f"metaworld/{cfg.env.task}"
+    """The env of ``env.task``: a Meta-World task name ("push-v3") or any full env name ("robosuite/lift")."""
+    return cfg.env.task if "/" in cfg.env.task else f"metaworld/{cfg.env.task}"
 
 
 def as_list(x) -> list:

@@ -1,6 +1,7 @@
 """Benchmark envs as torchrl envs, their initial-configuration pools and scripted experts.
 
-* :func:`make_env` builds "toy/fork" or "metaworld/<task>-v3" (all 50 tasks) as a torchrl env with
+* :func:`make_env` builds "toy/fork", "metaworld/<task>-v3" (all 50 tasks) or "robosuite/lift" / "robosuite/can"
+  (robomimic's Lift and Can; ``pip install 'postbc[robosuite]'``) as a torchrl env with
   float32 "observation", ("next", "success") bool [1], "config_id" int64 [1], "step_count" and "is_init".
 * :func:`config_pool` gives disjoint "demo" / "finetune" / "eval" pools of config ids; an id fixes the
   episode's initial configuration (see :mod:`postbc.envs.configs`).
@@ -21,7 +22,14 @@ from torchrl.envs import EnvBase
 
 from postbc.envs.configs import SPLITS, ConfigSchedule, config_pool, split_of, split_range
 from postbc.envs.experts import ForkExpert, MetaWorldExpert, make_expert
-from postbc.envs.registry import ENV_NAMES, METAWORLD_PREFIX, METAWORLD_TASKS, TOY_FORK, available_envs
+from postbc.envs.registry import (
+    ENV_NAMES,
+    METAWORLD_PREFIX,
+    METAWORLD_TASKS,
+    ROBOSUITE_PREFIX,
+    TOY_FORK,
+    available_envs,
+)
 from postbc.envs.registry import check_env_name as _check
 
 __all__ = [
@@ -51,7 +59,7 @@ def make_env(
     """Build benchmark env ``name`` as a torchrl env.
 
     Args:
-        name: one of :data:`ENV_NAMES` ("toy/fork", "metaworld/push-v3", ...).
+        name: one of :data:`ENV_NAMES` ("toy/fork", "metaworld/push-v3", "robosuite/lift", ...).
         seed: seeds the simulator and the (shuffled, cycling) order in which ``configs`` is visited.
         configs: initial configurations: ``None`` (a fresh id per reset, outside the named splits), a
             split name ("demo", "finetune", "eval"; the first ``pool_size=100`` ids of it) or a list of ids.
@@ -59,6 +67,9 @@ def make_env(
             ``AutoTerminateOnSuccessWrapper``; toy/fork's goal disc).
         **kwargs: ``pool_size``; for toy/fork ``max_steps``; for Meta-World, kwargs of
             ``gym.make("Meta-World/MT1", ...)``.
+
+    robosuite's tasks hold 19 (Lift) / 23 (Can) observation numbers, 7 actions, and truncate at 200 / 400
+    steps (see :mod:`postbc.envs.robosuite`).
 
     Keys: "observation" float32 [D], "action" [A] (Bounded ``[-1, 1]``), ("next", "reward"|"done"|
     "terminated"|"truncated"), ("next", "success") bool [1] from the simulator, "config_id" int64 [1],
@@ -73,6 +84,11 @@ def make_env(
         from postbc.envs.fork import make_fork_env
 
         return make_fork_env(seed=seed, configs=configs, terminate_on_success=terminate_on_success, **kwargs)
+    if name.startswith(ROBOSUITE_PREFIX):
+        from postbc.envs.robosuite import make_robosuite_env
+
+        return make_robosuite_env(name[len(ROBOSUITE_PREFIX) :], seed=seed, configs=configs,
+                                  terminate_on_success=terminate_on_success, **kwargs)  # fmt: skip
     from postbc.envs.metaworld import make_metaworld_env
 
     return make_metaworld_env(

@@ -20,7 +20,14 @@ from tensordict.nn import TensorDictModuleBase
 
 from postbc import keys
 from postbc.envs import fork
-from postbc.envs.registry import METAWORLD_PREFIX, METAWORLD_TASKS, TOY_FORK, check_env_name
+from postbc.envs.registry import (
+    METAWORLD_PREFIX,
+    METAWORLD_TASKS,
+    ROBOSUITE_PREFIX,
+    ROBOSUITE_TASKS,
+    TOY_FORK,
+    check_env_name,
+)
 
 IS_INIT = "is_init"
 
@@ -128,11 +135,43 @@ class ForkExpert(_NoisyExpert):
         return fork.expert_action(obs.float(), self.route)
 
 
+class RobosuiteExpert(_NoisyExpert):
+    """robomimic Lift's or Can's scripted expert (stateless: :func:`postbc.envs.robosuite.lift_action`,
+    :func:`~postbc.envs.robosuite.can_action`), batched.
+
+    Args:
+        task: "lift" or "can".
+        noise_std: std of the Gaussian action noise (before clipping to ``[-1, 1]``).
+        seed: seed of the noise generator.
+
+    Keys: reads "observation" ``[*B, 19]`` (Lift) / ``[*B, 23]`` (Can); writes "action" ``[*B, 7]``.
+
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> RobosuiteExpert("lift")(TensorDict({"observation": torch.zeros(2, 19)}, [2]))["action"].shape
+    torch.Size([2, 7])
+    """
+
+    def __init__(self, task: str, *, noise_std: float = 0.0, seed: int = 0):
+        super().__init__(noise_std, seed)
+        from postbc.envs import robosuite as tasks  # no simulator import: the experts are torch functions
+
+        if task not in ROBOSUITE_TASKS:
+            raise ValueError(f"no scripted robosuite expert for {task!r}; known: {list(ROBOSUITE_TASKS)}")
+        self.task = task
+        self.action_fn = {"lift": tasks.lift_action, "can": tasks.can_action}[task]
+        self.in_keys = [keys.OBSERVATION]
+        self.out_keys = [keys.ACTION]
+
+    def clean_action(self, td: TensorDictBase) -> torch.Tensor:
+        return self.action_fn(td.get(keys.OBSERVATION).float())
+
+
 def make_expert(name: str, *, noise_std: float = 0.0, seed: int = 0) -> _NoisyExpert:
     """The scripted expert of env ``name`` (see :data:`postbc.envs.ENV_NAMES`).
 
     Args:
-        name: "toy/fork" or "metaworld/<task>-v3".
+        name: "toy/fork", "metaworld/<task>-v3", "robosuite/lift" or "robosuite/can".
         noise_std: std of Gaussian action noise added before clipping to ``[-1, 1]``.
         seed: seed of the expert's own generator (route choice on toy/fork, noise).
 
@@ -142,6 +181,8 @@ def make_expert(name: str, *, noise_std: float = 0.0, seed: int = 0) -> _NoisyEx
     check_env_name(name)
     if name == TOY_FORK:
         return ForkExpert(noise_std=noise_std, seed=seed)
+    if name.startswith(ROBOSUITE_PREFIX):
+        return RobosuiteExpert(name[len(ROBOSUITE_PREFIX) :], noise_std=noise_std, seed=seed)
     task = name[len(METAWORLD_PREFIX) :]
     assert task in METAWORLD_TASKS
     return MetaWorldExpert(task, noise_std=noise_std, seed=seed)

@@ -4,7 +4,7 @@
 >>> "metaworld/push-v3" in ENV_NAMES and "toy/fork" in ENV_NAMES
 True
 >>> len(available_envs())
-51
+53
 """
 
 from __future__ import annotations
@@ -24,8 +24,14 @@ METAWORLD_TASKS: tuple[str, ...] = (
 )  # fmt: skip
 METAWORLD_PREFIX = "metaworld/"
 TOY_FORK = "toy/fork"
+ROBOSUITE_PREFIX = "robosuite/"
+ROBOSUITE_TASKS: tuple[str, ...] = ("lift", "can")  # robomimic's Lift and Can (robosuite Lift, PickPlaceCan)
 
-ENV_NAMES: tuple[str, ...] = (TOY_FORK, *(METAWORLD_PREFIX + t for t in METAWORLD_TASKS))
+ENV_NAMES: tuple[str, ...] = (
+    TOY_FORK,
+    *(METAWORLD_PREFIX + t for t in METAWORLD_TASKS),
+    *(ROBOSUITE_PREFIX + t for t in ROBOSUITE_TASKS),
+)
 
 
 def available_envs() -> list[str]:

@@ -1,0 +1,235 @@
+"""robosuite's Lift and Can (robomimic's Lift / Can tasks) as torchrl envs whose initial configuration is a config id.
+
+robomimic's Lift and Can are robosuite's ``Lift`` and ``PickPlaceCan`` with a Panda arm under the
+``BASIC`` composite controller (OSC_POSE: the 7-D action is a position delta of up to 5 cm and an
+orientation delta of up to 0.5 rad per step, in ``[-1, 1]``, then the gripper, -1 open / +1 close), at 20
+Hz. The observation is robomimic's low-dimensional set, concatenated in this order: ``robot0_eef_pos``
+(3), ``robot0_eef_quat`` (4), ``robot0_gripper_qpos`` (2) and ``object-state`` (robomimic's ``object``:
+10 for Lift, 14 for Can), i.e. 19 and 23 numbers (DSRL's and DPPO's ``obs_dim`` for these tasks).
+
+A configuration is what robosuite draws at a reset: the object's placement and the robot's initial joint
+noise, both from the env's own ``rng``. :func:`configure` sets that generator to
+``np.random.default_rng(config_id)`` before each reset, so config id ``i`` is "the i-th configuration of
+the task's own reset distribution" and always reproduces the same initial observation. Resets keep the
+loaded model (``hard_reset=False``: ~2 ms instead of ~0.9 s). The reward is robosuite's sparse one (1
+when the task is solved); ``("next", "success")`` is the env's ``_check_success()``; episodes end at
+the first success (``terminate_on_success``) or at :data:`EPISODE_STEPS` (robomimic's rollout horizon
+for Lift is 400; 200 steps are 4x the scripted expert's ~50 here; Can keeps 400).
+
+Needs ``pip install 'postbc[robosuite]'`` (robosuite 1.5.2, which holds numpy below 2).
+
+>>> import pytest
+>>> _ = pytest.importorskip("robosuite")
+>>> env = make_robosuite_env("lift", configs=[2000000])
+>>> td = env.reset()
+>>> td["observation"].shape, int(td["config_id"])
+(torch.Size([19]), 2000000)
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torchrl.envs import TransformedEnv
+
+from postbc.envs.configs import ConfigSchedule
+from postbc.envs.wrappers import ConfiguredEnv, to_torchrl
+
+TASKS = {"lift": "Lift", "can": "PickPlaceCan"}  # postbc name -> robosuite env name
+EPISODE_STEPS = {"lift": 200, "can": 400}
+OBSERVATION_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object-state")
+
+
+class RobosuiteGym(gym.Env):
+    """A robosuite task as a gymnasium env: the flat low-dimensional observation, success in ``info``.
+
+    Args:
+        task: "lift" or "can".
+        terminate_on_success: end the episode (``terminated``) at the first success.
+        seed: robosuite's own seed (its ``rng``; :func:`configure` replaces its state at every reset).
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, task: str, *, terminate_on_success: bool = True, seed: int = 0):
+        if task not in TASKS:
+            raise ValueError(f"unknown robosuite task {task!r}; known tasks: {sorted(TASKS)}")
+        import robosuite
+        from robosuite.controllers import load_composite_controller_config
+        from robosuite.utils.log_utils import ROBOSUITE_DEFAULT_LOGGER as robosuite_log
+
+        self.task, self.terminate_on_success = task, terminate_on_success
+        level = robosuite_log.level
+        robosuite_log.setLevel(logging.ERROR)  # BASIC's config names parts a Panda lacks: a warning per part
+        try:
+            self.env = self._make(robosuite, load_composite_controller_config, seed)
+            obs = self._flat(self.env.reset())  # the first reset builds the robot
+        finally:
+            robosuite_log.setLevel(level)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, obs.shape, np.float64)
+        low, high = self.env.action_spec
+        self.action_space = gym.spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
+
+    def _make(self, robosuite, load_composite_controller_config, seed: int):
+        return robosuite.make(
+            TASKS[self.task],
+            robots="Panda",
+            controller_configs=load_composite_controller_config(controller="BASIC", robot="Panda"),
+            has_renderer=False,
+            has_offscreen_renderer=False,
+            use_camera_obs=False,
+            reward_shaping=False,
+            control_freq=20,
+            horizon=10**9,  # the episode limit is the torchrl StepCounter's
+            ignore_done=True,
+            hard_reset=False,
+            seed=seed,
+        )
+
+    @staticmethod
+    def _flat(obs: dict) -> np.ndarray:
+        return np.concatenate([np.asarray(obs[k], dtype=np.float64).reshape(-1) for k in OBSERVATION_KEYS])
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        return self._flat(self.env.reset()), {"success": 0.0}
+
+    def step(self, action):
+        obs, reward, _, _ = self.env.step(np.asarray(action, dtype=np.float64))
+        success = bool(self.env._check_success())
+        return self._flat(obs), float(reward), success and self.terminate_on_success, False, {"success": float(success)}
+
+
+def configure(unwrapped: RobosuiteGym, config_id: int) -> None:
+    """Make the next reset draw configuration ``config_id``: robosuite's ``rng`` gets that seed's state.
+
+    The object placement sampler and the robots' initialization noise hold the same generator object,
+    so replacing its state in place seeds both.
+    """
+    unwrapped.env.rng.bit_generator.state = np.random.default_rng(int(config_id)).bit_generator.state
+
+
+def make_robosuite_env(
+    task: str,
+    *,
+    seed: int = 0,
+    configs: str | Sequence[int] | None = None,
+    terminate_on_success: bool = True,
+    pool_size: int = 100,
+) -> TransformedEnv:
+    """robomimic's Lift or Can as a torchrl env (see the module docstring).
+
+    Args:
+        task: "lift" or "can".
+        seed: the order in which the config pool is visited (robosuite's own seed stays 0: the
+            configuration comes from the config id alone).
+        configs: ``None`` (fresh ids outside the named splits), a split name or a list of config ids.
+        terminate_on_success: end the episode at the first success.
+        pool_size: ids taken from a split when ``configs`` is a split name.
+
+    Keys: "observation" float32 [19] (Lift) / [23] (Can), "action" [7] in ``[-1, 1]``, ("next", "success")
+    bool [1], "config_id" int64 [1], "step_count" (truncates at :data:`EPISODE_STEPS`), "is_init".
+    """
+    from torchrl.envs import DoubleToFloat
+
+    genv = RobosuiteGym(task, terminate_on_success=terminate_on_success, seed=0)
+    env = ConfiguredEnv(genv, configure, ConfigSchedule(configs, seed=seed, pool_size=pool_size))
+    return to_torchrl(env, max_steps=EPISODE_STEPS[task], transforms=[DoubleToFloat()])
+
+
+# ------------------------------------------------------------------------------------- scripted experts
+# Stateless: the action is a function of the observation alone, so an expert is a plain policy that a
+# batch of envs, a noisy rollout or a resumed episode can call at any step. Positions are tracked with a
+# proportional step ``clip(GAIN * (target - eef), -1, 1)`` (1 = the controller's 5 cm per step); the
+# orientation is held (0); the gripper is -1 (open) or +1 (close).
+GAIN = 10.0
+OPEN, CLOSE = -1.0, 1.0
+
+
+def _step_to(eef, target, gripper):
+    """The OSC_POSE action ``[*B, 7]`` that moves ``eef [*B, 3]`` toward ``target [*B, 3]`` with ``gripper [*B]``."""
+    move = (GAIN * (target - eef)).clamp(-1.0, 1.0)  # (*B, 3)
+    return torch.cat([move, torch.zeros_like(move), gripper.unsqueeze(-1)], -1)  # (*B, 7)
+
+
+def lift_action(obs):
+    """Lift's expert: above the cube, down to it, close, lift (``obs [*B, 19]`` -> action ``[*B, 7]``).
+
+    Phases read from the observation: the cube between the fingers (within 1.5 cm sideways, 0-3 cm below
+    the gripper) and the fingers closing -> keep closing, and go up once they touch it (gap < 6 cm; open
+    is ~7.8 cm, the cube is 4-5.7 cm wide across its yaw); at the cube -> close in place; over it ->
+    down to it, open; elsewhere -> to 6 cm above it, open. A missed grasp leaves the cube below the
+    band, which reopens and starts over.
+
+    >>> obs = torch.zeros(19)
+    >>> obs[0:3] = torch.tensor([0.0, 0.0, 1.0])          # the gripper 17 cm above the table
+    >>> obs[7:9] = torch.tensor([0.04, -0.04])            # fingers open
+    >>> obs[9:12] = torch.tensor([0.1, 0.0, 0.83])        # the cube 10 cm in front, at table height
+    >>> lift_action(obs)[[0, 2, 6]].tolist()              # forward, down (clipped), gripper open
+    [1.0, -1.0, -1.0]
+    """
+    eef, gap, cube = obs[..., 0:3], obs[..., 7] - obs[..., 8], obs[..., 9:12]
+    rel = cube - eef  # (*B, 3)
+    aligned = rel[..., :2].norm(dim=-1) < 0.015
+    between = aligned & (rel[..., 2] > -0.03) & (rel[..., 2] < 0.01)
+    at_cube = aligned & (rel[..., 2].abs() < 0.01)
+    closing = between & (gap < 0.075)
+    grip = (closing | at_cube).unsqueeze(-1)
+    up = torch.tensor([0.0, 0.0, 0.1])
+    target = torch.where(aligned.unsqueeze(-1), cube, cube + torch.tensor([0.0, 0.0, 0.06]))
+    target = torch.where(grip, torch.where((closing & (gap < 0.06)).unsqueeze(-1), eef + up, eef), target)
+    gripper = torch.where(grip.squeeze(-1), torch.tensor(CLOSE), torch.tensor(OPEN))
+    return _step_to(eef, target, gripper)
+
+
+CAN_TARGET = (0.1975, 0.4025)  # the can's place in bin 2 (PickPlaceCan's target_bin_placements[3], x, y)
+CAN_BIN = ((0.1, 0.295), (0.28, 0.525), (0.8, 0.9))  # the bin-2 quarter that counts as placed (x, y, z ranges)
+CARRY_Z = 1.02  # gripper height while carrying (clears the bin walls)
+
+
+def can_action(obs):
+    """Can's expert: grasp the can, lift it, carry it over its bin, lower, release, retreat (``obs [*B, 23]``).
+
+    Phases read from the observation: the can placed (inside its bin quarter) and not held -> up, open;
+    held (between the fingers, gap < 7 cm; open ~7.8, the can 6.6 wide) -> up to :data:`CARRY_Z`, then over
+    :data:`CAN_TARGET`, then down until the can is 9 cm above the bin floor, then open; otherwise grasp
+    as :func:`lift_action` does, from 8 cm above the can.
+
+    >>> obs = torch.zeros(23)
+    >>> obs[0:3] = torch.tensor([0.1, -0.25, 1.0])         # above the can, high
+    >>> obs[7:9] = torch.tensor([0.04, -0.04])              # fingers open
+    >>> obs[16:19] = torch.tensor([0.1, -0.25, 0.86])      # the can on the floor of bin 1
+    >>> can_action(obs)[[2, 6]].tolist()                   # down, open
+    [-1.0, -1.0]
+    """
+    eef, gap, can = obs[..., 0:3], obs[..., 7] - obs[..., 8], obs[..., 16:19]
+    rel = can - eef  # (*B, 3)
+    (xl, xh), (yl, yh), (zl, zh) = CAN_BIN
+    placed = (can[..., 0] > xl) & (can[..., 0] < xh) & (can[..., 1] > yl) & (can[..., 1] < yh) & (can[..., 2] < zh)
+    aligned = rel[..., :2].norm(dim=-1) < 0.015
+    between = (rel[..., :2].norm(dim=-1) < 0.025) & (rel[..., 2] > -0.04) & (rel[..., 2] < 0.01)
+    at_can = aligned & (rel[..., 2].abs() < 0.01)
+    held = between & (gap < 0.07)
+    closing = between & (gap < 0.077)
+    # grasping (as Lift)
+    target = torch.where(aligned.unsqueeze(-1), can, can + torch.tensor([0.0, 0.0, 0.08]))
+    grip = closing | at_can
+    target = torch.where(grip.unsqueeze(-1), eef, target)
+    # carrying
+    goal_xy = torch.tensor(CAN_TARGET).expand_as(eef[..., :2])
+    over = (can[..., :2] - goal_xy).norm(dim=-1) < 0.02
+    high = eef[..., 2] > CARRY_Z - 0.02
+    carry_xy = torch.where(high.unsqueeze(-1), goal_xy, eef[..., :2])
+    carry = torch.cat([carry_xy, torch.full_like(eef[..., 2:], CARRY_Z)], -1)
+    lower = torch.cat([goal_xy, eef[..., 2:] - 0.05], -1)
+    release = held & over & (can[..., 2] < zl + 0.09)
+    target = torch.where(held.unsqueeze(-1), torch.where(over.unsqueeze(-1), lower, carry), target)
+    # placed: retreat upward, open
+    done = placed & ~held
+    target = torch.where(done.unsqueeze(-1), eef + torch.tensor([0.0, 0.0, 0.1]), target)
+    gripper = torch.where((grip | held) & ~release & ~done, torch.tensor(CLOSE), torch.tensor(OPEN))
+    return _step_to(eef, target, gripper)
