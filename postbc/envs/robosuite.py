@@ -212,7 +212,7 @@ def can_action(obs):
     placed = (can[..., 0] > xl) & (can[..., 0] < xh) & (can[..., 1] > yl) & (can[..., 1] < yh) & (can[..., 2] < zh)
     aligned = rel[..., :2].norm(dim=-1) < 0.015
     between = (rel[..., :2].norm(dim=-1) < 0.025) & (rel[..., 2] > -0.04) & (rel[..., 2] < 0.01)
-    at_can = aligned & (rel[..., 2].abs() < 0.01)
+    at_can = aligned & (rel[..., 2] > -0.02) & (rel[..., 2] < 0.01)  # far from the base the arm stops ~1 cm high
     held = between & (gap < 0.07)
     closing = between & (gap < 0.077)
     # grasping (as Lift)
