@@ -96,7 +96,10 @@ def curve_auc(curve: Sequence[Mapping[str, float]], budget: int) -> float:
         xs.append(float(budget))
         ys.append(ys[-1])
     xs_arr, ys_arr = np.clip(np.asarray(xs), 0, budget), np.asarray(ys)
-    return float(np.trapezoid(ys_arr, xs_arr) / budget) if budget > 0 else float(ys_arr[0])
+    if budget <= 0:
+        return float(ys_arr[0])
+    area = np.sum(np.diff(xs_arr) * (ys_arr[1:] + ys_arr[:-1]) / 2)  # the trapezoid rule (numpy 1.x and 2.x alike)
+    return float(area / budget)
 
 
 def steps_to_threshold(curve: Sequence[Mapping[str, float]], threshold: float) -> float:
