@@ -22,6 +22,7 @@ import os
 import re
 import shutil
 import tempfile
+import uuid
 from collections.abc import Callable
 from pathlib import Path
 from typing import IO
@@ -92,3 +93,32 @@ def atomic_write(path: str | os.PathLike, write: Callable[[IO], object], *, bina
             os.unlink(tmp)
         raise
     return path
+
+
+def replace_folder(new: str | os.PathLike, final: str | os.PathLike) -> Path:
+    """Rename the finished folder ``new`` to ``final``; a folder already at ``final`` is moved aside first and
+    deleted after, or put back if the rename fails, so ``final`` never holds a half-written folder.
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> d = pathlib.Path(tempfile.mkdtemp())
+        >>> (d / "old").mkdir(); (d / "new").mkdir(); _ = (d / "new" / "f").write_text("x")
+        >>> replace_folder(d / "new", d / "old").name, sorted(p.name for p in (d / "old").iterdir())
+        ('old', ['f'])
+    """
+    new, final = Path(new), Path(final)
+    aside = None
+    if final.exists():
+        aside = final.with_name(f"{temp_prefix(final.name)}old-{uuid.uuid4().hex[:8]}")
+        os.replace(final, aside)
+    try:
+        os.rename(new, final)
+    except BaseException:
+        if aside is not None and not final.exists():
+            os.replace(aside, final)  # put the previous folder back
+            aside = None
+        raise
+    finally:
+        if aside is not None:
+            shutil.rmtree(aside, ignore_errors=True)
+    return final

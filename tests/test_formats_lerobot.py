@@ -15,22 +15,11 @@ import torch
 
 from postbc.data.demos import DemoFileError
 from postbc.data.formats import lerobot as lerobot_module
-from postbc.data.formats._episodes import episodes_to_demos
+from postbc.data.formats._episodes import DEMO_KEYS, episodes_to_demos
 from postbc.data.formats.lerobot import read_lerobot, write_lerobot
 
 VERSIONS = ("v2.1", "v3.0")
-KEYS = [
-    "observation",
-    ("next", "observation"),
-    "action",
-    ("next", "reward"),
-    ("next", "terminated"),
-    ("next", "truncated"),
-    ("next", "done"),
-    ("next", "success"),
-    "episode",
-    "step_count",
-]
+KEYS = list(DEMO_KEYS)
 
 
 def make_demos(seed: int = 0, success: bool = True):

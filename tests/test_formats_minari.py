@@ -19,24 +19,13 @@ import pytest
 import torch
 
 from postbc.data.demos import DemoFileError
-from postbc.data.formats._episodes import episodes_to_demos
+from postbc.data.formats._episodes import DEMO_KEYS, episodes_to_demos
 from postbc.data.formats.minari import read_minari, write_minari
 
 minari = pytest.importorskip("minari")  # the `formats` extra
 EpisodeBuffer = minari.data_collector.EpisodeBuffer
 
-COMPARED = [
-    "observation",
-    ("next", "observation"),
-    "action",
-    ("next", "reward"),
-    ("next", "terminated"),
-    ("next", "truncated"),
-    ("next", "done"),
-    ("next", "success"),
-    "episode",
-    "step_count",
-]
+COMPARED = list(DEMO_KEYS)
 
 
 @pytest.fixture

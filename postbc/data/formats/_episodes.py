@@ -34,6 +34,10 @@ from tensordict import TensorDict, TensorDictBase
 from postbc import keys
 from postbc.data.demos import DemoFileError, check_finite
 
+DEMO_KEYS = (  # the demo keys every reader returns and every writer keeps (success: where the format has it)
+    "observation", ("next", "observation"), "action", ("next", "reward"), ("next", "terminated"),
+    ("next", "truncated"), ("next", "done"), ("next", "success"), "episode", "step_count",
+)  # fmt: skip
 STEP_KEYS = ("observation", "next_observation", "action", "reward", "terminated", "truncated", "success")
 REQUIRED = ("observation", "next_observation", "action")
 _FLAGS = ("terminated", "truncated", "success")

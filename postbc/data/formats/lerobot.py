@@ -71,7 +71,6 @@ import math
 import os
 import shutil
 import tempfile
-import uuid
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -81,7 +80,7 @@ from tensordict import TensorDict, TensorDictBase
 
 from postbc.data.demos import DemoFileError
 from postbc.data.formats._episodes import demos_to_episodes, episodes_to_demos
-from postbc.files import remove_stale_temporaries, temp_prefix
+from postbc.files import remove_stale_temporaries, replace_folder, temp_prefix
 
 VERSIONS = ("v2.1", "v3.0")
 INFO_PATH = "meta/info.json"
@@ -393,7 +392,7 @@ def write_lerobot(
             pq.write_table(_tasks_table([task]), meta / "tasks.parquet")
             _write_json(meta / "stats.json", {name: _stats(value) for name, value in whole.items()})
         _write_json(meta / "info.json", info)
-        _swap_into_place(staging, root)
+        replace_folder(staging, root)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
@@ -711,19 +710,3 @@ def _check_destination(root: Path, overwrite: bool) -> None:
         raise FileExistsError(f"{root} already exists; pass overwrite=True to replace it")
     if root.is_symlink() or not (root / INFO_PATH).is_file():
         raise FileExistsError(f"{root} is not a LeRobot dataset (no {INFO_PATH}); refusing to replace it")
-
-
-def _swap_into_place(staging: Path, root: Path) -> None:
-    """Rename ``staging`` to ``root``, moving what was there aside first and deleting it after."""
-    aside = None
-    if root.exists():
-        aside = root.with_name(f"{temp_prefix(root.name)}old-{uuid.uuid4().hex[:8]}")
-        os.replace(root, aside)
-    try:
-        os.rename(staging, root)
-    except OSError:
-        if aside is not None:
-            os.replace(aside, root)
-        raise
-    if aside is not None:
-        shutil.rmtree(aside, ignore_errors=True)

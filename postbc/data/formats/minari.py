@@ -41,7 +41,6 @@ import json
 import os
 import shutil
 import tempfile
-import uuid
 import warnings
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
@@ -53,7 +52,7 @@ from tensordict import TensorDict, TensorDictBase
 
 from postbc.data.demos import DemoFileError, check_finite
 from postbc.data.formats._episodes import demos_to_episodes, episodes_to_demos
-from postbc.files import remove_stale_temporaries, temp_prefix
+from postbc.files import remove_stale_temporaries, replace_folder, temp_prefix
 
 __all__ = ["read_minari", "write_minari"]
 
@@ -507,28 +506,10 @@ def write_minari(
                 minari.create_dataset_from_buffers(
                     dataset_id, buffers, env=env, observation_space=obs_space, action_space=act_space, **metadata
                 )
-            _swap_into_place(staging / dataset_id, final)
+            replace_folder(staging / dataset_id, final)
         finally:
             shutil.rmtree(staging, ignore_errors=True)
     finally:
         if made is not None:
             made.close()
     return final
-
-
-def _swap_into_place(new: Path, final: Path) -> None:
-    """Rename ``new`` to ``final``, moving a previous dataset aside first and deleting it after."""
-    aside = None
-    if final.exists():
-        aside = final.with_name(f"{temp_prefix(final.name)}old-{uuid.uuid4().hex[:8]}")
-        os.replace(final, aside)
-    try:
-        os.rename(new, final)
-    except BaseException:
-        if aside is not None and not final.exists():
-            os.replace(aside, final)  # put the previous dataset back
-            aside = None
-        raise
-    finally:
-        if aside is not None:
-            shutil.rmtree(aside, ignore_errors=True)
