@@ -28,6 +28,7 @@ Needs ``pip install 'postbc[robosuite]'`` (robosuite 1.5.2, which holds numpy be
 
 from __future__ import annotations
 
+import contextlib
 import logging
 from collections.abc import Sequence
 
@@ -42,6 +43,19 @@ from postbc.envs.wrappers import ConfiguredEnv, to_torchrl
 TASKS = {"lift": "Lift", "can": "PickPlaceCan"}  # postbc name -> robosuite env name
 EPISODE_STEPS = {"lift": 200, "can": 400}
 OBSERVATION_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object-state")
+
+
+@contextlib.contextmanager
+def _quiet_robosuite():
+    """robosuite's logger at ERROR: loading the BASIC controller config warns once per part a Panda lacks."""
+    from robosuite.utils.log_utils import ROBOSUITE_DEFAULT_LOGGER as log
+
+    level = log.level
+    log.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        log.setLevel(level)
 
 
 class RobosuiteGym(gym.Env):
@@ -60,16 +74,11 @@ class RobosuiteGym(gym.Env):
             raise ValueError(f"unknown robosuite task {task!r}; known tasks: {sorted(TASKS)}")
         import robosuite
         from robosuite.controllers import load_composite_controller_config
-        from robosuite.utils.log_utils import ROBOSUITE_DEFAULT_LOGGER as robosuite_log
 
         self.task, self.terminate_on_success = task, terminate_on_success
-        level = robosuite_log.level
-        robosuite_log.setLevel(logging.ERROR)  # BASIC's config names parts a Panda lacks: a warning per part
-        try:
+        with _quiet_robosuite():
             self.env = self._make(robosuite, load_composite_controller_config, seed)
-            obs = self._flat(self.env.reset())  # the first reset builds the robot
-        finally:
-            robosuite_log.setLevel(level)
+            obs = self._flat(self.env.reset())
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, obs.shape, np.float64)
         low, high = self.env.action_spec
         self.action_space = gym.spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
@@ -96,7 +105,8 @@ class RobosuiteGym(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        return self._flat(self.env.reset()), {"success": 0.0}
+        with _quiet_robosuite():  # every reset reloads the controllers
+            return self._flat(self.env.reset()), {"success": 0.0}
 
     def step(self, action):
         obs, reward, _, _ = self.env.step(np.asarray(action, dtype=np.float64))
