@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -50,7 +49,7 @@ from tensordict import TensorDict, TensorDictBase
 
 from postbc.data.demos import DemoFileError, check_finite
 from postbc.data.formats._episodes import demos_to_episodes, episodes_to_demos
-from postbc.files import remove_stale_temporaries, temp_prefix
+from postbc.files import atomic_write
 
 _EXTRAS = ("truncated", "success")  # datasets postbc adds to a demo group; robomimic ignores them
 
@@ -270,12 +269,8 @@ def write_robomimic(
         raise ValueError(f"observation_keys widths {dict(observation_keys)} sum to {sum(observation_keys.values())}, "
                          f"the observation has {width} columns")  # fmt: skip
     bounds = np.cumsum([0, *observation_keys.values()])
-    path.parent.mkdir(parents=True, exist_ok=True)
-    remove_stale_temporaries(path.parent)
-    fd, tmp = tempfile.mkstemp(prefix=temp_prefix(path.name), dir=path.parent)
-    os.close(fd)
-    try:
-        with _h5py().File(tmp, "w") as f:
+    def write(file) -> None:
+        with _h5py().File(file, "w") as f:
             data = f.create_group("data")
             data.attrs["total"] = sum(e["action"].shape[0] for e in episodes)
             data.attrs["env_args"] = json.dumps(dict(env_args or {}))
@@ -289,15 +284,14 @@ def write_robomimic(
                     if extra in episode:
                         demo.create_dataset(extra, data=episode[extra])
                 for group, column in (("obs", "observation"), ("next_obs", "next_observation")):
-                    for (name, lo, hi) in zip(observation_keys, bounds[:-1], bounds[1:]):
+                    for name, lo, hi in zip(observation_keys, bounds[:-1], bounds[1:]):
                         demo.create_dataset(f"{group}/{name}", data=episode[column][:, lo:hi])  # (T, width)
-            for name, indices in (filter_keys or {}).items():
-                bad = [j for j in indices if not 0 <= int(j) < len(episodes)]
-                if bad:
-                    raise ValueError(f"filter key {name!r} names episodes {bad}, the demos have {len(episodes)}")
-                f.create_dataset(f"mask/{name}", data=np.array([f"demo_{int(j)}" for j in indices], dtype="S"))
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+            for name, indices in masks.items():
+                f.create_dataset(f"mask/{name}", data=np.array([f"demo_{j}" for j in indices], dtype="S"))
+
+    masks = {name: [int(j) for j in indices] for name, indices in (filter_keys or {}).items()}
+    for name, indices in masks.items():
+        bad = [j for j in indices if not 0 <= j < len(episodes)]
+        if bad:
+            raise ValueError(f"filter key {name!r} names episodes {bad}, the demos have {len(episodes)}")
+    return atomic_write(path, write)
