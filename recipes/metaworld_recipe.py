@@ -53,6 +53,7 @@ from postbc.data import (
     chunk_transitions,
     collect_demos,
     demo_buffer,
+    episode_successes,
     load_demos,
     offline_to_online_buffer,
     save_demos,
@@ -232,18 +233,17 @@ def file_demo_stage(cfg, seed: int, cache: StageCache):
     The file's observation and action sizes must match ``env.task``'s, which finetunes and evaluates.
     """
     d = cfg.demos
+    inputs = file_demo_inputs(cfg, seed)  # hashes the file once
 
     def build():
-        options = {k: v for k, v in (("observation_keys", d.observation_keys), ("filter_key", d.filter_key))
-                   if v is not None}  # fmt: skip
-        demos = read_demos(d.source, format=d.format, **({k: list(v) if k == "observation_keys" else v
-                                                           for k, v in options.items()}))  # fmt: skip
+        options = {} if d.filter_key is None else {"filter_key": d.filter_key}
+        if d.observation_keys is not None:
+            options["observation_keys"] = list(d.observation_keys)
+        demos = read_demos(d.source, format=d.format, **options)
         check_demo_sizes(cfg, demos, d.source)
         episodes = torch.unique(demos[keys.EPISODE])
         if d.only_success and (keys.NEXT, keys.SUCCESS) in demos.keys(True):
-            solved = torch.zeros(int(episodes.max()) + 1, dtype=torch.bool).index_put_(
-                (demos[keys.EPISODE],), demos[keys.NEXT, keys.SUCCESS].reshape(-1), accumulate=True)
-            episodes = solved.nonzero().reshape(-1)
+            episodes = episode_successes(demos).nonzero().reshape(-1)
         if len(episodes) < int(d.num):
             raise ValueError(f"demos.source {d.source}: {len(episodes)} {'successful ' if d.only_success else ''}"
                              f"episodes, demos.num={int(d.num)} asked")  # fmt: skip
@@ -251,9 +251,9 @@ def file_demo_stage(cfg, seed: int, cache: StageCache):
         return select_episodes(demos, episodes[order].tolist())
 
     def save(demos, path: Path):
-        save_demos(demos, path / "demos", metadata=file_demo_inputs(cfg, seed), overwrite=True)
+        save_demos(demos, path / "demos", metadata=inputs, overwrite=True)
 
-    demos, _ = cache.get("demos", file_demo_inputs(cfg, seed), build, save, lambda p: load_demos(p / "demos"))
+    demos, _ = cache.get("demos", inputs, build, save, lambda p: load_demos(p / "demos"))
     return demos
 
 

@@ -165,6 +165,19 @@ def _episode_success(rollout: TensorDictBase) -> bool:
     return key in rollout.keys(include_nested=True) and bool(rollout.get(key).any())
 
 
+def episode_successes(demos: TensorDictBase) -> torch.Tensor:
+    """``[E]`` bool: whether episode ``e`` (``"episode"`` ids ``0..E-1``) has ``("next", "success")`` at some step.
+
+    >>> demos = TensorDict({"episode": torch.tensor([0, 0, 1]), ("next", "success"): torch.tensor([[0], [1], [0]])},
+    ...                    batch_size=[3])
+    >>> episode_successes(demos).tolist()
+    [True, False]
+    """
+    episode = demos.get(keys.EPISODE).reshape(-1)
+    success = demos.get((keys.NEXT, keys.SUCCESS)).reshape(demos.shape[0], -1).any(-1)
+    return torch.zeros(int(episode.max()) + 1, dtype=torch.bool).index_put_((episode,), success, accumulate=True)
+
+
 def demo_summary(demos: TensorDictBase) -> dict[str, Any]:
     """Counts a header records: transitions, episodes, successes, configurations used.
 
@@ -178,11 +191,7 @@ def demo_summary(demos: TensorDictBase) -> dict[str, Any]:
         "num_episodes": int(torch.unique(episode).numel()),
     }
     if (keys.NEXT, keys.SUCCESS) in demos.keys(include_nested=True):
-        success = demos.get((keys.NEXT, keys.SUCCESS)).reshape(demos.shape[0], -1).any(-1)
-        per_episode = torch.zeros(int(episode.max()) + 1, dtype=torch.bool).index_put_(
-            (episode,), success, accumulate=True
-        )
-        summary["num_successful_episodes"] = int(per_episode.sum())
+        summary["num_successful_episodes"] = int(episode_successes(demos).sum())
     if keys.CONFIG_ID in demos.keys():
         summary["config_ids"] = sorted({int(c) for c in demos.get(keys.CONFIG_ID).reshape(-1).tolist()})
     return summary
