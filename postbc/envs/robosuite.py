@@ -35,7 +35,7 @@ from collections.abc import Sequence
 import gymnasium as gym
 import numpy as np
 import torch
-from torchrl.envs import TransformedEnv
+from torchrl.envs import DoubleToFloat, TransformedEnv
 
 from postbc.envs.configs import ConfigSchedule
 from postbc.envs.wrappers import ConfiguredEnv, to_torchrl
@@ -144,8 +144,6 @@ def make_robosuite_env(
     Keys: "observation" float32 [19] (Lift) / [23] (Can), "action" [7] in ``[-1, 1]``, ("next", "success")
     bool [1], "config_id" int64 [1], "step_count" (truncates at :data:`EPISODE_STEPS`), "is_init".
     """
-    from torchrl.envs import DoubleToFloat
-
     genv = RobosuiteGym(task, terminate_on_success=terminate_on_success, seed=0)
     env = ConfiguredEnv(genv, configure, ConfigSchedule(configs, seed=seed, pool_size=pool_size))
     return to_torchrl(env, max_steps=EPISODE_STEPS[task], transforms=[DoubleToFloat()])
@@ -157,13 +155,20 @@ def make_robosuite_env(
 # proportional step ``clip(GAIN * (target - eef), -1, 1)`` (1 = the controller's 5 cm per step); the
 # orientation is held (0); the gripper is -1 (open) or +1 (close).
 GAIN = 10.0
-OPEN, CLOSE = -1.0, 1.0
+OPEN, CLOSE = torch.tensor(-1.0), torch.tensor(1.0)
+UP = torch.tensor([0.0, 0.0, 1.0])  # times a height: an offset straight up
 
 
 def _step_to(eef, target, gripper):
     """The OSC_POSE action ``[*B, 7]`` that moves ``eef [*B, 3]`` toward ``target [*B, 3]`` with ``gripper [*B]``."""
     move = (GAIN * (target - eef)).clamp(-1.0, 1.0)  # (*B, 3)
     return torch.cat([move, torch.zeros_like(move), gripper.unsqueeze(-1)], -1)  # (*B, 7)
+
+
+def _approach(eef, obj, aligned, grip, hover: float):
+    """The grasp target: in place while gripping, else down to ``obj`` once over it, else ``hover`` m above it."""
+    target = torch.where(aligned.unsqueeze(-1), obj, obj + hover * UP)
+    return torch.where(grip.unsqueeze(-1), eef, target)
 
 
 def lift_action(obs):
@@ -188,12 +193,10 @@ def lift_action(obs):
     between = aligned & (rel[..., 2] > -0.03) & (rel[..., 2] < 0.01)
     at_cube = aligned & (rel[..., 2].abs() < 0.01)
     closing = between & (gap < 0.075)
-    grip = (closing | at_cube).unsqueeze(-1)
-    up = torch.tensor([0.0, 0.0, 0.1])
-    target = torch.where(aligned.unsqueeze(-1), cube, cube + torch.tensor([0.0, 0.0, 0.06]))
-    target = torch.where(grip, torch.where((closing & (gap < 0.06)).unsqueeze(-1), eef + up, eef), target)
-    gripper = torch.where(grip.squeeze(-1), torch.tensor(CLOSE), torch.tensor(OPEN))
-    return _step_to(eef, target, gripper)
+    grip = closing | at_cube
+    target = _approach(eef, cube, aligned, grip, 0.06)
+    target = torch.where((closing & (gap < 0.06)).unsqueeze(-1), eef + 0.1 * UP, target)  # touching: lift
+    return _step_to(eef, target, torch.where(grip, CLOSE, OPEN))
 
 
 CAN_TARGET = (0.1975, 0.4025)  # the can's place in bin 2 (PickPlaceCan's target_bin_placements[3], x, y)
@@ -225,10 +228,8 @@ def can_action(obs):
     at_can = aligned & (rel[..., 2] > -0.02) & (rel[..., 2] < 0.01)  # far from the base the arm stops ~1 cm high
     held = between & (gap < 0.07)
     closing = between & (gap < 0.077)
-    # grasping (as Lift)
-    target = torch.where(aligned.unsqueeze(-1), can, can + torch.tensor([0.0, 0.0, 0.08]))
     grip = closing | at_can
-    target = torch.where(grip.unsqueeze(-1), eef, target)
+    target = _approach(eef, can, aligned, grip, 0.08)  # grasping, as Lift
     # carrying
     goal_xy = torch.tensor(CAN_TARGET).expand_as(eef[..., :2])
     over = (can[..., :2] - goal_xy).norm(dim=-1) < 0.02
@@ -240,6 +241,6 @@ def can_action(obs):
     target = torch.where(held.unsqueeze(-1), torch.where(over.unsqueeze(-1), lower, carry), target)
     # placed: retreat upward, open
     done = placed & ~held
-    target = torch.where(done.unsqueeze(-1), eef + torch.tensor([0.0, 0.0, 0.1]), target)
-    gripper = torch.where((grip | held) & ~release & ~done, torch.tensor(CLOSE), torch.tensor(OPEN))
+    target = torch.where(done.unsqueeze(-1), eef + 0.1 * UP, target)
+    gripper = torch.where((grip | held) & ~release & ~done, CLOSE, OPEN)
     return _step_to(eef, target, gripper)
