@@ -194,7 +194,7 @@ def test_recipe_trains_bc_and_postbc_from_a_robomimic_file_of_meta_world_demos(t
     out = recipe.run(cfg)
     assert {r["method"] for r in out["summary"]} == {"bc", "postbc"}
     row = out["runs"]["postbc"]["0"]
-    assert row["num_demos"] == 2 and 0.0 <= row["pretrained_success"] <= 1.0
+    assert row["num_demos"] == 2 and out["runs"]["bc"]["0"]["demo_transitions"] == row["demo_transitions"]  # paired
     (entry,) = [d for d in (cache / "demos").iterdir() if (d / "DONE").exists()]
     drawn = load_demos(entry / "demos")
     assert row["demo_transitions"] == drawn.shape[0]
