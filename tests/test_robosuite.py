@@ -69,3 +69,14 @@ def test_expert_demos_round_trip_through_a_robomimic_file(tmp_path: Path, lift):
     back = read_robomimic(path, observation_keys=list(split))
     for key in (keys.OBSERVATION, keys.ACTION, (keys.NEXT, keys.OBSERVATION), (keys.NEXT, keys.SUCCESS), keys.EPISODE):
         assert torch.equal(back[key], demos[key]), key
+
+
+def test_operators_solve_held_out_configs_with_their_approach(lift):
+    from postbc.envs.operators import MH_OPERATORS, OPERATOR, approach_slopes, collect_operator_demos
+
+    ops = [op for op in MH_OPERATORS if op.name in ("better_back", "okay_left")]  # -x and +y starts
+    demos = collect_operator_demos(lift, "lift", 1, operators=ops, progress=False)
+    assert demos[OPERATOR].unique().tolist() == [0, 1] and demos["episode"].unique().tolist() == [0, 1]
+    slopes = approach_slopes(demos, "lift")  # (2, 2): sideways action per unit down on the first descent
+    assert slopes[0, 0] > 0.5 and slopes[0, 1].abs() < 0.3  # from the base side: moves +x while descending
+    assert slopes[1, 1] < -0.3  # from the left: moves -y

@@ -45,12 +45,15 @@ class _NoisyExpert(TensorDictModuleBase):
     def clean_action(self, td: TensorDictBase) -> torch.Tensor:
         raise NotImplementedError
 
-    def forward(self, td: TensorDictBase) -> TensorDictBase:
-        action = self.clean_action(td)
+    def add_noise(self, action: torch.Tensor) -> torch.Tensor:
+        """``clip(action + N(0, noise_std^2 I), -1, 1)``, the noise from the expert's generator."""
         if self.noise_std > 0:
             noise = torch.randn(action.shape, generator=self.generator, dtype=action.dtype)
             action = action + self.noise_std * noise
-        return td.set(keys.ACTION, action.clamp(-1.0, 1.0))
+        return action.clamp(-1.0, 1.0)
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        return td.set(keys.ACTION, self.add_noise(self.clean_action(td)))
 
 
 class MetaWorldExpert(_NoisyExpert):
@@ -143,6 +146,7 @@ class RobosuiteExpert(_NoisyExpert):
         task: "lift" or "can".
         noise_std: std of the Gaussian action noise (before clipping to ``[-1, 1]``).
         seed: seed of the noise generator.
+        style: the approach, speed and precision (:class:`postbc.envs.robosuite.Style`; default: the expert's own).
 
     Keys: reads "observation" ``[*B, 19]`` (Lift) / ``[*B, 23]`` (Can); writes "action" ``[*B, 7]``.
 
@@ -152,19 +156,19 @@ class RobosuiteExpert(_NoisyExpert):
     torch.Size([2, 7])
     """
 
-    def __init__(self, task: str, *, noise_std: float = 0.0, seed: int = 0):
+    def __init__(self, task: str, *, noise_std: float = 0.0, seed: int = 0, style=None):
         super().__init__(noise_std, seed)
         from postbc.envs import robosuite as tasks  # no simulator import: the experts are torch functions
 
         if task not in ROBOSUITE_TASKS:
             raise ValueError(f"no scripted robosuite expert for {task!r}; known: {list(ROBOSUITE_TASKS)}")
-        self.task = task
+        self.task, self.style = task, tasks.DEFAULT_STYLE if style is None else style
         self.action_fn = {"lift": tasks.lift_action, "can": tasks.can_action}[task]
         self.in_keys = [keys.OBSERVATION]
         self.out_keys = [keys.ACTION]
 
     def clean_action(self, td: TensorDictBase) -> torch.Tensor:
-        return self.action_fn(td.get(keys.OBSERVATION).float())
+        return self.action_fn(td.get(keys.OBSERVATION).float(), self.style)
 
 
 def make_expert(name: str, *, noise_std: float = 0.0, seed: int = 0) -> _NoisyExpert:

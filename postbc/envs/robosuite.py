@@ -31,6 +31,7 @@ from __future__ import annotations
 import contextlib
 import logging
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
@@ -157,28 +158,76 @@ def make_robosuite_env(
 GAIN = 10.0
 OPEN, CLOSE = torch.tensor(-1.0), torch.tensor(1.0)
 UP = torch.tensor([0.0, 0.0, 1.0])  # times a height: an offset straight up
+OBJECT_POSITION = {"lift": slice(9, 12), "can": slice(16, 19)}  # the cube's / can's position in the observation
+HOVER = {"lift": 0.06, "can": 0.08}  # the experts' approach height above the object
 
 
-def _step_to(eef, target, gripper):
-    """The OSC_POSE action ``[*B, 7]`` that moves ``eef [*B, 3]`` toward ``target [*B, 3]`` with ``gripper [*B]``."""
+@dataclass(frozen=True)
+class Style:
+    """How an expert moves: the approach to the object, its speed and its precision.
+
+    Attributes:
+        offset: ``(x, y)`` in m of the approach's start from straight above the object: ``(0, 0)`` descends
+            vertically; ``(-0.05, 0)`` starts 5 cm toward the robot's base and descends diagonally.
+        speed: the largest per-axis move per step (1 = the controller's 5 cm); a slower move keeps its direction.
+        tolerance: how close (m, sideways) over the object counts as aligned for the grasp; a looser
+            operator closes off-center more often, misses, reopens and tries again.
+
+    The default is the experts' own style.
+    """
+
+    offset: tuple[float, float] = (0.0, 0.0)
+    speed: float = 1.0
+    tolerance: float = 0.015
+
+    def __post_init__(self):
+        if not 0 < self.speed <= 1:
+            raise ValueError(f"Style.speed must be in (0, 1], got {self.speed}")
+        if not 0 < self.tolerance < 0.05:
+            raise ValueError(f"Style.tolerance must be in (0, 0.05) m, got {self.tolerance}")
+
+
+DEFAULT_STYLE = Style()
+
+
+def _step_to(eef, target, gripper, speed: float = 1.0):
+    """The OSC_POSE action ``[*B, 7]`` that moves ``eef [*B, 3]`` toward ``target [*B, 3]`` with ``gripper [*B]``.
+
+    The proportional move is clipped per axis to ``[-1, 1]``, then scaled (direction kept) so that no axis
+    exceeds ``speed``.
+    """
     move = (GAIN * (target - eef)).clamp(-1.0, 1.0)  # (*B, 3)
+    if speed < 1.0:
+        move = move * (speed / move.abs().amax(-1, keepdim=True).clamp_min(speed))
     return torch.cat([move, torch.zeros_like(move), gripper.unsqueeze(-1)], -1)  # (*B, 7)
 
 
-def _approach(eef, obj, aligned, grip, hover: float):
-    """The grasp target: in place while gripping, else down to ``obj`` once over it, else ``hover`` m above it."""
-    target = torch.where(aligned.unsqueeze(-1), obj, obj + hover * UP)
+def _approach(eef, obj, aligned, grip, hover: float, offset: tuple[float, float] = (0.0, 0.0)):
+    """The grasp target: in place while gripping, else down to ``obj`` once over it, else ``hover`` m above it.
+
+    With an ``offset`` the approach starts ``offset`` m sideways of that point and descends along the line
+    from there to ``obj``; over the object counts only within 2 cm of it (a retry), not passing high above.
+    """
+    start = obj + hover * UP  # (*B, 3)
+    if offset != (0.0, 0.0):
+        start = start + torch.tensor([*offset, 0.0])
+        line = obj - start  # (*B, 3), the diagonal from the start down to the object
+        t = ((eef - start) * line).sum(-1, keepdim=True) / line.pow(2).sum(-1, keepdim=True)  # (*B, 1)
+        on_line = (eef - start - t.clamp(0.0, 1.0) * line).norm(dim=-1) < 0.015  # (*B,)
+        low = (eef[..., 2] - obj[..., 2]) < 0.02  # passing high over the object does not start a descent
+        aligned = on_line | (aligned & low)
+    target = torch.where(aligned.unsqueeze(-1), obj, start)
     return torch.where(grip.unsqueeze(-1), eef, target)
 
 
-def lift_action(obs):
+def lift_action(obs, style: Style = DEFAULT_STYLE):
     """Lift's expert: above the cube, down to it, close, lift (``obs [*B, 19]`` -> action ``[*B, 7]``).
 
     Phases read from the observation: the cube between the fingers (within 1.5 cm sideways, 0-3 cm below
     the gripper) and the fingers closing -> keep closing, and go up once they touch it (gap < 6 cm; open
     is ~7.8 cm, the cube is 4-5.7 cm wide across its yaw); at the cube -> close in place; over it ->
     down to it, open; elsewhere -> to 6 cm above it, open. A missed grasp leaves the cube below the
-    band, which reopens and starts over.
+    band, which reopens and starts over. ``style`` changes the approach, speed and precision (:class:`Style`).
 
     >>> obs = torch.zeros(19)
     >>> obs[0:3] = torch.tensor([0.0, 0.0, 1.0])          # the gripper 17 cm above the table
@@ -189,14 +238,14 @@ def lift_action(obs):
     """
     eef, gap, cube = obs[..., 0:3], obs[..., 7] - obs[..., 8], obs[..., 9:12]
     rel = cube - eef  # (*B, 3)
-    aligned = rel[..., :2].norm(dim=-1) < 0.015
+    aligned = rel[..., :2].norm(dim=-1) < style.tolerance
     between = aligned & (rel[..., 2] > -0.03) & (rel[..., 2] < 0.01)
     at_cube = aligned & (rel[..., 2].abs() < 0.01)
     closing = between & (gap < 0.075)
     grip = closing | at_cube
-    target = _approach(eef, cube, aligned, grip, 0.06)
+    target = _approach(eef, cube, aligned, grip, HOVER["lift"], style.offset)
     target = torch.where((closing & (gap < 0.06)).unsqueeze(-1), eef + 0.1 * UP, target)  # touching: lift
-    return _step_to(eef, target, torch.where(grip, CLOSE, OPEN))
+    return _step_to(eef, target, torch.where(grip, CLOSE, OPEN), style.speed)
 
 
 CAN_TARGET = (0.1975, 0.4025)  # the can's place in bin 2 (PickPlaceCan's target_bin_placements[3], x, y)
@@ -204,13 +253,13 @@ CAN_BIN = ((0.1, 0.295), (0.28, 0.525), (0.8, 0.9))  # the bin-2 quarter that co
 CARRY_Z = 1.02  # gripper height while carrying (clears the bin walls)
 
 
-def can_action(obs):
+def can_action(obs, style: Style = DEFAULT_STYLE):
     """Can's expert: grasp the can, lift it, carry it over its bin, lower, release, retreat (``obs [*B, 23]``).
 
     Phases read from the observation: the can placed (inside its bin quarter) and not held -> up, open;
     held (between the fingers, gap < 7 cm; open ~7.8, the can 6.6 wide) -> up to :data:`CARRY_Z`, then over
     :data:`CAN_TARGET`, then down until the can is 9 cm above the bin floor, then open; otherwise grasp
-    as :func:`lift_action` does, from 8 cm above the can.
+    as :func:`lift_action` does, from 8 cm above the can. ``style`` as in :func:`lift_action`.
 
     >>> obs = torch.zeros(23)
     >>> obs[0:3] = torch.tensor([0.1, -0.25, 1.0])         # above the can, high
@@ -223,13 +272,13 @@ def can_action(obs):
     rel = can - eef  # (*B, 3)
     (xl, xh), (yl, yh), (zl, zh) = CAN_BIN
     placed = (can[..., 0] > xl) & (can[..., 0] < xh) & (can[..., 1] > yl) & (can[..., 1] < yh) & (can[..., 2] < zh)
-    aligned = rel[..., :2].norm(dim=-1) < 0.015
+    aligned = rel[..., :2].norm(dim=-1) < style.tolerance
     between = (rel[..., :2].norm(dim=-1) < 0.025) & (rel[..., 2] > -0.04) & (rel[..., 2] < 0.01)
     at_can = aligned & (rel[..., 2] > -0.02) & (rel[..., 2] < 0.01)  # far from the base the arm stops ~1 cm high
     held = between & (gap < 0.07)
     closing = between & (gap < 0.077)
     grip = closing | at_can
-    target = _approach(eef, can, aligned, grip, 0.08)  # grasping, as Lift
+    target = _approach(eef, can, aligned, grip, HOVER["can"], style.offset)  # grasping, as Lift
     # carrying
     goal_xy = torch.tensor(CAN_TARGET).expand_as(eef[..., :2])
     over = (can[..., :2] - goal_xy).norm(dim=-1) < 0.02
@@ -243,4 +292,4 @@ def can_action(obs):
     done = placed & ~held
     target = torch.where(done.unsqueeze(-1), eef + 0.1 * UP, target)
     gripper = torch.where((grip | held) & ~release & ~done, CLOSE, OPEN)
-    return _step_to(eef, target, gripper)
+    return _step_to(eef, target, gripper, style.speed)
