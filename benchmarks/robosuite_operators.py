@@ -15,7 +15,8 @@ Three steps per task, each resumable (a finished entry is skipped) and written a
    (``better_top``, the same number of demos); held-out success of each and, at the mixture's demo states,
    the PostBC noise std / BC policy std ratio (median, normalized action units).
 
-Run (Lift ~40 min, Can ~90 min on one core; needs ``postbc[robosuite]``)::
+Run (Lift ~40 min, Can ~2 h on one core; needs ``postbc[robosuite]``); the steps may run in parallel
+processes (``--steps operators`` beside ``--steps modes pretrain``), each writing only its own entries::
 
     .venv/bin/python -m benchmarks.robosuite_operators --task lift
     .venv/bin/python -m benchmarks.robosuite_operators --task can --num 10
@@ -67,6 +68,13 @@ def load(path: Path) -> dict:
     return json.loads(path.read_text()) if path.exists() else {}
 
 
+def save(path: Path, res: dict, *names: str) -> None:
+    """Write the entries ``names`` of ``res`` into the result file, keeping what another step's process wrote."""
+    on_disk = load(path)
+    on_disk.update({k: res[k] for k in names})
+    atomic_write_json(path, on_disk)
+
+
 def operator_success(task: str, episodes: int, res: dict, path: Path) -> None:
     name = f"robosuite/{task}"
     rows = res.setdefault("operators", {})
@@ -81,7 +89,7 @@ def operator_success(task: str, episodes: int, res: dict, path: Path) -> None:
                          "episodes": episodes, "mean_length": r["mean_length"],
                          "steps_per_s": round(sum(r["lengths"]) / wall, 1)}  # fmt: skip
         print(task, op.name, rows[op.name], flush=True)
-        atomic_write_json(path, res)
+        save(path, res, "operators")
 
 
 def operator_demos(task: str, per_operator: int, res: dict, path: Path) -> Path:
@@ -113,7 +121,7 @@ def operator_demos(task: str, per_operator: int, res: dict, path: Path) -> Path:
         counts[e["operator"]][e["mode"]] += 1
     res["modes"]["counts"] = counts
     print(task, "modes", json.dumps(counts), flush=True)
-    atomic_write_json(path, res)
+    save(path, res, "modes")
     plot_modes(task, res)
     return file
 
@@ -171,7 +179,7 @@ def pretrain_arms(task: str, file: Path, num: int, seeds: list[int], episodes: i
             rows[key] = row
             res["pretrain_overrides"] = overrides
             print(task, key, {k: row[k] for k in ("success", "demo_transitions", "wall_s")}, flush=True)
-            atomic_write_json(path, res)
+            save(path, res, "pretrain", "pretrain_overrides")
     summary = {}
     for arm in ARMS:
         vals = [r["success"] for r in rows.values() if r["arm"] == arm]
@@ -179,7 +187,7 @@ def pretrain_arms(task: str, file: Path, num: int, seeds: list[int], episodes: i
     ratios = [r["ratio_postbc_median"] for r in rows.values() if "ratio_postbc_median" in r]
     summary["ratio_postbc_median_mean"] = sum(ratios) / len(ratios) if ratios else None
     res["pretrain_summary"] = summary
-    atomic_write_json(path, res)
+    save(path, res, "pretrain_summary")
     print(task, json.dumps(summary), flush=True)
 
 
@@ -196,6 +204,7 @@ def main(argv=None) -> None:
     OUT.mkdir(parents=True, exist_ok=True)
     path = OUT / f"{args.task}.json"
     res = load(path) or {"task": args.task}
+    save(path, res, "task")
     if "operators" in args.steps:
         operator_success(args.task, args.episodes, res, path)
     if "modes" in args.steps or "pretrain" in args.steps:
