@@ -26,7 +26,7 @@ def test_unknown_name_lists_known_envs():
         config_pool("nope", "eval", 3)
     with pytest.raises(ValueError, match="known splits"):
         config_pool("toy/fork", "test", 3)
-    assert available_envs() == list(ENV_NAMES) and len(ENV_NAMES) == 53  # toy/fork, 50 Meta-World, 2 robosuite
+    assert available_envs() == list(ENV_NAMES) and len(ENV_NAMES) == 54  # toy/fork, 50 Meta-World, 3 robosuite
 
 
 def test_task_list_matches_metaworld():

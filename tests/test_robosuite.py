@@ -32,7 +32,7 @@ def test_a_config_id_reproduces_its_initial_state_and_ids_differ():
     assert torch.equal(other["observation"], first[7])
 
 
-@pytest.mark.parametrize("name, obs_dim", [("robosuite/lift", 19), ("robosuite/can", 23)])
+@pytest.mark.parametrize("name, obs_dim", [("robosuite/lift", 19), ("robosuite/can", 23), ("robosuite/square", 23)])
 def test_specs(name: str, obs_dim: int):
     env = make_env(name, configs="demo", seed=0)
     check_env_specs(env, seed=0)
@@ -53,6 +53,16 @@ def test_can_expert_places_the_can():
     for _ in range(2):
         rollout = env.rollout(400, expert)
         assert bool(rollout["next", "success"][-1]) and rollout.shape[0] < 250  # ~120-170 steps
+
+
+def test_square_expert_puts_the_nut_on_the_square_peg():
+    env, expert = make_env("robosuite/square", configs="eval", seed=0), make_expert("robosuite/square")
+    for _ in range(2):
+        rollout = env.rollout(400, expert)
+        assert bool(rollout["next", "success"][-1]) and rollout.shape[0] < 250  # ~110-200 steps
+        nut = rollout["next", "observation"][-1, 16:19]
+        assert (nut[:2] - torch.tensor([0.23, 0.1])).norm() < 0.03 and nut[2] < 0.87  # around the square peg
+        assert rollout["action"][:, 5].abs().max() > 0.1  # it turned the gripper to the handle
 
 
 def test_time_limit_truncates_at_200_steps():

@@ -1,7 +1,7 @@
 """Benchmark envs as torchrl envs, their initial-configuration pools and scripted experts.
 
-* :func:`make_env` builds "toy/fork", "metaworld/<task>-v3" (all 50 tasks) or "robosuite/lift" / "robosuite/can"
-  (robomimic's Lift and Can; ``pip install 'postbc[robosuite]'``) as a torchrl env with
+* :func:`make_env` builds "toy/fork", "metaworld/<task>-v3" (all 50 tasks) or "robosuite/lift" / "can" /
+  "square" (robomimic's Lift, Can and Square; ``pip install 'postbc[robosuite]'``) as a torchrl env with
   float32 "observation", ("next", "success") bool [1], "config_id" int64 [1], "step_count" and "is_init".
 * :func:`config_pool` gives disjoint "demo" / "finetune" / "eval" pools of config ids; an id fixes the
   episode's initial configuration (see :mod:`postbc.envs.configs`).
@@ -68,8 +68,8 @@ def make_env(
         **kwargs: ``pool_size``; for toy/fork ``max_steps``; for Meta-World, kwargs of
             ``gym.make("Meta-World/MT1", ...)``.
 
-    robosuite's tasks hold 19 (Lift) / 23 (Can) observation numbers, 7 actions, and truncate at 200 / 400
-    steps (see :mod:`postbc.envs.robosuite`).
+    robosuite's tasks hold 19 (Lift) / 23 (Can, Square) observation numbers, 7 actions, and truncate at
+    200 / 400 / 400 steps (see :mod:`postbc.envs.robosuite`).
 
     Keys: "observation" float32 [D], "action" [A] (Bounded ``[-1, 1]``), ("next", "reward"|"done"|
     "terminated"|"truncated"), ("next", "success") bool [1] from the simulator, "config_id" int64 [1],

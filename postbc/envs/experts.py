@@ -139,11 +139,11 @@ class ForkExpert(_NoisyExpert):
 
 
 class RobosuiteExpert(_NoisyExpert):
-    """robomimic Lift's or Can's scripted expert (stateless: :func:`postbc.envs.robosuite.lift_action`,
-    :func:`~postbc.envs.robosuite.can_action`), batched.
+    """robomimic Lift's, Can's or Square's scripted expert (stateless: :func:`postbc.envs.robosuite.lift_action`,
+    :func:`~postbc.envs.robosuite.can_action`, :func:`~postbc.envs.robosuite.square_action`), batched.
 
     Args:
-        task: "lift" or "can".
+        task: "lift", "can" or "square".
         noise_std: std of the Gaussian action noise (before clipping to ``[-1, 1]``).
         seed: seed of the noise generator.
         style: the approach, speed and precision (:class:`postbc.envs.robosuite.Style`; default: the expert's own).
@@ -163,7 +163,7 @@ class RobosuiteExpert(_NoisyExpert):
         if task not in ROBOSUITE_TASKS:
             raise ValueError(f"no scripted robosuite expert for {task!r}; known: {list(ROBOSUITE_TASKS)}")
         self.task, self.style = task, tasks.DEFAULT_STYLE if style is None else style
-        self.action_fn = {"lift": tasks.lift_action, "can": tasks.can_action}[task]
+        self.action_fn = {"lift": tasks.lift_action, "can": tasks.can_action, "square": tasks.square_action}[task]
         self.in_keys = [keys.OBSERVATION]
         self.out_keys = [keys.ACTION]
 
@@ -175,7 +175,7 @@ def make_expert(name: str, *, noise_std: float = 0.0, seed: int = 0) -> _NoisyEx
     """The scripted expert of env ``name`` (see :data:`postbc.envs.ENV_NAMES`).
 
     Args:
-        name: "toy/fork", "metaworld/<task>-v3", "robosuite/lift" or "robosuite/can".
+        name: "toy/fork", "metaworld/<task>-v3", "robosuite/lift", "robosuite/can" or "robosuite/square".
         noise_std: std of Gaussian action noise added before clipping to ``[-1, 1]``.
         seed: seed of the expert's own generator (route choice on toy/fork, noise).
 

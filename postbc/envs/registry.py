@@ -4,7 +4,7 @@
 >>> "metaworld/push-v3" in ENV_NAMES and "toy/fork" in ENV_NAMES
 True
 >>> len(available_envs())
-53
+54
 """
 
 from __future__ import annotations
@@ -25,7 +25,8 @@ METAWORLD_TASKS: tuple[str, ...] = (
 METAWORLD_PREFIX = "metaworld/"
 TOY_FORK = "toy/fork"
 ROBOSUITE_PREFIX = "robosuite/"
-ROBOSUITE_TASKS: tuple[str, ...] = ("lift", "can")  # robomimic's Lift and Can (robosuite Lift, PickPlaceCan)
+ROBOSUITE_TASKS: tuple[str, ...] = ("lift", "can", "square")  # robomimic's Lift, Can, Square (robosuite Lift,
+# PickPlaceCan, NutAssemblySquare)
 
 ENV_NAMES: tuple[str, ...] = (
     TOY_FORK,

@@ -1,11 +1,13 @@
-"""robosuite's Lift and Can (robomimic's Lift / Can tasks) as torchrl envs whose initial configuration is a config id.
+"""robosuite's Lift, Can and Square (robomimic's tasks) as torchrl envs whose initial configuration is a config id.
 
-robomimic's Lift and Can are robosuite's ``Lift`` and ``PickPlaceCan`` with a Panda arm under the
+robomimic's Lift, Can and Square are robosuite's ``Lift``, ``PickPlaceCan`` and ``NutAssemblySquare`` with a
+Panda arm under the
 ``BASIC`` composite controller (OSC_POSE: the 7-D action is a position delta of up to 5 cm and an
 orientation delta of up to 0.5 rad per step, in ``[-1, 1]``, then the gripper, -1 open / +1 close), at 20
 Hz. The observation is robomimic's low-dimensional set, concatenated in this order: ``robot0_eef_pos``
 (3), ``robot0_eef_quat`` (4), ``robot0_gripper_qpos`` (2) and ``object-state`` (robomimic's ``object``:
-10 for Lift, 14 for Can), i.e. 19 and 23 numbers (DSRL's and DPPO's ``obs_dim`` for these tasks).
+10 for Lift, 14 for Can and Square), i.e. 19, 23 and 23 numbers (DSRL's and DPPO's ``obs_dim`` for these
+tasks).
 
 A configuration is what robosuite draws at a reset: the object's placement and the robot's initial joint
 noise, both from the env's own ``rng``. :func:`configure` sets that generator to
@@ -14,7 +16,7 @@ the task's own reset distribution" and always reproduces the same initial observ
 loaded model (``hard_reset=False``: ~2 ms instead of ~0.9 s). The reward is robosuite's sparse one (1
 when the task is solved); ``("next", "success")`` is the env's ``_check_success()``; episodes end at
 the first success (``terminate_on_success``) or at :data:`EPISODE_STEPS` (robomimic's rollout horizon
-for Lift is 400; 200 steps are 4x the scripted expert's ~50 here; Can keeps 400).
+for Lift is 400; 200 steps are 4x the scripted expert's ~50 here; Can and Square keep 400).
 
 Needs ``pip install 'postbc[robosuite]'`` (robosuite 1.5.2, which holds numpy below 2).
 
@@ -41,8 +43,8 @@ from torchrl.envs import DoubleToFloat, TransformedEnv
 from postbc.envs.configs import ConfigSchedule
 from postbc.envs.wrappers import ConfiguredEnv, to_torchrl
 
-TASKS = {"lift": "Lift", "can": "PickPlaceCan"}  # postbc name -> robosuite env name
-EPISODE_STEPS = {"lift": 200, "can": 400}
+TASKS = {"lift": "Lift", "can": "PickPlaceCan", "square": "NutAssemblySquare"}  # postbc name -> robosuite env name
+EPISODE_STEPS = {"lift": 200, "can": 400, "square": 400}
 OBSERVATION_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object-state")
 
 
@@ -63,7 +65,7 @@ class RobosuiteGym(gym.Env):
     """A robosuite task as a gymnasium env: the flat low-dimensional observation, success in ``info``.
 
     Args:
-        task: "lift" or "can".
+        task: "lift", "can" or "square".
         terminate_on_success: end the episode (``terminated``) at the first success.
         seed: robosuite's own seed (its ``rng``; :func:`configure` replaces its state at every reset).
     """
@@ -132,17 +134,17 @@ def make_robosuite_env(
     terminate_on_success: bool = True,
     pool_size: int = 100,
 ) -> TransformedEnv:
-    """robomimic's Lift or Can as a torchrl env (see the module docstring).
+    """robomimic's Lift, Can or Square as a torchrl env (see the module docstring).
 
     Args:
-        task: "lift" or "can".
+        task: "lift", "can" or "square".
         seed: the order in which the config pool is visited (robosuite's own seed stays 0: the
             configuration comes from the config id alone).
         configs: ``None`` (fresh ids outside the named splits), a split name or a list of config ids.
         terminate_on_success: end the episode at the first success.
         pool_size: ids taken from a split when ``configs`` is a split name.
 
-    Keys: "observation" float32 [19] (Lift) / [23] (Can), "action" [7] in ``[-1, 1]``, ("next", "success")
+    Keys: "observation" float32 [19] (Lift) / [23] (Can, Square), "action" [7] in ``[-1, 1]``, ("next", "success")
     bool [1], "config_id" int64 [1], "step_count" (truncates at :data:`EPISODE_STEPS`), "is_init".
     """
     genv = RobosuiteGym(task, terminate_on_success=terminate_on_success, seed=0)
@@ -158,8 +160,8 @@ def make_robosuite_env(
 GAIN = 10.0
 OPEN, CLOSE = torch.tensor(-1.0), torch.tensor(1.0)
 UP = torch.tensor([0.0, 0.0, 1.0])  # times a height: an offset straight up
-OBJECT_POSITION = {"lift": slice(9, 12), "can": slice(16, 19)}  # the cube's / can's position in the observation
-HOVER = {"lift": 0.06, "can": 0.08}  # the experts' approach height above the object
+OBJECT_POSITION = {"lift": slice(9, 12), "can": slice(16, 19), "square": slice(16, 19)}  # the object's position
+HOVER = {"lift": 0.06, "can": 0.08, "square": 0.06}  # the experts' approach height above the object
 
 
 @dataclass(frozen=True)
@@ -293,3 +295,86 @@ def can_action(obs, style: Style = DEFAULT_STYLE):
     target = torch.where(done.unsqueeze(-1), eef + 0.1 * UP, target)
     gripper = torch.where((grip | held) & ~release & ~done, CLOSE, OPEN)
     return _step_to(eef, target, gripper, style.speed)
+
+
+SQUARE_PEG = (0.23, 0.1)  # the square peg's axis (NutAssemblySquare's peg1, x, y); its top is at z = 0.95
+HANDLE = 0.054  # the nut's handle: this far from its center along the nut's own x axis
+ROTATION_GAIN = 3.0  # yaw action per radian of yaw error (1 = the controller's 0.5 rad per step)
+
+
+def _wrap(angle, period: float):
+    """``angle`` into ``[-period / 2, period / 2)``."""
+    return torch.remainder(angle + period / 2, period) - period / 2
+
+
+def _yaw_of_quat(quat):
+    """The yaw (about world z) of an ``xyzw`` quaternion ``[*B, 4]`` whose axis is vertical (the nut's)."""
+    return 2 * torch.atan2(quat[..., 2], quat[..., 3])
+
+
+def _finger_axis_yaw(quat):
+    """The world yaw of the gripper's finger axis (the eef frame's y axis) from its ``xyzw`` quaternion."""
+    x, y, z, w = quat.unbind(-1)
+    return torch.atan2(1 - 2 * (x * x + z * z), 2 * (x * y - z * w))
+
+
+def square_action(obs, style: Style = DEFAULT_STYLE):
+    """Square's expert: grasp the nut's handle across its width, carry it over the square peg, square it, drop it.
+
+    ``obs [*B, 23]`` -> action ``[*B, 7]``; the observation holds the nut's position (16:19) and ``xyzw``
+    quaternion (19:23). Phases read from the observation: the nut on the peg (within 2 cm of its axis,
+    below its top) and not held -> up, open; held (the handle between the fingers, 2.4-3.7 cm apart: the
+    handle is 3.2 cm wide) -> straight up to 1 m, then the nut's center over the peg's axis while its
+    yaw turns square to the peg (mod 90 degrees), down once within 6 mm and 4 degrees, and open once the
+    peg is inside the ring (1.2 cm, below 0.92 m): it drops; otherwise the grasp: to 6 cm above the
+    handle while the fingers turn across it, down once over it (``style.tolerance``) and within 5
+    degrees, close at it. The yaw action (index 5) is ``ROTATION_GAIN`` times the yaw error.
+
+    >>> import math
+    >>> obs = torch.zeros(23)
+    >>> obs[0:3] = torch.tensor([0.0, 0.0, 1.0])           # high over the table
+    >>> obs[3:7] = torch.tensor([1.0, 0.0, 0.0, 0.0])       # pointing down, fingers along world -y
+    >>> obs[7:9] = torch.tensor([0.04, -0.04])              # open
+    >>> obs[16:19] = torch.tensor([-0.054, 0.0, 0.83])      # the nut, its handle under the gripper
+    >>> obs[19:23] = torch.tensor([0.0, 0.0, math.sin(0.15), math.cos(0.15)])  # the nut turned by 0.3 rad
+    >>> [round(v, 2) for v in square_action(obs)[[2, 5, 6]].tolist()]   # down to the hover height, turn 0.3 rad, open
+    [-1.0, 0.9, -1.0]
+    """
+    eef, gap, nut = obs[..., 0:3], obs[..., 7] - obs[..., 8], obs[..., 16:19]
+    yaw, fingers = _yaw_of_quat(obs[..., 19:23]), _finger_axis_yaw(obs[..., 3:7])
+    along = torch.stack([torch.cos(yaw), torch.sin(yaw), torch.zeros_like(yaw)], -1)  # (*B, 3) the handle's axis
+    handle = nut + HANDLE * along
+    rel = handle - eef  # (*B, 3)
+    near = rel[..., :2].norm(dim=-1)
+    peg = torch.tensor(SQUARE_PEG).expand_as(nut[..., :2])
+    to_peg = (nut[..., :2] - peg).norm(dim=-1)
+    held = (near < 0.02) & (rel[..., 2].abs() < 0.03) & (gap > 0.024) & (gap < 0.037)
+    on_peg = (to_peg < 0.02) & (nut[..., 2] < 0.95) & ~held
+    # the grasp: the finger axis across the handle (the handle's axis + 90 degrees, mod 180)
+    grasp_turn = _wrap(yaw + torch.pi / 2 - fingers, torch.pi)
+    aligned = (near < style.tolerance) & (grasp_turn.abs() < 0.087)  # 5 degrees
+    descending = aligned | ((near < 0.015) & (rel[..., 2] > -0.05) & (rel[..., 2] < 0))
+    at = aligned & (rel[..., 2].abs() < 0.01)
+    closing = (near < 0.015) & (rel[..., 2] > -0.02) & (rel[..., 2] < 0.01) & (gap < 0.075)
+    grip = closing | at
+    target = _approach(eef, handle, descending, grip, 0.06, style.offset)
+    # carrying: the nut's center over the peg (the eef keeps its offset from the center), squared to it
+    square_turn = _wrap(-yaw, torch.pi / 2)
+    goal = peg + (eef[..., :2] - nut[..., :2])
+    far = to_peg >= 0.01
+    rising = (eef[..., 2] < 0.98) & far
+    over = (to_peg < 0.006) & (square_turn.abs() < 0.07)  # 4 degrees
+    eef_z = eef[..., 2:]
+    up = torch.cat([torch.where((nut[..., 2:] < 0.97), eef[..., :2], goal), torch.ones_like(eef_z)], -1)
+    level = torch.where(far.unsqueeze(-1), eef_z.clamp_min(0.99), eef_z)
+    carry = torch.cat([goal, level], -1)
+    lower = torch.cat([goal, eef_z - 0.05], -1)
+    carried = torch.where(rising.unsqueeze(-1), up, torch.where(over.unsqueeze(-1), lower, carry))
+    drop = (to_peg < 0.012) & (nut[..., 2] < 0.92)
+    target = torch.where(held.unsqueeze(-1), carried, target)
+    target = torch.where(on_peg.unsqueeze(-1), eef + 0.1 * UP, target)  # placed: retreat upward
+    turn = torch.where(held, square_turn, torch.where(on_peg, torch.zeros_like(yaw), grasp_turn))
+    gripper = torch.where((grip & ~on_peg) | (held & ~drop), CLOSE, OPEN)
+    action = _step_to(eef, target, gripper, style.speed)  # (*B, 7)
+    yaw_action = (ROTATION_GAIN * turn).clamp(-1.0, 1.0).unsqueeze(-1)  # (*B, 1)
+    return torch.cat([action[..., :5], yaw_action, action[..., 6:]], -1)
