@@ -3,7 +3,7 @@
 Three steps per task, each resumable (a finished entry is skipped) and written as it lands to
 ``benchmarks/results/robosuite_operators/<task>.json``:
 
-1. ``operators``: every operator of :data:`postbc.envs.operators.MH_OPERATORS` on ``--episodes`` held-out
+1. ``operators``: every operator of :func:`postbc.envs.operators.mh_operators` on ``--episodes`` held-out
    "eval" configurations: success (Wilson 95% CI), mean episode length, env steps/s.
 2. ``modes``: ``--per-operator`` successful demos of each operator on the "demo" pool, written to
    ``runs/robosuite_operators/<task>_mh.hdf5`` in robomimic's layout with MH's filter keys (``better``,
@@ -38,11 +38,11 @@ from postbc import keys
 from postbc.data.formats import write_robomimic
 from postbc.envs import config_pool, make_env
 from postbc.envs.operators import (
-    MH_OPERATORS,
     OPERATOR,
     OperatorExpert,
     approach_slopes,
     collect_operator_demos,
+    mh_operators,
     mode_of,
     operator_filter_keys,
 )
@@ -78,7 +78,7 @@ def save(path: Path, res: dict, *names: str) -> None:
 def operator_success(task: str, episodes: int, res: dict, path: Path) -> None:
     name = f"robosuite/{task}"
     rows = res.setdefault("operators", {})
-    for i, op in enumerate(MH_OPERATORS):
+    for i, op in enumerate(mh_operators(task)):
         if op.name in rows:
             continue
         env = make_env(name, configs=config_pool(name, "eval", episodes), seed=0)
@@ -101,7 +101,7 @@ def operator_demos(task: str, per_operator: int, res: dict, path: Path) -> Path:
     t0 = time.perf_counter()
     demos = collect_operator_demos(env, task, per_operator, seed=0)
     wall = time.perf_counter() - t0
-    filters = operator_filter_keys(demos)
+    filters = operator_filter_keys(demos, mh_operators(task))
     filters["train"] = sorted(torch.unique(demos[keys.EPISODE]).tolist())
     write_robomimic(demos, file, observation_keys=SPLIT_KEYS[task], overwrite=True, filter_keys=filters,
                     env_args={"env_name": ROBOSUITE_ENV_NAMES[task], "type": 1,
@@ -109,9 +109,10 @@ def operator_demos(task: str, per_operator: int, res: dict, path: Path) -> Path:
     slopes = approach_slopes(demos, task)  # (E, 2)
     ops = demos[OPERATOR][torch.cat([torch.tensor([True]), demos[keys.EPISODE][1:] != demos[keys.EPISODE][:-1]])]
     lengths = torch.bincount(demos[keys.EPISODE]).tolist()
+    names = [op.name for op in mh_operators(task)]
     res["modes"] = {
         "per_operator": per_operator, "transitions": int(demos.shape[0]), "collect_s": round(wall, 1),
-        "episodes": [{"operator": MH_OPERATORS[int(o)].name, "length": n, "slope": [round(v, 3) for v in s.tolist()],
+        "episodes": [{"operator": names[int(o)], "length": n, "slope": [round(v, 3) for v in s.tolist()],
                       "mode": mode_of(s) if not s.isnan().any() else "none"}
                      for o, n, s in zip(ops.tolist(), lengths, slopes)],
     }  # fmt: skip
@@ -133,7 +134,7 @@ def plot_modes(task: str, res: dict) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(5.2, 4.4))
-    for op in MH_OPERATORS:
+    for op in mh_operators(task):
         pts = [e["slope"] for e in res["modes"]["episodes"] if e["operator"] == op.name]
         ax.scatter([p[0] for p in pts], [p[1] for p in pts], label=f"{op.name} ({op.quality})", s=22, alpha=0.8)
     ax.axhline(0, color="0.8", lw=0.8), ax.axvline(0, color="0.8", lw=0.8)

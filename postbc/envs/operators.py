@@ -13,15 +13,18 @@ better_top      better   vertical        1.0    1.5 cm     0.05   none
 better_back     better   from the base   0.8    1.5 cm     0.05   none
 okay_top        okay     vertical        0.6    2.0 cm     0.15   2% x 5 steps
 okay_left       okay     from the left   0.6    2.0 cm     0.15   2% x 5 steps
+okay_far_back   okay     8 cm from base  0.6    2.0 cm     0.15   2% x 5 steps
 worse_top       worse    vertical        0.4    2.5 cm     0.3    5% x 8 steps
 worse_front     worse    from the front  0.5    2.5 cm     0.3    3% x 8 steps
 ==============  =======  ==============  =====  =========  =====  ==============
 
-The approach is where the descent onto the object starts (:class:`~postbc.envs.robosuite.Style`'s
-``offset``): straight above it, or 5 cm toward the robot's base (-x), to its left (+y) or away from
-the base (+x), so that the demos hold several grasp approaches; a pause holds the arm still (the
-gripper keeps its command) for some steps, started with a probability per step; a looser alignment
-tolerance closes off-center, misses more often, and retries (robomimic's corrections).
+Lift's six are :data:`MH_OPERATORS`; Can's (:data:`CAN_OPERATORS`) have ``okay_far_back`` in
+``okay_left``'s place (:func:`mh_operators` gives a task's set). The approach is where the descent onto
+the object starts (:class:`~postbc.envs.robosuite.Style`'s ``offset``): straight above it, or 5 cm
+toward the robot's base (-x), to its left (+y) or away from the base (+x), so that the demos hold several
+grasp approaches; a pause holds the arm still (the gripper keeps its command) for some steps, started
+with a probability per step; a looser alignment tolerance closes off-center, misses more often, and
+retries (robomimic's corrections).
 :func:`collect_operator_demos` gathers demos from each, :func:`operator_filter_keys` gives robomimic's
 filter keys for them, and :func:`approach_slopes` reads each demo's approach back from its actions.
 Each operator's held-out success is measured in ``benchmarks/robosuite_operators.py``.
@@ -86,6 +89,24 @@ MH_OPERATORS: tuple[Operator, ...] = (
     Operator("worse_top", "worse", Style(speed=0.4, tolerance=0.025), 0.3, 0.05, 8),
     Operator("worse_front", "worse", Style(offset=(0.05, 0.0), speed=0.5, tolerance=0.025), 0.3, 0.03, 8),
 )
+# Can's okay_left would descend along the fingers' axis onto a can wider than the cube (6.6 cm against the
+# fingers' 7.8 cm opening): its finger lands on the lid (held-out success 0.05 of 20). Can's second "okay"
+# operator starts farther toward the base instead, a steeper diagonal than better_back's.
+CAN_OPERATORS: tuple[Operator, ...] = tuple(
+    Operator("okay_far_back", "okay", Style(offset=(-0.08, 0.0), speed=0.6, tolerance=0.02), 0.15, 0.02, 5)
+    if op.name == "okay_left"
+    else op
+    for op in MH_OPERATORS
+)
+
+
+def mh_operators(task: str) -> tuple[Operator, ...]:
+    """The six MH-like operators of ``task``: :data:`MH_OPERATORS`, on Can :data:`CAN_OPERATORS`.
+
+    >>> [op.name for op in mh_operators("can")][3]
+    'okay_far_back'
+    """
+    return CAN_OPERATORS if task == "can" else MH_OPERATORS
 
 
 class OperatorExpert(RobosuiteExpert):
@@ -129,7 +150,7 @@ class OperatorExpert(RobosuiteExpert):
 
 
 def collect_operator_demos(
-    env, task: str, per_operator: int, *, operators=MH_OPERATORS, seed: int = 0, progress: bool = True
+    env, task: str, per_operator: int, *, operators=None, seed: int = 0, progress: bool = True
 ) -> TensorDict:
     """``per_operator`` successful episodes from each operator, in operator order, as one demo TensorDict.
 
@@ -140,12 +161,13 @@ def collect_operator_demos(
         env: the task's env (batch size ``[]``), e.g. ``make_env("robosuite/lift", configs="demo")``.
         task: "lift" or "can".
         per_operator: successful episodes per operator.
-        operators: the demonstrators.
+        operators: the demonstrators (default: :func:`mh_operators` of ``task``).
         seed: base seed of the operators' generators (the env's own seed is set once, by the caller).
         progress: show a tqdm bar per operator.
     """
     from postbc.data import collect_demos  # postbc.data imports postbc.envs
 
+    operators = mh_operators(task) if operators is None else operators
     parts, offset = [], 0
     for i, op in enumerate(operators):
         demos = collect_demos(env, OperatorExpert(task, op, seed=seed + i), per_operator, only_success=True,
