@@ -156,11 +156,14 @@ def pretrain_config(task: str, file: Path, filter_key: str, num: int, episodes: 
         return compose(config_name="metaworld", overrides=overrides), overrides
 
 
-def pretrain_arms(task: str, file: Path, num: int, seeds: list[int], episodes: int, res: dict, path: Path) -> None:
-    rows = res.setdefault("pretrain", {})
+def pretrain_arms(task: str, file: Path, num: int, seeds: list[int], episodes: int, res: dict, path: Path,
+                  arms=tuple(ARMS), key: str = "pretrain") -> None:  # fmt: skip
+    """Run ``arms`` x ``seeds``, each row written to ``res[key]`` as it lands, then ``res[key + "_summary"]``."""
+    rows = res.setdefault(key, {})
     cache = StageCache(RUNS / "cache")
     for seed in seeds:
-        for arm, (method, filter_key) in ARMS.items():
+        for arm in arms:
+            method, filter_key = ARMS[arm]
             key = f"{arm}_seed{seed}"
             if key in rows:
                 continue
@@ -180,15 +183,15 @@ def pretrain_arms(task: str, file: Path, num: int, seeds: list[int], episodes: i
             rows[key] = row
             res["pretrain_overrides"] = overrides
             print(task, key, {k: row[k] for k in ("success", "demo_transitions", "wall_s")}, flush=True)
-            save(path, res, "pretrain", "pretrain_overrides")
+            save(path, res, key, "pretrain_overrides")
     summary = {}
-    for arm in ARMS:
+    for arm in arms:
         vals = [r["success"] for r in rows.values() if r["arm"] == arm]
         summary[arm] = {"seeds": len(vals), "mean_success": sum(vals) / len(vals) if vals else None}
     ratios = [r["ratio_postbc_median"] for r in rows.values() if "ratio_postbc_median" in r]
     summary["ratio_postbc_median_mean"] = sum(ratios) / len(ratios) if ratios else None
-    res["pretrain_summary"] = summary
-    save(path, res, "pretrain_summary")
+    res[key + "_summary"] = summary
+    save(path, res, key + "_summary")
     print(task, json.dumps(summary), flush=True)
 
 
@@ -200,6 +203,8 @@ def main(argv=None) -> None:
     parser.add_argument("--num", type=int, default=5, help="demos.num: demos each seed draws (paper: Lift 5, Can 10)")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--steps", nargs="+", default=["operators", "modes", "pretrain"])
+    parser.add_argument("--arms", nargs="+", default=list(ARMS), choices=list(ARMS))
+    parser.add_argument("--key", default="pretrain", help="result entry of the pretrain step (another for extra runs)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     OUT.mkdir(parents=True, exist_ok=True)
@@ -211,7 +216,7 @@ def main(argv=None) -> None:
     if "modes" in args.steps or "pretrain" in args.steps:
         file = operator_demos(args.task, args.per_operator, res, path)
     if "pretrain" in args.steps:
-        pretrain_arms(args.task, file, args.num, args.seeds, args.episodes, res, path)
+        pretrain_arms(args.task, file, args.num, args.seeds, args.episodes, res, path, args.arms, args.key)
 
 
 if __name__ == "__main__":
