@@ -99,7 +99,7 @@ def operator_demos(task: str, per_operator: int, res: dict, path: Path) -> Path:
     RUNS.mkdir(parents=True, exist_ok=True)
     env = make_env(f"robosuite/{task}", configs="demo", seed=0)
     t0 = time.perf_counter()
-    demos = collect_operator_demos(env, task, per_operator, seed=0)
+    demos = collect_operator_demos(env, task, per_operator, seed=0, max_attempts=40 * per_operator)
     wall = time.perf_counter() - t0
     filters = operator_filter_keys(demos, mh_operators(task))
     filters["train"] = sorted(torch.unique(demos[keys.EPISODE]).tolist())
@@ -157,9 +157,9 @@ def pretrain_config(task: str, file: Path, filter_key: str, num: int, episodes: 
 
 
 def pretrain_arms(task: str, file: Path, num: int, seeds: list[int], episodes: int, res: dict, path: Path,
-                  arms=tuple(ARMS), key: str = "pretrain") -> None:  # fmt: skip
-    """Run ``arms`` x ``seeds``, each row written to ``res[key]`` as it lands, then ``res[key + "_summary"]``."""
-    rows = res.setdefault(key, {})
+                  arms=tuple(ARMS), entry: str = "pretrain") -> None:  # fmt: skip
+    """Run ``arms`` x ``seeds``, each row written to ``res[entry]`` as it lands, then ``res[entry + "_summary"]``."""
+    rows = res.setdefault(entry, {})
     cache = StageCache(RUNS / "cache")
     for seed in seeds:
         for arm in arms:
@@ -183,15 +183,15 @@ def pretrain_arms(task: str, file: Path, num: int, seeds: list[int], episodes: i
             rows[key] = row
             res["pretrain_overrides"] = overrides
             print(task, key, {k: row[k] for k in ("success", "demo_transitions", "wall_s")}, flush=True)
-            save(path, res, key, "pretrain_overrides")
+            save(path, res, entry, "pretrain_overrides")
     summary = {}
     for arm in arms:
         vals = [r["success"] for r in rows.values() if r["arm"] == arm]
         summary[arm] = {"seeds": len(vals), "mean_success": sum(vals) / len(vals) if vals else None}
     ratios = [r["ratio_postbc_median"] for r in rows.values() if "ratio_postbc_median" in r]
     summary["ratio_postbc_median_mean"] = sum(ratios) / len(ratios) if ratios else None
-    res[key + "_summary"] = summary
-    save(path, res, key + "_summary")
+    res[entry + "_summary"] = summary
+    save(path, res, entry + "_summary")
     print(task, json.dumps(summary), flush=True)
 
 
@@ -204,7 +204,7 @@ def main(argv=None) -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--steps", nargs="+", default=["operators", "modes", "pretrain"])
     parser.add_argument("--arms", nargs="+", default=list(ARMS), choices=list(ARMS))
-    parser.add_argument("--key", default="pretrain", help="result entry of the pretrain step (another for extra runs)")
+    parser.add_argument("--entry", default="pretrain", help="result entry of the pretrain step (extra runs: another)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     OUT.mkdir(parents=True, exist_ok=True)
@@ -216,7 +216,7 @@ def main(argv=None) -> None:
     if "modes" in args.steps or "pretrain" in args.steps:
         file = operator_demos(args.task, args.per_operator, res, path)
     if "pretrain" in args.steps:
-        pretrain_arms(args.task, file, args.num, args.seeds, args.episodes, res, path, args.arms, args.key)
+        pretrain_arms(args.task, file, args.num, args.seeds, args.episodes, res, path, args.arms, args.entry)
 
 
 if __name__ == "__main__":

@@ -150,7 +150,14 @@ class OperatorExpert(RobosuiteExpert):
 
 
 def collect_operator_demos(
-    env, task: str, per_operator: int, *, operators=None, seed: int = 0, progress: bool = True
+    env,
+    task: str,
+    per_operator: int,
+    *,
+    operators=None,
+    seed: int = 0,
+    max_attempts: int | None = None,
+    progress: bool = True,
 ) -> TensorDict:
     """``per_operator`` successful episodes from each operator, in operator order, as one demo TensorDict.
 
@@ -163,6 +170,8 @@ def collect_operator_demos(
         per_operator: successful episodes per operator.
         operators: the demonstrators (default: :func:`mh_operators` of ``task``).
         seed: base seed of the operators' generators (the env's own seed is set once, by the caller).
+        max_attempts: episodes an operator may try (default 10x ``per_operator``); a worse operator that
+            succeeds 1 time in 10 needs more.
         progress: show a tqdm bar per operator.
     """
     from postbc.data import collect_demos  # postbc.data imports postbc.envs
@@ -171,7 +180,7 @@ def collect_operator_demos(
     parts, offset = [], 0
     for i, op in enumerate(operators):
         demos = collect_demos(env, OperatorExpert(task, op, seed=seed + i), per_operator, only_success=True,
-                              progress=progress)  # fmt: skip
+                              max_attempts=max_attempts, progress=progress)  # fmt: skip
         demos[keys.EPISODE] = demos[keys.EPISODE] + offset
         demos[OPERATOR] = torch.full(demos.shape, i, dtype=torch.long)
         offset = int(demos[keys.EPISODE].max()) + 1
