@@ -294,11 +294,18 @@ def fit_normalizer(cfg, demos) -> Normalizer:
 # ------------------------------------------------------------------------------ stage 2: posterior
 
 
+def demo_source_inputs(cfg, seed: int) -> dict:
+    """What the seed's demos are made of, for the later stages' cache keys: the file's inputs (its
+    fingerprint, filter key, observation keys, draw) with ``demos.source``, else the scripted expert's."""
+    return file_demo_inputs(cfg, seed) if cfg.demos.source is not None else demo_inputs(cfg, seed)
+
+
 def ensemble_inputs(cfg, seed: int) -> dict:
     p = cfg.posterior
-    return {"demos": demo_inputs(cfg, seed), "horizon": int(cfg.policy.horizon), "num_members": int(p.num_members),
-            "hidden_sizes": list(p.hidden_sizes), "covariance": p.covariance, "bootstrap": p.bootstrap,
-            "steps": int(p.steps), "batch_size": int(p.batch_size), "lr": float(p.lr)}  # fmt: skip
+    return {"demos": demo_source_inputs(cfg, seed), "horizon": int(cfg.policy.horizon),
+            "num_members": int(p.num_members), "hidden_sizes": list(p.hidden_sizes), "covariance": p.covariance,
+            "bootstrap": p.bootstrap, "steps": int(p.steps), "batch_size": int(p.batch_size),
+            "lr": float(p.lr)}  # fmt: skip
 
 
 def ensemble_stage(cfg, seed: int, demos, normalizer, cache: StageCache):
@@ -344,7 +351,7 @@ def make_policy(cfg, obs_dim: int, act_dim: int, normalizer: Normalizer):
 
 def pretrain_inputs(cfg, method: str, seed: int) -> dict:
     t = cfg.pretrain
-    inputs = {"demos": demo_inputs(cfg, seed), "method": method, "policy": OmegaConf.to_container(cfg.policy),
+    inputs = {"demos": demo_source_inputs(cfg, seed), "method": method, "policy": OmegaConf.to_container(cfg.policy),
               "steps": int(t.steps), "batch_size": int(t.batch_size), "lr": float(t.lr), "seed": int(seed)}  # fmt: skip
     inputs["policy"].pop("action_steps", None)  # execution only, not a pretraining input
     if method == "sigma_bc":

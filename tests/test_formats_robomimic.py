@@ -207,3 +207,29 @@ def test_recipe_trains_bc_and_postbc_from_a_robomimic_file_of_meta_world_demos(t
              f"run_dir={tmp_path / 'run2'}", "finetune.method=none"]  # fmt: skip
     with pytest.raises(ValueError, match=r"sizes \{'observation': 35, 'action': 4\}, but env.task metaworld/reach-v3"):
         recipe.run(compose_cfg(wrong))
+
+
+def test_stages_after_a_file_draw_are_keyed_by_what_was_drawn(tmp_path: Path):
+    """Two filter keys of one file give two pretrained policies and two ensembles, not one reused."""
+    from recipes import metaworld_recipe as recipe
+    from tests.test_recipes import TINY, compose_cfg
+
+    base = [*TINY, "env.task=reach-v3", "env.max_episode_steps=40"]
+    expert = recipe.demo_stage(recipe.check_config(compose_cfg([*base, "demos.num=4"])), 0,
+                               recipe.StageCache(tmp_path / "expert_cache"))  # fmt: skip
+    split = {"robot0_eef_pos": 3, "robot0_gripper_qpos": 1, "object": 35}
+    path = write_robomimic(expert, tmp_path / "reach.hdf5", observation_keys=split, env_args={"env_name": "reach-v3"},
+                           filter_keys={"first": [0, 1], "last": [2, 3]})  # fmt: skip
+    keyed = {}
+    for key in ("first", "last"):
+        cfg = compose_cfg([*base, f"demos.source={path}", f"demos.observation_keys=[{','.join(split)}]",
+                           f"demos.filter_key={key}", "demos.num=2"])  # fmt: skip
+        keyed[key] = (recipe.pretrain_inputs(cfg, "postbc", 0), recipe.ensemble_inputs(cfg, 0))
+        assert keyed[key][0]["demos"]["filter_key"] == key
+    assert keyed["first"][0] != keyed["last"][0] and keyed["first"][1] != keyed["last"][1]
+    cfg = compose_cfg([*base, f"demos.source={path}", f"demos.observation_keys=[{','.join(split)}]", "demos.num=2"])
+    before = recipe.pretrain_inputs(cfg, "bc", 0)
+    write_robomimic(expert, path, observation_keys=split, env_args={"env_name": "reach-v3"}, overwrite=True,
+                    filter_keys={"first": [1, 0], "last": [3, 2]})  # fmt: skip
+    assert recipe.pretrain_inputs(cfg, "bc", 0) != before  # the file changed: its fingerprint is in the key
+
