@@ -191,6 +191,13 @@ def make_chunk_env(cfg, split: str, seed: int):
 
 
 def demo_inputs(cfg, seed: int) -> dict:
+    """What the seed's demos are made of, the key of the demo stage and part of every later stage's key: the
+    file draw's inputs (its fingerprint, filter key, observation keys, draw) with ``demos.source``, else the
+    scripted expert's."""
+    return file_demo_inputs(cfg, seed) if cfg.demos.source is not None else expert_demo_inputs(cfg, seed)
+
+
+def expert_demo_inputs(cfg, seed: int) -> dict:
     d = cfg.demos
     return {"task": cfg.env.task, "num": int(d.num), "noise_std": float(d.noise_std),
             "only_success": bool(d.only_success), "max_episode_steps": int(cfg.env.max_episode_steps),
@@ -212,9 +219,9 @@ def demo_stage(cfg, seed: int, cache: StageCache):
                              progress=bool(cfg.progress))  # fmt: skip
 
     def save(demos, d: Path):
-        save_demos(demos, d / "demos", metadata=demo_inputs(cfg, seed), overwrite=True)
+        save_demos(demos, d / "demos", metadata=expert_demo_inputs(cfg, seed), overwrite=True)
 
-    demos, _ = cache.get("demos", demo_inputs(cfg, seed), build, save, lambda d: load_demos(d / "demos"))
+    demos, _ = cache.get("demos", expert_demo_inputs(cfg, seed), build, save, lambda d: load_demos(d / "demos"))
     return demos
 
 
@@ -233,7 +240,7 @@ def file_demo_stage(cfg, seed: int, cache: StageCache):
     The file's observation and action sizes must match ``env.task``'s, which finetunes and evaluates.
     """
     d = cfg.demos
-    inputs = file_demo_inputs(cfg, seed)  # hashes the file once
+    inputs = file_demo_inputs(cfg, seed)
 
     def build():
         options = {} if d.filter_key is None else {"filter_key": d.filter_key}
@@ -258,14 +265,27 @@ def file_demo_stage(cfg, seed: int, cache: StageCache):
 
 
 def source_fingerprint(source) -> str:
-    """A hash of a demo file's (or every file of a demo folder's) bytes, so that an edited file is read again."""
+    """A hash of a demo file's (or every file of a demo folder's) bytes, so that an edited file is read again.
+
+    Every stage's key holds it, so it is computed once per process for each state of the files (their paths,
+    sizes and modification times): a large file is read once, not once per stage and method.
+    """
     path = Path(source)
     if not path.exists():
         raise FileNotFoundError(f"demos.source: {path} does not exist")
+    files = sorted(p for p in ([path] if path.is_file() else path.rglob("*")) if p.is_file())
+    state = tuple((str(f.resolve()), f.stat().st_size, f.stat().st_mtime_ns) for f in files)
+    return _fingerprint(str(path.resolve()), state)
+
+
+@functools.lru_cache(maxsize=64)
+def _fingerprint(root: str, state: tuple) -> str:
+    """The hash of the files in ``state`` (``(path, size, mtime_ns)`` each) under ``root``, a file or a folder."""
+    base = Path(root) if Path(root).is_dir() else Path(root).parent
     digest = hashlib.blake2b(digest_size=16)
-    for file in sorted(p for p in ([path] if path.is_file() else path.rglob("*")) if p.is_file()):
-        digest.update(str(file.relative_to(path if path.is_dir() else path.parent)).encode())
-        digest.update(file.read_bytes())
+    for file, _, _ in state:
+        digest.update(str(Path(file).relative_to(base)).encode())
+        digest.update(Path(file).read_bytes())
     return digest.hexdigest()
 
 
@@ -294,15 +314,9 @@ def fit_normalizer(cfg, demos) -> Normalizer:
 # ------------------------------------------------------------------------------ stage 2: posterior
 
 
-def demo_source_inputs(cfg, seed: int) -> dict:
-    """What the seed's demos are made of, for the later stages' cache keys: the file's inputs (its
-    fingerprint, filter key, observation keys, draw) with ``demos.source``, else the scripted expert's."""
-    return file_demo_inputs(cfg, seed) if cfg.demos.source is not None else demo_inputs(cfg, seed)
-
-
 def ensemble_inputs(cfg, seed: int) -> dict:
     p = cfg.posterior
-    return {"demos": demo_source_inputs(cfg, seed), "horizon": int(cfg.policy.horizon),
+    return {"demos": demo_inputs(cfg, seed), "horizon": int(cfg.policy.horizon),
             "num_members": int(p.num_members), "hidden_sizes": list(p.hidden_sizes), "covariance": p.covariance,
             "bootstrap": p.bootstrap, "steps": int(p.steps), "batch_size": int(p.batch_size),
             "lr": float(p.lr)}  # fmt: skip
@@ -351,7 +365,7 @@ def make_policy(cfg, obs_dim: int, act_dim: int, normalizer: Normalizer):
 
 def pretrain_inputs(cfg, method: str, seed: int) -> dict:
     t = cfg.pretrain
-    inputs = {"demos": demo_source_inputs(cfg, seed), "method": method, "policy": OmegaConf.to_container(cfg.policy),
+    inputs = {"demos": demo_inputs(cfg, seed), "method": method, "policy": OmegaConf.to_container(cfg.policy),
               "steps": int(t.steps), "batch_size": int(t.batch_size), "lr": float(t.lr), "seed": int(seed)}  # fmt: skip
     inputs["policy"].pop("action_steps", None)  # execution only, not a pretraining input
     if method == "sigma_bc":

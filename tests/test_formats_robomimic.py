@@ -226,6 +226,7 @@ def test_stages_after_a_file_draw_are_keyed_by_what_was_drawn(tmp_path: Path):
                            f"demos.filter_key={key}", "demos.num=2"])  # fmt: skip
         keyed[key] = (recipe.pretrain_inputs(cfg, "postbc", 0), recipe.ensemble_inputs(cfg, 0))
         assert keyed[key][0]["demos"]["filter_key"] == key
+        assert recipe.pretrain_inputs(cfg, "postbc", 0) == keyed[key][0]  # the same draw hits the same entry
     assert keyed["first"][0] != keyed["last"][0] and keyed["first"][1] != keyed["last"][1]
     cfg = compose_cfg([*base, f"demos.source={path}", f"demos.observation_keys=[{','.join(split)}]", "demos.num=2"])
     before = recipe.pretrain_inputs(cfg, "bc", 0)
