@@ -32,19 +32,18 @@ OUT = Path(__file__).parent / "results" / "env_speed.json"
 
 
 def raw_simulator(env):
-    """The simulator under a postbc env and a ``step(action)`` on it (numpy in, what the simulator returns out)."""
+    """The simulator under a postbc env, stepped with numpy actions."""
     gym_env = env.base_env._env.unwrapped  # GymWrapper -> ConfiguredEnv -> the gymnasium env
-    sim = getattr(gym_env, "env", gym_env)  # robosuite: RobosuiteGym holds robosuite's own env as .env
-    return sim, sim.step
+    return getattr(gym_env, "env", gym_env)  # robosuite: RobosuiteGym holds robosuite's own env as .env
 
 
 def raw_steps_per_s(env, steps: int, limit: int, rng: np.random.Generator) -> float:
-    sim, step = raw_simulator(env)
+    sim = raw_simulator(env)
     low, high = env.action_spec.space.low.numpy(), env.action_spec.space.high.numpy()
     sim.reset()
     t0 = time.perf_counter()
     for i in range(steps):
-        step(rng.uniform(low, high).astype(np.float64))
+        sim.step(rng.uniform(low, high).astype(np.float64))
         if (i + 1) % limit == 0:
             sim.reset()
     return steps / (time.perf_counter() - t0)

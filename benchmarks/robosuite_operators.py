@@ -38,10 +38,10 @@ from postbc import keys
 from postbc.data.formats import write_robomimic
 from postbc.envs import config_pool, make_env
 from postbc.envs.operators import (
-    OPERATOR,
     OperatorExpert,
     approach_slopes,
     collect_operator_demos,
+    episode_operators,
     mh_operators,
     mode_of,
     operator_filter_keys,
@@ -107,7 +107,7 @@ def operator_demos(task: str, per_operator: int, res: dict, path: Path) -> Path:
                     env_args={"env_name": ROBOSUITE_ENV_NAMES[task], "type": 1,
                               "env_kwargs": {"robots": ["Panda"]}})  # fmt: skip
     slopes = approach_slopes(demos, task)  # (E, 2)
-    ops = demos[OPERATOR][torch.cat([torch.tensor([True]), demos[keys.EPISODE][1:] != demos[keys.EPISODE][:-1]])]
+    ops = episode_operators(demos)  # (E,)
     lengths = torch.bincount(demos[keys.EPISODE]).tolist()
     names = [op.name for op in mh_operators(task)]
     res["modes"] = {

@@ -148,7 +148,7 @@ class RobosuiteExpert(_NoisyExpert):
         seed: seed of the noise generator.
         style: the approach, speed and precision (:class:`postbc.envs.robosuite.Style`; default: the expert's own).
 
-    Keys: reads "observation" ``[*B, 19]`` (Lift) / ``[*B, 23]`` (Can); writes "action" ``[*B, 7]``.
+    Keys: reads "observation" ``[*B, 19]`` (Lift) / ``[*B, 23]`` (Can, Square); writes "action" ``[*B, 7]``.
 
     >>> import torch
     >>> from tensordict import TensorDict
@@ -163,7 +163,7 @@ class RobosuiteExpert(_NoisyExpert):
         if task not in ROBOSUITE_TASKS:
             raise ValueError(f"no scripted robosuite expert for {task!r}; known: {list(ROBOSUITE_TASKS)}")
         self.task, self.style = task, tasks.DEFAULT_STYLE if style is None else style
-        self.action_fn = {"lift": tasks.lift_action, "can": tasks.can_action, "square": tasks.square_action}[task]
+        self.action_fn = tasks.EXPERT_ACTIONS[task]
         self.in_keys = [keys.OBSERVATION]
         self.out_keys = [keys.ACTION]
 

@@ -188,6 +188,17 @@ def collect_operator_demos(
     return torch.cat(parts)
 
 
+def episode_operators(demos: TensorDictBase) -> torch.Tensor:
+    """``[E]``: the operator index of each episode id ``0..E-1`` of operator demos (-1 for an id no row has).
+
+    >>> demos = TensorDict({"episode": torch.tensor([0, 0, 1, 3]), "operator": torch.tensor([3, 3, 0, 5])}, [4])
+    >>> episode_operators(demos).tolist()
+    [3, 0, -1, 5]
+    """
+    episode = demos[keys.EPISODE].reshape(-1)
+    return torch.full((int(episode.max()) + 1,), -1).scatter_(0, episode, demos[OPERATOR].reshape(-1).long())
+
+
 def operator_filter_keys(demos: TensorDictBase, operators=MH_OPERATORS) -> dict[str, list[int]]:
     """robomimic-style filter keys of operator demos: each quality and each operator name -> its episode ids.
 
@@ -195,10 +206,8 @@ def operator_filter_keys(demos: TensorDictBase, operators=MH_OPERATORS) -> dict[
     >>> operator_filter_keys(demos)["better"], operator_filter_keys(demos)["worse_front"]
     ([0], [2])
     """
-    episodes, ops = demos[keys.EPISODE], demos[OPERATOR]
-    first = torch.ones_like(episodes, dtype=torch.bool)
-    first[1:] = episodes[1:] != episodes[:-1]  # one row per episode
-    by_op = {i: episodes[first & (ops == i)].tolist() for i in range(len(operators))}
+    ops = episode_operators(demos)  # (E,)
+    by_op = {i: (ops == i).nonzero().reshape(-1).tolist() for i in range(len(operators))}
     out = {q: sorted(e for i, op in enumerate(operators) if op.quality == q for e in by_op[i]) for q in QUALITIES}
     out.update({op.name: by_op[i] for i, op in enumerate(operators)})
     return out

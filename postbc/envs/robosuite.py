@@ -297,7 +297,7 @@ def can_action(obs, style: Style = DEFAULT_STYLE):
     return _step_to(eef, target, gripper, style.speed)
 
 
-SQUARE_PEG = (0.23, 0.1)  # the square peg's axis (NutAssemblySquare's peg1, x, y); its top is at z = 0.95
+SQUARE_PEG = torch.tensor([0.23, 0.1])  # the square peg's axis (NutAssemblySquare's peg1, x, y); top at z = 0.95
 HANDLE = 0.054  # the nut's handle: this far from its center along the nut's own x axis
 ROTATION_GAIN = 3.0  # yaw action per radian of yaw error (1 = the controller's 0.5 rad per step)
 
@@ -346,7 +346,7 @@ def square_action(obs, style: Style = DEFAULT_STYLE):
     handle = nut + HANDLE * along
     rel = handle - eef  # (*B, 3)
     near = rel[..., :2].norm(dim=-1)
-    peg = torch.tensor(SQUARE_PEG).expand_as(nut[..., :2])
+    peg = SQUARE_PEG.expand_as(nut[..., :2])
     to_peg = (nut[..., :2] - peg).norm(dim=-1)
     held = (near < 0.02) & (rel[..., 2].abs() < 0.03) & (gap > 0.024) & (gap < 0.037)
     on_peg = (to_peg < 0.02) & (nut[..., 2] < 0.95) & ~held
@@ -357,7 +357,7 @@ def square_action(obs, style: Style = DEFAULT_STYLE):
     at = aligned & (rel[..., 2].abs() < 0.01)
     closing = (near < 0.015) & (rel[..., 2] > -0.02) & (rel[..., 2] < 0.01) & (gap < 0.075)
     grip = closing | at
-    target = _approach(eef, handle, descending, grip, 0.06, style.offset)
+    target = _approach(eef, handle, descending, grip, HOVER["square"], style.offset)
     # carrying: the nut's center over the peg (the eef keeps its offset from the center), squared to it
     square_turn = _wrap(-yaw, torch.pi / 2)
     goal = peg + (eef[..., :2] - nut[..., :2])
@@ -378,3 +378,6 @@ def square_action(obs, style: Style = DEFAULT_STYLE):
     action = _step_to(eef, target, gripper, style.speed)  # (*B, 7)
     yaw_action = (ROTATION_GAIN * turn).clamp(-1.0, 1.0).unsqueeze(-1)  # (*B, 1)
     return torch.cat([action[..., :5], yaw_action, action[..., 6:]], -1)
+
+
+EXPERT_ACTIONS = {"lift": lift_action, "can": can_action, "square": square_action}  # task -> expert
