@@ -26,7 +26,7 @@ def test_unknown_name_lists_known_envs():
         config_pool("nope", "eval", 3)
     with pytest.raises(ValueError, match="known splits"):
         config_pool("toy/fork", "test", 3)
-    assert available_envs() == list(ENV_NAMES) and len(ENV_NAMES) == 54  # toy/fork, 50 Meta-World, 3 robosuite
+    assert available_envs() == list(ENV_NAMES) and len(ENV_NAMES) == 58  # fork, 50 MW, 3 robosuite, 3 robotics, push-t
 
 
 def test_task_list_matches_metaworld():

@@ -26,7 +26,10 @@ from postbc.envs.registry import (
     ENV_NAMES,
     METAWORLD_PREFIX,
     METAWORLD_TASKS,
+    POINTMAZE_FORK,
+    PUSHT,
     ROBOSUITE_PREFIX,
+    ROBOTICS_PREFIX,
     TOY_FORK,
     available_envs,
 )
@@ -89,6 +92,19 @@ def make_env(
 
         return make_robosuite_env(name[len(ROBOSUITE_PREFIX) :], seed=seed, configs=configs,
                                   terminate_on_success=terminate_on_success, **kwargs)  # fmt: skip
+    if name == POINTMAZE_FORK:
+        from postbc.envs.pointmaze import make_pointmaze_fork_env
+
+        return make_pointmaze_fork_env(seed=seed, configs=configs, terminate_on_success=terminate_on_success, **kwargs)
+    if name.startswith(ROBOTICS_PREFIX):
+        from postbc.envs.fetch import make_fetch_env
+
+        return make_fetch_env(name[len(ROBOTICS_PREFIX) :], seed=seed, configs=configs,
+                              terminate_on_success=terminate_on_success, **kwargs)  # fmt: skip
+    if name == PUSHT:
+        from postbc.envs.pusht import make_pusht_env
+
+        return make_pusht_env(seed=seed, configs=configs, terminate_on_success=terminate_on_success, **kwargs)
     from postbc.envs.metaworld import make_metaworld_env
 
     return make_metaworld_env(

@@ -23,8 +23,11 @@ from postbc.envs import fork
 from postbc.envs.registry import (
     METAWORLD_PREFIX,
     METAWORLD_TASKS,
+    POINTMAZE_FORK,
+    PUSHT,
     ROBOSUITE_PREFIX,
     ROBOSUITE_TASKS,
+    ROBOTICS_PREFIX,
     TOY_FORK,
     check_env_name,
 )
@@ -175,7 +178,8 @@ def make_expert(name: str, *, noise_std: float = 0.0, seed: int = 0) -> _NoisyEx
     """The scripted expert of env ``name`` (see :data:`postbc.envs.ENV_NAMES`).
 
     Args:
-        name: "toy/fork", "metaworld/<task>-v3", "robosuite/lift", "robosuite/can" or "robosuite/square".
+        name: "toy/fork", "metaworld/<task>-v3", "robosuite/lift" | "can" | "square", "robotics/fetch-push" |
+            "fetch-pick-place" | "pointmaze-fork" or "pusht/push-t".
         noise_std: std of Gaussian action noise added before clipping to ``[-1, 1]``.
         seed: seed of the expert's own generator (route choice on toy/fork, noise).
 
@@ -187,6 +191,18 @@ def make_expert(name: str, *, noise_std: float = 0.0, seed: int = 0) -> _NoisyEx
         return ForkExpert(noise_std=noise_std, seed=seed)
     if name.startswith(ROBOSUITE_PREFIX):
         return RobosuiteExpert(name[len(ROBOSUITE_PREFIX) :], noise_std=noise_std, seed=seed)
+    if name == POINTMAZE_FORK:
+        from postbc.envs.pointmaze import PointMazeForkExpert
+
+        return PointMazeForkExpert(noise_std=noise_std, seed=seed)
+    if name.startswith(ROBOTICS_PREFIX):
+        from postbc.envs.fetch import FetchExpert
+
+        return FetchExpert(name[len(ROBOTICS_PREFIX) :], noise_std=noise_std, seed=seed)
+    if name == PUSHT:
+        from postbc.envs.pusht import PushTExpert
+
+        return PushTExpert(noise_std=noise_std, seed=seed)
     task = name[len(METAWORLD_PREFIX) :]
     assert task in METAWORLD_TASKS
     return MetaWorldExpert(task, noise_std=noise_std, seed=seed)

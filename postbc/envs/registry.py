@@ -4,7 +4,7 @@
 >>> "metaworld/push-v3" in ENV_NAMES and "toy/fork" in ENV_NAMES
 True
 >>> len(available_envs())
-54
+58
 """
 
 from __future__ import annotations
@@ -28,10 +28,18 @@ ROBOSUITE_PREFIX = "robosuite/"
 ROBOSUITE_TASKS: tuple[str, ...] = ("lift", "can", "square")  # robomimic's Lift, Can, Square (robosuite Lift,
 # PickPlaceCan, NutAssemblySquare)
 
+ROBOTICS_PREFIX = "robotics/"
+ROBOTICS_TASKS: tuple[str, ...] = ("fetch-push", "fetch-pick-place", "pointmaze-fork")  # gymnasium-robotics'
+# FetchPush-v4, FetchPickAndPlace-v4 and PointMaze on a two-route "fork" map
+POINTMAZE_FORK = ROBOTICS_PREFIX + "pointmaze-fork"
+PUSHT = "pusht/push-t"  # gym-pusht's PushT-v0 with state observations
+
 ENV_NAMES: tuple[str, ...] = (
     TOY_FORK,
     *(METAWORLD_PREFIX + t for t in METAWORLD_TASKS),
     *(ROBOSUITE_PREFIX + t for t in ROBOSUITE_TASKS),
+    *(ROBOTICS_PREFIX + t for t in ROBOTICS_TASKS),
+    PUSHT,
 )
 
 

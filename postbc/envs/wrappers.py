@@ -42,6 +42,7 @@ class ConfiguredEnv(gym.Wrapper):
         configure: ``configure(env.unwrapped, config_id)``, called before each wrapped reset.
         schedule: where config ids come from.
         bool_info: extra ``info`` keys passed on as bool [1] (e.g. ``("collision",)``), ``False`` at reset.
+        float_info: extra ``info`` keys passed on as float32 [1] (e.g. Push-T's ``("coverage",)``), at reset too.
 
     ``reset(seed=s)`` reseeds the schedule's visiting order with ``s`` (torchrl's ``set_seed`` does
     this), so a seeded run visits a reproducible sequence of configurations.
@@ -53,11 +54,13 @@ class ConfiguredEnv(gym.Wrapper):
         configure: Callable[[gym.Env, int], None],
         schedule: ConfigSchedule,
         bool_info: Sequence[str] = (),
+        float_info: Sequence[str] = (),
     ):
         super().__init__(env)
         self._configure = configure
         self.schedule = schedule
         self.bool_info = tuple(bool_info)
+        self.float_info = tuple(float_info)
         space = env.observation_space
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, space.shape, space.dtype)
         self.config_id = -1
@@ -69,6 +72,8 @@ class ConfiguredEnv(gym.Wrapper):
         }
         for key in self.bool_info:
             out[key] = np.array([not at_reset and bool(info.get(key, False))])
+        for key in self.float_info:
+            out[key] = np.array([info.get(key, 0.0)], dtype=np.float32)
         return out
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -95,7 +100,8 @@ def to_torchrl(env: ConfiguredEnv, *, max_steps: int, transforms: Sequence = ())
         transforms: extra transforms appended before ``StepCounter`` (e.g. ``DoubleToFloat()``).
 
     Keys: "observation", "action", ("next", "reward"|"done"|"terminated"|"truncated"|"success"), "config_id"
-    [1] int64 (in the observation spec), "step_count" [1] int64, "is_init" [1] bool, plus ``env.bool_info``.
+    [1] int64 (in the observation spec), "step_count" [1] int64, "is_init" [1] bool, plus ``env.bool_info`` (bool [1])
+    and ``env.float_info`` (float32 [1]).
     """
     base = GymWrapper(env)
     spec = {
@@ -104,6 +110,8 @@ def to_torchrl(env: ConfiguredEnv, *, max_steps: int, transforms: Sequence = ())
     }
     for key in env.bool_info:
         spec[key] = Categorical(2, shape=(1,), dtype=torch.bool)
+    for key in env.float_info:
+        spec[key] = Unbounded(shape=(1,), dtype=torch.float32)
     base.set_info_dict_reader(default_info_dict_reader(list(spec), spec=spec))
     out = TransformedEnv(base)
     for t in transforms:
