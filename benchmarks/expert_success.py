@@ -2,8 +2,9 @@
 
 For each env and noise level: ``episodes`` rollouts from the first ``episodes`` ids of the "eval" pool
 (each id once), success = ("next", "success") at any step (episodes end at the first success),
-mean episode length, collision rate and route split (toy/fork), and env steps/s with the expert's
-time included (torchrl rollout loop, one process, 1 thread).
+mean episode length, collision rate and route split (toy/fork, robotics/pointmaze-fork), final and
+max coverage (pusht/push-t), and env steps/s with the expert's time included (torchrl rollout loop,
+one process, 1 thread).
 
 Run (a few minutes on 2 CPU cores)::
 
@@ -24,8 +25,19 @@ from pathlib import Path
 import torch
 
 from postbc import keys
-from postbc.envs import config_pool, make_env, make_expert
-from postbc.envs.fork import LEFT, RIGHT, route_of
+from postbc.envs import config_pool, fork, make_env, make_expert
+
+ROUTES = {"toy/fork": ("left", "right"), "robotics/pointmaze-fork": ("up", "down")}  # the two routes' names
+
+
+def route_fn(name: str):
+    """(route_of, first route's id, second route's id) of a two-route env."""
+    if name == "toy/fork":
+        return fork.route_of, fork.LEFT, fork.RIGHT
+    from postbc.envs import pointmaze
+
+    return pointmaze.route_of, pointmaze.UP, pointmaze.DOWN
+
 
 RESULTS = Path(__file__).parent / "results"
 DEFAULT_ENVS = [
@@ -42,15 +54,17 @@ DEFAULT_ENVS = [
 def run(name: str, noise_std: float, episodes: int, seed: int) -> dict:
     env = make_env(name, configs=config_pool(name, "eval", episodes), seed=seed)
     expert = make_expert(name, noise_std=noise_std, seed=seed)
-    succ, lengths, routes, collisions = 0, [], [], 0
+    succ, lengths, routes, collisions, coverage = 0, [], [], 0, []
     t0 = time.perf_counter()
     for _ in range(episodes):
         td = env.rollout(1000, expert)
         succ += bool(td["next", keys.SUCCESS].any())
         lengths.append(td.shape[0])
-        if name == "toy/fork":
-            routes.append(route_of(td["next", keys.OBSERVATION]))
+        if name in ROUTES:
+            routes.append(route_fn(name)[0](td["next", keys.OBSERVATION]))
             collisions += bool(td["next", "collision"].any())
+        if name == "pusht/push-t":
+            coverage.append((float(td["next", "coverage"][-1]), float(td["next", "coverage"].max())))
     wall = time.perf_counter() - t0
     out = {
         "env": name,
@@ -60,12 +74,14 @@ def run(name: str, noise_std: float, episodes: int, seed: int) -> dict:
         "mean_length": sum(lengths) / episodes,
         "steps_per_s": round(sum(lengths) / wall, 1),
     }
-    if name == "toy/fork":
-        out.update(
-            collision=collisions / episodes,
-            left_share=sum(r == LEFT for r in routes) / episodes,
-            right_share=sum(r == RIGHT for r in routes) / episodes,
-        )
+    if name in ROUTES:
+        first, second = ROUTES[name]
+        _, a, b = route_fn(name)
+        out.update({"collision": collisions / episodes, f"{first}_share": sum(r == a for r in routes) / episodes,
+                    f"{second}_share": sum(r == b for r in routes) / episodes})  # fmt: skip
+    if coverage:
+        out.update(final_coverage=sum(c[0] for c in coverage) / episodes,
+                   max_coverage=sum(c[1] for c in coverage) / episodes)  # fmt: skip
     return out
 
 

@@ -208,7 +208,7 @@ TURN = 1.8  # a corner is taken once the ball is this far along the next leg's a
 
 
 def waypoint(obs: torch.Tensor, route: torch.Tensor) -> torch.Tensor:
-    """The expert's target for observations ``obs`` [*B, 6] on routes ``route`` [*B] (UP +1 / DOWN -1).
+    """The expert's target for observations ``obs [*B, 6]`` on routes ``route [*B]`` (UP +1 / DOWN -1).
 
     Chosen by position alone (the route's sign ``r`` mirrors the map): in the start column (``x < -1.5``)
     until ``r * y >= 1.8`` -> the route's corner cell ``(-2, 2r)``; in the goal column past ``x >= 1.8`` or
