@@ -59,6 +59,59 @@ class _NoisyExpert(TensorDictModuleBase):
         return td.set(keys.ACTION, self.add_noise(self.clean_action(td)))
 
 
+def episode_starts(td: TensorDictBase, batch: torch.Size) -> torch.Tensor:
+    """Which rows of ``td`` start an episode, ``[*batch]`` bool: "is_init", else "step_count" == 0, else none.
+
+    >>> from tensordict import TensorDict
+    >>> episode_starts(TensorDict({"step_count": torch.tensor([[0], [3]])}, [2]), torch.Size([2])).tolist()
+    [True, False]
+    """
+    if td.get(IS_INIT, None) is not None:
+        return td.get(IS_INIT).reshape(batch)
+    if td.get(keys.STEP_COUNT, None) is not None:
+        return td.get(keys.STEP_COUNT).reshape(batch) == 0
+    return torch.zeros(batch, dtype=torch.bool)
+
+
+class TwoRouteExpert(_NoisyExpert):
+    """An expert of a two-route task: one route per episode, +1 or -1 with probability 1/2.
+
+    A new route is drawn (from the expert's generator) for every row that starts an episode
+    (:func:`episode_starts`); if neither "is_init" nor "step_count" is present, routes are redrawn only
+    when the batch shape changes. Set ``force_route`` (+1 or -1) to take that route in every episode.
+    Subclasses give ``route_action(observation [*B, D], route [*B]) -> action [*B, A]``.
+
+    Args:
+        noise_std: std of the Gaussian action noise (before clipping to ``[-1, 1]``).
+        seed: seed of the route and noise generator.
+    """
+
+    def __init__(self, *, noise_std: float = 0.0, seed: int = 0):
+        super().__init__(noise_std, seed)
+        self.in_keys = [keys.OBSERVATION, IS_INIT]
+        self.out_keys = [keys.ACTION]
+        self.route: torch.Tensor | None = None  # (*B,) in {-1, +1}
+        self.force_route: int | None = None
+
+    def route_action(self, obs: torch.Tensor, route: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def _draw(self, shape: torch.Size) -> torch.Tensor:
+        drawn = torch.randint(0, 2, shape, generator=self.generator) * 2 - 1
+        return drawn if self.force_route is None else torch.full(shape, int(self.force_route))
+
+    def clean_action(self, td: TensorDictBase) -> torch.Tensor:
+        obs = td.get(keys.OBSERVATION)
+        batch = obs.shape[:-1]
+        start = episode_starts(td, batch)
+        if self.route is None or self.route.shape != batch:
+            self.route = self._draw(batch)
+            start = torch.zeros(batch, dtype=torch.bool)
+        if start.any():
+            self.route = torch.where(start, self._draw(batch), self.route)
+        return self.route_action(obs.float(), self.route)
+
+
 class MetaWorldExpert(_NoisyExpert):
     """A Meta-World task's scripted policy (``metaworld.policies.ENV_POLICY_MAP``), batched by looping rows.
 
@@ -94,7 +147,7 @@ class MetaWorldExpert(_NoisyExpert):
         return torch.from_numpy(acts).reshape(*obs.shape[:-1], acts.shape[-1])  # (*B, 4)
 
 
-class ForkExpert(_NoisyExpert):
+class ForkExpert(TwoRouteExpert):
     """The ``toy/fork`` waypoint expert: one route per episode, left or right with probability 1/2.
 
     A new route is drawn (from the expert's generator) for every row that starts an episode: where
@@ -115,30 +168,8 @@ class ForkExpert(_NoisyExpert):
     [[1.0, 1.0]]
     """
 
-    def __init__(self, *, noise_std: float = 0.0, seed: int = 0):
-        super().__init__(noise_std, seed)
-        self.in_keys = [keys.OBSERVATION, IS_INIT]
-        self.out_keys = [keys.ACTION]
-        self.route: torch.Tensor | None = None  # (*B,) in {-1, +1}
-
-    def _draw(self, shape: torch.Size) -> torch.Tensor:
-        return torch.randint(0, 2, shape, generator=self.generator) * 2 - 1
-
-    def clean_action(self, td: TensorDictBase) -> torch.Tensor:
-        obs = td.get(keys.OBSERVATION)
-        batch = obs.shape[:-1]
-        if td.get(IS_INIT, None) is not None:
-            start = td.get(IS_INIT).reshape(batch)
-        elif td.get(keys.STEP_COUNT, None) is not None:
-            start = td.get(keys.STEP_COUNT).reshape(batch) == 0
-        else:
-            start = torch.zeros(batch, dtype=torch.bool)
-        if self.route is None or self.route.shape != batch:
-            self.route = self._draw(batch)
-            start = torch.zeros(batch, dtype=torch.bool)
-        if start.any():
-            self.route = torch.where(start, self._draw(batch), self.route)
-        return fork.expert_action(obs.float(), self.route)
+    def route_action(self, obs: torch.Tensor, route: torch.Tensor) -> torch.Tensor:
+        return fork.expert_action(obs, route)
 
 
 class RobosuiteExpert(_NoisyExpert):

@@ -53,12 +53,10 @@ from collections.abc import Sequence
 import gymnasium as gym
 import numpy as np
 import torch
-from tensordict import TensorDictBase
 from torchrl.envs import DoubleToFloat, TransformedEnv
 
-from postbc import keys
 from postbc.envs.configs import ConfigSchedule
-from postbc.envs.experts import IS_INIT, _NoisyExpert
+from postbc.envs.experts import TwoRouteExpert
 from postbc.envs.wrappers import ConfiguredEnv, to_torchrl
 
 FORK_MAP: list[list[int]] = [
@@ -236,12 +234,12 @@ def expert_action(obs: torch.Tensor, route: torch.Tensor) -> torch.Tensor:
     return (KP * (waypoint(obs, route) - obs[..., 0:2]) - KD * obs[..., 2:4]).clamp(-1.0, 1.0)
 
 
-class PointMazeForkExpert(_NoisyExpert):
+class PointMazeForkExpert(TwoRouteExpert):
     """The fork map's scripted expert: one route per episode, UP or DOWN with probability 1/2.
 
     A new route is drawn (a fair coin from the expert's generator) for every row that starts an episode:
     where "is_init" is True, else where "step_count" is 0; if neither key is present, routes are redrawn
-    only when the batch shape changes (as :class:`postbc.envs.experts.ForkExpert`). Set ``force_route``
+    only when the batch shape changes (:class:`postbc.envs.experts.TwoRouteExpert`). Set ``force_route``
     (UP or DOWN) to take that route in every episode. The action is :func:`expert_action` on the row's route.
 
     Args:
@@ -257,29 +255,5 @@ class PointMazeForkExpert(_NoisyExpert):
     [[0.0, 1.0]]
     """
 
-    def __init__(self, *, noise_std: float = 0.0, seed: int = 0):
-        super().__init__(noise_std, seed)
-        self.in_keys = [keys.OBSERVATION, IS_INIT]
-        self.out_keys = [keys.ACTION]
-        self.route: torch.Tensor | None = None  # (*B,) in {UP, DOWN}
-        self.force_route: int | None = None
-
-    def _draw(self, shape: torch.Size) -> torch.Tensor:
-        drawn = torch.randint(0, 2, shape, generator=self.generator) * 2 - 1  # DOWN -1 / UP +1
-        return drawn if self.force_route is None else torch.full(shape, int(self.force_route))
-
-    def clean_action(self, td: TensorDictBase) -> torch.Tensor:
-        obs = td.get(keys.OBSERVATION)
-        batch = obs.shape[:-1]
-        if td.get(IS_INIT, None) is not None:
-            start = td.get(IS_INIT).reshape(batch)
-        elif td.get(keys.STEP_COUNT, None) is not None:
-            start = td.get(keys.STEP_COUNT).reshape(batch) == 0
-        else:
-            start = torch.zeros(batch, dtype=torch.bool)
-        if self.route is None or self.route.shape != batch:
-            self.route = self._draw(batch)
-            start = torch.zeros(batch, dtype=torch.bool)
-        if start.any():
-            self.route = torch.where(start, self._draw(batch), self.route)
-        return expert_action(obs.float(), self.route)
+    def route_action(self, obs: torch.Tensor, route: torch.Tensor) -> torch.Tensor:
+        return expert_action(obs, route)

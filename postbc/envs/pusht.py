@@ -47,7 +47,7 @@ from torchrl.envs import DoubleToFloat, TransformedEnv
 
 from postbc import keys
 from postbc.envs.configs import ConfigSchedule
-from postbc.envs.experts import IS_INIT, _NoisyExpert
+from postbc.envs.experts import IS_INIT, _NoisyExpert, episode_starts
 from postbc.envs.wrappers import ConfiguredEnv, to_torchrl
 
 EPISODE_STEPS = 300
@@ -384,12 +384,7 @@ class PushTExpert(_NoisyExpert):
 
     # -- the policy
     def _rows_for(self, td: TensorDictBase, batch: torch.Size) -> torch.Tensor:
-        if td.get(IS_INIT, None) is not None:
-            start = td.get(IS_INIT).reshape(batch)
-        elif td.get(keys.STEP_COUNT, None) is not None:
-            start = td.get(keys.STEP_COUNT).reshape(batch) == 0
-        else:
-            start = torch.zeros(batch, dtype=torch.bool)
+        start = episode_starts(td, batch)
         if self._shape != batch:
             self._shape, self._rows = batch, [_Row() for _ in range(batch.numel())]
             start = torch.ones(batch, dtype=torch.bool)
