@@ -62,7 +62,8 @@ def out_dirs(method: str) -> tuple[Path, Path]:
 
 
 def result_path(task: str, cell: str, seed: int, tag: str, method: str = "dsrl") -> Path:
-    return out_dirs(method)[0] / f"{task}_{cell}_seed{seed}{'_' + tag if tag else ''}.json"
+    """The result file of a run; a full env name's "/" becomes "_" (``robosuite/lift`` -> ``robosuite_lift_...``)."""
+    return out_dirs(method)[0] / f"{task.replace('/', '_')}_{cell}_seed{seed}{'_' + tag if tag else ''}.json"
 
 
 def settings(cfg, method: str) -> dict:
