@@ -54,14 +54,15 @@ DEFAULT_ENVS = [
 def run(name: str, noise_std: float, episodes: int, seed: int) -> dict:
     env = make_env(name, configs=config_pool(name, "eval", episodes), seed=seed)
     expert = make_expert(name, noise_std=noise_std, seed=seed)
+    route_of, first_id, second_id = route_fn(name) if name in ROUTES else (None, None, None)
     succ, lengths, routes, collisions, coverage = 0, [], [], 0, []
     t0 = time.perf_counter()
     for _ in range(episodes):
         td = env.rollout(1000, expert)
         succ += bool(td["next", keys.SUCCESS].any())
         lengths.append(td.shape[0])
-        if name in ROUTES:
-            routes.append(route_fn(name)[0](td["next", keys.OBSERVATION]))
+        if route_of is not None:
+            routes.append(route_of(td["next", keys.OBSERVATION]))
             collisions += bool(td["next", "collision"].any())
         if name == "pusht/push-t":
             coverage.append((float(td["next", "coverage"][-1]), float(td["next", "coverage"].max())))
@@ -74,11 +75,10 @@ def run(name: str, noise_std: float, episodes: int, seed: int) -> dict:
         "mean_length": sum(lengths) / episodes,
         "steps_per_s": round(sum(lengths) / wall, 1),
     }
-    if name in ROUTES:
+    if route_of is not None:
         first, second = ROUTES[name]
-        _, a, b = route_fn(name)
-        out.update({"collision": collisions / episodes, f"{first}_share": sum(r == a for r in routes) / episodes,
-                    f"{second}_share": sum(r == b for r in routes) / episodes})  # fmt: skip
+        out.update({"collision": collisions / episodes, f"{first}_share": sum(r == first_id for r in routes) / episodes,
+                    f"{second}_share": sum(r == second_id for r in routes) / episodes})  # fmt: skip
     if coverage:
         out.update(final_coverage=sum(c[0] for c in coverage) / episodes,
                    max_coverage=sum(c[1] for c in coverage) / episodes)  # fmt: skip

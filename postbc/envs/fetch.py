@@ -30,7 +30,7 @@ reward is Fetch's sparse one: 0 when successful, -1 otherwise.
 
 A configuration is what Fetch draws at a reset: the block's position (uniform within 15 cm of the
 gripper's start, at least 10 cm from it) and the goal's, both from the env's ``np_random``.
-:func:`configure` replaces that generator by ``gymnasium.utils.seeding.np_random(config_id)`` before each
+:func:`configure` replaces that generator by ``np.random.default_rng(config_id)`` before each
 reset (the simulator's state is reset to the same initial state every time), so config id ``i`` is "the
 i-th configuration of the task's own reset distribution" and always gives the same initial observation.
 
@@ -52,7 +52,6 @@ from collections.abc import Sequence
 import gymnasium as gym
 import numpy as np
 import torch
-from gymnasium.utils import seeding
 from tensordict import TensorDictBase
 from torchrl.envs import DoubleToFloat, TransformedEnv
 
@@ -114,7 +113,7 @@ def configure(unwrapped: gym.Env, config_id: int) -> None:
     Block and goal positions are the only random draws of a Fetch reset (``_reset_sim`` then
     ``_sample_goal``), both from ``np_random``; the simulator's state is reset to the same initial state.
     """
-    unwrapped._np_random, _ = seeding.np_random(int(config_id))
+    unwrapped.np_random = np.random.default_rng(int(config_id))  # gymnasium's own seeding.np_random(id) stream
 
 
 def make_fetch_env(
