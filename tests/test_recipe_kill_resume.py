@@ -8,15 +8,19 @@ complete the run: a valid ``results.json`` with the full curve (pretrained + a p
 40 env steps), every stage directory with its ``DONE`` marker, the finetuning checkpoint of the last
 round, and no temporary files left behind. (``make stress`` kills 20 times, at seeded delays inside each of the
 six stages in turn.)
+
+The four runs are processes of the standard library's fork server with the recipe preloaded, so the ~8 s
+of importing torch, TorchRL, Meta-World and Hydra are paid once, not once per run; each run is still its own
+process, killed with SIGKILL, and resumes from nothing but the files the killed one left.
 """
 
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import re
-import signal
-import subprocess
+import runpy
 import sys
 import time
 from pathlib import Path
@@ -33,11 +37,29 @@ def _in_progress(stage_dir: Path, marker: str) -> bool:
     return any(any(d.glob(marker)) and not (d / "DONE").exists() for d in stage_dir.glob("*"))
 
 
-def test_sigkill_in_each_stage_then_resume_completes(tmp_path: Path):
+def _recipe_main(argv: list[str], log: str) -> None:
+    """Run ``python -m recipes.metaworld_recipe *argv`` in this (forked) process, stdout dropped, stderr to ``log``."""
+    with open(os.devnull, "w") as out, open(log, "w") as err:  # files, not pipes: a full pipe would stall the run
+        os.dup2(out.fileno(), 1)
+        os.dup2(err.fileno(), 2)
+    os.chdir(ROOT)
+    sys.argv = ["metaworld_recipe", *argv]
+    runpy.run_module("recipes.metaworld_recipe", run_name="__main__")  # as ``-m`` runs it (Hydra finds its configs)
+
+
+def _start(ctx, argv: list[str], log: Path):
+    proc = ctx.Process(target=_recipe_main, args=(argv, str(log)))
+    proc.start()
+    return proc
+
+
+def test_sigkill_in_each_stage_then_resume_completes(tmp_path: Path, monkeypatch):
     run_dir, cache = tmp_path / "run", tmp_path / "cache"
-    args = [sys.executable, "-m", "recipes.metaworld_recipe", *TINY, f"run_dir={run_dir}", f"cache_dir={cache}",
-            "pretrain.method=bc", "finetune.method=best_of_n", "finetune.env_steps=160"]  # fmt: skip
-    env = {**os.environ, "RL_LOGGING_LEVEL": "WARNING"}
+    args = [*TINY, f"run_dir={run_dir}", f"cache_dir={cache}", "pretrain.method=bc", "finetune.method=best_of_n",
+            "finetune.env_steps=160"]  # fmt: skip
+    monkeypatch.setenv("RL_LOGGING_LEVEL", "WARNING")  # read when the fork server imports TorchRL
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(["recipes.metaworld_recipe", __name__])
     ckpt = run_dir / "checkpoints" / "bc_seed0.pt"
     kill_points = {  # stage -> "the run is inside it now"
         "demos": lambda: _in_progress(cache / "demos", "CLAIM"),
@@ -46,24 +68,24 @@ def test_sigkill_in_each_stage_then_resume_completes(tmp_path: Path):
     }
     for i, (stage, inside) in enumerate(kill_points.items()):
         log = tmp_path / f"run{i}.log"
-        with log.open("w") as err:  # a file, not a pipe: a full pipe would stall the child
-            proc = subprocess.Popen([*args, *(["resume=true"] if i else [])], cwd=ROOT, env=env,
-                                    stdout=subprocess.DEVNULL, stderr=err)  # fmt: skip
+        proc = _start(ctx, [*args, *(["resume=true"] if i else [])], log)
         deadline = time.time() + 300
-        while not inside() and proc.poll() is None and time.time() < deadline:
+        while not inside() and proc.is_alive() and time.time() < deadline:
             time.sleep(0.01)
         if stage == "finetune":
             time.sleep(0.3)  # inside the next critic fit
-        killed = proc.poll() is None
-        proc.send_signal(signal.SIGKILL)
-        proc.wait()
+        killed = proc.is_alive()
+        proc.kill()  # SIGKILL
+        proc.join()
         assert killed and inside(), f"could not kill inside {stage}: {log.read_text()[-2000:]}"
         assert not (run_dir / "results.json").exists()
     rounds_at_kill = torch.load(ckpt, weights_only=False)["finetuner"]["rounds"]
     assert rounds_at_kill < 5
 
-    done = subprocess.run([*args, "resume=true"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
-    assert done.returncode == 0, done.stderr[-2000:]
+    log = tmp_path / "done.log"
+    done = _start(ctx, [*args, "resume=true"], log)
+    done.join(timeout=600)
+    assert done.exitcode == 0, log.read_text()[-2000:]
     results = json.loads((run_dir / "results.json").read_text())
     curve = results["runs"]["bc"]["0"]["curve"]
     steps = [p["env_steps"] for p in curve]
