@@ -59,7 +59,7 @@ def test_sigkill_in_each_stage_then_resume_completes(tmp_path: Path, monkeypatch
             "finetune.env_steps=160"]  # fmt: skip
     monkeypatch.setenv("RL_LOGGING_LEVEL", "WARNING")  # read when the fork server imports TorchRL
     ctx = multiprocessing.get_context("forkserver")
-    ctx.set_forkserver_preload(["recipes.metaworld_recipe", __name__])
+    ctx.set_forkserver_preload(["recipes.metaworld_recipe", "metaworld", "matplotlib.pyplot", __name__])  # lazy imports
     ckpt = run_dir / "checkpoints" / "bc_seed0.pt"
     kill_points = {  # stage -> "the run is inside it now"
         "demos": lambda: _in_progress(cache / "demos", "CLAIM"),
