@@ -59,6 +59,32 @@ def test_success_is_ored_over_sub_steps(success_at):
     assert td["next", "success"].flatten().tolist() == [True, False]
 
 
+class BumpEnv(CountingEnv):
+    """CountingEnv with a ``bump`` flag (a wall contact, say) true only at t == bump_at; the episode goes on."""
+
+    def __init__(self, bump_at: int):
+        super().__init__()
+        self.bump_at = bump_at
+        self.observation_spec["bump"] = self.observation_spec["success"].clone()
+
+    def _reset(self, tensordict=None):
+        return super()._reset(tensordict).set("bump", torch.zeros(1, dtype=torch.bool))
+
+    def _step(self, tensordict):
+        return super()._step(tensordict).set("bump", torch.tensor([self.t == self.bump_at]))
+
+
+@pytest.mark.parametrize("bump_at", [1, 2, 3])
+def test_any_keys_are_ored_over_sub_steps_other_keys_report_the_last(bump_at):
+    policy = lambda td: td.set("action", torch.zeros(3))  # noqa: E731
+    ored = TransformedEnv(BumpEnv(bump_at), ExecuteChunk(3, any_keys=["bump"])).rollout(2, policy)
+    assert ored["next", "bump"].flatten().tolist() == [True, False]
+    last = TransformedEnv(BumpEnv(bump_at), ExecuteChunk(3)).rollout(2, policy)
+    assert last["next", "bump"].flatten().tolist() == [bump_at == 3, False]
+    with pytest.raises(KeyError, match="nope"):
+        TransformedEnv(BumpEnv(bump_at), ExecuteChunk(3, any_keys=["nope"])).rollout(1, policy)
+
+
 def test_wrong_action_size_names_the_shape():
     env = chunk_env(3, 1.0)
     td = env.reset()

@@ -5,7 +5,7 @@ into a flat chunk ``[h * A]`` (flat, so stock TorchRL actors, MLPs and critics w
 sub-steps, and reports one transition:
 
 * reward ``R = sum_{k < h'} gamma^k r_k`` over the ``h'`` sub-steps actually executed,
-* ``success`` OR-ed over the sub-steps,
+* ``success`` (and any flag named in ``any_keys``, e.g. a collision) OR-ed over the sub-steps,
 * ``"executed_steps"`` ``h'`` (so a value target can discount the bootstrap by ``gamma^h'``),
 * done/terminated/truncated of the last executed sub-step: like TorchRL's ``MultiAction``, the rest
   of a chunk is skipped once a sub-step ends the episode (it uses the same ``"_step"`` skip).
@@ -15,8 +15,10 @@ The transforms appended before it (StepCounter, DoubleToFloat, ...) see every su
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
-from tensordict import TensorDictBase
+from tensordict import NestedKey, TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
@@ -31,6 +33,8 @@ class ExecuteChunk(Transform):
         gamma: discount applied inside the chunk to the summed reward.
         action_key, reward_key, success_key: the base env's keys.
         executed_key: where the number of executed sub-steps is written (int64 ``[1]``).
+        any_keys: more boolean keys of the base env's ``"next"`` that the chunk reports OR-ed over its
+            sub-steps, as it does ``success`` (otherwise a key reports the chunk's last sub-step).
 
     Works on unbatched envs; for several envs, append it to each one before batching them
     (``SerialEnv(n, lambda: make_env(...).append_transform(ExecuteChunk(4, 0.99)))``).
@@ -56,6 +60,7 @@ class ExecuteChunk(Transform):
         reward_key=keys.REWARD,
         success_key=keys.SUCCESS,
         executed_key=keys.EXECUTED_STEPS,
+        any_keys: Sequence[NestedKey] = (),
     ) -> None:
         if action_steps < 1:
             raise ValueError(f"action_steps must be >= 1, got {action_steps}")
@@ -68,7 +73,8 @@ class ExecuteChunk(Transform):
         self.gamma = float(gamma)
         self.action_key, self.reward_key = action_key, reward_key
         self.success_key, self.executed_key = success_key, executed_key
-        self._carry: tuple[torch.Tensor, torch.Tensor | None, int] | None = None
+        self.any_keys = tuple(any_keys)
+        self._carry: tuple[torch.Tensor, dict, int] | None = None
 
     # ---- specs -------------------------------------------------------------------------------
     def _base_action_spec(self):
@@ -110,8 +116,13 @@ class ExecuteChunk(Transform):
         return observation_spec
 
     # ---- stepping ----------------------------------------------------------------------------
-    def _has_success(self) -> bool:
-        return self.success_key in self.parent.full_observation_spec.keys()
+    def _or_keys(self) -> list:
+        """The flags OR-ed over a chunk's sub-steps: ``success`` where the env has it, and ``any_keys``."""
+        present = self.parent.full_observation_spec.keys(True)
+        missing = [k for k in self.any_keys if k not in present]
+        if missing:
+            raise KeyError(f"ExecuteChunk: any_keys {missing} are not in the env's observation spec")
+        return [k for k in (self.success_key, *self.any_keys) if k in present]
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         parent = self.parent
@@ -128,40 +139,40 @@ class ExecuteChunk(Transform):
                 f"expected [{self.action_steps} * {base_dim}]"
             )
         chunk = flat.unflatten(-1, (self.action_steps, base_dim))  # (h, A)
-        has_success = self._has_success()
+        or_keys = self._or_keys()
         reward_sum = None
-        success = None
+        flags: dict = {}
         td = tensordict
         for k in range(self.action_steps - 1):
             td = parent.step(td.set(self.action_key, chunk[k]))
             reward = td.get((keys.NEXT, self.reward_key))
             reward_sum = reward * self.gamma**k if reward_sum is None else reward_sum + reward * self.gamma**k
-            if has_success:
-                step_success = td.get((keys.NEXT, self.success_key))
-                success = step_success if success is None else success | step_success
+            for key in or_keys:
+                flag = td.get((keys.NEXT, key))
+                flags[key] = flag if key not in flags else flags[key] | flag
             td = parent.step_mdp(td)
             if parent.any_done(td):
                 # the episode ended inside the chunk: report what ran and skip the final base step
                 td.set(self.reward_key, reward_sum)
-                if has_success:
-                    td.set(self.success_key, success)
+                for key, flag in flags.items():
+                    td.set(key, flag)
                 td.set(self.executed_key, torch.full((1,), k + 1, dtype=torch.int64, device=flat.device))
                 td.set("_step", torch.zeros((), dtype=torch.bool, device=flat.device))
                 td.pop("_reset", None)
                 self._carry = None
                 return td
-        self._carry = (reward_sum, success, self.action_steps - 1)
+        self._carry = (reward_sum, flags, self.action_steps - 1)
         return td.set(self.action_key, chunk[-1])
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         carry, self._carry = self._carry, None
         if carry is None:  # a skipped step never reaches here; this is a plain one-step chunk
-            carry = (None, None, 0)
-        reward_sum, success, executed = carry
+            carry = (None, {}, 0)
+        reward_sum, flags, executed = carry
         reward = next_tensordict.get(self.reward_key) * self.gamma**executed
         next_tensordict.set(self.reward_key, reward if reward_sum is None else reward_sum + reward)
-        if success is not None:
-            next_tensordict.set(self.success_key, success | next_tensordict.get(self.success_key))
+        for key, flag in flags.items():
+            next_tensordict.set(key, flag | next_tensordict.get(key))
         next_tensordict.set(
             self.executed_key, torch.full((1,), executed + 1, dtype=torch.int64, device=reward.device)
         )
