@@ -30,10 +30,9 @@ import torch
 
 from benchmarks.sample_efficiency import config
 from postbc import keys
-from postbc.evaluate import ChunkActor, wilson_interval
-from postbc.transforms import ExecuteChunk
+from postbc.evaluate import wilson_interval
 from recipes import metaworld_recipe as recipe
-from recipes.common import StageCache, atomic_write_json, stream_seed
+from recipes.common import StageCache, atomic_write_json
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "benchmarks" / "results" / "lift_bc_failures.json"
@@ -64,17 +63,11 @@ def run_arm(task: str, overrides: list[str], seed: int, episodes: int, reach: fl
     demos = recipe.demo_stage(cfg, seed, cache)
     policy = recipe.pretrain_stage(cfg, "bc", seed, demos, recipe.fit_normalizer(cfg, demos), cache)
     h = int(cfg.policy.action_steps)
-    eval_seed = stream_seed("eval", seed)  # as recipe.eval_point: the same episodes as the pretrained point
-    torch.manual_seed(eval_seed)
-    env = recipe.make_base_env(cfg, cfg.eval.split, eval_seed).append_transform(ExecuteChunk(h, gamma=1.0))
-    env.set_seed(eval_seed)
-    actor = ChunkActor(policy, h)
-    rows = []
-    with torch.no_grad():
-        for _ in range(episodes):
-            rollout = env.rollout(10_000, actor, break_when_any_done=True)
-            rows.append({**funnel(rollout, reach, h), "config_id": int(rollout["config_id"][0]),
-                         "decisions": rollout.shape[0]})  # fmt: skip
+
+    def episode(rollout) -> dict:
+        return {**funnel(rollout, reach, h), "config_id": int(rollout["config_id"][0]), "decisions": rollout.shape[0]}
+
+    rows = recipe.eval_point(cfg, policy, seed, episode_info=episode)["episode_info"]  # the pretrained point's episodes
     counts = {k: sum(r[k] for r in rows) for k in ("reached", "closed", "lifted", "success")}
     return {"seed": seed, "overrides": overrides, "episodes": episodes, "counts": counts,
             "success_ci": list(wilson_interval(counts["success"], episodes)), "demo_transitions": int(demos.shape[0]),

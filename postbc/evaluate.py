@@ -9,6 +9,7 @@ policy is queried again.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 import torch
@@ -97,6 +98,7 @@ def evaluate(
     action_steps: int | None = None,
     max_steps: int = 100_000,
     progress: bool = True,
+    episode_info: Callable[[TensorDictBase], Any] | None = None,
 ) -> dict[str, Any]:
     """Success rate (Wilson 95% CI), mean return and episode lengths over ``num_episodes`` rollouts.
 
@@ -109,10 +111,14 @@ def evaluate(
         action_steps: actions executed per chunk (default: the whole chunk).
         max_steps: guard for envs without a step limit (base-env steps).
         progress: tqdm bar.
+        episode_info: called on each episode's rollout (a ``[T]`` tensordict, one row per decision:
+            per chunk when the policy outputs chunks); its values are returned, one per episode, under
+            ``"episode_info"`` (what an analysis needs of each episode, without keeping the rollouts).
 
     Returns:
         dict with ``success_rate``, ``success_ci`` (low, high), ``num_episodes``, ``mean_return``,
-        ``mean_length``, and per-episode ``successes``, ``returns``, ``lengths``, ``config_ids``.
+        ``mean_length``, and per-episode ``successes``, ``returns``, ``lengths``, ``config_ids``
+        (and ``episode_info`` when asked).
 
     Example:
         >>> from torchrl.envs import GymEnv, StepCounter, TransformedEnv
@@ -121,6 +127,9 @@ def evaluate(
         >>> result = evaluate(RandomPolicy(env.action_spec), env, 2, progress=False)
         >>> result["num_episodes"], result["lengths"]
         (2, [8, 8])
+        >>> first = lambda rollout: rollout["observation"][0].tolist()  # any summary of an episode
+        >>> len(evaluate(RandomPolicy(env.action_spec), env, 2, progress=False, episode_info=first)["episode_info"])
+        2
     """
     horizon = _policy_horizon(policy, env)
     if horizon is not None:
@@ -130,7 +139,7 @@ def evaluate(
     elif action_steps not in (None, 1):
         raise ValueError(f"action_steps={action_steps} given, but the policy outputs single actions")
     env.set_seed(seed)
-    successes, returns, lengths, configs = [], [], [], []
+    successes, returns, lengths, configs, infos = [], [], [], [], []
     with torch.no_grad():
         for _ in tqdm(range(num_episodes), desc="evaluating", disable=not progress, leave=False):
             rollout = env.rollout(max_steps, policy, break_when_any_done=True)
@@ -144,7 +153,10 @@ def evaluate(
                 lengths.append(int(rollout.shape[0]))
             if keys.CONFIG_ID in rollout.keys():
                 configs.append(int(rollout.get(keys.CONFIG_ID)[0].item()))
+            if episode_info is not None:
+                infos.append(episode_info(rollout))
     k = sum(successes)
+    extra = {"episode_info": infos} if episode_info is not None else {}
     return {
         "success_rate": k / num_episodes,
         "success_ci": wilson_interval(k, num_episodes),
@@ -155,6 +167,7 @@ def evaluate(
         "returns": returns,
         "lengths": lengths,
         "config_ids": configs,
+        **extra,
     }
 
 

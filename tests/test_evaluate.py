@@ -49,3 +49,14 @@ def test_chunk_policy_is_executed_receding_horizon():
     assert net.calls == 5
     assert result["returns"] == [4 * 6.0]
     assert env.action_spec.shape == (1,), "evaluate must not modify the caller's env"
+
+
+def test_episode_info_sees_each_chunk_level_rollout_and_changes_nothing_else():
+    env = TransformedEnv(CountingEnv(), StepCounter(max_steps=10))
+    policy = TensorDictModule(CountingChunkPolicy(horizon=4), in_keys=["observation"], out_keys=["action"])
+    plain = evaluate(policy, env, 2, action_steps=3, progress=False)
+    info = evaluate(policy, env, 2, action_steps=3, progress=False,
+                    episode_info=lambda r: (r.shape[0], r["next", "executed_steps"].flatten().tolist()))  # fmt: skip
+    assert info["episode_info"] == [(4, [3, 3, 3, 1])] * 2  # 10 steps in decisions of 3: one row per decision
+    assert {k: v for k, v in info.items() if k != "episode_info"} == plain
+    assert "episode_info" not in plain
