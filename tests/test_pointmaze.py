@@ -157,3 +157,18 @@ def test_chunks_run_under_execute_chunk():
     assert bool(td["next", "success"][-1]) and bool(td["next", "terminated"][-1])
     assert not td["next", "success"][:-1].any() and float(td["next", "reward"].sum()) == 1.0
     assert td["action"].shape[-1] == h * 2
+
+
+def test_a_chunk_reports_a_wall_contact_anywhere_in_it_with_any_keys():
+    h, steps = 4, 40
+    actions = torch.tensor([[0.0, -1.0], [1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]]).repeat_interleave(5, 0).repeat(2, 1)
+    plain = make_env(NAME, configs=[2_000_002], seed=0).rollout(
+        steps, lambda td: td.set("action", actions[int(td["step_count"]) % steps]), break_when_any_done=False
+    )  # (40,) base steps: the ball bumps into walls on some of them
+    per_chunk = plain["next", "collision"].reshape(steps // h, h).any(-1)  # (10,) OR over each chunk's steps
+    assert per_chunk.any() and not plain["next", "collision"].reshape(-1, h)[:, -1].equal(per_chunk)
+    for any_keys, expected in (([], plain["next", "collision"].reshape(-1, h)[:, -1]), (["collision"], per_chunk)):
+        env = make_env(NAME, configs=[2_000_002], seed=0).append_transform(ExecuteChunk(h, any_keys=any_keys))
+        chunked = env.rollout(steps // h, lambda td: td.set("action", actions[: steps].reshape(-1, h * 2)[
+            int(td["step_count"]) // h]), break_when_any_done=False)  # fmt: skip
+        assert chunked["next", "collision"].flatten().equal(expected), any_keys

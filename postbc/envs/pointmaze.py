@@ -26,7 +26,8 @@ inner env is built with ``continuing_task=False``, whose ``terminated`` is exact
 ``terminate_on_success`` (the default) the episode ends at the first success; without it success is
 reported but the episode runs on (the goal stays where it is). ``("next", "collision")`` is
 :func:`wall_contact` (the ball touching a wall block, MuJoCo's contact test); it does not end the
-episode. Episodes are truncated at :data:`EPISODE_STEPS` = 300 steps: PointMaze's own limit for its
+episode, so a chunk env reports a contact anywhere in the chunk only with
+``ExecuteChunk(h, any_keys=["collision"])`` (otherwise the chunk's last step). Episodes are truncated at :data:`EPISODE_STEPS` = 300 steps: PointMaze's own limit for its
 small maps (UMaze's registered ``max_episode_steps``), about 1.7x the scripted expert's 166-186 steps, so a
 policy that hesitates at the fork or brushes a wall still has time, and below the recipe's 500.
 
