@@ -29,7 +29,8 @@ reported but the episode runs on (the goal stays where it is). ``("next", "colli
 episode, so a chunk env reports a contact anywhere in the chunk only with
 ``ExecuteChunk(h, any_keys=["collision"])`` (otherwise the chunk's last step). Episodes are truncated
 at :data:`EPISODE_STEPS` = 300 steps: PointMaze's own limit for its small maps (UMaze's registered
-``max_episode_steps``), about 1.7x the scripted expert's 166-186 steps, so a policy that hesitates at the fork or brushes a wall still has time, and below the recipe's 500.
+``max_episode_steps``), about 1.7x the scripted expert's 166-186 steps, so a policy that hesitates
+at the fork or brushes a wall still has time, and below the recipe's 500.
 
 A configuration is what PointMaze draws at a reset: the goal's and the ball's offsets inside their cells,
 each ``U(-0.25, 0.25)`` m per axis, from the env's ``np_random``. :func:`configure` sets that generator to
