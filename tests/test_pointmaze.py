@@ -165,10 +165,12 @@ def test_a_chunk_reports_a_wall_contact_anywhere_in_it_with_any_keys():
     plain = make_env(NAME, configs=[2_000_002], seed=0).rollout(
         steps, lambda td: td.set("action", actions[int(td["step_count"]) % steps]), break_when_any_done=False
     )  # (40,) base steps: the ball bumps into walls on some of them
-    per_chunk = plain["next", "collision"].reshape(steps // h, h).any(-1)  # (10,) OR over each chunk's steps
-    assert per_chunk.any() and not plain["next", "collision"].reshape(-1, h)[:, -1].equal(per_chunk)
-    for any_keys, expected in (([], plain["next", "collision"].reshape(-1, h)[:, -1]), (["collision"], per_chunk)):
+    per_step = plain["next", "collision"].reshape(steps // h, h)  # (10, 4) base steps by chunk
+    per_chunk, last_step = per_step.any(-1), per_step[:, -1]  # (10,) OR over each chunk's steps; its last step
+    assert per_chunk.any() and not last_step.equal(per_chunk)
+    chunks = actions.reshape(steps // h, h * 2)  # (10, 8) the same actions, flat chunks
+    for any_keys, expected in (([], last_step), (["collision"], per_chunk)):
         env = make_env(NAME, configs=[2_000_002], seed=0).append_transform(ExecuteChunk(h, any_keys=any_keys))
-        chunked = env.rollout(steps // h, lambda td: td.set("action", actions[: steps].reshape(-1, h * 2)[
-            int(td["step_count"]) // h]), break_when_any_done=False)  # fmt: skip
+        chunked = env.rollout(steps // h, lambda td: td.set("action", chunks[int(td["step_count"]) // h]),
+                              break_when_any_done=False)  # fmt: skip
         assert chunked["next", "collision"].flatten().equal(expected), any_keys

@@ -16,6 +16,8 @@ nothing from the policy but its ``"action"`` chunk ``[*B, H, A]``, so it serves 
 
 from __future__ import annotations
 
+import math
+
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -61,7 +63,7 @@ class TemporalEnsembleActor(TensorDictModuleBase):
         super().__init__()
         if horizon < 1:
             raise ValueError(f"TemporalEnsembleActor: horizon must be >= 1, got {horizon}")
-        if not torch.isfinite(torch.tensor(float(m))):
+        if not math.isfinite(m):
             raise ValueError(f"TemporalEnsembleActor: m must be finite, got {m}")
         self.policy, self.horizon, self.m = policy, int(horizon), float(m)
         self.action_key, self.history_key, self.age_key = action_key, history_key, age_key
@@ -84,10 +86,8 @@ class TemporalEnsembleActor(TensorDictModuleBase):
             history = chunk.new_zeros((*batch, h, *chunk.shape[-2:]))  # (*B, H, H, A)
             age = torch.zeros((*batch, 1), dtype=torch.int64, device=chunk.device)
         start = tensordict.get("is_init", None)
-        if start is not None:  # a new episode forgets the last one's chunks
-            keep = ~start.reshape(*batch, 1)  # (*B, 1)
-            age = age * keep
-            history = history * keep.unsqueeze(-1).unsqueeze(-1).to(history.dtype)  # (*B, 1, 1, 1)
+        if start is not None:  # a new episode: age 0, so the last one's chunks are masked out below
+            age = age * ~start.reshape(*batch, 1)  # (*B, 1)
         history = torch.cat([chunk.unsqueeze(-3), history[..., :-1, :, :]], dim=-3)  # (*B, H, H, A), newest first
         age = age + 1
         lag = torch.arange(h, device=chunk.device)  # j: the chunk sampled j steps ago
