@@ -10,10 +10,14 @@ any noise choice) or easy ones (the actor's choice is the limit).
 Writes ``benchmarks/results/dsrl_lift/per_config/<run>.json``. With ``--episodes N`` it instead evaluates
 the same actor as the run's curve points do (``evaluate`` on the "eval" pool from the run's eval seed, the
 deterministic actor), over N episodes, into ``<run>_eval<N>.json``: the final point with a tighter interval.
+``--rank K`` deploys the same actor as :class:`~postbc.modules.best_of_n.RankedNoiseActor` (at each decision the
+mode and K - 1 draws of the actor, decoded and ranked by the run's own ``min_j Q^A_j``; no training, no env step)
+on the same episodes, into ``<run>_eval<N>_rank<K>.json``; each file keeps its per-episode successes for pairing.
 Run::
 
     .venv/bin/python -m benchmarks.dsrl_lift_per_config --seed 1 --tag NA_utd0.3_100k
     .venv/bin/python -m benchmarks.dsrl_lift_per_config --seed 1 --tag NA_utd0.3_100k --episodes 200
+    .venv/bin/python -m benchmarks.dsrl_lift_per_config --seed 1 --tag NA_utd0.3 --episodes 120 --rank 16
 """
 
 from __future__ import annotations
@@ -32,6 +36,8 @@ from postbc import keys
 from postbc.envs.configs import config_pool
 from postbc.evaluate import evaluate
 from postbc.losses.dsrl import make_dsrl_na
+from postbc.modules.best_of_n import RankedNoiseActor
+from postbc.train.finetune_dsrl import GaussianNoisePolicy
 from postbc.transforms.noise_to_action import NoiseToAction
 from recipes import metaworld_recipe as recipe
 from recipes.common import atomic_write_json, stream_seed
@@ -44,6 +50,9 @@ def main(argv=None) -> None:
     parser.add_argument("--seed", type=int, required=True)
     parser.add_argument("--tag", default="NA_utd0.3_100k")
     parser.add_argument("--episodes", type=int, default=None, help="evaluate the actor as the curve does, N episodes")
+    parser.add_argument("--rank", type=int, default=None, help="with --episodes: Q-ranked best of K actor draws")
+    parser.add_argument("--proposal", choices=["actor", "base"], default="actor",
+                        help="with --rank: candidates from the finetuned actor, or K draws of the base noise N(0, I)")
     args = parser.parse_args(argv)
     seed, run = args.seed, f"robosuite_lift_d5_n0.1_seed{args.seed}_{args.tag}"
     torch.set_num_threads(1)
@@ -55,7 +64,7 @@ def main(argv=None) -> None:
     steer = json.loads(steer_path.read_text())
     state = run_state(ROOT / "runs" / "dsrl_lift" / run / "checkpoint.pt")
     if args.episodes:
-        return evaluate_final(cfg, policy, state, seed, run, int(args.episodes))
+        return evaluate_final(cfg, policy, state, seed, run, int(args.episodes), args.rank, args.proposal)
     rows, actor, t0 = {}, None, time.perf_counter()
     for cid in config_pool("robosuite/lift", "eval", 20):
         env = recipe.make_chunk_env(cfg, [cid], 30_000 + seed)
@@ -95,19 +104,27 @@ def noise_env(cfg, policy, configs, env_seed):
     return env, recipe.append_finetune_tail(cfg, env, recipe.NORMALIZED_OBSERVATION)
 
 
-def evaluate_final(cfg, policy, state, seed: int, run: str, episodes: int) -> dict:
+def evaluate_final(cfg, policy, state, seed: int, run: str, episodes: int, rank: int | None = None,
+                   proposal: str = "actor") -> dict:
     eval_seed = stream_seed("eval", seed)
     env, obs_key = noise_env(cfg, policy, "eval", eval_seed)
     actor, _, _, loss = make_dsrl_na(env, hidden=256, num_layers=3, gamma=float(cfg.env.gamma),
                                      alpha_init=0.005, target_entropy=None, bootstrap_truncated=False,
                                      observation_key=obs_key)  # fmt: skip
     loss.load_state_dict(state["loss"])
+    if rank:  # the base proposal ranks the pretrained policy's own noise with the run's critic (Best-of-N)
+        source = actor if proposal == "actor" else GaussianNoisePolicy(actor.spec.shape[-1], noise_bound=1.5)
+        actor = RankedNoiseActor(source, loss.noise_value, num_samples=rank)
     t0 = time.perf_counter()
     with set_exploration_type(ExplorationType.DETERMINISTIC):
-        res = evaluate(actor, env, episodes, seed=eval_seed, progress=False)
-    out = {"run": run, "episodes": episodes, "success_rate": res["success_rate"], "success_ci": list(res["success_ci"]),
-           "first_40": sum(res["successes"][:40]) / min(40, episodes), "wall_s": time.perf_counter() - t0}  # fmt: skip
-    atomic_write_json(ROOT / "benchmarks" / "results" / "dsrl_lift" / "per_config" / f"{run}_eval{episodes}.json", out)
+        res = evaluate(actor, env, episodes, seed=eval_seed, progress=True)
+    out = {"run": run, "episodes": episodes, "rank": rank, "proposal": proposal if rank else None,
+           "success_rate": res["success_rate"],
+           "success_ci": list(res["success_ci"]), "first_40": sum(res["successes"][:40]) / min(40, episodes),
+           "successes": [bool(x) for x in res["successes"]], "config_ids": list(res.get("config_ids", [])),
+           "wall_s": time.perf_counter() - t0}  # fmt: skip
+    name = f"{run}_eval{episodes}{f'_rank{rank}' if rank else ''}{'_base' if rank and proposal == 'base' else ''}.json"
+    atomic_write_json(ROOT / "benchmarks" / "results" / "dsrl_lift" / "per_config" / name, out)
     print(json.dumps(out))
     return out
 

@@ -569,3 +569,102 @@ def test_mc_prefit_needs_the_na_loss_and_a_warmup():
     actor, _, _, na = make_dsrl_na(env, hidden=16, num_layers=1)
     with pytest.raises(ValueError, match="give warmup_steps > 0"):
         DSRLFinetuner(env, actor, na, warmup_steps=0, mc_prefit_updates=10)
+
+
+# ------------------------------------------------------------------------------------ Q-ranked deployment
+def _ranked_setup(batch=()):
+    from torchrl.envs import CatTensors
+
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(2, 2, horizon=2, width=16, num_blocks=1)
+    env = noise_env(policy, 2)
+    env.append_transform(CatTensors(in_keys=["observation"], out_key="net_observation", del_keys=False))
+    actor, _, _, loss = make_dsrl_na(env, hidden=16, num_layers=1, observation_key="net_observation")
+    with torch.no_grad():  # a non-trivial actor: its mode is not w = 0
+        for p in actor.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    td = env.reset()
+    if batch:
+        td = td.expand(*batch).clone()
+        td["observation"] = torch.rand(*batch, 2)
+        td["net_observation"] = td["observation"] + 1.0
+    return policy, actor, loss, td
+
+
+@pytest.mark.parametrize("batch", [(), (3,)])
+def test_noise_value_is_the_min_action_critic_of_the_decoded_chunk(batch):
+    policy, actor, loss, td = _ranked_setup(batch)
+    noise = torch.randn(5, *batch, 4).clamp(-1.5, 1.5)  # (N, *B, H*A)
+    value = loss.noise_value(td, noise)
+    assert value.shape == (5, *batch)
+    ref = torch.empty(5, *batch)
+    for i in range(5):  # by hand: decode from "observation", score on "net_observation", min over the 2 heads
+        chunk = policy.decode(td["observation"], noise[i].unflatten(-1, (2, 2)))[..., :2, :].flatten(-2)
+        heads = []
+        for j in range(2):
+            with loss.action_qvalue_network_params[j].to_module(loss.action_qvalue_network):
+                q_td = TensorDict({"net_observation": td["net_observation"], "executed_chunk": chunk}, batch_size=batch)
+                heads.append(loss.action_qvalue_network(q_td)["state_action_value"].squeeze(-1))
+        ref[i] = torch.minimum(*heads)
+    torch.testing.assert_close(value, ref, rtol=1e-5, atol=1e-6)
+
+
+def test_ranked_noise_actor_with_one_sample_is_the_deterministic_actor():
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from postbc.modules.best_of_n import RankedNoiseActor
+
+    _, actor, loss, td = _ranked_setup((4,))
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        plain = actor(td.clone())["action"]
+    for mode in (ExplorationType.DETERMINISTIC, ExplorationType.RANDOM):  # whatever the outer exploration type
+        with set_exploration_type(mode):
+            ranked = RankedNoiseActor(actor, loss.noise_value, num_samples=1)(td.clone())["action"]
+        assert torch.equal(ranked, plain)
+    assert plain.abs().max() > 0.05  # the mode is not the trivial w = 0
+
+
+def test_ranked_noise_actor_executes_the_best_candidate_and_never_scores_below_the_mode():
+    from postbc.modules.best_of_n import RankedNoiseActor
+
+    _, actor, _, td = _ranked_setup((6,))
+    target = torch.tensor([1.0, -1.0, 0.5, 0.0])
+    seen = {}
+
+    def score(tensordict, noise):  # a known critic: closeness to a target noise
+        seen["noise"] = noise
+        return -(noise - target).norm(dim=-1)  # (N, *B)
+
+    out = RankedNoiseActor(actor, score, num_samples=32)(td.clone())
+    noise = seen["noise"]  # (N, B, D)
+    assert noise.shape == (32, 6, 4) and bool(noise.abs().max() <= 1.5)
+    best = score(None, noise).argmax(0)  # (B,)
+    torch.testing.assert_close(out["action"], noise[best, torch.arange(6)])
+    torch.testing.assert_close(out["bon_q"].squeeze(-1), score(None, out["action"][None]).squeeze(0))
+    mode_score = score(None, noise[:1]).squeeze(0)
+    assert bool((out["bon_q"].squeeze(-1) >= mode_score).all())
+    assert bool((out["bon_q"].squeeze(-1) > mode_score).any())  # the draws are used, not only the mode
+    with pytest.raises(ValueError, match="score returned shape"):
+        RankedNoiseActor(actor, lambda t, w: w.sum(-1)[0], num_samples=4)(td.clone())
+    with pytest.raises(KeyError, match="net_observation"):
+        RankedNoiseActor(actor, score, num_samples=4)(td.exclude("net_observation"))
+    with pytest.raises(TypeError, match="TensorDict module"):
+        RankedNoiseActor(torch.nn.Linear(2, 2), score, num_samples=4)
+
+
+def test_ranked_noise_actor_over_the_base_policys_noise_ranks_fresh_draws():
+    from postbc.modules.best_of_n import RankedNoiseActor
+
+    _, _, _, td = _ranked_setup((5,))
+    seen = {}
+
+    def score(tensordict, noise):
+        seen["noise"] = noise
+        return noise[..., 0]  # (N, *B): the first coordinate
+
+    torch.manual_seed(3)
+    out = RankedNoiseActor(GaussianNoisePolicy(4, noise_bound=1.5), score, num_samples=64)(td.clone())
+    noise = seen["noise"]  # (64, 5, 4): every candidate a draw of N(0, I) clipped
+    assert noise.shape == (64, 5, 4) and bool(noise.abs().max() <= 1.5)
+    assert noise[:, 0].std() > 0.5 and not torch.equal(noise[0], noise[1])
+    torch.testing.assert_close(out["action"][:, 0], noise[..., 0].max(0).values)

@@ -622,6 +622,26 @@ class DSRLNALoss(LossModule):
         return distance_loss(q_pred, target, loss_function=self.loss_function).sum(0).mean()
 
     @torch.no_grad()
+    def noise_value(self, tensordict: TensorDictBase, noise: torch.Tensor) -> torch.Tensor:
+        """``min_j Q^A_j(s, pi_dp(s, w)_{0:h})`` of candidate noises ``[N, *B, H*A]`` -> ``[N, *B]``.
+
+        Each noise is decoded by the frozen policy (the chunk that would execute) and scored by the
+        pessimistic action critic, the one trained on executed chunks; what
+        :class:`~postbc.modules.best_of_n.RankedNoiseActor` ranks with. ``tensordict`` holds the
+        observation ``[*B, D]`` (and the policy observation, if it is another key).
+        """
+        k = self.tensor_keys
+        observation = self._get(tensordict, k.observation)
+        policy_obs = self._get(tensordict, k.policy_observation)
+        n, batch = noise.shape[0], noise.shape[1:-1]
+        rows = n * math.prod(batch)
+        obs = observation.expand(n, *observation.shape).reshape(rows, -1)  # (N*B, D)
+        pobs = policy_obs.expand(n, *policy_obs.shape).reshape(rows, -1)  # (N*B, D_policy)
+        chunk = decode_executed(self.policy, pobs, noise.reshape(rows, -1), self.action_steps)  # (N*B, h*A)
+        q = self._q_action(obs, chunk, self.action_qvalue_network_params).min(0).values  # (N*B,)
+        return q.reshape(n, *batch)  # (N, *B)
+
+    @torch.no_grad()
     def sync_target_critics(self) -> None:
         """Copy ``Q^A``'s parameters into its target copy (a hard target update)."""
         self.target_action_qvalue_network_params.update_(self.action_qvalue_network_params.detach())

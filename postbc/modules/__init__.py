@@ -8,7 +8,7 @@ for the families with ``supports_noise``) and writes an "action" chunk ``[*B, H,
 
 from postbc.modules.backbones import DenoisingMLP, ResidualMLP, SinusoidalTimeEmbedding
 from postbc.modules.base import GBCPolicy
-from postbc.modules.best_of_n import BestOfNActor
+from postbc.modules.best_of_n import BestOfNActor, RankedNoiseActor
 from postbc.modules.bet import BeTPolicy
 from postbc.modules.chunk_queue import ChunkQueueActor
 from postbc.modules.diffusion import DiffusionPolicy
@@ -47,6 +47,7 @@ __all__ = [
     "FlowPolicy",
     "GBCPolicy",
     "GaussianRegressionPolicy",
+    "RankedNoiseActor",
     "RegressionPolicy",
     "ResidualMLP",
     "SelfGuidedChunkActor",

@@ -218,3 +218,90 @@ class BestOfNActor(TensorDictModuleBase):
 
     def extra_repr(self) -> str:
         return f"num_samples={self.num_samples}, action_steps={self.action_steps}"
+
+
+class RankedNoiseActor(TensorDictModuleBase):
+    """A DSRL noise actor deployed as Best-of-N over its own draws: the mode and ``N - 1`` samples, ranked.
+
+    For an observation ``s`` the candidates are the actor's deterministic noise ``w^1`` (what the
+    actor plays in evaluation) and ``w^2..w^N ~ pi_W(. | s)``; ``score(tensordict, w)`` ``[N, *B]``
+    ranks them and the best is written as the action, for the env's
+    :class:`~postbc.transforms.noise_to_action.NoiseToAction` to decode. With DSRL-NA,
+    ``score = loss.noise_value`` (:meth:`postbc.losses.dsrl.DSRLNALoss.noise_value`: each noise decoded
+    and scored by ``min_j Q^A_j``). ``N = 1`` is the deterministic actor itself. The actor and the
+    critics are not changed; no env step is spent. An actor without a distribution (e.g.
+    :class:`~postbc.train.finetune_dsrl.GaussianNoisePolicy`, the pretrained policy's own noise) is
+    called N times: then every candidate is a draw, which ranks the base policy's samples (Best-of-N).
+
+    Args:
+        actor: a TorchRL ``ProbabilisticActor`` over the noise (e.g. :func:`postbc.losses.dsrl.make_noise_actor`),
+            or any module that writes a sampled noise under ``action_key``.
+        score: callable ``(tensordict, noise [N, *B, D]) -> [N, *B]``.
+        num_samples: N (>= 1), the mode included.
+        action_key, q_key: where the chosen noise ``[*B, D]`` and its score ``[*B, 1]`` are written.
+
+    Keys read: the actor's in_keys (and whatever ``score`` reads). Keys written: ``action_key``, ``q_key``.
+
+    Example:
+        >>> from torchrl.envs import TransformedEnv
+        >>> from postbc.envs.bandit import ContextualBandit
+        >>> from postbc.losses.dsrl import make_dsrl_na
+        >>> from postbc.modules.diffusion import DiffusionPolicy
+        >>> from postbc.transforms import ExecuteChunk
+        >>> from postbc.transforms.noise_to_action import NoiseToAction
+        >>> env = TransformedEnv(ContextualBandit(), ExecuteChunk(1))
+        >>> _ = env.append_transform(NoiseToAction(DiffusionPolicy(2, 2, width=16, num_blocks=1)))
+        >>> actor, _, _, loss = make_dsrl_na(env, hidden=16, num_layers=1)
+        >>> ranked = RankedNoiseActor(actor, loss.noise_value, num_samples=8)
+        >>> td = ranked(env.reset())
+        >>> td["action"].shape, td["bon_q"].shape
+        (torch.Size([2]), torch.Size([1]))
+    """
+
+    def __init__(self, actor, score, num_samples: int, *, action_key: NestedKey = keys.ACTION,
+                 q_key: NestedKey = BON_Q) -> None:  # fmt: skip
+        super().__init__()
+        if not hasattr(actor, "in_keys"):
+            raise TypeError(f"RankedNoiseActor needs a TensorDict module as actor; got {type(actor).__name__}")
+        self.actor, self.score = actor, score
+        self.num_samples = num_samples
+        self.action_key, self.q_key = action_key, q_key
+        self.in_keys = list(actor.in_keys)
+        self.out_keys = [action_key, q_key]
+
+    num_samples = BestOfNActor.num_samples
+
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+        for key in self.in_keys:
+            if key not in tensordict.keys(include_nested=True):
+                raise KeyError(f"RankedNoiseActor: the input has no {key!r} entry")
+        inputs = tensordict.select(*self.in_keys)
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            mode = self.actor(inputs.copy()).get(self.action_key)  # (*B, D)
+        noise = mode.unsqueeze(0)  # (1, *B, D)
+        if self.num_samples > 1:
+            noise = torch.cat([noise, self._draws(inputs, self.num_samples - 1).to(mode.dtype)], 0)  # (N, *B, D)
+        q = self.score(tensordict, noise)  # (N, *B)
+        if q.shape != noise.shape[:-1]:
+            raise ValueError(
+                f"RankedNoiseActor: score returned shape {tuple(q.shape)}, expected {tuple(noise.shape[:-1])}"
+            )
+        best = q.argmax(0)  # (*B,)
+        chosen = noise.gather(0, best.reshape(1, *best.shape, 1).expand(1, *noise.shape[1:])).squeeze(0)  # (*B, D)
+        tensordict.set(self.q_key, q.gather(0, best.unsqueeze(0)).squeeze(0).unsqueeze(-1))  # (*B, 1)
+        return tensordict.set(self.action_key, chosen)
+
+    def _draws(self, inputs: TensorDictBase, n: int) -> torch.Tensor:
+        """``n`` draws ``[n, *B, D]``: from the actor's distribution, or ``n`` calls of a sampling module."""
+        from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+        if hasattr(self.actor, "get_dist"):
+            return self.actor.get_dist(inputs.copy()).sample((n,))
+        with set_exploration_type(ExplorationType.RANDOM):
+            return torch.stack([self.actor(inputs.copy()).get(self.action_key) for _ in range(n)])
+
+    def extra_repr(self) -> str:
+        return f"num_samples={self.num_samples}"
