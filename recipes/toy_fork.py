@@ -49,23 +49,22 @@ import json
 import multiprocessing as mp
 import shutil
 import time
-from collections import deque
 from pathlib import Path
 
 import torch
 from tensordict import TensorDict
-from torchrl.envs.utils import step_mdp
-from tqdm.auto import tqdm
+from torchrl.envs import CatFrames, UnsqueezeTransform
 
 from postbc import keys
 from postbc.data import Normalizer, collect_demos, demo_buffer
 from postbc.data.buffers import chunk_demos
 from postbc.envs import config_pool, make_env, make_expert
 from postbc.envs import fork as F
-from postbc.evaluate import wilson_interval
+from postbc.evaluate import evaluate, wilson_interval
 from postbc.losses import BeTLoss, DiffusionLoss, FlowMatchingLoss, RegressionLoss, TokenLoss
-from postbc.modules import BeTPolicy, DiffusionPolicy, FlowPolicy, RegressionPolicy, TokenPolicy
+from postbc.modules import BeTPolicy, ChunkQueueActor, DiffusionPolicy, FlowPolicy, RegressionPolicy, TokenPolicy
 from postbc.train import pretrain
+from recipes.common import atomic_write_json
 
 ENV = "toy/fork"
 FAMILIES = ("diffusion", "flow", "bet", "tokens", "regression")
@@ -164,45 +163,44 @@ def build(name: str, args, normalizer: Normalizer, demos: TensorDict):
 
 
 # ----------------------------------------------------------------------------------------------- evaluation
-def rollout(env, policy, *, action_steps: int, obs_history: int) -> dict:
-    """One closed-loop episode, chunks executed receding-horizon (as :func:`postbc.evaluate` does).
+def eval_env(args, obs_history: int):
+    """The "eval" configurations; with ``obs_history`` To > 1, "observation" is the last To frames ``[To, D]``.
 
-    Returns the positions visited (start included), success, collision and the route taken.
+    TorchRL's ``CatFrames`` keeps the history (padded at reset by repeating the first observation, as the
+    demo buffer pads), so the policy reads the layout it was trained on.
     """
-    td = env.reset()
-    history = deque([td[keys.OBSERVATION]] * obs_history, maxlen=obs_history)  # padded by the first obs
-    path, success, collision, t = [td[keys.OBSERVATION]], False, False, 0
-    chunk = None
-    while True:
-        if t % action_steps == 0:
-            query = td.exclude(keys.ACTION)  # keeps "is_init" (the expert draws its route from it)
-            if obs_history > 1:
-                query.set(keys.OBSERVATION, torch.stack(list(history)))  # (To, D)
-            chunk = policy(query)[keys.ACTION]  # (H, A); (A,) for a one-step policy
-            chunk = chunk.unsqueeze(0) if chunk.ndim == 1 else chunk
-        td.set(keys.ACTION, chunk[t % action_steps])
-        td = env.step(td)
-        nxt = td[keys.NEXT]
-        path.append(nxt[keys.OBSERVATION])
-        history.append(nxt[keys.OBSERVATION])
-        success |= bool(nxt[keys.SUCCESS].any())
-        collision |= bool(nxt["collision"].any())
-        t += 1
-        if bool(nxt[keys.DONE].any()):
-            break
-        td = step_mdp(td)
-    path = torch.stack(path)  # (T+1, 2)
-    return {"path": path, "success": success, "collision": collision, "route": F.route_of(path)}
-
-
-def closed_loop(policy, args, *, obs_history: int, desc: str) -> dict:
-    """Success (Wilson 95%), collision / timeout rates and the route split over the eval configurations."""
     env = make_env(ENV, seed=args.seed, configs=config_pool(ENV, "eval", args.eval_episodes))
-    env.set_seed(args.seed)
-    episodes = []
-    with torch.no_grad():
-        for _ in tqdm(range(args.eval_episodes), desc=f"{desc}: eval", disable=args.no_progress, leave=False):
-            episodes.append(rollout(env, policy, action_steps=args.action_steps, obs_history=obs_history))
+    if obs_history > 1:
+        env.append_transform(UnsqueezeTransform(dim=-2, in_keys=[keys.OBSERVATION]))  # (1, D)
+        env.append_transform(CatFrames(N=obs_history, dim=-2, in_keys=[keys.OBSERVATION]))  # (To, D)
+    return env
+
+
+def episode_summary(rollout) -> dict:
+    """Positions visited (start included), success, collision and the route of one per-step episode."""
+    obs, nxt = rollout.get(keys.OBSERVATION), rollout.get(keys.NEXT)
+    first, after = obs[:1], nxt.get(keys.OBSERVATION)  # (1, ...), (T, ...)
+    path = torch.cat([first, after], 0)  # (T+1, D) or (T+1, To, D)
+    path = path[:, -1] if path.ndim == 3 else path  # (T+1, 2): the newest frame of a history
+    return {"path": path, "success": bool(nxt.get(keys.SUCCESS).any()), "collision": bool(nxt.get("collision").any()),
+            "route": F.route_of(path)}  # fmt: skip
+
+
+def closed_loop(policy, args, *, obs_history: int, desc: str, action_steps: int | None = None) -> dict:
+    """Success (Wilson 95%), collision / timeout rates and the route split over the eval configurations.
+
+    :func:`postbc.evaluate.evaluate` on the base env, one row per env step: a chunk policy is served by
+    :class:`~postbc.modules.ChunkQueueActor` (``action_steps`` of every ``H``-step chunk, then a new query:
+    receding horizon), so every position visited is in the episode's rollout.
+    """
+    env = eval_env(args, obs_history)
+    action_steps = args.action_steps if action_steps is None else action_steps
+    if getattr(policy, "horizon", 1) > 1:
+        policy = ChunkQueueActor(policy, n_steps=policy.horizon, replan_interval=action_steps,
+                                 action_keys=[keys.ACTION])  # fmt: skip
+    res = evaluate(policy, env, args.eval_episodes, seed=args.seed, progress=not args.no_progress,
+                   episode_info=episode_summary)  # fmt: skip
+    episodes = res["episode_info"]
     n = len(episodes)
     succ = [e for e in episodes if e["success"]]
     coll = sum(e["collision"] for e in episodes)
@@ -268,7 +266,7 @@ def run_family(job) -> dict:
         "eval": closed_loop(policy, args, obs_history=obs_history, desc=name),
     }
     result["wall_s"] = round(time.perf_counter() - t0, 1)
-    write_json(args.out / f"{name}.json", result)
+    atomic_write_json(args.out / f"{name}.json", result)  # a killed run leaves no half-written result
     return result
 
 
@@ -278,19 +276,11 @@ def run_expert(args, demos: TensorDict) -> dict:
     rows = chunk_demos(demos, 1)
     at_fork = (rows[keys.OBSERVATION] - torch.tensor(F.FORK_STATE)).norm(dim=-1) < 1e-6
     actions = rows[keys.ACTION][at_fork][:, 0]  # (M, A)
-    one_step_args = argparse.Namespace(**{**vars(args), "action_steps": 1})  # the expert acts every step
-
     return {
         "family": "expert",
         "fork": {"samples": len(actions), **F.fork_action_histogram(actions), "a_x": actions[:, 0].tolist()},
-        "eval": closed_loop(expert, one_step_args, obs_history=1, desc="expert"),
+        "eval": closed_loop(expert, args, obs_history=1, desc="expert", action_steps=1),  # acts every step
     }
-
-
-def write_json(path: Path, obj) -> None:
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    tmp.replace(path)  # atomic: a killed run leaves no half-written result
 
 
 # ----------------------------------------------------------------------------------------------- reporting
@@ -466,7 +456,7 @@ def main(argv=None) -> dict:
         "results": {n: _without_raw(r) for n, r in results.items()},
         "wall_s_this_call": round(time.perf_counter() - start, 1),
     }
-    write_json(args.out / "toy_fork.json", summary)
+    atomic_write_json(args.out / "toy_fork.json", summary)
     plot_histogram(results, args.out / "toy_fork_histogram.png")
     plot_trajectories(results, args.out / "toy_fork_trajectories.png")
     print(format_table(rows))

@@ -73,3 +73,55 @@ def test_help(recipe, capsys):
     with pytest.raises(SystemExit):
         recipe.parse_args(["--help"])
     assert "--action-steps" in capsys.readouterr().out
+
+
+class _RecordingChunkPolicy:
+    """A chunk "policy" whose k-th action is (X[k], 0): the path shows which chunk entries were executed."""
+
+    X = (1.0, -0.5, 0.25, 0.0)
+
+    def __new__(cls, horizon=4):
+        import torch
+        from tensordict.nn import TensorDictModuleBase
+
+        class Policy(TensorDictModuleBase):
+            in_keys, out_keys = ["observation"], ["action"]
+
+            def __init__(self):
+                super().__init__()
+                self.horizon, self.seen = horizon, []
+
+            def forward(self, td):
+                self.seen.append(td["observation"].clone())
+                chunk = torch.zeros(*td.batch_size, self.horizon, 2)
+                chunk[..., 0] = torch.tensor(cls.X[: self.horizon])
+                return td.set("action", chunk)
+
+        return Policy()
+
+
+@pytest.mark.parametrize("history", [1, 2])
+def test_closed_loop_executes_receding_horizon_and_feeds_the_history(recipe, history):
+    """Two of every four actions, then a new query (the path's x steps alternate 1, -0.5 times STEP), with
+    the observation history padded at the start by the first observation, newest frame last."""
+    import torch
+
+    from postbc.envs import fork as F
+
+    args = recipe.parse_args([*TINY, "--eval-episodes", "2", "--plot-trajectories", "2"])
+    policy = _RecordingChunkPolicy()
+    out = recipe.closed_loop(policy, args, obs_history=history, desc="test")
+    for episode in out["paths"]:
+        xy = torch.tensor(episode["xy"])  # (T+1, 2)
+        assert xy.shape == (F.MAX_STEPS + 1, 2)  # never reaches the goal: truncated at 80 steps
+        dx = (xy[1:, 0] - xy[:-1, 0]) / F.STEP
+        torch.testing.assert_close(dx, torch.tensor([1.0, -0.5] * (F.MAX_STEPS // 2)), atol=0.03, rtol=0)
+    queries = policy.seen[1:]  # the first call is evaluate's shape probe
+    assert len(queries) == 2 * F.MAX_STEPS // 2  # one query every 2 steps, 2 episodes
+    if history > 1:
+        first, second = queries[0].squeeze(0), queries[1].squeeze(0)  # (To, D)
+        path = torch.tensor(out["paths"][0]["xy"])
+        torch.testing.assert_close(first, path[0].expand(2, 2), atol=1e-3, rtol=0)  # padded by the start
+        torch.testing.assert_close(second, path[1:3], atol=1e-3, rtol=0)  # the frames at t = 1, 2
+    else:
+        assert queries[0].shape[-1] == 2 and queries[0].ndim <= 2
