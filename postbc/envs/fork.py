@@ -152,6 +152,38 @@ def fork_action_histogram(actions: torch.Tensor, threshold: float = 0.5) -> dict
     }
 
 
+class ChunkModel:
+    """The true ``toy/fork`` dynamics as a world model (the ``rollout`` of :class:`~postbc.modules.ChunkWorldModel`).
+
+    ``rollout(observation [*B, 2], actions [*B, h, 2])`` -> states ``[*B, h, 2]``, rewards ``[*B, h]`` (1 on the
+    step that reaches the goal, 0 after the episode ended) and failure ``[*B, h]`` (1 on a colliding step): the
+    simulator's own step in torch, batched. GPC-RANK with it is planning with the true simulator.
+
+    >>> states, rewards, failure = ChunkModel().rollout(torch.tensor([[0.0, -0.27]]), torch.tensor([[[0.0, 1.0]]]))
+    >>> failure.tolist(), rewards.tolist()
+    ([[1.0]], [[0.0]])
+    """
+
+    def rollout(self, observation: torch.Tensor, actions: torch.Tensor):
+        p = observation
+        ended = torch.zeros(p.shape[:-1], dtype=torch.bool, device=p.device)
+        center = p.new_tensor(OBSTACLE_CENTER)
+        half = p.new_tensor([OBSTACLE_HALF_WIDTH, OBSTACLE_HALF_HEIGHT])
+        frac = torch.linspace(0.2, 1.0, 5, dtype=p.dtype, device=p.device)[:, None]  # (5, 1)
+        states, rewards, failures = [], [], []
+        for k in range(actions.shape[-2]):
+            new = (p + STEP * actions[..., k, :].clamp(-1.0, 1.0)).clamp(-BOUND, BOUND)
+            segment = p.unsqueeze(-2) + frac * (new - p).unsqueeze(-2)  # (*B, 5, 2)
+            collision = (((segment - center).abs() / half).sum(-1) < 1.0).any(-1) & ~ended
+            success = ((new - p.new_tensor(GOAL)).norm(dim=-1) < GOAL_RADIUS) & ~collision & ~ended
+            states.append(new)
+            rewards.append(success.to(p.dtype))
+            failures.append(collision.to(p.dtype))
+            ended = ended | collision | success
+            p = new
+        return torch.stack(states, -2), torch.stack(rewards, -1), torch.stack(failures, -1)
+
+
 class ForkEnv(gym.Env):
     """The numpy simulator of ``toy/fork`` (see the module docstring); use :func:`postbc.envs.make_env`.
 

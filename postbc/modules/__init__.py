@@ -21,6 +21,13 @@ from postbc.modules.sgac import SelfGuidedChunkActor
 from postbc.modules.temporal_ensemble import TemporalEnsembleActor
 from postbc.modules.tokens import TokenPolicy
 from postbc.modules.transformer import CausalTransformer
+from postbc.modules.world_model import (
+    ChunkWorldModel,
+    WorldModelOptActor,
+    WorldModelScore,
+    exploration_transitions,
+    fit_world_model,
+)
 
 POLICY_FAMILIES = {
     "diffusion": DiffusionPolicy,
@@ -39,6 +46,7 @@ __all__ = [
     "CausalTransformer",
     "ChunkQueueActor",
     "ChainDistribution",
+    "ChunkWorldModel",
     "ChunkPolicy",
     "DenoisingMLP",
     "DiffusionChainActor",
@@ -54,6 +62,10 @@ __all__ = [
     "SinusoidalTimeEmbedding",
     "TemporalEnsembleActor",
     "TokenPolicy",
+    "WorldModelOptActor",
+    "WorldModelScore",
+    "exploration_transitions",
+    "fit_world_model",
     "kmeans",
     "squaredcos_cap_v2_betas",
 ]
