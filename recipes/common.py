@@ -41,7 +41,8 @@ from postbc.metrics import curve_auc, iqm, ratio_ci, steps_to_threshold, stratif
 # ------------------------------------------------------------------------------ atomic files
 
 
-SEED_STREAMS = {"finetune_env": 1_000, "eval": 10_000, "pass_at_k": 20_000, "obs_noise": 40_000}  # offsets from a seed
+SEED_STREAMS = {"finetune_env": 1_000, "eval": 10_000, "pass_at_k": 20_000, "obs_noise": 40_000,
+                "exploration": 50_000}  # offsets from a seed
 
 
 def stream_seed(stream: str, seed: int) -> int:
