@@ -37,6 +37,7 @@ import multiprocessing as mp
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 from tensordict import TensorDict
 from torchrl.collectors import Collector
@@ -48,6 +49,7 @@ from postbc.data import Normalizer, demo_buffer
 from postbc.envs.bandit import ContextualBandit
 from postbc.evaluate import evaluate
 from postbc.losses.diffusion import DiffusionLoss
+from postbc.metrics import stratified_bootstrap_ci
 from postbc.modules.diffusion import DiffusionPolicy
 from postbc.posterior import PosteriorEnsemble
 from postbc.train import finetune_best_of_n, make_best_of_n, pretrain
@@ -188,22 +190,21 @@ def _worker(job):
 
 
 def bootstrap_ci(values: torch.Tensor, *, reps: int = 10_000, seed: int = 0) -> tuple[float, float]:
-    """95% percentile bootstrap interval of the mean over seeds."""
-    gen = torch.Generator().manual_seed(seed)
-    idx = torch.randint(len(values), (reps, len(values)), generator=gen)
-    means = values[idx].mean(1)
-    return means.quantile(0.025).item(), means.quantile(0.975).item()
+    """95% percentile bootstrap interval of the mean over seeds (the library's bootstrap, one stratum)."""
+    _, lo, hi = stratified_bootstrap_ci({"seeds": values.tolist()}, np.mean, reps=reps, seed=seed)
+    return lo, hi
 
 
 def summarize(results: list[dict], best_of: int) -> dict:
     metrics = ("success", f"best_of_{best_of}", "action_std")
-    summary = {"num_seeds": len(results), "table": {}, "paired_postbc_minus_bc": {}}
+    summary = {"num_seeds": len(results), "table": {}, "paired_postbc_minus_bc": {}, "per_seed": {}}
     for method in METHODS:
         for half in HALVES:
             for metric in metrics:
                 v = torch.tensor([r["methods"][method][half][metric] for r in results])
                 lo, hi = bootstrap_ci(v)
                 summary["table"][f"{method}/{half}/{metric}"] = {"mean": v.mean().item(), "ci95": [lo, hi]}
+                summary["per_seed"][f"{method}/{half}/{metric}"] = v.tolist()  # a later summary needs no rerun
     finetuned = all("finetune" in r["methods"][m] for r in results for m in METHODS)
     getters = {f"{half}/{metric}": (lambda r, m, h=half, k=metric: r["methods"][m][h][k])
                for half in HALVES for metric in metrics[:2]}  # fmt: skip
@@ -217,6 +218,7 @@ def summarize(results: list[dict], best_of: int) -> dict:
                 v = torch.tensor([get(r, method) for r in results])
                 lo, hi = bootstrap_ci(v)
                 summary["table"][f"{method}/{name}"] = {"mean": v.mean().item(), "ci95": [lo, hi]}
+                summary["per_seed"][f"{method}/{name}"] = v.tolist()
         getters["finetuned/sparse_auc"] = lambda r, m: r["methods"][m]["finetune"]["sparse_auc"]
         for h in HALVES:
             getters[f"finetuned/{h}/success"] = lambda r, m, h=h: r["methods"][m]["finetune"]["final_success"][h]
