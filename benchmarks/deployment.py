@@ -42,15 +42,29 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import InitTracker
 
 from benchmarks.sample_efficiency import config, study_policy
+from postbc import keys
 from postbc.evaluate import evaluate, wilson_interval
-from postbc.modules import ChunkQueueActor, SelfGuidedChunkActor, TemporalEnsembleActor
+from postbc.modules import (
+    ChunkQueueActor,
+    ChunkWorldModel,
+    SelfGuidedChunkActor,
+    TemporalEnsembleActor,
+    WorldModelOptActor,
+    WorldModelScore,
+)
+from postbc.modules.best_of_n import BestOfNActor
+from postbc.modules.world_model import exploration_transitions, fit_world_model
 from postbc.transforms import ObservationNoise
 from recipes import metaworld_recipe as recipe
-from recipes.common import atomic_write_json, stream_seed
+from recipes.common import atomic_save, atomic_write_json, stream_seed
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "benchmarks" / "results" / "deployment"
 METHODS = ("open_loop", "replan_1", "temporal_ensemble", "adaptive_chunking", "sgac", "smoothing")
+GPC_METHODS = ("gpc_rank", "gpc_rank_noexplore", "gpc_opt")
+GPC_SAMPLES, GPC_OPT_STEPS, GPC_OPT_LR = 16, 10, 0.05  # GPC-RANK's N, GPC-OPT's Adam steps and learning rate
+EXPLORATION_EPISODES, EXPLORATION_NOISE, WM_STEPS = 100, 0.3, 5000  # GPC's world-model data and fit
+RUNS = ROOT / "runs" / "deployment"
 SMOOTHING_STD = 0.01  # the smoothing policy's training-time observation noise (env units)
 OBS_NOISES = (0.0, 0.01)
 log = logging.getLogger("deployment")
@@ -67,6 +81,81 @@ class CountingPolicy(TensorDictModuleBase):
     def forward(self, tensordict):
         self.calls += self.passes * max(1, tensordict.batch_size.numel())
         return self.policy(tensordict)
+
+
+class CountingSampler(CountingPolicy):
+    """:class:`CountingPolicy` that also counts ``sample(td, N)`` (N chunks per row) and exposes ``horizon``."""
+
+    @property
+    def horizon(self) -> int:
+        return self.policy.horizon
+
+    def sample(self, tensordict, num_samples: int):
+        self.calls += self.passes * num_samples * max(1, tensordict.batch_size.numel())
+        return self.policy.sample(tensordict, num_samples)
+
+
+class CountingModel:
+    """A world model that counts its chunk rollouts (rows)."""
+
+    def __init__(self, model) -> None:
+        self.model, self.rows = model, 0
+
+    def rollout(self, observation, actions):
+        self.rows += max(1, observation.shape[:-1].numel())
+        return self.model.rollout(observation, actions)
+
+
+def gpc_world_models(directory: Path, tag: str, seed: int, policy, demos, explore_env, *, horizon: int,
+                     action_steps: int) -> dict:  # fmt: skip
+    """GPC's two world models of one policy seed: ``"explore"`` on the demos plus :data:`EXPLORATION_EPISODES`
+    rollouts of the policy (``action_steps`` of every chunk) with Gaussian action noise :data:`EXPLORATION_NOISE`
+    on ``explore_env``, and ``"demos"`` on the demos alone (the paper's ablation). Each
+    :class:`~postbc.modules.ChunkWorldModel` (256 x 3) takes :data:`WM_STEPS` Adam steps; cached as
+    ``<directory>/world_model_<name><tag>_seed<seed>.pt``.
+    """
+    keep = [keys.OBSERVATION, keys.ACTION, (keys.NEXT, keys.OBSERVATION), (keys.NEXT, keys.REWARD),
+            (keys.NEXT, keys.TERMINATED), (keys.NEXT, keys.SUCCESS)]  # fmt: skip
+    data, models = {"demos": demos.select(*keep)}, {}
+    obs_dim, action_dim = demos[keys.OBSERVATION].shape[-1], demos[keys.ACTION].shape[-1]
+    for name in ("explore", "demos"):
+        path = directory / f"world_model_{name}{tag}_seed{seed}.pt"
+        model = ChunkWorldModel(obs_dim, action_dim, hidden=256, num_layers=3)
+        if path.exists():
+            model.load_state_dict(torch.load(path, weights_only=True))
+        else:
+            if name == "explore":
+                actor = ChunkQueueActor(policy, n_steps=horizon, replan_interval=action_steps, action_keys=["action"])
+                torch.manual_seed(stream_seed("exploration", seed))
+                explore = exploration_transitions(explore_env, actor, EXPLORATION_EPISODES, noise_std=EXPLORATION_NOISE,
+                                                  seed=stream_seed("exploration", seed))  # fmt: skip
+                log.info("seed %d: %d exploration transitions, %d failures", seed, explore.shape[0],
+                         int((explore["next", "terminated"] & ~explore["next", "success"]).sum()))  # fmt: skip
+                data["explore"] = torch.cat([data["demos"], explore.select(*keep)], 0)
+            torch.manual_seed(seed)
+            stats = fit_world_model(model, data[name], steps=WM_STEPS, batch_size=256, lr=1e-3, seed=seed)
+            log.info("seed %d world model %s: %s", seed, name, stats)
+            atomic_save(model.state_dict(), path)
+        models[name] = model.eval()
+    return models
+
+
+def make_gpc_actor(method: str, policy, model, action_steps: int, *, action_dim: int, low=-1.0, high=1.0):
+    """GPC (Qi et al. 2025) around ``policy`` with world model ``model``: ``gpc_rank*`` is N = :data:`GPC_SAMPLES`
+    chunks ranked by :class:`~postbc.modules.WorldModelScore`, ``gpc_opt`` refines one sample by
+    :data:`GPC_OPT_STEPS` Adam steps through the model, ``gpc_rank_opt`` both. Returns ``(actor, action_steps
+    for evaluate, denoiser passes so far, world-model rollouts so far)``.
+    """
+    counted = CountingSampler(policy, int(getattr(policy, "num_inference_steps", getattr(policy, "num_steps", 1))))
+    counting = CountingModel(model)
+    score = WorldModelScore(counting, action_dim=action_dim, gamma=1.0, failure_cost=1.0)
+    proposal = counted
+    if method.startswith("gpc_rank"):
+        proposal = BestOfNActor(counted, score, num_samples=GPC_SAMPLES, action_steps=action_steps).chunk_policy()
+    if method.endswith("opt"):
+        proposal = WorldModelOptActor(proposal, score, steps=GPC_OPT_STEPS, lr=GPC_OPT_LR, action_steps=action_steps,
+                                      low=low, high=high)  # fmt: skip
+    return proposal, action_steps, lambda: counted.calls, lambda: counting.rows
 
 
 def make_actor(method: str, policy, horizon: int, action_steps: int):
@@ -87,18 +176,26 @@ def make_actor(method: str, policy, horizon: int, action_steps: int):
     return actor, None, lambda: actor.network_calls
 
 
-def run_cell(cfg, policy, method: str, obs_noise: float, seed: int, episodes: int) -> dict:
+def run_cell(cfg, policy, method: str, obs_noise: float, seed: int, episodes: int, models: dict | None = None) -> dict:
     eval_seed = stream_seed("eval", seed)
     env = recipe.make_base_env(cfg, "eval", eval_seed)
     env.append_transform(ObservationNoise(obs_noise, seed=eval_seed))
     env.append_transform(InitTracker())
-    actor, steps, calls = make_actor(method, policy, int(cfg.policy.horizon), int(cfg.policy.action_steps))
+    rollouts = lambda: 0  # noqa: E731
+    if method in GPC_METHODS:
+        model = models["demos" if method == "gpc_rank_noexplore" else "explore"]
+        actor, steps, calls, rollouts = make_gpc_actor(method, policy, model, int(cfg.policy.action_steps),
+                                                       action_dim=int(env.action_spec.shape[-1]))  # fmt: skip
+    else:
+        actor, steps, calls = make_actor(method, policy, int(cfg.policy.horizon), int(cfg.policy.action_steps))
     torch.manual_seed(eval_seed)
     t0 = time.perf_counter()
     res = evaluate(actor, env, episodes, seed=eval_seed, action_steps=steps, progress=False)
     env_steps = sum(res["lengths"])
     return {"successes": res["successes"], "success_rate": res["success_rate"], "env_steps": env_steps,
-            "network_passes_per_step": calls() / max(1, env_steps), "wall_s": time.perf_counter() - t0}  # fmt: skip
+            "network_passes_per_step": calls() / max(1, env_steps),
+            "world_model_rollouts_per_step": rollouts() / max(1, env_steps),
+            "wall_s": time.perf_counter() - t0}  # fmt: skip
 
 
 def paired_t(diffs: list[float]) -> tuple[float, float, float]:
@@ -127,6 +224,8 @@ def summarize(res: dict) -> list[dict]:
                          "success": sum(succ) / len(succ), "ci": [ci[0], ci[1]], "diff_vs_open_loop": mean,
                          "diff_ci": [lo, hi],
                          "passes_per_step": float(np.mean([runs[k]["network_passes_per_step"] for k in seeds])),
+                         "world_model_rollouts_per_step": float(np.mean(
+                             [runs[k].get("world_model_rollouts_per_step", 0.0) for k in seeds])),
                          "wall_s_per_episode": per_episode})  # fmt: skip
     return rows
 
@@ -163,7 +262,7 @@ def main(argv=None) -> None:
     parser.add_argument("--noise", type=float, default=0.3, help="the demos' expert noise (the cell)")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--episodes", type=int, default=50)
-    parser.add_argument("--methods", nargs="+", default=list(METHODS))
+    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=[*METHODS, *GPC_METHODS])
     parser.add_argument("--obs-noises", type=float, nargs="+", default=list(OBS_NOISES))
     parser.add_argument("overrides", nargs="*")
     args = parser.parse_args(argv)
@@ -180,8 +279,15 @@ def main(argv=None) -> None:
     smoothed_cfg = config(args.task, [f"demos.num={args.demos}", f"demos.noise_std={args.noise}", *args.overrides,
                                       f"pretrain.obs_noise_std={SMOOTHING_STD}"])  # fmt: skip
     for seed in args.seeds:
-        _, plain = study_policy(cfg, "bc", seed)
+        demos, plain = study_policy(cfg, "bc", seed)
         smoothed = study_policy(smoothed_cfg, "bc", seed)[1] if "smoothing" in args.methods else None
+        models = None
+        if set(args.methods) & set(GPC_METHODS):  # the dense task reward: the world model's reward head learns it
+            explore_env = recipe.make_base_env(cfg, "finetune", stream_seed("exploration", seed), reward=False)
+            RUNS.mkdir(parents=True, exist_ok=True)
+            models = gpc_world_models(RUNS, f"_{name}", seed, plain.eval(), demos, explore_env,
+                                      horizon=int(cfg.policy.horizon),
+                                      action_steps=int(cfg.policy.action_steps))  # fmt: skip
         for noise in args.obs_noises:
             for method in args.methods:
                 policy = (smoothed if method == "smoothing" else plain).eval()
@@ -189,7 +295,7 @@ def main(argv=None) -> None:
                 if str(seed) in runs:
                     continue  # resumed
                 with torch.no_grad():
-                    runs[str(seed)] = run_cell(cfg, policy, method, noise, seed, args.episodes)
+                    runs[str(seed)] = run_cell(cfg, policy, method, noise, seed, args.episodes, models)
                 log.info("seed %d noise %s %s: %.3f (%.1f passes / step, %.0f s)", seed, noise, method,
                          runs[str(seed)]["success_rate"], runs[str(seed)]["network_passes_per_step"],
                          runs[str(seed)]["wall_s"])  # fmt: skip

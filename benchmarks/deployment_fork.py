@@ -24,14 +24,24 @@ from pathlib import Path
 
 import torch
 
-from benchmarks.deployment import OUT, CountingPolicy, make_actor, plot, summarize
+from benchmarks.deployment import (
+    EXPLORATION_EPISODES,
+    EXPLORATION_NOISE,
+    GPC_OPT_LR,
+    GPC_OPT_STEPS,
+    GPC_SAMPLES,
+    OUT,
+    WM_STEPS,
+    gpc_world_models,
+    make_actor,
+    make_gpc_actor,
+    plot,
+    summarize,
+)
 from postbc.data import Normalizer, demo_buffer
 from postbc.envs import config_pool, make_env
 from postbc.envs import fork as F
 from postbc.evaluate import evaluate
-from postbc.modules import ChunkQueueActor, ChunkWorldModel, WorldModelOptActor, WorldModelScore
-from postbc.modules.best_of_n import BestOfNActor
-from postbc.modules.world_model import exploration_transitions, fit_world_model
 from postbc.train import pretrain
 from recipes import toy_fork
 from recipes.common import atomic_save, atomic_write_json, stream_seed
@@ -40,33 +50,7 @@ ROOT = Path(__file__).resolve().parent.parent
 RUNS = ROOT / "runs" / "deployment_fork"
 METHODS = ("open_loop", "temporal_ensemble", "sgac", "gpc_rank", "gpc_rank_noexplore", "gpc_opt", "gpc_rank_opt",
            "gpc_rank_true")  # fmt: skip
-NUM_SAMPLES, OPT_STEPS, OPT_LR = 16, 10, 0.05
-EXPLORATION_EPISODES, EXPLORATION_NOISE = 100, 0.3
-WM_STEPS = 5000
 log = logging.getLogger("deployment_fork")
-
-
-class CountingModel:
-    """Counts the chunk rollouts (rows) a world model makes."""
-
-    def __init__(self, model) -> None:
-        self.model, self.rows = model, 0
-
-    def rollout(self, observation, actions):
-        self.rows += max(1, observation.shape[:-1].numel())
-        return self.model.rollout(observation, actions)
-
-
-class CountingSampler(CountingPolicy):
-    """:class:`CountingPolicy` that also counts ``sample(td, N)`` (N chunks per row) and exposes ``horizon``."""
-
-    @property
-    def horizon(self) -> int:
-        return self.policy.horizon
-
-    def sample(self, tensordict, num_samples: int):
-        self.calls += self.passes * num_samples * max(1, tensordict.batch_size.numel())
-        return self.policy.sample(tensordict, num_samples)
 
 
 def fork_policy(seed: int, args):
@@ -88,33 +72,9 @@ def fork_policy(seed: int, args):
 
 
 def world_models(seed: int, policy, demos, args) -> dict:
-    """``{"explore": model on demos + exploration, "demos": model on the demos alone}`` (cached)."""
-    keep = ["observation", "action", ("next", "observation"), ("next", "reward"), ("next", "terminated"),
-            ("next", "success")]  # fmt: skip
-    models = {}
-    data = {"demos": demos.select(*keep)}
-    for name in ("explore", "demos"):
-        path = RUNS / f"world_model_{name}_seed{seed}.pt"
-        model = ChunkWorldModel(2, 2, hidden=256, num_layers=3)
-        if path.exists():
-            model.load_state_dict(torch.load(path, weights_only=True))
-        else:
-            if name == "explore" and "explore" not in data:
-                env = make_env(toy_fork.ENV, seed=seed, configs=config_pool(toy_fork.ENV, "finetune", 100))
-                actor = ChunkQueueActor(policy, n_steps=args.horizon, replan_interval=args.action_steps,
-                                        action_keys=["action"])  # fmt: skip
-                torch.manual_seed(stream_seed("exploration", seed))
-                explore = exploration_transitions(env, actor, EXPLORATION_EPISODES, noise_std=EXPLORATION_NOISE,
-                                                  seed=stream_seed("exploration", seed))  # fmt: skip
-                log.info("seed %d: %d exploration transitions, %d failures", seed, explore.shape[0],
-                         int((explore["next", "terminated"] & ~explore["next", "success"]).sum()))  # fmt: skip
-                data["explore"] = torch.cat([data["demos"], explore], 0)
-            torch.manual_seed(seed)
-            stats = fit_world_model(model, data[name], steps=WM_STEPS, batch_size=256, lr=1e-3, seed=seed)
-            log.info("seed %d world model %s: %s", seed, name, stats)
-            atomic_save(model.state_dict(), path)
-        models[name] = model.eval()
-    return models
+    """GPC's two world models of the seed (``benchmarks.deployment.gpc_world_models``), explored on "finetune"."""
+    env = make_env(toy_fork.ENV, seed=seed, configs=config_pool(toy_fork.ENV, "finetune", 100))
+    return gpc_world_models(RUNS, "", seed, policy, demos, env, horizon=args.horizon, action_steps=args.action_steps)
 
 
 def make_method(method: str, policy, models: dict, args):
@@ -123,17 +83,11 @@ def make_method(method: str, policy, models: dict, args):
     if method in ("open_loop", "temporal_ensemble", "sgac"):
         actor, steps, calls = make_actor(method, policy, horizon, h)
         return actor, steps, calls, lambda: 0
-    passes = int(policy.num_inference_steps)
-    counted = CountingSampler(policy, passes)
-    model = CountingModel(F.ChunkModel() if method == "gpc_rank_true" else
-                          models["demos" if method == "gpc_rank_noexplore" else "explore"])  # fmt: skip
-    score = WorldModelScore(model, action_dim=2, gamma=1.0, failure_cost=1.0)
-    proposal = counted
-    if method.startswith("gpc_rank"):
-        proposal = BestOfNActor(counted, score, num_samples=NUM_SAMPLES, action_steps=h).chunk_policy()
-    if method in ("gpc_opt", "gpc_rank_opt"):
-        proposal = WorldModelOptActor(proposal, score, steps=OPT_STEPS, lr=OPT_LR, action_steps=h, low=-1.0, high=1.0)
-    return proposal, h, lambda: counted.calls, lambda: model.rows
+    if method == "gpc_rank_true":
+        model = F.ChunkModel()
+    else:
+        model = models["demos" if method == "gpc_rank_noexplore" else "explore"]
+    return make_gpc_actor(method, policy, model, h, action_dim=2)
 
 
 def run_cell(policy, models: dict, method: str, seed: int, args) -> dict:
@@ -163,7 +117,7 @@ def main(argv=None) -> None:
     path = OUT / "toy_fork.json"
     res = json.loads(path.read_text()) if path.exists() else {
         "task": "toy/fork", "episodes": args.episodes, "methods": list(args.methods), "obs_noises": [0.0],
-        "settings": {"num_samples": NUM_SAMPLES, "opt_steps": OPT_STEPS, "opt_lr": OPT_LR,
+        "settings": {"num_samples": GPC_SAMPLES, "opt_steps": GPC_OPT_STEPS, "opt_lr": GPC_OPT_LR,
                      "exploration_episodes": EXPLORATION_EPISODES, "exploration_noise": EXPLORATION_NOISE,
                      "world_model_steps": WM_STEPS}, "runs": {}}  # fmt: skip
     res["methods"] = list(dict.fromkeys([*res["methods"], *args.methods]))
@@ -185,7 +139,6 @@ def main(argv=None) -> None:
     res["summary"] = summarize(res)
     for row in res["summary"]:
         runs = res["runs"][f"{row['method']}/0.0"]
-        row["world_model_rollouts_per_step"] = sum(runs[k]["world_model_rollouts_per_step"] for k in runs) / len(runs)
         row["collision_rate"] = sum(runs[k]["collisions"] for k in runs) / sum(len(runs[k]["successes"]) for k in runs)
     atomic_write_json(path, res)
     plot(res["summary"], OUT / "deployment_toy_fork.png")

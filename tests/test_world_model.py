@@ -12,7 +12,7 @@ from postbc import keys
 from postbc.envs import config_pool, make_env
 from postbc.envs import fork as F
 from postbc.evaluate import evaluate
-from postbc.modules import ChunkQueueActor, DiffusionPolicy
+from postbc.modules import ChunkQueueActor, DiffusionPolicy, FlowPolicy
 from postbc.modules.best_of_n import BestOfNActor
 from postbc.modules.world_model import (
     ChunkWorldModel,
@@ -71,16 +71,18 @@ def test_score_by_hand():
     torch.testing.assert_close(td["state_action_value"], torch.full((3, 1), -1.5))
 
 
-def _trained_pair():
+def _trained_pair(family=DiffusionPolicy):
     torch.manual_seed(0)
-    policy = DiffusionPolicy(2, 2, horizon=4, width=16, num_blocks=1, num_inference_steps=2)
+    steps = {"num_inference_steps": 2} if family is DiffusionPolicy else {"num_steps": 2}
+    policy = family(2, 2, horizon=4, width=16, num_blocks=1, **steps)
     model = ChunkWorldModel(2, 2, hidden=16, num_layers=1)
     fit_world_model(model, _linear_system(256), steps=20, progress=False)
     return policy, WorldModelScore(model, action_dim=2)
 
 
-def test_rank_with_one_sample_and_opt_with_zero_steps_are_vanilla_bit_for_bit():
-    policy, score = _trained_pair()
+@pytest.mark.parametrize("family", [DiffusionPolicy, FlowPolicy])
+def test_rank_with_one_sample_and_opt_with_zero_steps_are_vanilla_bit_for_bit(family):
+    policy, score = _trained_pair(family)
     td = TensorDict(observation=torch.rand(6, 2), batch_size=[6])
     torch.manual_seed(5)
     vanilla = policy(td.clone())["action"]  # (6, 4, 2)
@@ -91,8 +93,9 @@ def test_rank_with_one_sample_and_opt_with_zero_steps_are_vanilla_bit_for_bit():
     assert torch.equal(ranked, vanilla) and torch.equal(opt, vanilla)
 
 
-def test_opt_raises_the_score_inside_the_box_and_keeps_the_unexecuted_tail():
-    policy, score = _trained_pair()
+@pytest.mark.parametrize("family", [DiffusionPolicy, FlowPolicy])
+def test_opt_raises_the_score_inside_the_box_and_keeps_the_unexecuted_tail(family):
+    policy, score = _trained_pair(family)
     score.model.zero_grad(set_to_none=True)  # the fit's last gradients
     td = TensorDict(observation=torch.rand(16, 2), batch_size=[16])
     torch.manual_seed(5)
