@@ -176,6 +176,12 @@ def make_actor(method: str, policy, horizon: int, action_steps: int):
     return actor, None, lambda: actor.network_calls
 
 
+def max_coverage(rollout) -> float | None:
+    """Push-T's metric, the episode's largest ``("next", "coverage")`` (at decision ends); None on other tasks."""
+    nxt = rollout.get(keys.NEXT)
+    return float(nxt.get("coverage").max()) if "coverage" in nxt.keys() else None
+
+
 def run_cell(cfg, policy, method: str, obs_noise: float, seed: int, episodes: int, models: dict | None = None) -> dict:
     eval_seed = stream_seed("eval", seed)
     env = recipe.make_base_env(cfg, "eval", eval_seed)
@@ -190,9 +196,10 @@ def run_cell(cfg, policy, method: str, obs_noise: float, seed: int, episodes: in
         actor, steps, calls = make_actor(method, policy, int(cfg.policy.horizon), int(cfg.policy.action_steps))
     torch.manual_seed(eval_seed)
     t0 = time.perf_counter()
-    res = evaluate(actor, env, episodes, seed=eval_seed, action_steps=steps, progress=False)
+    res = evaluate(actor, env, episodes, seed=eval_seed, action_steps=steps, progress=False, episode_info=max_coverage)
     env_steps = sum(res["lengths"])
-    return {"successes": res["successes"], "success_rate": res["success_rate"], "env_steps": env_steps,
+    coverage = {"max_coverage": res["episode_info"]} if res["episode_info"][0] is not None else {}
+    return {"successes": res["successes"], "success_rate": res["success_rate"], "env_steps": env_steps, **coverage,
             "network_passes_per_step": calls() / max(1, env_steps),
             "world_model_rollouts_per_step": rollouts() / max(1, env_steps),
             "wall_s": time.perf_counter() - t0}  # fmt: skip
@@ -220,13 +227,20 @@ def summarize(res: dict) -> list[dict]:
             per_episode = float(np.mean([runs[k]["wall_s"] / len(runs[k]["successes"]) for k in seeds]))
             mean, lo, hi = paired_t(diffs)
             ci = wilson_interval(sum(succ), len(succ))
+            coverage = {}
+            if all("max_coverage" in runs[k] and "max_coverage" in base[k] for k in seeds):  # Push-T
+                cov = [c for k in seeds for c in runs[k]["max_coverage"]]
+                pairs = [(a, b) for k in seeds for a, b in zip(runs[k]["max_coverage"], base[k]["max_coverage"])]
+                c_mean, c_lo, c_hi = paired_t([a - b for a, b in pairs])
+                coverage = {"max_coverage": float(np.mean(cov)), "coverage_diff_vs_open_loop": c_mean,
+                            "coverage_diff_ci": [c_lo, c_hi]}  # fmt: skip
             rows.append({"obs_noise": noise, "method": method, "seeds": len(seeds), "episodes": len(succ),
                          "success": sum(succ) / len(succ), "ci": [ci[0], ci[1]], "diff_vs_open_loop": mean,
                          "diff_ci": [lo, hi],
                          "passes_per_step": float(np.mean([runs[k]["network_passes_per_step"] for k in seeds])),
                          "world_model_rollouts_per_step": float(np.mean(
                              [runs[k].get("world_model_rollouts_per_step", 0.0) for k in seeds])),
-                         "wall_s_per_episode": per_episode})  # fmt: skip
+                         "wall_s_per_episode": per_episode, **coverage})  # fmt: skip
     return rows
 
 
