@@ -113,7 +113,7 @@ def evaluate_final(cfg, policy, state, seed: int, run: str, episodes: int, rank:
                                      observation_key=obs_key)  # fmt: skip
     loss.load_state_dict(state["loss"])
     if rank:  # the base proposal ranks the pretrained policy's own noise with the run's critic (Best-of-N)
-        source = actor if proposal == "actor" else GaussianNoisePolicy(actor.spec.shape[-1], noise_bound=1.5)
+        source = actor if proposal == "actor" else GaussianNoisePolicy(env.action_spec.shape[-1], noise_bound=1.5)
         actor = RankedNoiseActor(source, loss.noise_value, num_samples=rank)
     t0 = time.perf_counter()
     with set_exploration_type(ExplorationType.DETERMINISTIC):
