@@ -113,9 +113,16 @@ def bandit_noise_env(policy, configs=None, seed=0):
     return env.append_transform(NoiseToAction(policy))
 
 
-def test_dsrl_collects_on_two_ray_collectors_that_play_the_weights_they_are_sent(local_ray):
+def test_dsrl_collects_on_two_ray_collectors_that_play_the_weights_they_are_sent(local_ray, monkeypatch):
     """DSRL's own cycle (collect, train, send the weights) on 2 remote collectors, one RayCollector for all checks."""
     import functools
+    from datetime import timedelta
+
+    import torchrl.weight_update._ray as ray_sync
+
+    # TorchRL's weight-sync rendezvous waits 60 s for the remote collectors to join; on a loaded 2-core machine their
+    # start took longer (measured: the test timed out twice at load ~4-7, and passed alone at load ~3)
+    monkeypatch.setattr(ray_sync, "_DIST_TIMEOUT", timedelta(seconds=300))
 
     from postbc.losses.dsrl import make_dsrl_sac
     from postbc.modules.diffusion import DiffusionPolicy
