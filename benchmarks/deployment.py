@@ -232,8 +232,9 @@ def summarize(res: dict) -> list[dict]:
                 cov = [c for k in seeds for c in runs[k]["max_coverage"]]
                 pairs = [(a, b) for k in seeds for a, b in zip(runs[k]["max_coverage"], base[k]["max_coverage"])]
                 c_mean, c_lo, c_hi = paired_t([a - b for a, b in pairs])
-                coverage = {"max_coverage": float(np.mean(cov)), "coverage_diff_vs_open_loop": c_mean,
-                            "coverage_diff_ci": [c_lo, c_hi]}  # fmt: skip
+                _, cov_lo, cov_hi = paired_t(cov)  # the mean's 95% t-interval
+                coverage = {"max_coverage": float(np.mean(cov)), "coverage_ci": [cov_lo, cov_hi],
+                            "coverage_diff_vs_open_loop": c_mean, "coverage_diff_ci": [c_lo, c_hi]}  # fmt: skip
             rows.append({"obs_noise": noise, "method": method, "seeds": len(seeds), "episodes": len(succ),
                          "success": sum(succ) / len(succ), "ci": [ci[0], ci[1]], "diff_vs_open_loop": mean,
                          "diff_ci": [lo, hi],
@@ -257,13 +258,16 @@ def plot(rows: list[dict], path: Path) -> None:
     for ax, noise in zip(axes[0], noises):
         sel = [r for r in rows if r["obs_noise"] == noise]
         x = np.arange(len(sel))
-        y = np.array([r["success"] for r in sel])
-        err = np.array([[r["success"] - r["ci"][0], r["ci"][1] - r["success"]] for r in sel]).T
+        metric, ci, label = ("success", "ci", "held-out success [Wilson 95%]")
+        if all("max_coverage" in r for r in sel):  # Push-T: its coverage metric
+            metric, ci, label = ("max_coverage", "coverage_ci", "mean max coverage [95% t]")
+        y = np.array([r[metric] for r in sel])
+        err = np.array([[r[metric] - r[ci][0], r[ci][1] - r[metric]] for r in sel]).T.clip(min=0)  # (2, M)
         ax.bar(x, y, yerr=err, capsize=3, color=["0.6"] + ["C0"] * (len(sel) - 1))
         ax.set_xticks(x, [r["method"].replace("_", "\n") for r in sel], fontsize=8)
         ax.set_ylim(0, 1)
         ax.set_title(f"observation noise std {noise}")
-        ax.set_ylabel("held-out success [95% CI]")
+        ax.set_ylabel(label)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
