@@ -37,6 +37,7 @@ import multiprocessing as mp
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 from tensordict import TensorDict
 from torchrl.collectors import Collector
@@ -48,6 +49,7 @@ from postbc.data import Normalizer, demo_buffer
 from postbc.envs.bandit import ContextualBandit
 from postbc.evaluate import evaluate
 from postbc.losses.diffusion import DiffusionLoss
+from postbc.metrics import stratified_bootstrap_ci
 from postbc.modules.diffusion import DiffusionPolicy
 from postbc.posterior import PosteriorEnsemble
 from postbc.train import finetune_best_of_n, make_best_of_n, pretrain
@@ -188,16 +190,9 @@ def _worker(job):
 
 
 def bootstrap_ci(values: torch.Tensor, *, reps: int = 10_000, seed: int = 0) -> tuple[float, float]:
-    """95% percentile bootstrap interval of the mean over seeds.
-
-    Still its own resampler (torch's generator), not :func:`postbc.metrics.stratified_bootstrap_ci`: the published
-    20-seed result and ``make demo``'s README output were computed with it, and switching needs the 20-seed rerun
-    (its per-seed files in ``runs/coverage_toy``, resumable) to regenerate them in the same commit.
-    """
-    gen = torch.Generator().manual_seed(seed)
-    idx = torch.randint(len(values), (reps, len(values)), generator=gen)
-    means = values[idx].mean(1)
-    return means.quantile(0.025).item(), means.quantile(0.975).item()
+    """95% percentile bootstrap interval of the mean over seeds (the library's bootstrap, one stratum)."""
+    _, lo, hi = stratified_bootstrap_ci({"seeds": values.tolist()}, np.mean, reps=reps, seed=seed)
+    return lo, hi
 
 
 def summarize(results: list[dict], best_of: int) -> dict:
