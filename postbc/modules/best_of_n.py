@@ -36,6 +36,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from postbc import keys
 from postbc.data.chunks import flatten_chunk
@@ -43,6 +44,20 @@ from postbc.modules.dppo import ACTION_CHUNK, ChunkPolicy
 
 BON_Q = "bon_q"
 AGGREGATES = ("min", "mean", "mean_std")
+
+
+def pick_best(candidates: torch.Tensor, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The candidate with the highest score and that score: ``candidates`` ``[N, *B, *E]``, ``q`` ``[N, *B]``.
+
+    Returns ``(chosen [*B, *E], its score [*B])``.
+
+    >>> pick_best(torch.tensor([[1.0, 2.0], [3.0, 4.0]]), torch.tensor([0.5, 0.9]))
+    (tensor([3., 4.]), tensor(0.9000))
+    """
+    best = q.argmax(0)  # (*B,)
+    event = candidates.dim() - q.dim()
+    index = best.reshape(1, *best.shape, *([1] * event)).expand(1, *candidates.shape[1:])  # (1, *B, *E)
+    return candidates.gather(0, index).squeeze(0), q.gather(0, best.unsqueeze(0)).squeeze(0)
 
 
 class LossQEnsemble(TensorDictModuleBase):
@@ -204,11 +219,9 @@ class BestOfNActor(TensorDictModuleBase):
                 raise KeyError(f"BestOfNActor: the input has no {key!r} entry")
         chunks = self.policy.sample(tensordict, self.num_samples)  # (N, *B, H, A)
         q = self.score(tensordict.get(self.critic_observation_key), chunks)  # (N, *B)
-        best = q.argmax(0)  # (*B,)
-        index = best.reshape(1, *best.shape, 1, 1).expand(1, *chunks.shape[1:])  # (1, *B, H, A)
-        chosen = chunks.gather(0, index).squeeze(0)  # (*B, H, A)
+        chosen, best_q = pick_best(chunks, q)  # (*B, H, A), (*B,)
         tensordict.set(self.chunk_key, chosen)
-        tensordict.set(self.q_key, q.gather(0, best.unsqueeze(0)).squeeze(0).unsqueeze(-1))  # (*B, 1)
+        tensordict.set(self.q_key, best_q.unsqueeze(-1))  # (*B, 1)
         tensordict.set(self.action_key, flatten_chunk(chosen[..., : self.action_steps, :]))  # (*B, h*A)
         return tensordict
 
@@ -273,35 +286,32 @@ class RankedNoiseActor(TensorDictModuleBase):
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        from torchrl.envs.utils import ExplorationType, set_exploration_type
-
         for key in self.in_keys:
             if key not in tensordict.keys(include_nested=True):
                 raise KeyError(f"RankedNoiseActor: the input has no {key!r} entry")
-        inputs = tensordict.select(*self.in_keys)
-        with set_exploration_type(ExplorationType.DETERMINISTIC):
-            mode = self.actor(inputs.copy()).get(self.action_key)  # (*B, D)
-        noise = mode.unsqueeze(0)  # (1, *B, D)
-        if self.num_samples > 1:
-            noise = torch.cat([noise, self._draws(inputs, self.num_samples - 1).to(mode.dtype)], 0)  # (N, *B, D)
+        noise = self._candidates(tensordict.select(*self.in_keys))  # (N, *B, D)
         q = self.score(tensordict, noise)  # (N, *B)
         if q.shape != noise.shape[:-1]:
             raise ValueError(
                 f"RankedNoiseActor: score returned shape {tuple(q.shape)}, expected {tuple(noise.shape[:-1])}"
             )
-        best = q.argmax(0)  # (*B,)
-        chosen = noise.gather(0, best.reshape(1, *best.shape, 1).expand(1, *noise.shape[1:])).squeeze(0)  # (*B, D)
-        tensordict.set(self.q_key, q.gather(0, best.unsqueeze(0)).squeeze(0).unsqueeze(-1))  # (*B, 1)
+        chosen, best_q = pick_best(noise, q)  # (*B, D), (*B,)
+        tensordict.set(self.q_key, best_q.unsqueeze(-1))  # (*B, 1)
         return tensordict.set(self.action_key, chosen)
 
-    def _draws(self, inputs: TensorDictBase, n: int) -> torch.Tensor:
-        """``n`` draws ``[n, *B, D]``: from the actor's distribution, or ``n`` calls of a sampling module."""
-        from torchrl.envs.utils import ExplorationType, set_exploration_type
-
+    def _candidates(self, inputs: TensorDictBase) -> torch.Tensor:
+        """The mode and ``N - 1`` draws ``[N, *B, D]``: from one evaluation of the actor's distribution, or
+        ``N`` calls of a module without one (the first under the deterministic exploration type)."""
+        n = self.num_samples
         if hasattr(self.actor, "get_dist"):
-            return self.actor.get_dist(inputs.copy()).sample((n,))
+            dist = self.actor.get_dist(inputs.copy())
+            mode = dist.deterministic_sample  # what the actor plays under DETERMINISTIC
+            return torch.cat([mode.unsqueeze(0), dist.sample((n - 1,)).to(mode.dtype)], 0)
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            first = self.actor(inputs.copy()).get(self.action_key)
         with set_exploration_type(ExplorationType.RANDOM):
-            return torch.stack([self.actor(inputs.copy()).get(self.action_key) for _ in range(n)])
+            rest = [self.actor(inputs.copy()).get(self.action_key) for _ in range(n - 1)]
+        return torch.stack([first, *rest])
 
     def extra_repr(self) -> str:
         return f"num_samples={self.num_samples}"
