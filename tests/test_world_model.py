@@ -154,3 +154,28 @@ def test_exploration_data_contains_the_failures_the_demos_lack():
     data = exploration_transitions(env, actor, 10, noise_std=0.3, seed=0)
     assert data[keys.ACTION].abs().max() <= 1.0 and data.shape[0] > 50
     assert data["next", "terminated"].any() and data["next", "success"].sum() < data["next", "terminated"].sum()
+
+
+def test_fork_chunk_model_is_the_simulator_step_for_step():
+    """``ChunkModel`` against ``ForkEnv.step``: same positions, the collision flag as failure, the goal as reward."""
+    import numpy as np
+
+    g = torch.Generator().manual_seed(0)
+    starts = torch.tensor([[0.0, -0.35], [0.02, -0.3], [-0.05, 0.58], [0.3, -0.2]])  # near the apex and the goal
+    actions = torch.rand(4, 6, 2, generator=g) * 2 - 1  # (B, h, A)
+    actions[0] = torch.tensor([0.0, 1.0])  # straight into the obstacle's lower apex
+    actions[2] = torch.tensor([0.0, 1.0])  # straight into the goal disc
+    states, rewards, failure = F.ChunkModel().rollout(starts, actions)
+    collisions = successes = 0
+    for b in range(4):
+        env = F.ForkEnv()
+        env._p = starts[b].double().numpy()
+        for k in range(6):
+            obs, reward, terminated, _, info = env.step(actions[b, k].numpy())
+            np.testing.assert_allclose(states[b, k].numpy(), obs, atol=1e-5)
+            assert float(failure[b, k]) == float(info["collision"]) and float(rewards[b, k]) == reward
+            collisions, successes = collisions + int(info["collision"]), successes + int(reward > 0)
+            if terminated:  # the model scores nothing after the episode ends
+                assert float(rewards[b, k + 1 :].sum() + failure[b, k + 1 :].sum()) == 0.0
+                break
+    assert collisions >= 1 and successes >= 1  # both events are compared

@@ -80,10 +80,10 @@ def start_of(config_id: int) -> np.ndarray:
     return np.array([x, y])
 
 
-def in_obstacle(p: np.ndarray) -> np.ndarray:
-    """Whether points ``p`` [..., 2] lie strictly inside the diamond obstacle."""
-    dx = np.abs(p[..., 0] - OBSTACLE_CENTER[0]) / OBSTACLE_HALF_WIDTH
-    dy = np.abs(p[..., 1] - OBSTACLE_CENTER[1]) / OBSTACLE_HALF_HEIGHT
+def in_obstacle(p):
+    """Whether points ``p`` [..., 2] (a numpy array or a torch tensor) lie strictly inside the diamond obstacle."""
+    dx = abs(p[..., 0] - OBSTACLE_CENTER[0]) / OBSTACLE_HALF_WIDTH
+    dy = abs(p[..., 1] - OBSTACLE_CENTER[1]) / OBSTACLE_HALF_HEIGHT
     return dx + dy < 1.0
 
 
@@ -167,14 +167,12 @@ class ChunkModel:
     def rollout(self, observation: torch.Tensor, actions: torch.Tensor):
         p = observation
         ended = torch.zeros(p.shape[:-1], dtype=torch.bool, device=p.device)
-        center = p.new_tensor(OBSTACLE_CENTER)
-        half = p.new_tensor([OBSTACLE_HALF_WIDTH, OBSTACLE_HALF_HEIGHT])
-        frac = torch.linspace(0.2, 1.0, 5, dtype=p.dtype, device=p.device)[:, None]  # (5, 1)
+        frac = torch.linspace(0.2, 1.0, 5, dtype=p.dtype, device=p.device)[:, None]  # (5, 1), as ForkEnv.step
         states, rewards, failures = [], [], []
         for k in range(actions.shape[-2]):
             new = (p + STEP * actions[..., k, :].clamp(-1.0, 1.0)).clamp(-BOUND, BOUND)
             segment = p.unsqueeze(-2) + frac * (new - p).unsqueeze(-2)  # (*B, 5, 2)
-            collision = (((segment - center).abs() / half).sum(-1) < 1.0).any(-1) & ~ended
+            collision = in_obstacle(segment).any(-1) & ~ended
             success = ((new - p.new_tensor(GOAL)).norm(dim=-1) < GOAL_RADIUS) & ~collision & ~ended
             states.append(new)
             rewards.append(success.to(p.dtype))

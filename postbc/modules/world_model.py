@@ -16,13 +16,13 @@ Here, for low-dimensional states:
 * :class:`WorldModelScore`: ``Q(s, a_{:h})`` = the predicted discounted reward of the chunk, minus
   ``failure_cost`` times the predicted probability of failing within it; a TensorDict module with the
   critic interface of :class:`~postbc.modules.best_of_n.BestOfNActor`, so **GPC-RANK is
-  ``BestOfNActor(policy, WorldModelScore(model), N)``**.
+  ``BestOfNActor(policy, WorldModelScore(model, action_dim=A), N)``**.
 * :class:`WorldModelOptActor`: GPC-OPT, ``steps`` Adam steps of gradient ascent on the score w.r.t. the
   executed actions of the proposal, kept inside the action box; ``steps = 0`` is the proposal itself, bit
   for bit. Its proposal can be the policy (OPT) or a RANK actor's chosen chunk (RANK + OPT).
 
 Anything with the same ``rollout(observation [*B, D], actions [*B, h, A]) -> (states, rewards, failure)``
-can stand in for the learned model (e.g. the true simulator, :func:`postbc.envs.fork.chunk_model`).
+can stand in for the learned model (e.g. the true simulator, :class:`postbc.envs.fork.ChunkModel`).
 
 Example:
     >>> import torch
@@ -48,12 +48,13 @@ from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModuleBase
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from tensordict.utils import NestedKey
 from torch import nn
 from torch.nn import functional as nnf
 from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
-from torchrl.modules import MLP
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import MLP, AdditiveGaussianModule
 from tqdm.auto import tqdm
 
 from postbc import keys
@@ -200,10 +201,6 @@ def exploration_transitions(env, actor, num_episodes: int, *, noise_std: float, 
     ``AdditiveGaussianModule`` (std ``noise_std``, clipped to ``env.action_spec``), so the rollouts visit
     the states around the policy's own, failures included.
     """
-    from tensordict.nn import TensorDictSequential
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
-    from torchrl.modules import AdditiveGaussianModule
-
     noisy = TensorDictSequential(actor, AdditiveGaussianModule(env.action_spec, sigma_init=noise_std,
                                                                sigma_end=noise_std, safe=True))  # fmt: skip
     env.set_seed(seed)
@@ -302,7 +299,7 @@ class WorldModelOptActor(TensorDictModuleBase):
             head.grad = grad
             optimizer.step()
             with torch.no_grad():
-                head.copy_(torch.maximum(torch.minimum(head, high), low))
+                head.clamp_(low, high)
         with torch.no_grad():
             refined = torch.cat([head.detach(), chunk[..., self.action_steps :, :]], -2)  # (*B, H, A)
             out.set("gpc_score", self.scorer.score(obs, refined[..., : self.action_steps, :]).unsqueeze(-1))
