@@ -140,14 +140,16 @@ def gpc_world_models(directory: Path, tag: str, seed: int, policy, demos, explor
     return models
 
 
-def make_gpc_actor(method: str, policy, model, action_steps: int, *, action_dim: int, low=-1.0, high=1.0):
-    """GPC (Qi et al. 2025) around ``policy`` with world model ``model``: ``gpc_rank*`` is N = :data:`GPC_SAMPLES`
-    chunks ranked by :class:`~postbc.modules.WorldModelScore`, ``gpc_opt`` refines one sample by
-    :data:`GPC_OPT_STEPS` Adam steps through the model, ``gpc_rank_opt`` both. Returns ``(actor, action_steps
-    for evaluate, denoiser passes so far, world-model rollouts so far)``.
+def make_gpc_actor(method: str, policy, models: dict, action_steps: int, *, action_dim: int, low=-1.0, high=1.0):
+    """GPC (Qi et al. 2025) around ``policy``: ``gpc_rank*`` is N = :data:`GPC_SAMPLES` chunks ranked by
+    :class:`~postbc.modules.WorldModelScore`, ``gpc_opt`` refines one sample by :data:`GPC_OPT_STEPS` Adam steps
+    through the model, ``gpc_rank_opt`` both. The model is ``models["demos"]`` for ``gpc_rank_noexplore``,
+    ``models["true"]`` for ``gpc_rank_true`` and ``models["explore"]`` otherwise (:func:`gpc_world_models`).
+    Returns ``(actor, action_steps for evaluate, denoiser passes so far, world-model rollouts so far)``.
     """
+    name = {"gpc_rank_noexplore": "demos", "gpc_rank_true": "true"}.get(method, "explore")
     counted = CountingSampler(policy, int(getattr(policy, "num_inference_steps", getattr(policy, "num_steps", 1))))
-    counting = CountingModel(model)
+    counting = CountingModel(models[name])
     score = WorldModelScore(counting, action_dim=action_dim, gamma=1.0, failure_cost=1.0)
     proposal = counted
     if method.startswith("gpc_rank"):
@@ -189,8 +191,7 @@ def run_cell(cfg, policy, method: str, obs_noise: float, seed: int, episodes: in
     env.append_transform(InitTracker())
     rollouts = lambda: 0  # noqa: E731
     if method in GPC_METHODS:
-        model = models["demos" if method == "gpc_rank_noexplore" else "explore"]
-        actor, steps, calls, rollouts = make_gpc_actor(method, policy, model, int(cfg.policy.action_steps),
+        actor, steps, calls, rollouts = make_gpc_actor(method, policy, models, int(cfg.policy.action_steps),
                                                        action_dim=int(env.action_spec.shape[-1]))  # fmt: skip
     else:
         actor, steps, calls = make_actor(method, policy, int(cfg.policy.horizon), int(cfg.policy.action_steps))

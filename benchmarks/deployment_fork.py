@@ -83,11 +83,7 @@ def make_method(method: str, policy, models: dict, args):
     if method in ("open_loop", "temporal_ensemble", "sgac"):
         actor, steps, calls = make_actor(method, policy, horizon, h)
         return actor, steps, calls, lambda: 0
-    if method == "gpc_rank_true":
-        model = F.ChunkModel()
-    else:
-        model = models["demos" if method == "gpc_rank_noexplore" else "explore"]
-    return make_gpc_actor(method, policy, model, h, action_dim=2)
+    return make_gpc_actor(method, policy, {**models, "true": F.ChunkModel()}, h, action_dim=2)
 
 
 def run_cell(policy, models: dict, method: str, seed: int, args) -> dict:

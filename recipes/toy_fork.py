@@ -186,7 +186,7 @@ def episode_summary(rollout) -> dict:
             "route": F.route_of(path)}  # fmt: skip
 
 
-def closed_loop(policy, args, *, obs_history: int, desc: str, action_steps: int | None = None) -> dict:
+def closed_loop(policy, args, *, obs_history: int, desc: str) -> dict:
     """Success (Wilson 95%), collision / timeout rates and the route split over the eval configurations.
 
     :func:`postbc.evaluate.evaluate` on the base env, one row per env step: a chunk policy is served by
@@ -194,9 +194,8 @@ def closed_loop(policy, args, *, obs_history: int, desc: str, action_steps: int 
     receding horizon), so every position visited is in the episode's rollout.
     """
     env = eval_env(args, obs_history)
-    action_steps = args.action_steps if action_steps is None else action_steps
     if getattr(policy, "horizon", 1) > 1:
-        policy = ChunkQueueActor(policy, n_steps=policy.horizon, replan_interval=action_steps,
+        policy = ChunkQueueActor(policy, n_steps=policy.horizon, replan_interval=args.action_steps,
                                  action_keys=[keys.ACTION])  # fmt: skip
     res = evaluate(policy, env, args.eval_episodes, seed=args.seed, progress=not args.no_progress,
                    episode_info=episode_summary)  # fmt: skip
@@ -279,7 +278,7 @@ def run_expert(args, demos: TensorDict) -> dict:
     return {
         "family": "expert",
         "fork": {"samples": len(actions), **F.fork_action_histogram(actions), "a_x": actions[:, 0].tolist()},
-        "eval": closed_loop(expert, args, obs_history=1, desc="expert", action_steps=1),  # acts every step
+        "eval": closed_loop(expert, args, obs_history=1, desc="expert"),  # one action per step
     }
 
 
