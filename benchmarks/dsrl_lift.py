@@ -9,8 +9,8 @@ the budget counts every env step (warm-up included); the diffusion weights stay 
 
 ``run`` trains one (task, cell, seed) with ``recipes/metaworld_recipe.py``'s own finetuning stage and writes
 ``benchmarks/results/dsrl_lift/<task>_<cell>_seed<k>[_<tag>].json`` (``best_of_n_lift/`` for
-``--method best_of_n``, ``dppo_lift/`` for ``dppo``, ``sac_scratch/`` for ``sac``, SAC from
-scratch): the curve with its training diagnostics and per-episode successes, wall
+``--method best_of_n``, ``dppo_lift/`` for ``dppo``, ``filtered_bc_lift/`` for ``filtered_bc``,
+``sac_scratch/`` for ``sac``, SAC from scratch): the curve with its training diagnostics and per-episode successes, wall
 time, env steps and gradient steps per second. A killed run resumes from its checkpoint under
 ``runs/dsrl_lift/`` (``runs/best_of_n_lift/``). ``report`` tabulates every result file and plots the
 curves; ``report --method best_of_n`` adds the seed-averaged, config-paired statistics of the
@@ -49,7 +49,8 @@ RUNS = ROOT / "runs" / "dsrl_lift"
 BON_OUT = ROOT / "benchmarks" / "results" / "best_of_n_lift"
 BON_RUNS = ROOT / "runs" / "best_of_n_lift"
 STEER_OUT = ROOT / "benchmarks" / "results" / "steerability"
-METHOD_DIRS = {"best_of_n": "best_of_n_lift", "dppo": "dppo_lift", "sac": "sac_scratch"}  # the others: dsrl_lift
+METHOD_DIRS = {"best_of_n": "best_of_n_lift", "dppo": "dppo_lift", "sac": "sac_scratch",
+               "filtered_bc": "filtered_bc_lift"}  # the others: dsrl_lift
 log = logging.getLogger("dsrl_lift")
 
 
@@ -84,6 +85,11 @@ def settings(cfg, method: str) -> dict:
                 "critic_width": int(p.critic_width), "frames_per_batch": int(cfg.finetune.frames_per_batch),
                 "actor_lr": float(p.actor_lr), "critic_lr": float(p.critic_lr),
                 "reward_scale": float(p.reward_scale)}  # fmt: skip
+    if method == "filtered_bc":
+        b = cfg.finetune.filtered_bc
+        return {**common, "episodes_per_round": int(b.episodes_per_round),
+                "updates_per_round": int(b.updates_per_round), "lr": float(b.lr),
+                "bc_batch_size": int(cfg.pretrain.batch_size)}  # fmt: skip
     d = cfg.finetune.dsrl
     return {**common, "utd_ratio": float(d.utd_ratio), "hidden": int(d.hidden), "num_layers": int(d.num_layers),
             "warmup_steps": int(d.warmup_steps), "alpha_init": float(d.alpha_init),
@@ -210,9 +216,10 @@ def report_best_of_n() -> dict:
 
 
 def run_target(method: str, pretrained: float) -> float | None:
-    """One run's target in the issue's protocol: DSRL max(0.80, pretrained + 0.30); DPPO pretrained - 0.05 (a
-    seed-mean criterion, shown per run); none per run for Best-of-N (seed-averaged, see its summary) and SAC."""
-    if method == "dsrl":
+    """One run's target in the issue's protocol: DSRL (and filtered BC) max(0.80, pretrained + 0.30); DPPO
+    pretrained - 0.05 (a seed-mean criterion, shown per run); none per run for Best-of-N (seed-averaged, see its
+    summary) and SAC."""
+    if method in ("dsrl", "filtered_bc"):  # filtered BC is held to DSRL's target
         return max(0.80, pretrained + 0.30)
     return pretrained - 0.05 if method == "dppo" else None
 
@@ -419,13 +426,13 @@ def main(argv=None) -> None:
     r.add_argument("--episodes", type=int, default=40)
     r.add_argument("--points", type=int, default=10)
     r.add_argument("--tag", default="")
-    r.add_argument("--method", choices=("dsrl", "dsrl_na", "best_of_n", "dppo", "sac"), default="dsrl",
-                   help="DSRL-SAC, DSRL-NA, Best-of-N (its protocol: --env-steps 20000 --points 4), DPPO, or SAC "
-                        "from scratch (no demos, no policy)")
+    r.add_argument("--method", choices=("dsrl", "dsrl_na", "best_of_n", "dppo", "filtered_bc", "sac"), default="dsrl",
+                   help="DSRL-SAC, DSRL-NA, Best-of-N (its protocol: --env-steps 20000 --points 4), DPPO, "
+                        "success-filtered BC, or SAC from scratch (no demos, no policy)")
     r.add_argument("--progress", action="store_true")
     r.add_argument("overrides", nargs="*")
     rep = sub.add_parser("report")
-    rep.add_argument("--method", choices=("dsrl", "best_of_n", "dppo", "sac"), default="dsrl",
+    rep.add_argument("--method", choices=("dsrl", "best_of_n", "dppo", "filtered_bc", "sac"), default="dsrl",
                      help="which results to report (dsrl: DSRL-SAC and DSRL-NA)")
     c = sub.add_parser("critic")
     c.add_argument("run", help="a result name, e.g. push-v3_d5_n0.3_seed100_D (DSRL) or a best_of_n_lift one")

@@ -67,7 +67,7 @@ from postbc.losses.flow import FlowMatchingLoss
 from postbc.modules.diffusion import DiffusionPolicy
 from postbc.modules.flow import FlowPolicy
 from postbc.posterior import PosteriorEnsemble
-from postbc.train import finetune_best_of_n, make_best_of_n, pretrain
+from postbc.train import finetune_best_of_n, finetune_filtered_bc, make_best_of_n, pretrain
 from postbc.transforms import ExecuteChunk, IsotropicNoise, ObservationNoise, PosteriorNoise
 from recipes.common import (
     SparseSuccessReward,
@@ -86,7 +86,7 @@ from recipes.metaworld_schema import typed_config
 
 log = logging.getLogger("recipes.metaworld_recipe")
 PRETRAIN_METHODS = ("bc", "sigma_bc", "postbc", "scratch")  # scratch: no pretraining (only with finetune.method=sac)
-FINETUNE_METHODS = ("dsrl", "dsrl_na", "dppo", "best_of_n", "sac", "none")  # sac: from scratch, no policy
+FINETUNE_METHODS = ("dsrl", "dsrl_na", "dppo", "best_of_n", "filtered_bc", "sac", "none")  # sac: from scratch
 FAMILIES = ("diffusion", "flow")
 MW_EPISODE_LIMIT = 500
 
@@ -648,6 +648,25 @@ def best_of_n_stage(cfg, policy, seed: int, ckpt: Path, logger, demos=None) -> d
     )  # fmt: skip
 
 
+def filtered_bc_stage(cfg, policy, seed: int, ckpt: Path, logger, demos=None) -> dict:
+    """Success-filtered BC: the policy's own successful episodes on the finetuning pool join its demos.
+
+    The policy continues with its family's plain BC loss (clean targets, whatever its pretraining
+    method), on the demos (if given) and every episode it has solved so far.
+    """
+    f, b = cfg.finetune, cfg.finetune.filtered_bc
+    budget, eval_seed = int(f.env_steps), stream_seed("eval", seed)
+    loss = DiffusionLoss(policy) if cfg.policy.family == "diffusion" else FlowMatchingLoss(policy)
+    return finetune_filtered_bc(
+        loss, make_base_env(cfg, "finetune", stream_seed("finetune_env", seed)), demos, total_steps=budget,
+        episodes_per_round=int(b.episodes_per_round), updates_per_round=int(b.updates_per_round),
+        batch_size=int(cfg.pretrain.batch_size), lr=float(b.lr), action_steps=int(cfg.policy.action_steps),
+        seed=seed, eval_env=make_base_env(cfg, cfg.eval.split, eval_seed),
+        eval_every=max(1, budget // int(cfg.eval.points)), eval_episodes=int(cfg.eval.episodes), eval_seed=eval_seed,
+        logger=logger, checkpoint=ckpt, resume=True, progress=bool(cfg.progress),
+    )  # fmt: skip
+
+
 def finetune_stage(cfg, policy, seed: int, ckpt: Path, logger, demos=None) -> dict:
     """Run ``finetune.method`` for ``finetune.env_steps`` base-env steps; returns the loop's output with "curve".
 
@@ -663,6 +682,8 @@ def finetune_stage(cfg, policy, seed: int, ckpt: Path, logger, demos=None) -> di
         return sac_from_scratch(cfg, seed, ckpt, logger)
     if method == "best_of_n":
         return best_of_n_stage(cfg, policy, seed, ckpt, logger, demos)
+    if method == "filtered_bc":
+        return filtered_bc_stage(cfg, policy, seed, ckpt, logger, demos)
     if method in ("dsrl", "dsrl_na"):
         from postbc.losses.dsrl import make_dsrl_na, make_dsrl_sac
         from postbc.transforms.noise_to_action import NoiseToAction

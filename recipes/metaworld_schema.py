@@ -130,6 +130,13 @@ class DPPOConfig:
 
 
 @dataclass
+class FilteredBCConfig:
+    episodes_per_round: int = MISSING
+    updates_per_round: int = MISSING
+    lr: float = MISSING
+
+
+@dataclass
 class FinetuneConfig:
     method: str = MISSING
     env_steps: int = MISSING
@@ -137,6 +144,7 @@ class FinetuneConfig:
     best_of_n: BestOfNConfig = field(default_factory=BestOfNConfig)
     dsrl: DSRLConfig = field(default_factory=DSRLConfig)
     dppo: DPPOConfig = field(default_factory=DPPOConfig)
+    filtered_bc: FilteredBCConfig = field(default_factory=FilteredBCConfig)
 
 
 @dataclass

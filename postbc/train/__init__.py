@@ -5,6 +5,7 @@ from postbc.train.driver import CollectorFinetuner, Finetuner, run_finetuning
 from postbc.train.finetune_best_of_n import BestOfNFinetuner, best_of_n_loss, finetune_best_of_n, make_best_of_n
 from postbc.train.finetune_dppo import DPPOFinetuner, finetune_dppo
 from postbc.train.finetune_dsrl import DSRLFinetuner, DSRLUpdater, GaussianNoisePolicy, finetune_dsrl
+from postbc.train.finetune_filtered_bc import FilteredBCFinetuner, finetune_filtered_bc
 from postbc.train.pretrain import ema_decay, pretrain, warmup_cosine
 
 __all__ = [
@@ -13,6 +14,7 @@ __all__ = [
     "DPPOFinetuner",
     "DSRLFinetuner",
     "DSRLUpdater",
+    "FilteredBCFinetuner",
     "Finetuner",
     "GaussianNoisePolicy",
     "best_of_n_loss",
@@ -20,6 +22,7 @@ __all__ = [
     "finetune_best_of_n",
     "finetune_dppo",
     "finetune_dsrl",
+    "finetune_filtered_bc",
     "load_checkpoint",
     "make_best_of_n",
     "pretrain",

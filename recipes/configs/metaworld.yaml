@@ -51,7 +51,7 @@ pretrain:
   obs_noise_std: 0.0                 # Gaussian noise on the conditioning observation of every pretraining sample, env units (Gaussian smoothing, Block et al. 2023: run the policy with the same std, postbc.transforms.smoothing_pair); 0: none
 
 finetune:
-  method: best_of_n                  # dsrl | dsrl_na | dppo | best_of_n | none | sac (from scratch, pretrain.method=scratch; finetune.dsrl's settings)
+  method: best_of_n                  # dsrl | dsrl_na | dppo | best_of_n | filtered_bc | none | sac (from scratch, pretrain.method=scratch; finetune.dsrl's settings)
   env_steps: 4000                    # finetuning budget in base-env steps (all methods)
   frames_per_batch: 250              # chunk decisions per collection round (best_of_n, dppo) / per SAC collection (dsrl)
   best_of_n:
@@ -93,6 +93,10 @@ finetune:
     actor_lr: 0.00001                # irom-lab/dppo's robomimic actor_lr 1e-5 (with 1e-4, minibatches of 50 decisions and 10 epochs, push-v3 seed 0 fell 0.33 -> 0.05 after 200 actor updates, then 0.00)
     critic_lr: 0.001                 # irom-lab/dppo's critic_lr 1e-3
     reward_scale: 0.1                # chunk-reward multiplier (irom-lab/dppo scales rewards by a running return std): returns in [-8, 0], not [-78, 0], which V(s) fits during its warm-up
+  filtered_bc:
+    episodes_per_round: 20           # sampled episodes per round on the finetuning pool; the successful ones (up to their first success) join the demos
+    updates_per_round: 500           # BC updates after a round with a new success (warm-up + cosine per round, EMA), on demos + kept episodes
+    lr: 0.0001                       # AdamW peak learning rate of those updates (a third of pretraining's: the policy starts trained)
 
 replay_buffer:
   size: 100000                       # finetuning replay capacity (chunk transitions)
