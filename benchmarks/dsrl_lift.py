@@ -89,6 +89,7 @@ def settings(cfg, method: str) -> dict:
         b = cfg.finetune.filtered_bc
         return {**common, "episodes_per_round": int(b.episodes_per_round),
                 "updates_per_round": int(b.updates_per_round), "lr": float(b.lr),
+                "exploration_std": float(b.exploration_std),
                 "bc_batch_size": int(cfg.pretrain.batch_size)}  # fmt: skip
     d = cfg.finetune.dsrl
     return {**common, "utd_ratio": float(d.utd_ratio), "hidden": int(d.hidden), "num_layers": int(d.num_layers),

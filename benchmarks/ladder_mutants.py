@@ -30,7 +30,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "benchmarks" / "results" / "ladder_mutants.json"
-TESTS = ["tests/test_dsrl.py", "tests/test_best_of_n.py", "postbc/losses/dsrl.py", "postbc/train/finetune_best_of_n.py"]
+TESTS = ["tests/test_dsrl.py", "tests/test_best_of_n.py", "tests/test_filtered_bc.py", "postbc/losses/dsrl.py",
+         "postbc/train/finetune_best_of_n.py", "postbc/train/finetune_filtered_bc.py"]
 IGNORED = {".venv", "runs", ".git", ".pytest_cache", ".ruff_cache", "__pycache__", "wandb"}
 
 
@@ -66,6 +67,12 @@ MUTANTS = [
            "gamma=gamma**action_steps)\n    if not bootstrap_truncated:\n        loss.set_keys(terminated=keys.DONE)",
            "gamma=gamma**action_steps)\n    loss.set_keys(terminated=keys.TRUNCATED if bootstrap_truncated else "
            "keys.DONE)"),
+    Mutant("filtered_bc_keeps_failures", "return sign flip", "postbc/train/finetune_filtered_bc.py",
+           "return None if hits.numel() == 0 else episode[: int(hits[0]) + 1]",
+           "return episode if hits.numel() == 0 else None"),
+    Mutant("filtered_bc_never_updates", "no policy update", "postbc/train/finetune_filtered_bc.py",
+           "        if not new:\n            return {\"updates\": 0, **stats}",
+           "        if True:\n            return {\"updates\": 0, **stats}"),
 ]  # fmt: skip
 
 

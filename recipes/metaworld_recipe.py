@@ -661,7 +661,7 @@ def filtered_bc_stage(cfg, policy, seed: int, ckpt: Path, logger, demos=None) ->
         loss, make_base_env(cfg, "finetune", stream_seed("finetune_env", seed)), demos, total_steps=budget,
         episodes_per_round=int(b.episodes_per_round), updates_per_round=int(b.updates_per_round),
         batch_size=int(cfg.pretrain.batch_size), lr=float(b.lr), action_steps=int(cfg.policy.action_steps),
-        seed=seed, eval_env=make_base_env(cfg, cfg.eval.split, eval_seed),
+        exploration_std=float(b.exploration_std), seed=seed, eval_env=make_base_env(cfg, cfg.eval.split, eval_seed),
         eval_every=max(1, budget // int(cfg.eval.points)), eval_episodes=int(cfg.eval.episodes), eval_seed=eval_seed,
         logger=logger, checkpoint=ckpt, resume=True, progress=bool(cfg.progress),
     )  # fmt: skip

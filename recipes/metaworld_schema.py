@@ -134,6 +134,7 @@ class FilteredBCConfig:
     episodes_per_round: int = MISSING
     updates_per_round: int = MISSING
     lr: float = MISSING
+    exploration_std: float = MISSING
 
 
 @dataclass

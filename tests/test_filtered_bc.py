@@ -8,8 +8,8 @@ from tensordict import TensorDict
 
 from postbc import keys
 from postbc.envs.bandit import ContextualBandit
-from postbc.losses import DiffusionLoss
-from postbc.modules import DiffusionPolicy
+from postbc.losses import DiffusionLoss, RegressionLoss
+from postbc.modules import DiffusionPolicy, RegressionPolicy
 from postbc.train import FilteredBCFinetuner, finetune_filtered_bc
 from postbc.train.finetune_filtered_bc import successful_prefix
 from tests.test_dppo import BANDIT_RADIUS, bandit_eval_env, weak_bandit_policy
@@ -35,7 +35,7 @@ def test_successful_prefix_names_a_missing_success_key():
 def test_a_round_keeps_exactly_the_successful_prefixes_with_fresh_episode_ids():
     """Bandit with 3 tries per episode and a chunk policy (H = 2, one action per step): the kept rows are each
     successful episode's steps up to its first success, with the actions that were executed, and new ids."""
-    env = ContextualBandit(radius=0.8, max_steps=3, configs=range(1000, 2000), seed=0)  # an untrained policy plays corners
+    env = ContextualBandit(radius=0.8, max_steps=3, configs=range(1000, 2000), seed=0)  # untrained: box corners
     demos = bandit_demos()
     ft = FilteredBCFinetuner(DiffusionLoss(tiny_policy(horizon=2)), env, demos, episodes_per_round=12,
                              updates_per_round=2, batch_size=8, action_steps=1)  # fmt: skip
@@ -56,6 +56,25 @@ def test_a_round_keeps_exactly_the_successful_prefixes_with_fresh_episode_ids():
     assert ids.unique().tolist() == list(range(3, 3 + len(expected)))  # after the demos' 0, 1, 2
     assert torch.equal(ft.kept.get(keys.ACTION), torch.cat(expected))
     assert torch.equal(ft.demos.get(keys.ACTION), demos.get(keys.ACTION))  # the demos stay as they were
+
+
+def test_exploration_noise_perturbs_the_executed_actions_inside_the_box():
+    """With ``exploration_std`` the executed (and kept) actions are the policy's plus Gaussian noise, clipped:
+    a deterministic policy (regression, acting inside the box) on the same contexts moves by about std."""
+    actions = []
+    for std in (0.0, 0.3):
+        env = ContextualBandit(max_steps=1, configs=range(1000, 2000), seed=0)
+        torch.manual_seed(0)
+        policy = RegressionPolicy(2, 2, width=16, num_blocks=1)
+        ft = FilteredBCFinetuner(RegressionLoss(policy), env, episodes_per_round=64, exploration_std=std)
+        torch.manual_seed(0)
+        actions.append(ft.collect().get(keys.ACTION))
+    clean, noisy = actions  # (64, 2) each
+    assert noisy.abs().max() <= 1.0
+    moved = (noisy - clean).std()
+    assert 0.2 < moved < 0.4, moved
+    with pytest.raises(ValueError, match="exploration_std"):
+        FilteredBCFinetuner(DiffusionLoss(tiny_policy()), ContextualBandit(), exploration_std=-1.0)
 
 
 def test_a_round_without_success_leaves_the_policy_alone():

@@ -42,8 +42,10 @@ from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictSequential
 from torchrl.envs import InitTracker, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import AdditiveGaussianModule
 
 from postbc import keys
 from postbc.data.buffers import demo_buffer
@@ -85,6 +87,9 @@ class FilteredBCFinetuner(Finetuner):
         updates_per_round: BC updates after a round that kept at least one new episode.
         batch_size, lr: the BC updates' minibatch and AdamW peak learning rate (warm-up + cosine per round, EMA).
         action_steps: actions executed per chunk (default: the whole chunk ``H``).
+        exploration_std: std of Gaussian noise on every executed action during the rounds (TorchRL's
+            ``AdditiveGaussianModule``, clipped to the env's action box); a kept episode keeps the actions
+            that were executed. 0: the policy's own samples only.
         max_episode_steps: guard for envs without a step limit.
         seed: seeds each round's replay buffer (``seed + round``).
     """
@@ -103,9 +108,12 @@ class FilteredBCFinetuner(Finetuner):
         batch_size: int = 256,
         lr: float = 1e-4,
         action_steps: int | None = None,
+        exploration_std: float = 0.0,
         max_episode_steps: int = 10_000,
         seed: int = 0,
     ) -> None:
+        if exploration_std < 0:
+            raise ValueError(f"filtered BC: exploration_std must be >= 0, got {exploration_std}")
         if episodes_per_round < 1 or updates_per_round < 1 or batch_size < 1:
             raise ValueError("filtered BC: episodes_per_round, updates_per_round and batch_size must be >= 1")
         self.loss, self.policy = loss, loss.policy
@@ -119,6 +127,10 @@ class FilteredBCFinetuner(Finetuner):
         self.env = env
         self.actor = ChunkQueueActor(self.policy, n_steps=horizon, replan_interval=self.action_steps,
                                      action_keys=[keys.ACTION])  # fmt: skip
+        if exploration_std > 0:
+            noise = AdditiveGaussianModule(env.action_spec, sigma_init=exploration_std, sigma_end=exploration_std,
+                                           safe=True)  # fmt: skip
+            self.actor = TensorDictSequential(self.actor, noise)
         if demos is not None:
             missing = [k for k in STEP_KEYS if k not in demos.keys()]
             if missing:
@@ -193,6 +205,7 @@ def finetune_filtered_bc(
     batch_size: int = 256,
     lr: float = 1e-4,
     action_steps: int | None = None,
+    exploration_std: float = 0.0,
     max_episode_steps: int = 10_000,
     seed: int = 0,
     eval_env=None,
@@ -215,7 +228,8 @@ def finetune_filtered_bc(
     """
     finetuner = FilteredBCFinetuner(
         loss, env, demos, episodes_per_round=episodes_per_round, updates_per_round=updates_per_round,
-        batch_size=batch_size, lr=lr, action_steps=action_steps, max_episode_steps=max_episode_steps, seed=seed,
+        batch_size=batch_size, lr=lr, action_steps=action_steps, exploration_std=exploration_std,
+        max_episode_steps=max_episode_steps, seed=seed,
     )  # fmt: skip
     return run_finetuning(
         finetuner, total_steps=total_steps, eval_env=eval_env, eval_every=eval_every, eval_episodes=eval_episodes,

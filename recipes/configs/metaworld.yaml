@@ -97,6 +97,7 @@ finetune:
     episodes_per_round: 20           # sampled episodes per round on the finetuning pool; the successful ones (up to their first success) join the demos
     updates_per_round: 500           # BC updates after a round with a new success (warm-up + cosine per round, EMA), on demos + kept episodes
     lr: 0.0001                       # AdamW peak learning rate of those updates (a third of pretraining's: the policy starts trained)
+    exploration_std: 0.0             # Gaussian noise on every executed action of the rounds (env units, clipped to the box); kept episodes keep the executed actions
 
 replay_buffer:
   size: 100000                       # finetuning replay capacity (chunk transitions)
