@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
 
 from postbc import keys
 from postbc.envs.bandit import ContextualBandit
@@ -75,6 +76,28 @@ def test_exploration_noise_perturbs_the_executed_actions_inside_the_box():
     assert 0.2 < moved < 0.4, moved
     with pytest.raises(ValueError, match="exploration_std"):
         FilteredBCFinetuner(DiffusionLoss(tiny_policy()), ContextualBandit(), exploration_std=-1.0)
+
+
+class TargetChunks(torch.nn.Module):
+    """Observation -> the bandit's rewarding action as a one-step chunk (a stand-in for a deployment wrapper)."""
+
+    def __init__(self, env: ContextualBandit) -> None:
+        super().__init__()
+        self.target = env.target
+
+    def forward(self, observation):
+        return self.target(observation).unsqueeze(-2)  # (*B, H=1, A)
+
+
+def test_rounds_roll_out_the_given_rollout_policy_and_the_policy_learns_its_actions():
+    env = ContextualBandit(max_steps=1, configs=range(1000, 2000), seed=0)
+    chunks = TensorDictModule(TargetChunks(env), in_keys=[keys.OBSERVATION], out_keys=[keys.ACTION])
+    ft = FilteredBCFinetuner(DiffusionLoss(tiny_policy()), env, episodes_per_round=16, updates_per_round=1,
+                             rollout_policy=chunks)  # fmt: skip
+    batch = ft.collect()
+    assert bool(batch.get((keys.NEXT, keys.SUCCESS)).all())  # the rollout policy's actions, not the untrained one's
+    stats = ft.train(batch, 16)
+    assert stats["kept_episodes"] == 16 and torch.allclose(ft.kept.get(keys.ACTION), env.target(ft.kept["observation"]))
 
 
 def test_a_round_without_success_leaves_the_policy_alone():

@@ -87,6 +87,10 @@ class FilteredBCFinetuner(Finetuner):
         updates_per_round: BC updates after a round that kept at least one new episode.
         batch_size, lr: the BC updates' minibatch and AdamW peak learning rate (warm-up + cosine per round, EMA).
         action_steps: actions executed per chunk (default: the whole chunk ``H``).
+        rollout_policy: the chunk policy the rounds roll out, writing ``"action"`` ``[*B, H, A]`` (default: the
+            finetuned policy itself); e.g. a deployment wrapper around the same policy
+            (``BestOfNActor(policy, WorldModelScore(model), N).chunk_policy()``, GPC-RANK), so that what the
+            wrapper solves is what the policy learns, and the wrapper follows the policy as it trains.
         exploration_std: std of Gaussian noise on every executed action during the rounds (TorchRL's
             ``AdditiveGaussianModule``, clipped to the env's action box); a kept episode keeps the actions
             that were executed. 0: the policy's own samples only.
@@ -108,6 +112,7 @@ class FilteredBCFinetuner(Finetuner):
         batch_size: int = 256,
         lr: float = 1e-4,
         action_steps: int | None = None,
+        rollout_policy=None,
         exploration_std: float = 0.0,
         max_episode_steps: int = 10_000,
         seed: int = 0,
@@ -125,7 +130,8 @@ class FilteredBCFinetuner(Finetuner):
         if "is_init" not in env.observation_spec.keys():
             env = TransformedEnv(env, InitTracker())
         self.env = env
-        self.actor = ChunkQueueActor(self.policy, n_steps=horizon, replan_interval=self.action_steps,
+        chunks = self.policy if rollout_policy is None else rollout_policy
+        self.actor = ChunkQueueActor(chunks, n_steps=horizon, replan_interval=self.action_steps,
                                      action_keys=[keys.ACTION])  # fmt: skip
         if exploration_std > 0:
             noise = AdditiveGaussianModule(env.action_spec, sigma_init=exploration_std, sigma_end=exploration_std,
@@ -205,6 +211,7 @@ def finetune_filtered_bc(
     batch_size: int = 256,
     lr: float = 1e-4,
     action_steps: int | None = None,
+    rollout_policy=None,
     exploration_std: float = 0.0,
     max_episode_steps: int = 10_000,
     seed: int = 0,
@@ -228,7 +235,8 @@ def finetune_filtered_bc(
     """
     finetuner = FilteredBCFinetuner(
         loss, env, demos, episodes_per_round=episodes_per_round, updates_per_round=updates_per_round,
-        batch_size=batch_size, lr=lr, action_steps=action_steps, exploration_std=exploration_std,
+        batch_size=batch_size, lr=lr, action_steps=action_steps, rollout_policy=rollout_policy,
+        exploration_std=exploration_std,
         max_episode_steps=max_episode_steps, seed=seed,
     )  # fmt: skip
     return run_finetuning(
