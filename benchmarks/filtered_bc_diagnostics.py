@@ -4,6 +4,8 @@
   data came from) and 100 on the "eval" pool;
 * ``refit``: a fresh BC policy (the recipe's pretraining at ``pretrain.lr``, ``--refit-steps`` updates) on the
   demos plus the run's kept episodes, evaluated as the run's curve points are;
+* ``smoothness``: the mean step-to-step action change ``|a_t - a_{t-1}|`` (per dimension) of the demos and of
+  the kept episodes, overall and at the steps where a new chunk starts (every ``policy.action_steps`` steps);
 * ``more_demos``: BC on more *expert* demos (``--demos-list``, seed ``--bc-seed``), evaluated on the "eval" pool as
   a reported run's first point: what more successful data of the expert's kind gives.
 
@@ -62,6 +64,21 @@ def refit(cfg, demos, policy, kept, seed: int, steps: int) -> dict:
     return {"success_rate": recipe.eval_point(cfg, fresh, seed)["success_rate"], "rows": int(data.shape[0])}
 
 
+def smoothness(data, action_steps: int) -> dict:
+    """Mean ``|a_t - a_{t-1}|`` within episodes, overall / where a chunk starts / inside chunks, and mean ``|a|``."""
+    action, episode = data.get(keys.ACTION), data.get(keys.EPISODE)
+    same = episode[1:] == episode[:-1]  # (N-1,) consecutive rows of one episode
+    idx = torch.arange(episode.shape[0])
+    first = torch.ones_like(episode, dtype=torch.bool)
+    first[1:] = ~same
+    t = idx - torch.cummax(torch.where(first, idx, torch.zeros_like(idx)), 0).values  # (N,) step within episode
+    jump = (action[1:] - action[:-1]).abs().mean(-1)[same]  # (pairs,)
+    starts = (t[1:] % action_steps == 0)[same]
+    return {"episodes": int(episode.unique().numel()), "mean_change": float(jump.mean()),
+            "at_chunk_starts": float(jump[starts].mean()), "inside_chunks": float(jump[~starts].mean()),
+            "mean_abs_action": float(action.abs().mean())}  # fmt: skip
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--task", default="push-v3")
@@ -70,8 +87,8 @@ def main(argv=None) -> None:
     parser.add_argument("--seed", type=int, default=100)
     parser.add_argument("--split", default="finetune", help="the run's evaluation pool")
     parser.add_argument("--tag", default="A")
-    parser.add_argument("--parts", nargs="+", default=["pools", "refit", "more_demos"],
-                        choices=["pools", "refit", "more_demos"])  # fmt: skip
+    parser.add_argument("--parts", nargs="+", default=["pools", "refit", "smoothness", "more_demos"],
+                        choices=["pools", "refit", "smoothness", "more_demos"])  # fmt: skip
     parser.add_argument("--demos-list", type=int, nargs="+", default=[20, 50])
     parser.add_argument("--refit-steps", type=int, nargs="+", default=[3000, 10000], help="updates of the refit")
     parser.add_argument("--bc-seed", type=int, default=0)
@@ -92,6 +109,9 @@ def main(argv=None) -> None:
         t = time.perf_counter()
         if part == "pools":
             out = pools(cfg, policy, state["policy"], args.seed)
+        elif part == "smoothness":
+            h = int(cfg.policy.action_steps)
+            out = {"demos": smoothness(demos, h), "kept": smoothness(state["kept"], h)}
         elif part == "refit":
             out = {str(n): refit(cfg, demos, policy, state["kept"], args.seed, n) for n in args.refit_steps}
         else:
