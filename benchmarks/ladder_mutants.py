@@ -103,7 +103,8 @@ def main(argv=None) -> None:
     parser.add_argument("--no-baseline", action="store_true", help="skip the unmutated run (re-running mutants)")
     args = parser.parse_args(argv)
     mutants = [m for m in MUTANTS if args.only is None or m.name in args.only]
-    res = json.loads(OUT.read_text()) if OUT.exists() else {"tests": TESTS, "mutants": {}}
+    res = json.loads(OUT.read_text()) if OUT.exists() else {"mutants": {}}
+    res["tests"] = TESTS  # the selection the mutants of this call run against
     with tempfile.TemporaryDirectory() as tmp:
         tree = Path(tmp) / "postbc"
         copy_tree(tree)
