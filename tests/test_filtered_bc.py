@@ -133,10 +133,11 @@ def test_bad_arguments_are_named():
 
 def test_filtered_bc_improves_a_weak_pretrained_policy(tmp_path):
     """The ladder's rung: the weak bandit policy (~0.1 held-out) after 2048 env steps of filtered BC on its own
-    successes (8 rounds of 256 one-step episodes). Measured (seeds 1, 2; 200 held-out episodes): 0.095 ->
-    0.965 / 0.99 at 2048. Tolerances: pretrained <= 0.2, final >= 0.8; keeping the failures instead (the filter
-    inverted) takes the policy to ~0, and a finetuner that never updates stays at ~0.1. A stop after the first
-    round and a resume from the checkpoint finish the same budget."""
+    successes (8 rounds of 256 one-step episodes). Measured (seeds 1, 2; 200 held-out episodes, one uninterrupted
+    run each): 0.095 -> 0.965 at 512 and 0.995 at 2048 for both. Tolerances: pretrained <= 0.2, final >= 0.8;
+    keeping the failures instead (the filter inverted) takes the policy to 0.00, and a finetuner that never updates
+    stays at 0.095 (measured the same way). A stop after the first round and a resume from the checkpoint finish
+    the same budget."""
     policy = weak_bandit_policy()
     torch.manual_seed(1)
     env = ContextualBandit(radius=BANDIT_RADIUS, max_steps=1, configs=range(1000, 2000), seed=1)
