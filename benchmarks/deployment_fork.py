@@ -3,7 +3,9 @@
 The protocol (fixed before the run) is in ``recipes/README.md``, "On toy/fork, with GPC". Per seed: the
 ``toy_fork`` recipe's diffusion policy (its defaults; cached under ``runs/deployment_fork/``), a world
 model (:class:`~postbc.modules.ChunkWorldModel`) on the demos plus exploration rollouts and one on the
-demos alone, then every method of :data:`METHODS` on the same 50 held-out "eval" episodes. GPC-RANK is
+demos alone, then every method of :data:`METHODS` on the same 50 held-out "eval" episodes. ``smoothing`` is a
+second policy of the seed pretrained with observation noise :data:`SMOOTHING_STD` and executed open loop with the
+same noise on every observation (:func:`postbc.transforms.smoothing_pair`). GPC-RANK is
 :class:`~postbc.modules.best_of_n.BestOfNActor` scored by :class:`~postbc.modules.WorldModelScore`, GPC-OPT
 is :class:`~postbc.modules.WorldModelOptActor`; ``gpc_rank_true`` scores with the true simulator
 (:class:`postbc.envs.fork.ChunkModel`). Writes ``benchmarks/results/deployment/toy_fork.json`` (resumable
@@ -43,29 +45,35 @@ from postbc.envs import config_pool, make_env
 from postbc.envs import fork as F
 from postbc.evaluate import evaluate
 from postbc.train import pretrain
+from postbc.transforms import smoothing_pair
 from recipes import toy_fork
 from recipes.common import atomic_save, atomic_write_json, stream_seed
 
 ROOT = Path(__file__).resolve().parent.parent
 RUNS = ROOT / "runs" / "deployment_fork"
 METHODS = ("open_loop", "temporal_ensemble", "sgac", "gpc_rank", "gpc_rank_noexplore", "gpc_opt", "gpc_rank_opt",
-           "gpc_rank_true")  # fmt: skip
+           "gpc_rank_true", "smoothing")  # fmt: skip
+SMOOTHING_STD = 0.02  # Gaussian smoothing's observation noise, training and execution (fork units; a step is ~0.05)
 log = logging.getLogger("deployment_fork")
 
 
-def fork_policy(seed: int, args):
-    """The recipe's diffusion policy of ``seed`` (trained once, then loaded from its cache) and its demos."""
+def fork_policy(seed: int, args, obs_noise=None):
+    """The recipe's diffusion policy of ``seed`` (trained once, then loaded from its cache) and its demos.
+
+    ``obs_noise`` (a buffer transform, e.g. smoothing's :class:`~postbc.transforms.ObservationNoise`) noises
+    the conditioning observation of every pretraining sample; that policy has its own cache file.
+    """
     demos = toy_fork.make_demos(args)
     env = make_env(toy_fork.ENV, seed=seed, configs="demo")
     normalizer = Normalizer.fit(demos, action_spec=env.action_spec)
     policy, loss, lr, obs_history = toy_fork.build("diffusion", args, normalizer, demos)
-    path = RUNS / f"policy_seed{seed}.pt"
+    path = RUNS / (f"policy_seed{seed}.pt" if obs_noise is None else f"policy_smoothed{obs_noise.std}_seed{seed}.pt")
     if path.exists():
         policy.load_state_dict(torch.load(path, weights_only=True))
     else:
         torch.manual_seed(seed)  # as the recipe's run_family
         buffer = demo_buffer(demos, batch_size=args.batch_size, horizon=args.horizon, obs_history=obs_history,
-                             seed=seed)  # fmt: skip
+                             transform=obs_noise, seed=seed)  # fmt: skip
         pretrain(loss, buffer, steps=args.steps, lr=lr, progress=True)
         atomic_save(policy.state_dict(), path)
     return policy.eval(), demos
@@ -80,15 +88,18 @@ def world_models(seed: int, policy, demos, args) -> dict:
 def make_method(method: str, policy, models: dict, args):
     """``(actor, action_steps for evaluate, denoiser passes so far, world-model rollouts so far)``."""
     h, horizon = args.action_steps, args.horizon
-    if method in ("open_loop", "temporal_ensemble", "sgac"):
+    if method in ("open_loop", "temporal_ensemble", "sgac", "smoothing"):  # smoothing: its policy, open loop
         actor, steps, calls = make_actor(method, policy, horizon, h)
         return actor, steps, calls, lambda: 0
     return make_gpc_actor(method, policy, {**models, "true": F.ChunkModel()}, h, action_dim=2)
 
 
-def run_cell(policy, models: dict, method: str, seed: int, args) -> dict:
+def run_cell(policy, models: dict, method: str, seed: int, args, env_noise=None) -> dict:
+    """One (method, seed) on the held-out episodes; ``env_noise`` (smoothing's env transform) noises observations."""
     eval_seed = stream_seed("eval", seed)
     env = make_env(toy_fork.ENV, seed=eval_seed, configs=config_pool(toy_fork.ENV, "eval", args.eval_episodes))
+    if env_noise is not None:
+        env.append_transform(env_noise)
     actor, steps, passes, rollouts = make_method(method, policy, models, args)
     torch.manual_seed(eval_seed)
     t0 = time.perf_counter()
@@ -115,8 +126,10 @@ def main(argv=None) -> None:
         "task": "toy/fork", "episodes": args.episodes, "methods": list(args.methods), "obs_noises": [0.0],
         "settings": {"num_samples": GPC_SAMPLES, "opt_steps": GPC_OPT_STEPS, "opt_lr": GPC_OPT_LR,
                      "exploration_episodes": EXPLORATION_EPISODES, "exploration_noise": EXPLORATION_NOISE,
-                     "world_model_steps": WM_STEPS}, "runs": {}}  # fmt: skip
+                     "world_model_steps": WM_STEPS, "smoothing_std": SMOOTHING_STD}, "runs": {}}  # fmt: skip
     res["methods"] = list(dict.fromkeys([*res["methods"], *args.methods]))
+    if "smoothing" in args.methods:
+        res["settings"]["smoothing_std"] = SMOOTHING_STD
     for seed in args.seeds:
         recipe_args = toy_fork.parse_args(["--seed", str(seed), "--eval-episodes", str(args.episodes), "--no-progress"])
         policy, demos = fork_policy(seed, recipe_args)
@@ -125,8 +138,12 @@ def main(argv=None) -> None:
             runs = res["runs"].setdefault(f"{method}/0.0", {})
             if str(seed) in runs:
                 continue  # resumed
+            cell_policy, env_noise = policy, None
+            if method == "smoothing":  # the pair: one std at training and at execution
+                train_noise, env_noise = smoothing_pair(SMOOTHING_STD, seed=stream_seed("obs_noise", seed))
+                cell_policy = fork_policy(seed, recipe_args, obs_noise=train_noise)[0]
             with torch.no_grad():
-                runs[str(seed)] = run_cell(policy, models, method, seed, recipe_args)
+                runs[str(seed)] = run_cell(cell_policy, models, method, seed, recipe_args, env_noise)
             r = runs[str(seed)]
             log.info("seed %d %s: %.2f (%d collisions; %.1f passes, %.1f model rollouts / step; %.0f s)", seed, method,
                      r["success_rate"], r["collisions"], r["network_passes_per_step"],
