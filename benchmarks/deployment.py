@@ -13,7 +13,10 @@ start to matter). Methods (:data:`METHODS`, fixed before the first run):
 * ``sgac``: self-guidance (w = 0.5, the observation of d = 1 step ago) + the same adaptive chunking;
 * ``smoothing``: Gaussian smoothing (Block et al. 2023): a policy pretrained with observation noise of
   std 0.01 on every sample (``pretrain.obs_noise_std=0.01``, otherwise the same stages and seed),
-  executed open loop (added after the first five, before any of its results).
+  executed open loop (added after the first five, before any of its results);
+* ``smoothing_pair``: the same smoothed policy executed with the same noise injected into every observation
+  (:func:`~postbc.transforms.smoothing_pair`'s execution side), Block et al.'s pair; ``--smoothing-std`` sets
+  the std of both (one float, or one per observation entry).
 
 Every method sees the same configurations in the same order (``evaluate``'s seed) and the same noise
 generator seed, per policy seed. Reported per (method, noise): held-out success over all seeds' episodes
@@ -54,13 +57,14 @@ from postbc.modules import (
 )
 from postbc.modules.best_of_n import BestOfNActor
 from postbc.modules.world_model import exploration_transitions, fit_world_model
-from postbc.transforms import ObservationNoise
+from postbc.transforms import ObservationNoise, smoothing_pair
 from recipes import metaworld_recipe as recipe
 from recipes.common import atomic_save, atomic_write_json, stream_seed
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "benchmarks" / "results" / "deployment"
-METHODS = ("open_loop", "replan_1", "temporal_ensemble", "adaptive_chunking", "sgac", "smoothing")
+METHODS = ("open_loop", "replan_1", "temporal_ensemble", "adaptive_chunking", "sgac", "smoothing", "smoothing_pair")
+SMOOTHED = ("smoothing", "smoothing_pair")  # the methods that run the smoothed policy
 GPC_METHODS = ("gpc_rank", "gpc_rank_noexplore", "gpc_opt")
 GPC_SAMPLES, GPC_OPT_STEPS, GPC_OPT_LR = 16, 10, 0.05  # GPC-RANK's N, GPC-OPT's Adam steps and learning rate
 EXPLORATION_EPISODES, EXPLORATION_NOISE, WM_STEPS = 100, 0.3, 5000  # GPC's world-model data and fit
@@ -163,7 +167,7 @@ def make_gpc_actor(method: str, policy, models: dict, action_steps: int, *, acti
 def make_actor(method: str, policy, horizon: int, action_steps: int):
     """``(actor, action_steps for evaluate, a function giving the denoiser passes so far)``."""
     passes = int(getattr(policy, "num_inference_steps", getattr(policy, "num_steps", 1)))
-    if method in ("open_loop", "smoothing"):  # smoothing: the smoothed policy, executed as the baseline
+    if method in ("open_loop", *SMOOTHED):  # smoothing: the smoothed policy, executed as the baseline
         counted = CountingPolicy(policy, passes)
         return counted, action_steps, lambda: counted.calls
     if method == "replan_1":
@@ -184,10 +188,13 @@ def max_coverage(rollout) -> float | None:
     return float(nxt.get("coverage").max()) if "coverage" in nxt.keys() else None
 
 
-def run_cell(cfg, policy, method: str, obs_noise: float, seed: int, episodes: int, models: dict | None = None) -> dict:
+def run_cell(cfg, policy, method: str, obs_noise: float, seed: int, episodes: int, models: dict | None = None,
+             smoothing_std=SMOOTHING_STD) -> dict:  # fmt: skip
     eval_seed = stream_seed("eval", seed)
     env = recipe.make_base_env(cfg, "eval", eval_seed)
     env.append_transform(ObservationNoise(obs_noise, seed=eval_seed))
+    if method == "smoothing_pair":  # the pair's execution side: the training std on every observation too
+        env.append_transform(smoothing_pair(smoothing_std, seed=stream_seed("obs_noise", seed))[1])
     env.append_transform(InitTracker())
     rollouts = lambda: 0  # noqa: E731
     if method in GPC_METHODS:
@@ -283,6 +290,8 @@ def main(argv=None) -> None:
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=[*METHODS, *GPC_METHODS])
     parser.add_argument("--obs-noises", type=float, nargs="+", default=list(OBS_NOISES))
+    parser.add_argument("--smoothing-std", type=float, nargs="+", default=[SMOOTHING_STD],
+                        help="the smoothing methods' observation-noise std (one, or one per entry)")  # fmt: skip
     parser.add_argument("overrides", nargs="*")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
@@ -295,11 +304,15 @@ def main(argv=None) -> None:
         "obs_noises": list(args.obs_noises), "runs": {}}  # fmt: skip
     res["methods"] = list(dict.fromkeys([*res["methods"], *args.methods]))
     cfg = config(args.task, [f"demos.num={args.demos}", f"demos.noise_std={args.noise}", *args.overrides])
+    smoothing_std = args.smoothing_std[0] if len(args.smoothing_std) == 1 else tuple(args.smoothing_std)
+    std_override = smoothing_std if len(args.smoothing_std) == 1 else "[" + ",".join(map(str, smoothing_std)) + "]"
+    if set(args.methods) & set(SMOOTHED):
+        res.setdefault("smoothing_std", {})[",".join(args.methods)] = list(args.smoothing_std)
     smoothed_cfg = config(args.task, [f"demos.num={args.demos}", f"demos.noise_std={args.noise}", *args.overrides,
-                                      f"pretrain.obs_noise_std={SMOOTHING_STD}"])  # fmt: skip
+                                      f"pretrain.obs_noise_std={std_override}"])  # fmt: skip
     for seed in args.seeds:
         demos, plain = study_policy(cfg, "bc", seed)
-        smoothed = study_policy(smoothed_cfg, "bc", seed)[1] if "smoothing" in args.methods else None
+        smoothed = study_policy(smoothed_cfg, "bc", seed)[1] if set(args.methods) & set(SMOOTHED) else None
         models = None
         if set(args.methods) & set(GPC_METHODS):  # the dense task reward: the world model's reward head learns it
             explore_env = recipe.make_base_env(cfg, "finetune", stream_seed("exploration", seed), reward=False)
@@ -309,12 +322,13 @@ def main(argv=None) -> None:
                                       action_steps=int(cfg.policy.action_steps))  # fmt: skip
         for noise in args.obs_noises:
             for method in args.methods:
-                policy = (smoothed if method == "smoothing" else plain).eval()
+                policy = (smoothed if method in SMOOTHED else plain).eval()
                 runs = res["runs"].setdefault(f"{method}/{noise}", {})
                 if str(seed) in runs:
                     continue  # resumed
                 with torch.no_grad():
-                    runs[str(seed)] = run_cell(cfg, policy, method, noise, seed, args.episodes, models)
+                    runs[str(seed)] = run_cell(cfg, policy, method, noise, seed, args.episodes, models,
+                                               smoothing_std=smoothing_std)  # fmt: skip
                 log.info("seed %d noise %s %s: %.3f (%.1f passes / step, %.0f s)", seed, noise, method,
                          runs[str(seed)]["success_rate"], runs[str(seed)]["network_passes_per_step"],
                          runs[str(seed)]["wall_s"])  # fmt: skip

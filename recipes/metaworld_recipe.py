@@ -39,7 +39,7 @@ from typing import Any
 import hydra
 import numpy as np
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, ListConfig, OmegaConf
 from tensordict import TensorDict
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
@@ -108,6 +108,7 @@ def check_config(cfg) -> DictConfig:
     """
     cfg = typed_config(cfg)
     _check_numbers(cfg)
+    obs_noise_std(cfg)  # a float or a list, every entry >= 0
     methods = as_list(cfg.pretrain.method)
     if not methods:
         raise ValueError("pretrain.method: empty list; give at least one of " + str(PRETRAIN_METHODS))
@@ -378,9 +379,19 @@ def pretrain_inputs(cfg, method: str, seed: int) -> dict:
     if method == "postbc":
         inputs["posterior"] = ensemble_inputs(cfg, seed)
         inputs["alpha"] = float(cfg.posterior.alpha)
-    if float(t.obs_noise_std) > 0:  # only when set, so the caches of runs without it stay valid
-        inputs["obs_noise_std"] = float(t.obs_noise_std)
+    std = obs_noise_std(cfg)
+    if std is not None:  # only when set, so the caches of runs without it stay valid
+        inputs["obs_noise_std"] = list(std) if isinstance(std, tuple) else std
     return inputs
+
+
+def obs_noise_std(cfg) -> float | tuple[float, ...] | None:
+    """``pretrain.obs_noise_std`` as ObservationNoise takes it (a float or one per observation entry); None if all 0."""
+    value = cfg.pretrain.obs_noise_std
+    std = tuple(float(v) for v in value) if isinstance(value, ListConfig | list | tuple) else float(value)
+    if not all(v >= 0 for v in (std if isinstance(std, tuple) else (std,))):
+        raise ValueError(f"pretrain.obs_noise_std: every std must be >= 0, got {value}")
+    return None if not any(v > 0 for v in (std if isinstance(std, tuple) else (std,))) else std
 
 
 def pretrain_stage(cfg, method: str, seed: int, demos, normalizer, cache: StageCache, annotated=None):
@@ -398,8 +409,8 @@ def pretrain_stage(cfg, method: str, seed: int, demos, normalizer, cache: StageC
             data = annotated if annotated is not None else ensemble_stage(cfg, seed, demos, normalizer, cache)
             transform = PosteriorNoise(float(cfg.posterior.alpha), normalizer=normalizer, seed=seed)
         noised_targets = transform is not None
-        if float(cfg.pretrain.obs_noise_std) > 0:  # Gaussian smoothing: the conditioning observation, noised per sample
-            smoothing = ObservationNoise(float(cfg.pretrain.obs_noise_std), seed=stream_seed("obs_noise", seed))
+        if obs_noise_std(cfg) is not None:  # Gaussian smoothing: the conditioning observation, noised per sample
+            smoothing = ObservationNoise(obs_noise_std(cfg), seed=stream_seed("obs_noise", seed))
             transform = smoothing if transform is None else Compose(transform, smoothing)
         buffer = demo_buffer(data, batch_size=int(cfg.pretrain.batch_size), horizon=int(cfg.policy.horizon),
                              transform=transform, seed=seed)  # fmt: skip

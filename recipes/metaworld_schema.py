@@ -78,7 +78,7 @@ class PretrainConfig:
     batch_size: int = MISSING
     lr: float = MISSING
     checkpoint_every: int = MISSING
-    obs_noise_std: float = MISSING
+    obs_noise_std: Any = MISSING  # a float, or one per observation entry (checked by the recipe)
 
 
 @dataclass

@@ -65,3 +65,20 @@ def test_generator_state_round_trips_and_bad_std_is_refused():
     assert torch.equal(a._apply_transform(torch.zeros(4)), b._apply_transform(torch.zeros(4)))
     with pytest.raises(ValueError, match="std must be >= 0"):
         ObservationNoise(-0.1)
+
+
+def test_per_entry_std_noises_each_entry_by_its_own_std():
+    """Push-T-like units: std (2, 0, 0.02) moves entry 0 by ~2, leaves entry 1 exact and entry 2 by ~0.02."""
+    noise = ObservationNoise([2.0, 0.0, 0.02], seed=0)
+    moved = noise._apply_transform(torch.zeros(20_000, 3))  # (N, 3)
+    assert torch.equal(moved[:, 1], torch.zeros(20_000))
+    assert moved[:, 0].std().item() == pytest.approx(2.0, rel=0.03)
+    assert moved[:, 2].std().item() == pytest.approx(0.02, rel=0.03)
+    assert noise.std == (2.0, 0.0, 0.02)
+    assert torch.equal(ObservationNoise([0.0, 0.0])._apply_transform(torch.ones(4, 2)), torch.ones(4, 2))
+    with pytest.raises(ValueError, match="2 stds for an observation of shape"):
+        ObservationNoise([1.0, 1.0])._apply_transform(torch.zeros(4, 3))
+    with pytest.raises(ValueError, match="std must be >= 0"):
+        ObservationNoise([1.0, -1.0])
+    train, run = smoothing_pair([1.0, 0.5], seed=3)
+    assert train.std == run.std == (1.0, 0.5) and train.seed != run.seed

@@ -1,6 +1,8 @@
 """Gaussian observation noise, one class for both sides: an env's observations and a replay buffer's samples.
 
-``ObservationNoise(std)`` adds ``N(0, std^2)`` (per entry, in the units of the key) to ``in_keys``:
+``ObservationNoise(std)`` adds ``N(0, std^2)`` (per entry, in the units of the key) to ``in_keys``; ``std`` is one
+float for every entry or one per entry of the last dimension (observations that mix units, e.g. Push-T's pixels and
+radians):
 
 - appended to an env, at every reset and step: a perturbation at execution time (sensor noise), the
   setting in which how a chunk policy is executed (open loop, receding horizon, temporal ensembling,
@@ -26,6 +28,8 @@ Example:
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 from tensordict import TensorDictBase
 from torchrl.envs.transforms import ObservationTransform
@@ -37,26 +41,32 @@ class ObservationNoise(ObservationTransform):
     """Add ``N(0, std^2)`` to ``in_keys`` (default "observation") at every reset and step, or buffer sample.
 
     Args:
-        std: the noise's standard deviation (>= 0; 0 is the identity), one float for every entry.
+        std: the noise's standard deviation (>= 0; 0 is the identity): one float for every entry, or a sequence
+            with one per entry of the observation's last dimension.
         in_keys: the keys to noise (their specs are unchanged: the noise is unbounded, so a bounded spec
             may be left).
         seed: seeds the transform's generator (None: a random seed from the global RNG).
     """
 
-    def __init__(self, std: float, *, in_keys=None, seed: int | None = None) -> None:
-        if not std >= 0:
-            raise ValueError(f"ObservationNoise: std must be >= 0, got {std}")
+    def __init__(self, std: float | Sequence[float], *, in_keys=None, seed: int | None = None) -> None:
+        values = [float(v) for v in std] if isinstance(std, Sequence) else [float(std)]
+        if not values or not all(v >= 0 for v in values):
+            raise ValueError(f"ObservationNoise: std must be >= 0 (a float or a non-empty sequence), got {std}")
         in_keys = [keys.OBSERVATION] if in_keys is None else list(in_keys)
         super().__init__(in_keys=in_keys, out_keys=list(in_keys))
-        self.std = float(std)
+        self.std = tuple(values) if isinstance(std, Sequence) else values[0]
         self.seed = int(torch.randint(2**31 - 1, ()).item()) if seed is None else int(seed)
         self.generator = torch.Generator().manual_seed(self.seed)
 
     def _apply_transform(self, observation: torch.Tensor) -> torch.Tensor:
-        if self.std == 0:
+        std = torch.as_tensor(self.std, dtype=observation.dtype)  # () or (D,)
+        if not bool((std > 0).any()):
             return observation
+        if std.dim() and std.shape[0] != observation.shape[-1]:
+            raise ValueError(f"ObservationNoise: {std.shape[0]} stds for an observation of shape "
+                             f"{tuple(observation.shape)} (one per entry of the last dimension)")  # fmt: skip
         noise = torch.randn(observation.shape, generator=self.generator, dtype=observation.dtype)
-        return observation + self.std * noise.to(observation.device)
+        return observation + std.to(observation.device) * noise.to(observation.device)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         return self._call(tensordict_reset)
@@ -77,7 +87,9 @@ class ObservationNoise(ObservationTransform):
         return f"{type(self).__name__}(std={self.std}, in_keys={self.in_keys}, seed={self.seed})"
 
 
-def smoothing_pair(std: float, *, seed: int = 0, in_keys=None) -> tuple[ObservationNoise, ObservationNoise]:
+def smoothing_pair(
+    std: float | Sequence[float], *, seed: int = 0, in_keys=None
+) -> tuple[ObservationNoise, ObservationNoise]:
     """``(buffer_transform, env_transform)``: one ``std`` for training-time and execution-time observation noise.
 
     The two have separate generators (``seed`` and ``seed + 1``), so training and execution draws are

@@ -48,7 +48,7 @@ pretrain:
   batch_size: 256                    # minibatch of chunks
   lr: 0.0003                         # AdamW peak learning rate (warm-up + cosine)
   checkpoint_every: 500              # pretraining checkpoint period (resume inside the stage)
-  obs_noise_std: 0.0                 # Gaussian noise on the conditioning observation of every pretraining sample, env units (Gaussian smoothing, Block et al. 2023: run the policy with the same std, postbc.transforms.smoothing_pair); 0: none
+  obs_noise_std: 0.0                 # Gaussian noise on the conditioning observation of every pretraining sample, env units, one float or one per observation entry (Gaussian smoothing, Block et al. 2023: run the policy with the same std, postbc.transforms.smoothing_pair); 0: none
 
 finetune:
   method: best_of_n                  # dsrl | dsrl_na | dppo | best_of_n | filtered_bc | none | sac (from scratch, pretrain.method=scratch; finetune.dsrl's settings)
