@@ -12,6 +12,7 @@ from postbc.envs.bandit import ContextualBandit
 from postbc.losses import DiffusionLoss, RegressionLoss
 from postbc.modules import DiffusionPolicy, RegressionPolicy
 from postbc.train import FilteredBCFinetuner, finetune_filtered_bc
+from postbc.train.driver import ended_episodes
 from postbc.train.finetune_filtered_bc import successful_prefix
 from tests.test_dppo import BANDIT_RADIUS, bandit_eval_env, weak_bandit_policy
 
@@ -51,8 +52,8 @@ def test_a_round_keeps_exactly_the_successful_prefixes_with_fresh_episode_ids():
             expected.append(ep.get(keys.ACTION)[: int(hits[0]) + 1])
     assert 0 < len(expected) < 12, "the test needs both outcomes; change the radius or seed"
     stats = ft.train(batch, int(batch.numel()))
-    assert stats["updates"] == 2 and stats["round_success_rate"] == pytest.approx(len(expected) / 12)
-    assert stats["kept_episodes"] == len(expected)
+    assert stats["updates"] == 2 and ended_episodes(batch) == (12, len(expected))  # the driver's success count
+    assert ft.point_info(False)["kept_episodes"] == len(expected)
     ids = ft.kept.get(keys.EPISODE)
     assert ids.unique().tolist() == list(range(3, 3 + len(expected)))  # after the demos' 0, 1, 2
     assert torch.equal(ft.kept.get(keys.ACTION), torch.cat(expected))
@@ -97,7 +98,8 @@ def test_rounds_roll_out_the_given_rollout_policy_and_the_policy_learns_its_acti
     batch = ft.collect()
     assert bool(batch.get((keys.NEXT, keys.SUCCESS)).all())  # the rollout policy's actions, not the untrained one's
     stats = ft.train(batch, 16)
-    assert stats["kept_episodes"] == 16 and torch.allclose(ft.kept.get(keys.ACTION), env.target(ft.kept["observation"]))
+    assert stats["updates"] == 1 and ft.point_info(False)["kept_episodes"] == 16
+    assert torch.allclose(ft.kept.get(keys.ACTION), env.target(ft.kept["observation"]))
 
 
 def test_a_round_without_success_leaves_the_policy_alone():
@@ -106,7 +108,7 @@ def test_a_round_without_success_leaves_the_policy_alone():
     ft = FilteredBCFinetuner(DiffusionLoss(policy), env, bandit_demos(), episodes_per_round=8, updates_per_round=3)
     before = {k: v.clone() for k, v in policy.state_dict().items()}
     stats = ft.train(ft.collect(), 8)
-    assert stats["updates"] == 0 and stats["kept_episodes"] == 0 and ft.kept is None
+    assert stats["updates"] == 0 and ft.point_info(False)["kept_episodes"] == 0 and ft.kept is None
     assert all(torch.equal(before[k], v) for k, v in policy.state_dict().items())
 
 

@@ -164,30 +164,30 @@ class FilteredBCFinetuner(Finetuner):
         return int(max(ids)) + 1 if ids else 0
 
     def train(self, batch: TensorDictBase, env_steps: int) -> dict[str, float]:
-        episode = batch.get(keys.EPISODE)
-        new = []
-        for i in torch.unique(episode).tolist():
-            prefix = successful_prefix(batch[episode == i])
-            if prefix is not None:
-                new.append(prefix.select(*STEP_KEYS).clone())
-        stats = {"round_success_rate": len(new) / self.episodes_per_round}
-        if new:
-            first = self._next_episode_id()
-            for j, ep in enumerate(new):
-                ep.set(keys.EPISODE, torch.full(ep.shape, first + j, dtype=torch.int64))
-            parts = ([self.kept] if self.kept is not None else []) + new
-            self.kept = torch.cat(parts)
+        lengths = torch.unique_consecutive(batch.get(keys.EPISODE), return_counts=True)[1]  # (episodes,) contiguous
+        prefixes = (successful_prefix(ep) for ep in batch.split(lengths.tolist()))
+        new = [p.select(*STEP_KEYS).clone() for p in prefixes if p is not None]
         self.rounds += 1
-        stats["kept_episodes"] = float(0 if self.kept is None else torch.unique(self.kept.get(keys.EPISODE)).numel())
-        if not new:
-            return {"updates": 0, **stats}
+        if not new:  # the round's success rate is the driver's train_success_rate
+            return {"updates": 0}
+        first = self._next_episode_id()
+        for j, ep in enumerate(new):
+            ep.set(keys.EPISODE, torch.full(ep.shape, first + j, dtype=torch.int64))
+        self.kept = torch.cat(([self.kept] if self.kept is not None else []) + new)
         data = torch.cat([self.demos, self.kept]) if self.demos is not None else self.kept
         buffer = demo_buffer(data, batch_size=self.batch_size, horizon=int(self.policy.horizon),
                              seed=self.seed + self.rounds)  # fmt: skip
         out = pretrain(self.loss, buffer, steps=self.updates_per_round, lr=self.lr, progress=False)
         self.policy.eval()
-        losses = {k: v for k, v in out.items() if k.startswith("loss_")}
-        return {"updates": self.updates_per_round, **stats, **losses}
+        return {"updates": self.updates_per_round, **{k: v for k, v in out.items() if k.startswith("loss_")}}
+
+    @property
+    def kept_episodes(self) -> int:
+        """How many successful episodes the policy has learned from so far."""
+        return 0 if self.kept is None else int(torch.unique_consecutive(self.kept.get(keys.EPISODE)).numel())
+
+    def point_info(self, pretrained: bool) -> dict[str, Any]:
+        return {"kept_episodes": self.kept_episodes}
 
     def evaluation_policy(self, pretrained: bool):
         return self.policy
