@@ -55,18 +55,22 @@ class ObservationNoise(ObservationTransform):
         in_keys = [keys.OBSERVATION] if in_keys is None else list(in_keys)
         super().__init__(in_keys=in_keys, out_keys=list(in_keys))
         self.std = tuple(values) if isinstance(std, Sequence) else values[0]
+        self._active = any(v > 0 for v in values)  # std 0 everywhere: the identity
+        self._std_entries = torch.tensor(values) if isinstance(std, Sequence) else None  # (D,), once
         self.seed = int(torch.randint(2**31 - 1, ()).item()) if seed is None else int(seed)
         self.generator = torch.Generator().manual_seed(self.seed)
 
     def _apply_transform(self, observation: torch.Tensor) -> torch.Tensor:
-        std = torch.as_tensor(self.std, dtype=observation.dtype)  # () or (D,)
-        if not bool((std > 0).any()):
+        if not self._active:
             return observation
-        if std.dim() and std.shape[0] != observation.shape[-1]:
-            raise ValueError(f"ObservationNoise: {std.shape[0]} stds for an observation of shape "
-                             f"{tuple(observation.shape)} (one per entry of the last dimension)")  # fmt: skip
+        std = self.std
+        if self._std_entries is not None:
+            if self._std_entries.shape[0] != observation.shape[-1]:
+                raise ValueError(f"ObservationNoise: {self._std_entries.shape[0]} stds for an observation of shape "
+                                 f"{tuple(observation.shape)} (one per entry of the last dimension)")  # fmt: skip
+            std = self._std_entries.to(observation.device, observation.dtype)
         noise = torch.randn(observation.shape, generator=self.generator, dtype=observation.dtype)
-        return observation + std.to(observation.device) * noise.to(observation.device)
+        return observation + std * noise.to(observation.device)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         return self._call(tensordict_reset)
