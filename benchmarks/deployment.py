@@ -307,7 +307,7 @@ def main(argv=None) -> None:
     smoothing_std = args.smoothing_std[0] if len(args.smoothing_std) == 1 else tuple(args.smoothing_std)
     std_override = smoothing_std if len(args.smoothing_std) == 1 else "[" + ",".join(map(str, smoothing_std)) + "]"
     if set(args.methods) & set(SMOOTHED):
-        res.setdefault("smoothing_std", {})[",".join(args.methods)] = list(args.smoothing_std)
+        res.setdefault("smoothing_std", {}).update({m: list(args.smoothing_std) for m in args.methods if m in SMOOTHED})
     smoothed_cfg = config(args.task, [f"demos.num={args.demos}", f"demos.noise_std={args.noise}", *args.overrides,
                                       f"pretrain.obs_noise_std={std_override}"])  # fmt: skip
     for seed in args.seeds:

@@ -68,10 +68,8 @@ def smoothness(data, action_steps: int) -> dict:
     """Mean ``|a_t - a_{t-1}|`` within episodes, overall / where a chunk starts / inside chunks, and mean ``|a|``."""
     action, episode = data.get(keys.ACTION), data.get(keys.EPISODE)
     same = episode[1:] == episode[:-1]  # (N-1,) consecutive rows of one episode
-    idx = torch.arange(episode.shape[0])
-    first = torch.ones_like(episode, dtype=torch.bool)
-    first[1:] = ~same
-    t = idx - torch.cummax(torch.where(first, idx, torch.zeros_like(idx)), 0).values  # (N,) step within episode
+    lengths = torch.unique_consecutive(episode, return_counts=True)[1]  # (episodes,)
+    t = torch.cat([torch.arange(n) for n in lengths.tolist()])  # (N,) step within its episode
     jump = (action[1:] - action[:-1]).abs().mean(-1)[same]  # (pairs,)
     starts = (t[1:] % action_steps == 0)[same]
     return {"episodes": int(episode.unique().numel()), "mean_change": float(jump.mean()),

@@ -40,7 +40,7 @@ def ranks(x: np.ndarray) -> np.ndarray:
     return np.argsort(np.argsort(x)).astype(float)
 
 
-def decision_stats(rollout, policy, model, h: int, action_dim: int) -> dict:
+def decision_stats(rollout, policy, model, score: WorldModelScore, h: int, action_dim: int) -> dict:
     """Per executed full chunk of one episode: (predicted reward, true reward, score std over N candidates)."""
     full = rollout.get((keys.NEXT, keys.EXECUTED_STEPS)).reshape(-1) == h  # (T,) the last chunk may be cut
     obs = rollout.get(keys.OBSERVATION)[full]  # (T', D)
@@ -48,7 +48,6 @@ def decision_stats(rollout, policy, model, h: int, action_dim: int) -> dict:
     true = rollout.get((keys.NEXT, keys.REWARD)).reshape(-1)[full]  # (T',) their summed dense reward
     predicted = model.rollout(obs, chunk)[1].sum(-1)  # (T',)
     candidates = policy.sample(TensorDict(observation=obs, batch_size=[obs.shape[0]]), GPC_SAMPLES)  # (N, T', H, A)
-    score = WorldModelScore(model, action_dim=action_dim, gamma=1.0, failure_cost=1.0)
     pairs = obs.expand(GPC_SAMPLES, *obs.shape)  # (N, T', D): each candidate with its state, as BestOfNActor does
     spread = score.score(pairs, candidates[..., :h, :]).std(0)  # (T',)
     return {"predicted": predicted.tolist(), "true": true.tolist(), "spread": spread.tolist()}
@@ -72,11 +71,12 @@ def main(argv=None) -> None:
         eval_seed = stream_seed("eval", seed)
         env = recipe.make_base_env(cfg, "eval", eval_seed, reward=False)  # the dense reward the model learned
         action_dim = int(env.action_spec.shape[-1])
+        score = WorldModelScore(model, action_dim=action_dim, gamma=1.0, failure_cost=1.0)  # what GPC-RANK ranks by
         torch.manual_seed(eval_seed)
         with torch.no_grad():
             res = evaluate(policy, env, args.episodes, seed=eval_seed, action_steps=h, progress=False,
-                           episode_info=functools.partial(decision_stats, policy=policy, model=model, h=h,
-                                                          action_dim=action_dim))  # fmt: skip
+                           episode_info=functools.partial(decision_stats, policy=policy, model=model, score=score,
+                                                          h=h, action_dim=action_dim))  # fmt: skip
         pooled = {k: np.concatenate([e[k] for e in res["episode_info"]]) for k in ("predicted", "true", "spread")}
         err = pooled["predicted"] - pooled["true"]
         out["seeds"][str(seed)] = {

@@ -388,10 +388,13 @@ def pretrain_inputs(cfg, method: str, seed: int) -> dict:
 def obs_noise_std(cfg) -> float | tuple[float, ...] | None:
     """``pretrain.obs_noise_std`` as ObservationNoise takes it (a float or one per observation entry); None if all 0."""
     value = cfg.pretrain.obs_noise_std
-    std = tuple(float(v) for v in value) if isinstance(value, ListConfig | list | tuple) else float(value)
-    if not all(v >= 0 for v in (std if isinstance(std, tuple) else (std,))):
+    per_entry = isinstance(value, ListConfig | list | tuple)
+    values = tuple(float(v) for v in value) if per_entry else (float(value),)
+    if not all(v >= 0 for v in values):  # NaN fails too
         raise ValueError(f"pretrain.obs_noise_std: every std must be >= 0, got {value}")
-    return None if not any(v > 0 for v in (std if isinstance(std, tuple) else (std,))) else std
+    if not any(v > 0 for v in values):
+        return None
+    return values if per_entry else values[0]
 
 
 def pretrain_stage(cfg, method: str, seed: int, demos, normalizer, cache: StageCache, annotated=None):
@@ -409,8 +412,9 @@ def pretrain_stage(cfg, method: str, seed: int, demos, normalizer, cache: StageC
             data = annotated if annotated is not None else ensemble_stage(cfg, seed, demos, normalizer, cache)
             transform = PosteriorNoise(float(cfg.posterior.alpha), normalizer=normalizer, seed=seed)
         noised_targets = transform is not None
-        if obs_noise_std(cfg) is not None:  # Gaussian smoothing: the conditioning observation, noised per sample
-            smoothing = ObservationNoise(obs_noise_std(cfg), seed=stream_seed("obs_noise", seed))
+        smoothing_std = obs_noise_std(cfg)
+        if smoothing_std is not None:  # Gaussian smoothing: the conditioning observation, noised per sample
+            smoothing = ObservationNoise(smoothing_std, seed=stream_seed("obs_noise", seed))
             transform = smoothing if transform is None else Compose(transform, smoothing)
         buffer = demo_buffer(data, batch_size=int(cfg.pretrain.batch_size), horizon=int(cfg.policy.horizon),
                              transform=transform, seed=seed)  # fmt: skip
