@@ -19,7 +19,7 @@ from torchrl.envs import EnvBase, TransformedEnv
 from tqdm.auto import tqdm
 
 from postbc import keys
-from postbc.transforms.execute_chunk import ExecuteChunk
+from postbc.transforms.execute_chunk import chunk_env
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -49,8 +49,8 @@ class ChunkActor(TensorDictModuleBase):
     Example:
         >>> from torchrl.envs import GymEnv, StepCounter, TransformedEnv
         >>> from postbc.modules import DiffusionPolicy
-        >>> env = TransformedEnv(GymEnv("Pendulum-v1"), StepCounter(max_steps=8))
-        >>> env = env.append_transform(ExecuteChunk(2))
+        >>> from postbc.transforms import chunk_env
+        >>> env = chunk_env(TransformedEnv(GymEnv("Pendulum-v1"), StepCounter(max_steps=8)), 2)
         >>> policy = DiffusionPolicy(3, 1, horizon=4, width=16, num_blocks=1, num_inference_steps=2)
         >>> td = env.rollout(10, ChunkActor(policy, action_steps=2))
         >>> td["action"].shape, env.action_spec.shape, td["action_chunk"].shape
@@ -177,5 +177,4 @@ def _with_chunks(env: EnvBase, action_steps: int) -> EnvBase:
         chunked = TransformedEnv(env.base_env, env.transform.clone(), auto_unwrap=False)
     else:
         chunked = TransformedEnv(env, auto_unwrap=False)
-    chunked.append_transform(ExecuteChunk(action_steps, gamma=1.0))
-    return chunked
+    return chunk_env(chunked, action_steps, gamma=1.0)

@@ -68,7 +68,7 @@ from postbc.modules.diffusion import DiffusionPolicy
 from postbc.modules.flow import FlowPolicy
 from postbc.posterior import PosteriorEnsemble
 from postbc.train import finetune_best_of_n, finetune_filtered_bc, make_best_of_n, pretrain
-from postbc.transforms import ExecuteChunk, IsotropicNoise, ObservationNoise, PosteriorNoise
+from postbc.transforms import IsotropicNoise, ObservationNoise, PosteriorNoise, chunk_env
 from recipes.common import (
     SparseSuccessReward,
     StageCache,
@@ -188,9 +188,7 @@ def make_base_env(cfg, split: str, seed: int, *, reward: bool = True):
 
 def make_chunk_env(cfg, split: str, seed: int):
     """The chunk-level MDP of the finetuning methods: one step executes ``policy.action_steps`` actions."""
-    env = make_base_env(cfg, split, seed)
-    env.append_transform(ExecuteChunk(int(cfg.policy.action_steps), gamma=float(cfg.env.gamma)))
-    return env
+    return chunk_env(make_base_env(cfg, split, seed), int(cfg.policy.action_steps), float(cfg.env.gamma))
 
 
 # ------------------------------------------------------------------------------ stage 1: demos

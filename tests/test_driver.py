@@ -8,7 +8,7 @@ from tensordict import TensorDict
 from torchrl.envs.utils import RandomPolicy
 
 from postbc.envs.bandit import ContextualBandit
-from postbc.train.checkpoint import save_checkpoint
+from postbc.train.checkpoint import load_checkpoint, save_checkpoint
 from postbc.train.driver import Finetuner, run_finetuning
 
 
@@ -139,6 +139,14 @@ def test_foreign_checkpoint_and_bad_arguments_are_refused(tmp_path):
     save_checkpoint({"counters": {"env_steps": 3}}, path)  # another loop's layout
     with pytest.raises(ValueError, match="old.pt.*not a finetuning checkpoint"):
         _run(Recording(), total_steps=12, checkpoint=path)
+    # a checkpoint of the first format predates the chunk-reward fix: its buffer holds wrong transitions
+    path = tmp_path / "pre_fix.pt"
+    torch.manual_seed(0)
+    _run(Recording(), total_steps=48, eval_every=24, checkpoint=path, stop_after=30)
+    ckpt = load_checkpoint(path)
+    save_checkpoint({**ckpt, "format": "postbc-finetune-1"}, path)
+    with pytest.raises(ValueError, match="pre_fix.pt.*before the chunk-reward fix.*cannot resume"):
+        _run(Recording(), total_steps=48, eval_every=24, checkpoint=path)
     with pytest.raises(ValueError, match="total_steps"):
         _run(Recording(), total_steps=0)
     with pytest.raises(ValueError, match="eval_every"):

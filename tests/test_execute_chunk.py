@@ -108,3 +108,80 @@ def test_a_bounded_reward_spec_widens_to_the_chunk_sum():
     spec = env.full_reward_spec["reward"]
     assert spec.space.low.item() == pytest.approx(-1.75) and spec.space.high.item() == 0.0
     check_env_specs(env)  # the chunk rewards (-1.75 when every step is clipped) lie inside the spec
+
+
+# ---- transforms appended after ExecuteChunk see every chunk, also one the episode ends inside ------------------
+
+
+def tail_env(h, *, max_steps=None, terminate_at=1000, success_at=1000, gamma=1.0):
+    """CountingEnv + StepCounter + ExecuteChunk, then the finetuning envs' tail appended after the chunk:
+    a reward scale, an observation normalization and a time feature."""
+    from torchrl.envs import CatTensors, ObservationNorm, RewardScaling, UnaryTransform
+
+    env = TransformedEnv(
+        CountingEnv(terminate_at=terminate_at, success_at=success_at), StepCounter(max_steps=max_steps)
+    )
+    env.append_transform(ExecuteChunk(h, gamma))
+    env.append_transform(RewardScaling(loc=0.0, scale=0.1))
+    env.append_transform(ObservationNorm(loc=1.0, scale=2.0, in_keys=["observation"],
+                                         out_keys=["observation_normalized"], standard_normal=False))  # fmt: skip
+    env.append_transform(UnaryTransform(in_keys=["step_count"], out_keys=["time_fraction"],
+                                        fn=lambda t: t.to(torch.float32) / 100))  # fmt: skip
+    env.append_transform(CatTensors(in_keys=["observation_normalized", "time_fraction"], out_key="timed",
+                                    del_keys=False))  # fmt: skip
+    return env
+
+
+def test_the_bandit_chunk_cut_by_the_time_limit_pays_the_scaled_reward():
+    """The reproducer: a sparse ``success - 1`` bandit cut at 6 steps, chunks of 4, a reward scale of 0.1
+    appended after the chunk: the second chunk runs 2 steps and pays 0.1 * (-2), not the unscaled -2."""
+    from torchrl.envs import RewardScaling
+
+    from postbc.envs.bandit import ContextualBandit
+
+    bandit = ContextualBandit(max_steps=6)
+    env = TransformedEnv(bandit, ExecuteChunk(4))
+    env.append_transform(RewardScaling(loc=0.0, scale=0.1))
+
+    def miss(td):  # the mirror image of the rewarding disc: -1 at every step
+        return td.set("action", (-bandit.target(td["observation"])).repeat(4))
+
+    td = env.rollout(5, miss, break_when_any_done=True)
+    assert td["next", "executed_steps"].flatten().tolist() == [4, 2]
+    torch.testing.assert_close(td["next", "reward"].flatten(), torch.tensor([-0.4, -0.2]))
+
+
+@pytest.mark.parametrize("end", ["terminated", "truncated"])
+@pytest.mark.parametrize("ends_at", [1, 2, 3, 4])
+def test_a_chunk_ending_inside_is_processed_by_every_later_transform(end, ends_at):
+    """A chunk whose episode ends at sub-step k pays scale x the discounted sum of its k executed rewards,
+    and its ``next`` observation, normalized observation and time feature are those of step k."""
+    h, gamma = 4, 0.5
+    kw = {"terminate_at": 4 + ends_at} if end == "terminated" else {"max_steps": 4 + ends_at}
+    env = tail_env(h, gamma=gamma, **kw)
+    actions = torch.tensor([1.0, 2.0, 4.0, 8.0])
+    td = env.rollout(5, lambda td: td.set("action", actions.clone()), break_when_any_done=True)
+    assert td.shape == (2,)
+    last = td[-1]
+    expected = 0.1 * sum(actions[k].item() * gamma**k for k in range(ends_at))
+    assert last["next", "executed_steps"].item() == ends_at
+    assert last["next", "reward"].item() == pytest.approx(expected)
+    t = 4 + ends_at
+    assert last["next", "observation"].item() == t
+    assert last["next", "step_count"].item() == t
+    assert last["next", "observation_normalized"].item() == pytest.approx(1.0 + 2.0 * t)
+    assert last["next", "time_fraction"].item() == pytest.approx(t / 100)
+    torch.testing.assert_close(last["next", "timed"], torch.tensor([1.0 + 2.0 * t, t / 100]))
+    assert last["next", end].item() and last["next", "done"].item()
+    # the full chunk before it went through the same transforms
+    assert td[0]["next", "reward"].item() == pytest.approx(0.1 * (1 + 0.5 * 2 + 0.25 * 4 + 0.125 * 8))
+    assert td[0]["next", "observation_normalized"].item() == pytest.approx(9.0)
+
+
+def test_a_success_inside_a_chunk_is_reported_after_the_later_transforms():
+    env = tail_env(4, terminate_at=2, success_at=2)
+    td = env.rollout(3, lambda td: td.set("action", torch.ones(4)), break_when_any_done=True)
+    assert td.shape == (1,)
+    assert td["next", "success"].item() and td["next", "executed_steps"].item() == 2
+    assert td["next", "reward"].item() == pytest.approx(0.2)
+    assert td["next", "observation_normalized"].item() == pytest.approx(5.0)

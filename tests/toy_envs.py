@@ -7,6 +7,8 @@ from tensordict import TensorDict
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from postbc.envs.bandit import ContextualBandit
+
 
 class CountingEnv(EnvBase):
     """obs = t; reward = the action's first entry; success at t == success_at; terminated at t == terminate_at."""
@@ -57,4 +59,21 @@ class CoinEnv(CountingEnv):
         out["success"] = win
         out["terminated"] = out["terminated"] | win
         out["done"] = out["terminated"].clone()
+        return out
+
+
+class LateDiscBandit(ContextualBandit):
+    """The contextual bandit whose disc pays only from the episode's second step on.
+
+    With chunks of 4 actions and ``max_steps=4``, a chunk that hits the disc ends the episode at its
+    second sub-step (the chunk is cut inside), and a chunk that misses runs whole and is cut by the time
+    limit: the finetuning signal lives entirely in transitions that end inside a chunk.
+    """
+
+    def _step(self, tensordict):
+        out = super()._step(tensordict)
+        if self._t < 2:  # the first step never pays: a miss whatever the action
+            miss = torch.zeros(1, dtype=torch.bool)
+            out.update({"success": miss, "terminated": miss.clone(), "done": out["truncated"].clone()})
+            out["reward"] = -torch.ones(1) if self.reward_type == "sparse" else torch.zeros(1)
         return out

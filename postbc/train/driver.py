@@ -71,7 +71,11 @@ from postbc.train.checkpoint import load_checkpoint, rng_state, save_checkpoint,
 
 log = logging.getLogger(__name__)
 
-CHECKPOINT_FORMAT = "postbc-finetune-1"
+CHECKPOINT_FORMAT = "postbc-finetune-2"
+# format 1: written before ExecuteChunk ran the transforms appended after it on a chunk that the episode
+# ends inside (such a transition's reward was unscaled and its normalized observation / time feature stale);
+# the replay buffer and the critics of such a checkpoint carry those transitions, so it never resumes
+_PRE_CHUNK_FIX_FORMAT = "postbc-finetune-1"
 
 
 class Finetuner:
@@ -279,6 +283,10 @@ def run_finetuning(
     pending, resumed_from = None, None
     if checkpoint is not None and resume and os.path.exists(checkpoint):
         ckpt = load_checkpoint(checkpoint)
+        if ckpt.get("format") == _PRE_CHUNK_FIX_FORMAT:
+            raise ValueError(f"{checkpoint}: written before the chunk-reward fix (its transitions whose episode "
+                             "ended inside a chunk carry an unscaled reward and stale observations); it cannot "
+                             "resume: move it away to start over")  # fmt: skip
         if ckpt.get("format") != CHECKPOINT_FORMAT:
             found = ckpt.get("format")
             raise ValueError(f"{checkpoint}: not a finetuning checkpoint of this version (format {found!r}, "

@@ -10,7 +10,12 @@ sub-steps, and reports one transition:
 * done/terminated/truncated of the last executed sub-step: like TorchRL's ``MultiAction``, the rest
   of a chunk is skipped once a sub-step ends the episode (it uses the same ``"_step"`` skip).
 
-The transforms appended before it (StepCounter, DoubleToFloat, ...) see every sub-step.
+The transforms appended before it (StepCounter, DoubleToFloat, ...) see every sub-step; the ones
+appended after it (a reward scale, an observation normalization, a time feature, DSRL's
+:class:`~postbc.transforms.NoiseToAction`) see every chunk, including one that the episode ends inside
+(TorchRL skips the env's transforms on a skipped step, so :class:`ExecuteChunk` runs those ones itself
+on the chunk's last executed sub-step). :func:`chunk_env` builds the chunk env that way: every
+finetuner and recipe of postbc uses it.
 """
 
 from __future__ import annotations
@@ -20,7 +25,8 @@ from collections.abc import Sequence
 import torch
 from tensordict import NestedKey, TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
-from torchrl.envs.transforms import Transform
+from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.envs.transforms import Compose, Transform
 
 from postbc import keys
 
@@ -124,6 +130,35 @@ class ExecuteChunk(Transform):
             raise KeyError(f"ExecuteChunk: any_keys {missing} are not in the env's observation spec")
         return [k for k in (self.success_key, *self.any_keys) if k in present]
 
+    def _later_transforms(self) -> list[Transform]:
+        """The transforms after this one in its env, in the order the env runs them on a step.
+
+        A step that the episode ends inside the chunk skips the env's last base step, and TorchRL then runs
+        none of the env's transforms on it; :meth:`_end_inside` runs these ones itself. Transforms of an
+        outer env (``TransformedEnv(env_with_chunk, ...)``) are not in the list: that env runs them.
+        """
+        later: list[Transform] = []
+        node = self
+        container = self.__dict__["_container"]() if self.__dict__.get("_container") is not None else None
+        while isinstance(container, Compose):
+            members = list(container.transforms)
+            later.extend(members[members.index(node) + 1 :])
+            node = container
+            ref = container.__dict__.get("_container")
+            container = ref() if ref is not None else None
+        return later
+
+    def _fold(self, carry: tuple, next_tensordict: TensorDictBase) -> TensorDictBase:
+        """One sub-step's ``next`` with the chunk's totals up to it: reward, OR-ed flags, executed steps."""
+        reward_sum, flags, executed = carry
+        reward = next_tensordict.get(self.reward_key) * self.gamma**executed
+        next_tensordict.set(self.reward_key, reward if reward_sum is None else reward_sum + reward)
+        for key, flag in flags.items():
+            next_tensordict.set(key, flag | next_tensordict.get(key))
+        return next_tensordict.set(
+            self.executed_key, torch.full((1,), executed + 1, dtype=torch.int64, device=reward.device)
+        )
+
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         parent = self.parent
         if parent.batch_size != torch.Size([]):
@@ -140,43 +175,41 @@ class ExecuteChunk(Transform):
             )
         chunk = flat.unflatten(-1, (self.action_steps, base_dim))  # (h, A)
         or_keys = self._or_keys()
-        reward_sum = None
-        flags: dict = {}
+        carry: tuple = (None, {}, 0)  # (discounted reward so far, OR-ed flags so far, sub-steps executed)
         td = tensordict
         for k in range(self.action_steps - 1):
-            td = parent.step(td.set(self.action_key, chunk[k]))
-            reward = td.get((keys.NEXT, self.reward_key))
-            reward_sum = reward * self.gamma**k if reward_sum is None else reward_sum + reward * self.gamma**k
-            for key in or_keys:
-                flag = td.get((keys.NEXT, key))
-                flags[key] = flag if key not in flags else flags[key] | flag
-            td = parent.step_mdp(td)
-            if parent.any_done(td):
-                # the episode ended inside the chunk: report what ran and skip the final base step
-                td.set(self.reward_key, reward_sum)
-                for key, flag in flags.items():
-                    td.set(key, flag)
-                td.set(self.executed_key, torch.full((1,), k + 1, dtype=torch.int64, device=flat.device))
-                td.set("_step", torch.zeros((), dtype=torch.bool, device=flat.device))
-                td.pop("_reset", None)
+            stepped = parent.step(td.set(self.action_key, chunk[k]))
+            next_td = self._fold(carry, stepped.get(keys.NEXT))
+            carry = (next_td.get(self.reward_key), {key: next_td.get(key) for key in or_keys}, k + 1)
+            if parent.any_done(next_td):
                 self._carry = None
-                return td
-        self._carry = (reward_sum, flags, self.action_steps - 1)
+                return self._end_inside(tensordict, stepped, next_td)
+            td = parent.step_mdp(stepped)
+        self._carry = carry
         return td.set(self.action_key, chunk[-1])
+
+    def _end_inside(self, tensordict: TensorDictBase, stepped: TensorDictBase, next_td: TensorDictBase):
+        """The episode ended at a sub-step before the chunk's last: skip the final base step.
+
+        TorchRL builds a skipped step's ``next`` from the root entries of what the inverse transforms return,
+        without running the env's transforms on it. So the transforms appended after this one run here on
+        the last executed sub-step (a reward scale, an observation normalization, a time feature: whatever
+        the env has), exactly once, and their outputs go to the root; the chunk's transition is then the
+        same as if its last executed sub-step had been the chunk's last.
+        """
+        for transform in self._later_transforms():
+            next_td = transform._step(tensordict, next_td)
+        out = self.parent.step_mdp(stepped)
+        out.update(next_td)
+        out.set("_step", torch.zeros((), dtype=torch.bool, device=out.device))
+        out.pop("_reset", None)
+        return out
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         carry, self._carry = self._carry, None
         if carry is None:  # a skipped step never reaches here; this is a plain one-step chunk
             carry = (None, {}, 0)
-        reward_sum, flags, executed = carry
-        reward = next_tensordict.get(self.reward_key) * self.gamma**executed
-        next_tensordict.set(self.reward_key, reward if reward_sum is None else reward_sum + reward)
-        for key, flag in flags.items():
-            next_tensordict.set(key, flag | next_tensordict.get(key))
-        next_tensordict.set(
-            self.executed_key, torch.full((1,), executed + 1, dtype=torch.int64, device=reward.device)
-        )
-        return next_tensordict
+        return self._fold(carry, next_tensordict)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         self._carry = None
@@ -190,3 +223,46 @@ class ExecuteChunk(Transform):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         raise RuntimeError("ExecuteChunk is an env transform; it has no meaning in a replay buffer")
+
+
+def chunk_env(
+    env: EnvBase,
+    action_steps: int,
+    gamma: float = 1.0,
+    *,
+    any_keys: Sequence[NestedKey] = (),
+    transforms: Sequence[Transform] = (),
+) -> TransformedEnv:
+    """The chunk-level env of a base env: one step executes ``action_steps`` actions, then ``transforms``.
+
+    Appends :class:`ExecuteChunk` ``(action_steps, gamma, any_keys=any_keys)`` to ``env`` (wrapping it in a
+    :class:`~torchrl.envs.TransformedEnv` if it is not one), then each of ``transforms`` in order: those
+    see every chunk transition, one that the episode ends inside included (its reward scaled, its
+    observations normalized, as for a full chunk). Returns the env (the same object when ``env`` is a
+    ``TransformedEnv``, as ``append_transform`` does).
+
+    Args:
+        env: an unbatched env with a flat action ``[A]`` (batch chunk envs with ``SerialEnv`` of these).
+        action_steps: actions executed per chunk step (``h``).
+        gamma: per-step discount inside a chunk.
+        any_keys: flags OR-ed over a chunk's sub-steps besides ``success`` (see :class:`ExecuteChunk`).
+        transforms: transforms of the chunk-level MDP, e.g. ``RewardScaling``, ``NoiseToAction``.
+
+    Example:
+        >>> import torch
+        >>> from torchrl.envs import RewardScaling
+        >>> from postbc.envs.bandit import ContextualBandit
+        >>> bandit = ContextualBandit(max_steps=6)  # sparse reward: -1 per step that misses
+        >>> env = chunk_env(bandit, 4, transforms=[RewardScaling(loc=0.0, scale=0.1)])
+        >>> miss = lambda td: td.set("action", (-bandit.target(td["observation"])).repeat(4))
+        >>> td = env.rollout(5, miss)
+        >>> rewards = [round(r, 3) for r in td["next", "reward"].flatten().tolist()]
+        >>> td["next", "executed_steps"].flatten().tolist(), rewards
+        ([4, 2], [-0.4, -0.2])
+    """
+    if not isinstance(env, TransformedEnv):
+        env = TransformedEnv(env, auto_unwrap=False)
+    env.append_transform(ExecuteChunk(action_steps, gamma, any_keys=any_keys))
+    for transform in transforms:
+        env.append_transform(transform)
+    return env
