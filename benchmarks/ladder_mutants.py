@@ -30,7 +30,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "benchmarks" / "results" / "ladder_mutants.json"
-TESTS = ["tests/test_dsrl.py", "tests/test_best_of_n.py", "tests/test_filtered_bc.py", "postbc/losses/dsrl.py",
+TESTS = ["tests/test_dsrl.py", "tests/test_best_of_n.py", "tests/test_filtered_bc.py", "tests/test_chunk_ladder.py",
+         "postbc/losses/dsrl.py",
          "postbc/train/finetune_best_of_n.py", "postbc/train/finetune_filtered_bc.py"]
 IGNORED = {".venv", "runs", ".git", ".pytest_cache", ".ruff_cache", "__pycache__", "wandb"}
 
@@ -73,6 +74,9 @@ MUTANTS = [
     Mutant("filtered_bc_never_updates", "no policy update", "postbc/train/finetune_filtered_bc.py",
            "        if not new:\n            return {\"updates\": 0, **stats}",
            "        if True:\n            return {\"updates\": 0, **stats}"),
+    Mutant("cut_chunk_skips_later_transforms", "chunk reward unscaled where the episode ends inside",
+           "postbc/transforms/execute_chunk.py", "        for transform in self._later_transforms():",
+           "        for transform in []:"),
 ]  # fmt: skip
 
 

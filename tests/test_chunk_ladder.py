@@ -1,0 +1,76 @@
+"""The ladder's rung whose episodes end inside a chunk: DSRL must learn from cut chunks.
+
+On :class:`tests.toy_envs.LateDiscBandit` (the disc pays from the second step on), chunks of 4 actions and a
+4-step episode, a chunk that hits ends the episode at its second sub-step and one that misses runs whole:
+every successful transition ends inside its chunk. The finetuning env scales the chunk reward by 0.1 after
+:class:`~postbc.transforms.ExecuteChunk`, as the recipes do. A hit then pays 0.1 x (-1) and a miss
+0.1 x (-4); a chunk env that loses the scale on cut chunks pays the hit -1, below the miss, and the critic
+learns to miss (the defect this rung guards against: 0.02 -> 0.085 with it, 0.02 -> 0.605 without).
+"""
+
+from __future__ import annotations
+
+import torch
+from torchrl.envs import RewardScaling
+
+from postbc.data import demo_buffer
+from postbc.losses.diffusion import DiffusionLoss
+from postbc.losses.dsrl import make_dsrl_sac
+from postbc.modules.diffusion import DiffusionPolicy
+from postbc.train.finetune_dsrl import finetune_dsrl
+from postbc.train.pretrain import pretrain
+from postbc.transforms import NoiseToAction, chunk_env
+from tests.toy_envs import LateDiscBandit
+
+RADIUS, H = 0.25, 4
+EVAL_CONFIGS = list(range(10_000, 10_200))
+
+
+def late_disc_env(policy, *, configs=None, seed=0):
+    bandit = LateDiscBandit(max_steps=H, radius=RADIUS, configs=configs, seed=seed)
+    return chunk_env(bandit, H, gamma=0.99, transforms=[NoiseToAction(policy, noise_bound=1.5),
+                                                         RewardScaling(loc=0.0, scale=0.1)])  # fmt: skip
+
+
+def weak_chunk_demos(n=200, good_fraction=0.3):
+    """Episodes of ``H`` steps in which a weak demonstrator holds its one action (30% aim at the disc)."""
+    one_step = LateDiscBandit(radius=RADIUS).weak_demos(n, good_fraction=good_fraction,
+                                                         generator=torch.Generator().manual_seed(0))  # fmt: skip
+    return one_step[torch.arange(n).repeat_interleave(H)]  # (n * H,): each demo held for H steps
+
+
+def test_the_env_pays_a_hit_that_ends_inside_the_chunk_more_than_a_miss():
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(2, 2, horizon=H, width=16, num_blocks=1)
+    bandit = LateDiscBandit(max_steps=H, radius=RADIUS, seed=0)
+    env = chunk_env(bandit, H, gamma=1.0, transforms=[RewardScaling(loc=0.0, scale=0.1)])
+    hit = env.rollout(3, lambda td: td.set("action", bandit.target(td["observation"]).repeat(H)))
+    miss = env.rollout(3, lambda td: td.set("action", (-bandit.target(td["observation"])).repeat(H)))
+    assert hit["next", "executed_steps"].flatten().tolist() == [2] and hit["next", "success"].all()
+    assert miss["next", "executed_steps"].flatten().tolist() == [4] and not miss["next", "success"].any()
+    assert hit["next", "reward"].item() == torch.tensor(-0.1).item() > miss["next", "reward"].item()
+    del policy
+
+
+def test_dsrl_improves_a_weak_policy_whose_successes_end_inside_chunks():
+    """Weak pretrained policy (it hits the disc ~2% of the time), DSRL-SAC for 2400 env steps.
+
+    Measured (one thread, success at 0 / 600 / 1200 / 1800 / 2400 env steps, 200 eval episodes): loop
+    seed 0 0.02 0.13 0.27 0.56 0.605 (seeds 1, 2: 1.00, 0.90 at the end); with the transforms after the
+    chunk skipped on cut chunks (the defect) 0.02 0.005 0.00 0.00 0.085 (seed 1: 0.00). Binomial sd
+    <= 0.035: the threshold 0.45 leaves > 4 sd on either side.
+    """
+    torch.manual_seed(0)
+    demos = weak_chunk_demos()
+    policy = DiffusionPolicy(2, 2, horizon=H, width=64, num_blocks=1)
+    pretrain(DiffusionLoss(policy), demo_buffer(demos, batch_size=128, horizon=H, seed=0), steps=1500, lr=1e-3,
+             progress=False)  # fmt: skip
+    env, eval_env = late_disc_env(policy, seed=0), late_disc_env(policy, configs=EVAL_CONFIGS, seed=1)
+    actor, _, loss = make_dsrl_sac(env, hidden=64, num_layers=2, gamma=0.99, alpha_init=0.01,
+                                   bootstrap_truncated=False)  # the recipes: a cut ends the TD target
+    out = finetune_dsrl(env, eval_env, actor, loss, total_steps=2400, warmup_steps=400, utd_ratio=0.5,
+                        batch_size=128, frames_per_batch=16, lr=1e-3, eval_episodes=200, progress=False)  # fmt: skip
+    pretrained, finetuned = out["curve"][0]["success_rate"], out["final"]["success_rate"]
+    print(f"late-disc DSRL-SAC: pretrained {pretrained:.3f} -> finetuned {finetuned:.3f}")
+    assert pretrained <= 0.3, pretrained
+    assert finetuned >= 0.45 and finetuned >= pretrained + 0.25, (pretrained, finetuned)
