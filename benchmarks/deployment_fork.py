@@ -1,6 +1,6 @@
 """Executing a pretrained diffusion policy on toy/fork: open loop, temporal ensembling, SGAC and GPC (run by hand).
 
-The protocol (fixed before the run) is in ``recipes/README.md``, "On toy/fork, with GPC". Per seed: the
+The protocol (fixed before the run) is in ``docs/studies/execution.md``, "On toy/fork, with GPC". Per seed: the
 ``toy_fork`` recipe's diffusion policy (its defaults; cached under ``runs/deployment_fork/``), a world
 model (:class:`~postbc.modules.ChunkWorldModel`) on the demos plus exploration rollouts and one on the
 demos alone, then every method of :data:`METHODS` on the same 50 held-out "eval" episodes. ``smoothing`` is a

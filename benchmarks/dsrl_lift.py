@@ -1,6 +1,6 @@
 """Does finetuning (DSRL, Best-of-N, DPPO) lift a weak BC policy on Meta-World? (by hand; one run per call).
 
-The protocol (fixed before the reported seeds ran) is in ``recipes/README.md``, "DSRL finetuning
+The protocol (fixed before the reported seeds ran) is in ``docs/studies/dsrl_metaworld.md``, "DSRL finetuning
 that finetunes": the BC policies of the sample-efficiency study's cells (push-v3 5 demos with expert
 noise 0.3, pick-place-v3 5 demos with noise 0.1), rebuilt by the recipe's deterministic stages;
 sparse ``success - 1`` reward; 150-step episodes; 40 evaluation episodes per point with fixed seeds;

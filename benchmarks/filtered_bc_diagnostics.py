@@ -1,4 +1,4 @@
-"""Why filtered BC does not lift (probe K in ``recipes/README.md``): three diagnostics of one finished run (by hand).
+"""Why filtered BC does not lift (probe K, ``docs/studies/dsrl_lift.md``): diagnostics of one finished run (by hand).
 
 * ``pools``: the run's pretrained and final policies, sampled, for 100 episodes on the "finetune" pool (where its
   data came from) and 100 on the "eval" pool;

@@ -1,6 +1,6 @@
 """A deployment wrapper inside a finetuning loop: filtered BC on toy/fork, learning from GPC-RANK's successes (by hand).
 
-The protocol (fixed before the run) is in ``recipes/README.md``, "A deployment wrapper inside a finetuning
+The protocol (fixed before the run) is in ``docs/studies/execution.md``, "A deployment wrapper inside a finetuning
 loop". Per seed: the diffusion policy and the exploration world model of ``benchmarks/deployment_fork.py``
 (its caches under ``runs/deployment_fork/``); then, from two copies of that policy, success-filtered BC
 (:func:`postbc.train.finetune_filtered_bc`, 100 expert demos kept in every round) whose rounds roll out

@@ -1,7 +1,7 @@
 """Sample efficiency of finetuning after BC, sigma-BC and PostBC pretraining on Meta-World (run by hand).
 
-The design is pre-registered in ``recipes/README.md`` ("Sample-efficiency study"); this script only
-executes it. Five phases, all resumable (results are written after every unit of work):
+The design is pre-registered in ``docs/studies/sample_efficiency_v1.md`` and ``sample_efficiency_v2.md``; this script
+only executes it. Five phases, all resumable (results are written after every unit of work):
 
 * ``pilot``: for one task and every cell (``--demos``, default {3, 5, 10}) x (``--noises``, default
   {0, 0.1}), seed 0:
@@ -23,7 +23,7 @@ executes it. Five phases, all resumable (results are written after every unit of
   (strata = cells) and the PostBC / BC ratio of IQM AUC (paired bootstrap); the pilot, tuning and
   coverage tables; one learning-curve panel per finetuner.
 
-Run (2 CPU cores, one thread per process; ``recipes/README.md`` has the exact commands of each study)::
+Run (2 CPU cores, one thread per process; each study's page under ``docs/studies/`` has its exact commands)::
 
     .venv/bin/python -m benchmarks.sample_efficiency pilot --task push-v3
     .venv/bin/python -m benchmarks.sample_efficiency tune finetune.env_steps=4000 --task push-v3 --cells d5_n0.3
