@@ -64,7 +64,7 @@ def run(out: Path, *, steps: int = 50, batch_size: int = 64, members: int = 8, d
     pretrain_s = time.perf_counter() - t0
     if rank != 0:  # rank 0 alone writes the checkpoint (the raw weights) and the result
         return {}
-    raw = torch.load(out / f"world{world}_ckpt.pt", weights_only=False)["model"]
+    raw = torch.load(out / f"world{world}_ckpt.pt", weights_only=True)["model"]
     result = {"world": world, "cov": annotated["action_cov"], "ema": policy.state_dict(), "raw": raw,
               "loss": stats["loss_diffusion"], "ensemble_s": ensemble_s, "pretrain_s": pretrain_s,
               "steps": steps, "batch_size": batch_size, "members": members}  # fmt: skip
@@ -93,7 +93,7 @@ def main(argv=None) -> None:
     init_from_env(init_method=init)
     result = run(args.out, steps=args.steps)
     if args.compare is not None and dist.get_rank() == 0:
-        other = torch.load(args.compare, weights_only=False)
+        other = torch.load(args.compare, weights_only=True)
         report = {"worlds": [result["world"], other["world"]], "max_abs_diff": max_abs_diff(result, other),
                   "ensemble_s": [result["ensemble_s"], other["ensemble_s"]],
                   "pretrain_s": [result["pretrain_s"], other["pretrain_s"]]}  # fmt: skip

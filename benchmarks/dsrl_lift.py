@@ -39,6 +39,7 @@ import numpy as np
 import torch
 
 from benchmarks.sample_efficiency import config, study_policy
+from postbc.train.checkpoint import load_checkpoint
 from recipes import metaworld_recipe as recipe
 from recipes.common import atomic_write_json, markdown_table, plot_curve_panels
 
@@ -293,7 +294,7 @@ def run_state(path: Path) -> dict:
 
     Runs written before the shared finetuning driver kept it at the top level (Best-of-N's loss under "model").
     """
-    ckpt = torch.load(path, weights_only=False)
+    ckpt = load_checkpoint(path)
     if "finetuner" in ckpt:
         return ckpt["finetuner"]
     return {**ckpt, "loss": ckpt["loss"] if "loss" in ckpt else ckpt["model"]}

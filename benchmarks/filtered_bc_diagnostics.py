@@ -33,7 +33,7 @@ from postbc import keys
 from postbc.data import demo_buffer
 from postbc.evaluate import evaluate
 from postbc.losses import DiffusionLoss, FlowMatchingLoss
-from postbc.train import pretrain
+from postbc.train import load_checkpoint, pretrain
 from recipes import metaworld_recipe as recipe
 from recipes.common import atomic_write_json, stream_seed
 
@@ -102,7 +102,7 @@ def main(argv=None) -> None:
             "progress=false", *args.overrides]  # fmt: skip
     cfg = config(args.task, [f"demos.num={args.demos}", f"eval.split={args.split}", *base])
     demos, policy = study_policy(cfg, "bc", args.seed)
-    state = torch.load(out_dirs("filtered_bc")[1] / run / "checkpoint.pt", weights_only=False)["finetuner"]
+    state = load_checkpoint(out_dirs("filtered_bc")[1] / run / "checkpoint.pt")["finetuner"]
     for part in args.parts:
         t = time.perf_counter()
         if part == "pools":

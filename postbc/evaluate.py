@@ -9,6 +9,7 @@ policy is queried again.
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Callable
 from typing import Any
 
@@ -74,6 +75,44 @@ class ChunkActor(TensorDictModuleBase):
         return out.set(self.action_key, chunk[..., : self.action_steps, :].flatten(-2))  # (*B, h*A)
 
 
+class FiniteActions(TensorDictModuleBase):
+    """``policy``, checked: an action holding a NaN or an infinity raises, naming the key, step and episode.
+
+    Steps count the policy's calls within the episode (0-based): env steps for a one-step policy, chunks
+    for a chunk policy (:class:`ChunkActor`). :func:`evaluate` wraps its policy in this, so that a broken
+    policy fails loudly instead of scoring a "valid" 0% (the env would have been stepped with NaN).
+
+    Example:
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> nan = TensorDictModule(lambda obs: obs * float("nan"), in_keys=["observation"], out_keys=["action"])
+        >>> FiniteActions(nan)(TensorDict(observation=torch.ones(2)))
+        Traceback (most recent call last):
+        ...
+        ValueError: evaluate: the policy's 'action' holds non-finite values at step 0 of episode 0 (nan)
+    """
+
+    def __init__(self, policy, *, action_key=keys.ACTION) -> None:
+        super().__init__()
+        self.policy, self.action_key = policy, action_key
+        self.in_keys = list(getattr(policy, "in_keys", [keys.OBSERVATION]))
+        self.out_keys = list(getattr(policy, "out_keys", [action_key]))
+        self.episode, self.step = 0, 0
+
+    def start_episode(self, episode: int) -> None:
+        self.episode, self.step = int(episode), 0
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        out = self.policy(tensordict)
+        action = out.get(self.action_key)
+        if action.is_floating_point() and not torch.isfinite(action).all():
+            first = action[~torch.isfinite(action)].reshape(-1)[0].item()
+            raise ValueError(f"evaluate: the policy's {self.action_key!r} holds non-finite values at step {self.step} "
+                             f"of episode {self.episode} ({first})")  # fmt: skip
+        self.step += 1
+        return out
+
+
 def _policy_horizon(policy, env: EnvBase) -> int | None:
     """Chunk length of ``policy``'s action, or None for a one-step policy."""
     td = env.fake_tensordict()
@@ -115,6 +154,11 @@ def evaluate(
             per chunk when the policy outputs chunks); its values are returned, one per episode, under
             ``"episode_info"`` (what an analysis needs of each episode, without keeping the rollouts).
 
+    Raises:
+        ValueError: ``num_episodes`` is not an integer >= 1; the policy's action holds a NaN or an
+            infinity (named: the key, the step and the episode), before the env is stepped with it;
+            ``action_steps`` given for a one-step policy or longer than its chunk.
+
     Returns:
         dict with ``success_rate``, ``success_ci`` (low, high), ``num_episodes``, ``mean_return``,
         ``mean_length``, and per-episode ``successes``, ``returns``, ``lengths``, ``config_ids``
@@ -131,6 +175,9 @@ def evaluate(
         >>> len(evaluate(RandomPolicy(env.action_spec), env, 2, progress=False, episode_info=first)["episode_info"])
         2
     """
+    if isinstance(num_episodes, bool) or not isinstance(num_episodes, numbers.Integral) or num_episodes < 1:
+        raise ValueError(f"evaluate: num_episodes must be an integer >= 1, got {num_episodes!r}")
+    num_episodes = int(num_episodes)
     horizon = _policy_horizon(policy, env)
     if horizon is not None:
         steps = horizon if action_steps is None else action_steps
@@ -138,10 +185,12 @@ def evaluate(
         policy = ChunkActor(policy, steps)
     elif action_steps not in (None, 1):
         raise ValueError(f"action_steps={action_steps} given, but the policy outputs single actions")
+    policy = FiniteActions(policy)
     env.set_seed(seed)
     successes, returns, lengths, configs, infos = [], [], [], [], []
     with torch.no_grad():
-        for _ in tqdm(range(num_episodes), desc="evaluating", disable=not progress, leave=False):
+        for episode in tqdm(range(num_episodes), desc="evaluating", disable=not progress, leave=False):
+            policy.start_episode(episode)
             rollout = env.rollout(max_steps, policy, break_when_any_done=True)
             nxt = rollout.get(keys.NEXT)
             success_key = keys.SUCCESS

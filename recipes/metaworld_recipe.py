@@ -348,7 +348,7 @@ def ensemble_stage(cfg, seed: int, demos, normalizer, cache: StageCache):
         atomic_save(annotated.to_dict(), d / "annotated.pt")
 
     def load(d: Path):
-        return TensorDict.from_dict(torch.load(d / "annotated.pt", weights_only=False), batch_size=demos.batch_size)
+        return TensorDict.from_dict(torch.load(d / "annotated.pt", weights_only=True), batch_size=demos.batch_size)
 
     annotated, _ = cache.get("ensemble", ensemble_inputs(cfg, seed), build, save, load)
     return annotated
@@ -428,7 +428,7 @@ def pretrain_stage(cfg, method: str, seed: int, demos, normalizer, cache: StageC
         atomic_save(obj, d / "policy.pt")
         (d / "pretrain_ckpt.pt").unlink(missing_ok=True)  # the final weights are in policy.pt
 
-    obj, _ = cache.get("pretrain", inputs, build, save, lambda d: torch.load(d / "policy.pt", weights_only=False))
+    obj, _ = cache.get("pretrain", inputs, build, save, lambda d: torch.load(d / "policy.pt", weights_only=True))
     policy.load_state_dict(obj["policy"])
     policy.eval()
     return policy

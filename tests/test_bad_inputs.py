@@ -7,23 +7,28 @@ are generated from (``python -m tests.test_bad_inputs``).
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
 from torch import nn
 
 from postbc.data import Normalizer, demo_buffer, load_demos, save_demos
-from postbc.data.demos import DemoFileError, collect_demos
+from postbc.data.demos import DemoFileError, DestinationExistsError, collect_demos
+from postbc.data.formats import episodes_to_demos, write_lerobot, write_minari, write_robomimic
 from postbc.envs.experts import make_expert
+from postbc.evaluate import evaluate
 from postbc.posterior import PosteriorEnsemble
 from postbc.train import pretrain
-from postbc.train.checkpoint import load_checkpoint, save_checkpoint
+from postbc.train.checkpoint import UnsafeCheckpointError, load_checkpoint, save_checkpoint
+from tests.test_checkpoint_safety import planted_payload
 
 
 def demos(n: int = 12, *, nan_at: tuple[str, int] | None = None) -> TensorDict:
@@ -130,12 +135,80 @@ def foreign_finetuning_checkpoint(tmp: Path):
     return _run(Recording(), total_steps=12, checkpoint=path)
 
 
+def pickled_tensordict_checkpoint(tmp: Path) -> Path:
+    path = tmp / "old.pt"
+    torch.save({"pending": TensorDict(a=torch.ones(2), batch_size=[2])}, path)  # pickled, as before the fix
+    return path
+
+
+def file_hashes(folder: Path) -> dict[str, str]:
+    return {str(f.relative_to(folder)): hashlib.sha256(f.read_bytes()).hexdigest()
+            for f in sorted(folder.rglob("*")) if f.is_file()}  # fmt: skip
+
+
+def write_into_loaded_demos(tmp: Path) -> None:
+    path = saved(tmp)
+    before = file_hashes(path)
+    loaded = load_demos(path, retries=0)
+    loaded["action"].clamp_(0, 0.5)
+    assert float(loaded["action"].min()) >= 0.0  # the write is seen in memory
+    assert file_hashes(path) == before, "the demo files changed"
+    assert (load_demos(path, retries=0) == demos()).all()
+
+
+def format_demos() -> TensorDict:
+    steps = np.arange(4, dtype="float32")[:, None].repeat(2, 1)  # observations 0, 1, 2, 3
+    ep = {"observation": steps[:3], "next_observation": steps[1:], "action": np.zeros((3, 1), "float32")}
+    return episodes_to_demos([ep, ep])
+
+
+def user_file(tmp: Path, name: str = "notes.txt") -> Path:
+    tmp.mkdir(parents=True, exist_ok=True)
+    (tmp / name).write_text("my notes")
+    return tmp / name
+
+
+def foreign_hdf5(tmp: Path) -> Path:
+    import h5py
+
+    with h5py.File(tmp / "other.h5", "w") as f:
+        f.create_dataset("weights", data=[1.0, 2.0])
+    return tmp / "other.h5"
+
+
+def foreign_info_json(tmp: Path) -> Path:
+    mine = user_directory(tmp)
+    (mine / "meta").mkdir()
+    (mine / "meta" / "info.json").write_text(json.dumps({"tool": "not LeRobot"}))
+    return mine
+
+
+WRITERS = {  # each writer, aimed at ``destination`` (robomimic: a file; the others: a folder)
+    "save_demos": lambda d, **kw: save_demos(demos(), d, **kw),
+    "write_robomimic": lambda d, **kw: write_robomimic(format_demos(), d, **kw),
+    "write_lerobot": lambda d, **kw: write_lerobot(format_demos(), d, **kw),
+    "write_minari": lambda d, **kw: write_minari(format_demos(), d.name, root=d.parent, **kw),
+}
+
+
+def nan_at_step_2_of_episode_1():
+    from tensordict.nn import TensorDictModule
+
+    calls = []
+
+    def act(obs):  # call 1 is evaluate's shape probe, calls 2-5 episode 0 (4 steps), call 8 step 2 of episode 1
+        calls.append(1)
+        return obs[..., :1] * (float("nan") if len(calls) == 8 else 0.0)
+
+    return TensorDictModule(act, in_keys=["observation"], out_keys=["action"])
+
+
 @dataclass(frozen=True)
 class Case:
     id: str
     run: Callable[[Path], object]
-    error: type[BaseException]
-    names: str  # a regex the message must contain: the key, file, step or setting at fault
+    error: type[BaseException] | None  # None: the input is handled, and ``run`` checks that nothing is lost
+    names: str  # a regex the message must contain: the key, file, step or setting at fault (or what holds)
     before: str  # what happened before the fix (for the reliability notes)
 
 
@@ -186,6 +259,46 @@ CASES = [
          r"dsrl_old.pt: not a finetuning checkpoint", "new in the shared driver"),
     Case("make_expert: noise_std NaN", lambda t: make_expert("metaworld/push-v3", noise_std=float("nan"), seed=0),
          ValueError, r"noise_std must be a finite number >= 0, got nan", "added no noise"),
+    Case("load_checkpoint: a pickled os.system payload", lambda t: load_checkpoint(planted_payload(t)),
+         UnsafeCheckpointError, r"evil\.pt: not a readable checkpoint: it asks for the Python objects "
+         r"\['posix\.system'\].*nothing in it was run", "ran the payload, then loaded"),
+    Case("load_checkpoint: pickled TensorDicts (a file of an older postbc)",
+         lambda t: load_checkpoint(pickled_tensordict_checkpoint(t)), UnsafeCheckpointError,
+         r"old\.pt: .*'tensordict\._td\.TensorDict'", "unpickled whatever the file asked for"),
+    Case("save_checkpoint: a function in the state", lambda t: save_checkpoint({"finetuner": {"f": len}}, t / "c.pt"),
+         TypeError, r"state\['finetuner'\]\['f'\] is a builtins.builtin_function_or_method",
+         "pickled a reference to it"),
+    Case("load_demos: an in-place write on a loaded set", write_into_loaded_demos, None,
+         "the files keep their bytes (copy-on-write mapping); the set loads again as saved", "rewrote the files"),
+    Case("write_robomimic: overwrite a user's text file",
+         lambda t: write_robomimic(format_demos(), user_file(t), overwrite=True), DestinationExistsError,
+         r"notes\.txt is not a robomimic HDF5 file \(not an HDF5 file\); refusing", "deleted the file"),
+    Case("write_robomimic: overwrite an HDF5 file of another kind",
+         lambda t: write_robomimic(format_demos(), foreign_hdf5(t), overwrite=True), DestinationExistsError,
+         r"other\.h5 is not a robomimic HDF5 file \(an HDF5 file without a 'data' group\)", "deleted the file"),
+    Case("write_robomimic: a folder in the way", lambda t: write_robomimic(format_demos(), t, overwrite=True),
+         DestinationExistsError, r"is not a robomimic HDF5 file \(a folder\)", "raw IsADirectoryError"),
+    Case("save_demos: overwrite a user's file", lambda t: save_demos(demos(), user_file(t), overwrite=True),
+         DestinationExistsError, r"notes\.txt is not a postbc demo set", "refused (FileExistsError)"),
+    Case("write_lerobot: overwrite a user directory",
+         lambda t: write_lerobot(format_demos(), user_directory(t), overwrite=True), DestinationExistsError,
+         r"mine is not a LeRobot dataset \(no meta/info\.json\)", "refused (FileExistsError)"),
+    Case("write_lerobot: overwrite a folder with another tool's meta/info.json",
+         lambda t: write_lerobot(format_demos(), foreign_info_json(t), overwrite=True), DestinationExistsError,
+         r"mine is not a LeRobot dataset \(meta/info\.json records no codebase_version\)", "deleted the folder"),
+    Case("write_minari: overwrite a user directory",
+         lambda t: write_minari(format_demos(), "mine-v0", root=user_file(t / "mine-v0").parent.parent, overwrite=True),
+         DestinationExistsError, r"mine-v0 is not a Minari dataset \(no data/metadata\.json\)",
+         "refused (DemoFileError)"),
+    Case("evaluate: NaN actions", lambda t: evaluate(nan_policy(), counting_env(), 2, progress=False), ValueError,
+         r"evaluate: the policy's 'action' holds non-finite values at step 0 of episode 0", "a valid-looking 0%"),
+    Case("evaluate: an action turning NaN mid-run",
+         lambda t: evaluate(nan_at_step_2_of_episode_1(), counting_env(), 3, progress=False), ValueError,
+         r"'action' holds non-finite values at step 2 of episode 1", "a valid-looking result"),
+    Case("evaluate: num_episodes -2", lambda t: evaluate(nan_policy(), counting_env(), -2, progress=False),
+         ValueError, r"evaluate: num_episodes must be an integer >= 1, got -2", "success -0.0, CI (2.09, 0.0)"),
+    Case("evaluate: num_episodes 0", lambda t: evaluate(nan_policy(), counting_env(), 0, progress=False),
+         ValueError, r"evaluate: num_episodes must be an integer >= 1, got 0", "ZeroDivisionError"),
     *[Case(f"recipe config: {override}", lambda t, o=override: recipe_config(o), ValueError, names, before)
       for override, names, before in [
           ("eval.episodes=0", r"eval.episodes: need an integer >= 1, got 0", "ZeroDivisionError after pretraining"),
@@ -218,8 +331,44 @@ def recipe_config(override: str):
 
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
 def test_bad_input_is_named(case: Case, tmp_path: Path):
+    if case.error is None:
+        case.run(tmp_path)
+        return
     with pytest.raises(case.error, match=case.names):
         case.run(tmp_path)
+
+
+@pytest.mark.parametrize("writer", sorted(WRITERS))
+@pytest.mark.parametrize("kind", ["file", "folder"])
+def test_every_writer_leaves_what_is_not_its_own_format_as_it_was(writer: str, kind: str, tmp_path: Path):
+    destination = tmp_path / "root" / "mine-v0"  # a Minari id too
+    if kind == "file":
+        user_file(destination.parent, destination.name)
+    else:
+        user_file(destination)
+    before = file_hashes(tmp_path)
+    for overwrite in (False, True):
+        with pytest.raises(FileExistsError, match=str(destination)):
+            WRITERS[writer](destination, overwrite=overwrite)
+    assert file_hashes(tmp_path) == before
+    assert sorted(p.name for p in destination.parent.iterdir()) == [destination.name]
+
+
+@pytest.mark.parametrize("writer", sorted(WRITERS))
+def test_every_writer_replaces_its_own_format_only_when_asked(writer: str, tmp_path: Path):
+    destination = tmp_path / ("demos.hdf5" if writer == "write_robomimic" else "demos-v0")
+    WRITERS[writer](destination)
+    with pytest.raises(DestinationExistsError, match=r"already exists.*pass overwrite=True"):
+        WRITERS[writer](destination)
+    WRITERS[writer](destination, overwrite=True)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [destination.name]  # nothing left beside it
+
+
+@pytest.mark.parametrize("writer", sorted(set(WRITERS) - {"write_robomimic"}))
+def test_every_folder_writer_fills_an_empty_folder(writer: str, tmp_path: Path):
+    (tmp_path / "empty-v0").mkdir()
+    WRITERS[writer](tmp_path / "empty-v0")
+    assert any((tmp_path / "empty-v0").iterdir())
 
 
 def test_a_refused_overwrite_keeps_the_users_files(tmp_path: Path):
@@ -264,4 +413,5 @@ def test_a_diverging_pretraining_keeps_finite_weights(tmp_path: Path):
 if __name__ == "__main__":  # the case table of the reliability notes
     print("| case | before | after |\n|---|---|---|")
     for c in CASES:
-        print(f"| {c.id} | {c.before} | {c.error.__name__} naming `{c.names}` |")
+        after = c.names if c.error is None else f"{c.error.__name__} naming `{c.names}`"
+        print(f"| {c.id} | {c.before} | {after} |")

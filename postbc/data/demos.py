@@ -25,6 +25,7 @@ import shutil
 import tempfile
 import time
 import uuid
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -45,6 +46,57 @@ _DATA = "data"
 
 class DemoFileError(ValueError):
     """A demo directory is missing, truncated, corrupted, or not a postbc demo set."""
+
+
+class DestinationExistsError(DemoFileError, FileExistsError):
+    """A demo writer's destination exists and is kept: ``overwrite`` is False, or it is not the writer's own format."""
+
+
+def check_destination(
+    path: Path,
+    overwrite: bool,
+    not_own: Callable[[Path], str | None],
+    what: str,
+    *,
+    folder: bool = True,
+    label: str | None = None,
+) -> None:
+    """The rule every demo writer (:func:`save_demos`, :mod:`postbc.data.formats`) applies before writing ``path``.
+
+    Nothing at ``path`` (for a folder format, also an empty folder): write. Something of the writer's
+    own format (``not_own(path)`` is None): replace it with ``overwrite`` only. Anything else (a user's
+    file or folder, a symbolic link, another format): never replaced; ``not_own`` says why.
+
+    Args:
+        path: the destination.
+        overwrite: whether the writer may replace its own format.
+        not_own: why ``path`` is not the writer's own format, or None when it is.
+        what: the format, for the message (``"a postbc demo set"``).
+        folder: the format is a folder (an empty one counts as nothing there).
+        label: names the destination in the "already exists" message (default: ``path``).
+
+    Raises:
+        DestinationExistsError: naming ``path`` (both a :class:`DemoFileError` and a ``FileExistsError``).
+
+    Example:
+        >>> import tempfile
+        >>> mine = Path(tempfile.mkdtemp()) / "notes.txt"
+        >>> _ = mine.write_text("x")
+        >>> check_destination(mine, True, lambda p: "a file", "a demo set")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        postbc.data.demos.DestinationExistsError: .../notes.txt is not a demo set (a file); refusing to replace it
+    """
+    if not (path.exists() or path.is_symlink()):
+        return
+    if folder and path.is_dir() and not path.is_symlink() and not any(path.iterdir()):
+        return
+    if not overwrite:
+        exists = f"{path} already exists" if label is None else f"{label} already exists at {path}"
+        raise DestinationExistsError(f"{exists}; pass overwrite=True to replace it")
+    reason = "a symbolic link" if path.is_symlink() else not_own(path)
+    if reason is not None:
+        raise DestinationExistsError(f"{path} is not {what} ({reason}); refusing to replace it")
 
 
 def check_finite(data: TensorDictBase, where: str) -> None:
@@ -223,7 +275,7 @@ def save_demos(
         demos: a flat demo TensorDict with an ``"episode"`` column.
         path: destination directory.
         metadata: JSON-serialisable facts to keep (env name, expert, noise, seeds, ...).
-        overwrite: replace an existing demo set at ``path``.
+        overwrite: replace an existing demo set at ``path`` (never anything else: :func:`check_destination`).
 
     Example:
         >>> import tempfile
@@ -241,10 +293,7 @@ def save_demos(
     if demos.shape[0] == 0:
         raise ValueError(f"save_demos: the demos to write to {path} have no rows")
     check_finite(demos, f"save_demos({path})")
-    if path.exists() or path.is_symlink():
-        if not overwrite:
-            raise FileExistsError(f"{path} already exists; pass overwrite=True to replace it")
-        _check_replaceable(path)
+    check_destination(path, overwrite, _not_a_demo_set, "a postbc demo set")
     path.parent.mkdir(parents=True, exist_ok=True)
     header = {
         "format": FORMAT,
@@ -269,18 +318,18 @@ def save_demos(
     return path
 
 
-def _check_replaceable(path: Path, attempts: int = 10) -> None:
-    """Refuse to replace anything but a postbc demo set (a concurrent writer may be mid-swap: retry)."""
+def _not_a_demo_set(path: Path, attempts: int = 10) -> str | None:
+    """Why ``path`` is not a postbc demo set, or None (a concurrent writer may be mid-swap: retry)."""
     for _ in range(attempts):
         try:
             read_header(path)
-            return
+            return None
         except DemoFileError as err:
             if not path.exists():
-                return  # moved aside by a concurrent writer: nothing of the user's is at path
+                return None  # moved aside by a concurrent writer: nothing of the user's is at path
             last = err
             time.sleep(0.01)
-    raise FileExistsError(f"{path} is not a postbc demo set ({last}); refusing to replace it")
+    return str(last)
 
 
 def _checksum(file: Path) -> str:
@@ -349,13 +398,27 @@ def read_header(path: str | os.PathLike) -> dict[str, Any]:
 
 
 def load_demos(path: str | os.PathLike, *, retries: int = 3) -> TensorDict:
-    """Load a demo directory written by :func:`save_demos`, memory-mapped (nothing is copied).
+    """Load a demo directory written by :func:`save_demos`, memory-mapped copy-on-write: the files never change.
 
     Every data file is checked against the header first: a missing file, a file whose size does not
     match its declared shape and dtype (truncated), a checksum mismatch (corrupted; sets written
-    before checksums existed skip this check), a schema change or a non-finite value raises
-    :class:`DemoFileError` naming the file. ``retries`` re-reads (20 ms apart) ride out a concurrent
-    :func:`save_demos` replacing the set.
+    before checksums existed skip this check) or a non-finite value raises :class:`DemoFileError`
+    naming the file. ``retries`` re-reads (20 ms apart) ride out a concurrent :func:`save_demos`
+    replacing the set.
+
+    Each entry is a private (copy-on-write) mapping of its file, built from the header's shapes and
+    dtypes alone (no pickle, nothing else of the folder is read): reading copies nothing, and an
+    in-place write such as ``demos["action"].clamp_(-0.5, 0.5)`` changes this process's pages only,
+    never the file, so the set loads again as it was saved. (Not a read-only mapping, whose writes
+    would crash the process instead of raising.) Nested entries (``("next", ...)``) come back under
+    the set's batch size ``[N]``.
+
+    Example:
+        >>> import tempfile
+        >>> demos = TensorDict(action=torch.ones(4, 2), episode=torch.tensor([0, 0, 1, 1]), batch_size=[4])
+        >>> path = save_demos(demos, f"{tempfile.mkdtemp()}/demos")
+        >>> load_demos(path)["action"].clamp_(0, 0.5).max().item(), load_demos(path)["action"].max().item()
+        (0.5, 1.0)
     """
     for _ in range(retries):
         try:
@@ -377,6 +440,23 @@ def _check_data_file(file: Path, name: str, info: dict, checksum: str | None) ->
         raise DemoFileError(f"{file}: checksum mismatch for key {name!r} (the file was modified or corrupted)")
 
 
+def _map_copy_on_write(data_dir: Path, schema: dict[str, dict]) -> TensorDict:
+    """The entries of ``schema`` as private (copy-on-write) mappings of their ``.memmap`` files, in one ``[N]``."""
+    shapes = {tuple(info["shape"][:1]) for info in schema.values()}
+    if len(shapes) != 1 or not next(iter(shapes)):
+        raise DemoFileError(f"{data_dir}: the header's keys do not share one leading (row) dimension: {sorted(shapes)}")
+    demos = TensorDict({}, batch_size=list(shapes.pop()))
+    for name, info in schema.items():
+        file = data_dir / f"{name}.memmap"
+        numel = int(np.prod(info["shape"]))
+        try:
+            flat = torch.from_file(str(file), shared=False, size=numel, dtype=getattr(torch, info["dtype"]))
+        except (OSError, RuntimeError) as err:  # moved away by a concurrent writer, or unreadable
+            raise DemoFileError(f"{file}: could not map the data of key {name!r} ({err})") from err
+        demos.set(tuple(name.split("/")), flat.view(info["shape"]))
+    return demos
+
+
 def _load_once(path: Path) -> TensorDict:
     header = read_header(path)
     data_dir = path / _DATA
@@ -386,16 +466,7 @@ def _load_once(path: Path) -> TensorDict:
             _check_data_file(file, name, info, header.get("checksums", {}).get(name))
         except FileNotFoundError as err:  # also when a concurrent writer moves the set away mid-check
             raise DemoFileError(f"{file}: missing data file for key {name!r}") from err
-    try:
-        demos = TensorDict.load_memmap(data_dir)
-    except Exception as err:  # tensordict raises several types on a damaged layout
-        raise DemoFileError(f"{data_dir}: could not load the memory-mapped demos ({err})") from err
-    schema = _schema(demos)
-    if schema != header["keys"]:
-        differ = sorted(
-            k for k in set(schema) | set(header["keys"]) if schema.get(k) != header["keys"].get(k)
-        )
-        raise DemoFileError(f"{data_dir}: keys/shapes differ from {path / _HEADER} for {differ}")
+    demos = _map_copy_on_write(data_dir, header["keys"])
     try:
         check_finite(demos, str(data_dir))
     except ValueError as err:

@@ -78,7 +78,7 @@ from typing import Any
 import numpy as np
 from tensordict import TensorDict, TensorDictBase
 
-from postbc.data.demos import DemoFileError
+from postbc.data.demos import DemoFileError, check_destination
 from postbc.data.formats._episodes import demos_to_episodes, episodes_to_demos
 from postbc.files import remove_stale_temporaries, replace_folder, temp_prefix
 
@@ -252,8 +252,8 @@ def write_lerobot(
         ValueError: an unknown ``codebase_version``, a non-positive ``fps``, a bad
             ``observation_key_name``, or demos that are not flat, lack a key or have an observation or
             action that is not ``[N, width]``.
-        FileExistsError: ``root`` exists (and is not empty) without ``overwrite``, or is not a LeRobot
-            dataset (no ``meta/info.json``).
+        DestinationExistsError: (a ``FileExistsError``) ``root`` exists (and is not an empty folder) without
+            ``overwrite``, or is not a LeRobot dataset (no ``meta/info.json`` with a ``codebase_version``).
 
     Example:
         >>> import tempfile
@@ -702,11 +702,16 @@ def _write_jsonl(path: Path, rows: Sequence[Any]) -> None:
 
 
 def _check_destination(root: Path, overwrite: bool) -> None:
-    if not (root.exists() or root.is_symlink()):
-        return
-    if root.is_dir() and not root.is_symlink() and not any(root.iterdir()):
-        return
-    if not overwrite:
-        raise FileExistsError(f"{root} already exists; pass overwrite=True to replace it")
-    if root.is_symlink() or not (root / INFO_PATH).is_file():
-        raise FileExistsError(f"{root} is not a LeRobot dataset (no {INFO_PATH}); refusing to replace it")
+    check_destination(root, overwrite, _not_a_lerobot_dataset, "a LeRobot dataset")
+
+
+def _not_a_lerobot_dataset(root: Path) -> str | None:
+    """Why ``root`` is not a LeRobot dataset (a folder whose ``meta/info.json`` records a ``codebase_version``)."""
+    info = root / INFO_PATH
+    if not info.is_file():
+        return f"no {INFO_PATH}"
+    try:
+        version = json.loads(info.read_text()).get("codebase_version")
+    except (json.JSONDecodeError, UnicodeDecodeError, AttributeError) as err:
+        return f"{INFO_PATH} is not a JSON object ({type(err).__name__})"
+    return None if isinstance(version, str) else f"{INFO_PATH} records no codebase_version"

@@ -50,7 +50,7 @@ from typing import Any
 import numpy as np
 from tensordict import TensorDict, TensorDictBase
 
-from postbc.data.demos import DemoFileError, check_finite
+from postbc.data.demos import DemoFileError, check_destination, check_finite
 from postbc.data.formats._episodes import demos_to_episodes, episodes_to_demos
 from postbc.files import remove_stale_temporaries, replace_folder, temp_prefix
 
@@ -417,7 +417,8 @@ def write_minari(
         The dataset's folder, ``<root>/<dataset_id>``.
 
     Raises:
-        DemoFileError: the dataset exists and ``overwrite`` is False, or what is there is not a Minari dataset.
+        DestinationExistsError: (a :class:`DemoFileError`) the dataset exists (and is not an empty folder) and
+            ``overwrite`` is False, or what is there is not a Minari dataset.
         ValueError: a malformed id, an unknown metadata key, demos that are not a flat demo set (or hold NaN/inf),
             next observations that are not the following observations, a space of the wrong width or dtype.
 
@@ -434,7 +435,7 @@ def write_minari(
         >>> write_minari(episodes_to_demos([ep]), "pendulum/zeros-v0", root=root)  # doctest: +ELLIPSIS
         Traceback (most recent call last):
         ...
-        postbc.data.demos.DemoFileError: Minari dataset 'pendulum/zeros-v0' already exists at ...
+        postbc.data.demos.DestinationExistsError: Minari dataset 'pendulum/zeros-v0' already exists at ...
     """
     import gymnasium as gym
     import minari
@@ -459,13 +460,8 @@ def write_minari(
 
     root_path = Path(root) if root is not None else _default_root()
     final = root_path / dataset_id
-    if final.exists() or final.is_symlink():
-        if not overwrite:
-            raise DemoFileError(
-                f"Minari dataset {dataset_id!r} already exists at {final}; pass overwrite=True to replace it"
-            )
-        if not _is_minari_dataset(final):
-            raise DemoFileError(f"{final} is not a Minari dataset (no data/metadata.json); refusing to replace it")
+    check_destination(final, overwrite, lambda p: None if _is_minari_dataset(p) else "no data/metadata.json",
+                      "a Minari dataset", label=f"Minari dataset {dataset_id!r}")  # fmt: skip
 
     env = made = None
     if env_spec_or_id is not None:

@@ -47,7 +47,7 @@ from typing import Any
 import numpy as np
 from tensordict import TensorDict, TensorDictBase
 
-from postbc.data.demos import DemoFileError, check_finite
+from postbc.data.demos import DemoFileError, check_destination, check_finite
 from postbc.data.formats._episodes import demos_to_episodes, episodes_to_demos
 from postbc.files import atomic_write
 
@@ -69,6 +69,20 @@ def _open(path: Path):
         return _h5py().File(path, "r")
     except OSError as err:  # truncated, not HDF5, locked
         raise DemoFileError(f"{path}: not a readable HDF5 file ({err})") from err
+
+
+def _not_robomimic(path: Path) -> str | None:
+    """Why ``path`` is not a robomimic file (an HDF5 file with a top-level ``data`` group), or None."""
+    if not path.is_file():
+        return "a folder" if path.is_dir() else "not a regular file"
+    h5py = _h5py()
+    if not h5py.is_hdf5(path):
+        return "not an HDF5 file"
+    try:
+        with h5py.File(path, "r") as f:
+            return None if isinstance(f.get("data"), h5py.Group) else "an HDF5 file without a 'data' group"
+    except OSError as err:
+        return f"an unreadable HDF5 file ({err})"
 
 
 def _demo_names(path: Path, f, filter_key: str | None) -> list[str]:
@@ -249,18 +263,23 @@ def write_robomimic(
         env_args: stored as ``data`` attrs ``env_args`` (JSON), e.g. ``{"env_name": "Lift", "type": 1,
             "env_kwargs": {...}}``; default ``{}``.
         filter_keys: ``{name: [episode indices]}`` written as ``mask/<name>`` (demo names), e.g. a train split.
-        overwrite: replace an existing file.
+        overwrite: replace an existing robomimic file (an HDF5 file with a ``data`` group), never anything else.
 
     Returns:
         ``path``.
+
+    Raises:
+        DestinationExistsError: (a ``FileExistsError``) ``path`` exists without ``overwrite``, or is not a
+            robomimic file (a user's file, another HDF5 file, a folder, a symbolic link); it is left as it was.
+        ValueError: NaN/inf in the demos, ``observation_keys`` widths that do not sum to the observation's,
+            a filter key naming an episode the demos lack.
 
     Arrays keep their dtypes (float32 here, where robomimic's own files hold float64), so
     :func:`read_robomimic` returns the same demos bit for bit. Beside robomimic's datasets each demo
     gets ``truncated`` and, with ``("next", "success")``, ``success`` (robomimic ignores both).
     """
     path = Path(path)
-    if path.exists() and not overwrite:
-        raise FileExistsError(f"{path} already exists; pass overwrite=True to replace it")
+    check_destination(path, overwrite, _not_robomimic, "a robomimic HDF5 file", folder=False)
     check_finite(demos, f"write_robomimic({path})")
     episodes = demos_to_episodes(demos)
     width = episodes[0]["observation"].shape[-1]
