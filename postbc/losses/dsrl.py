@@ -45,6 +45,7 @@ import math
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import NormalParamExtractor, TensorDictModule
 from tensordict.utils import NestedKey
@@ -56,6 +57,7 @@ from torchrl.objectives import LossModule, SACLoss, ValueEstimators
 from torchrl.objectives.utils import _vmap_func, distance_loss
 
 from postbc import keys
+from postbc.modules.backbones import Linear, Mish, Tanh, linear
 from postbc.transforms.execute_chunk import ExecuteChunk
 from postbc.transforms.noise_to_action import NoiseToAction, check_noise_policy, decode_executed
 
@@ -67,19 +69,32 @@ class MLP(nn.Module):
     """``num_layers`` x (Linear -> LayerNorm -> Tanh) then a Linear head (DSRL's critic architecture).
 
     Several inputs are concatenated on the last dim first (so a ``ValueOperator`` can pass ``(s, a)``).
+    The Tanh is :class:`~postbc.modules.backbones.Tanh` (``torch.tanh`` within 2.5e-7, ~4x faster on a
+    CPU) and the Linear :class:`~postbc.modules.backbones.Linear` (its matmul in oneDNN, ~2x MKL's rate
+    here); ``activation=nn.Tanh, linear=nn.Linear`` gives PyTorch's own modules (the same parameters).
 
     >>> MLP(3, 1, hidden=8, num_layers=2)(torch.zeros(5, 1), torch.zeros(5, 2)).shape
     torch.Size([5, 1])
     """
 
-    def __init__(self, in_dim: int, out_dim: int, *, hidden: int = 256, num_layers: int = 3, layer_norm: bool = True):
+    def __init__(
+        self,
+        in_dim: int,
+        out_dim: int,
+        *,
+        hidden: int = 256,
+        num_layers: int = 3,
+        layer_norm: bool = True,
+        activation: type[nn.Module] = Tanh,
+        linear: type[nn.Linear] = Linear,
+    ):
         super().__init__()
         layers: list[nn.Module] = []
         dim = in_dim
         for _ in range(num_layers):
-            layers += [nn.Linear(dim, hidden), nn.LayerNorm(hidden) if layer_norm else nn.Identity(), nn.Tanh()]
+            layers += [linear(dim, hidden), nn.LayerNorm(hidden) if layer_norm else nn.Identity(), activation()]
             dim = hidden
-        layers.append(nn.Linear(dim, out_dim))
+        layers.append(linear(dim, out_dim))
         self.net = nn.Sequential(*layers)
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
@@ -322,6 +337,8 @@ def make_dsrl_na(
     distill: str = "min",
     bootstrap_truncated: bool = True,
     observation_key: NestedKey = keys.OBSERVATION,
+    fused: bool = True,
+    distill_cache: bool = False,
 ) -> tuple[ProbabilisticActor, ValueOperator, ValueOperator, DSRLNALoss]:
     """DSRL-NA on a :class:`NoiseToAction` env. Returns ``(actor, action_qvalue, noise_qvalue, loss)``.
 
@@ -329,7 +346,8 @@ def make_dsrl_na(
     ``[observation, action]`` (``[H * A]``); both are LayerNorm + Tanh MLPs. The temperature defaults
     are :func:`make_dsrl_sac`'s (``target_entropy=None`` is DSRL's 0 on the unit box, ``H A log b`` here), and
     so is ``bootstrap_truncated``. The networks read ``observation_key``; the frozen policy always decodes
-    from ``"observation"`` (the loss's ``policy_observation`` key).
+    from ``"observation"`` (the loss's ``policy_observation`` key). ``fused`` and ``distill_cache``: see
+    :class:`DSRLNALoss` (``distill_cache`` changes the distillation's estimator; off by default).
 
     Example:
         >>> from torchrl.envs import TransformedEnv
@@ -369,6 +387,8 @@ def make_dsrl_na(
         alpha_init=alpha_init,
         target_entropy=target_entropy,
         distill=distill,
+        fused=fused,
+        distill_cache=distill_cache,
     )
     if n2a.executed_key != keys.EXECUTED_CHUNK:
         loss.set_keys(executed_chunk=n2a.executed_key)
@@ -377,6 +397,81 @@ def make_dsrl_na(
     if not bootstrap_truncated:
         loss.set_keys(terminated=keys.DONE)
     return actor, qa, qw, loss
+
+
+# ------------------------------------------------------------------------------------ fused evaluation
+_ELEMENTWISE = (nn.Tanh, Tanh, nn.Mish, Mish, nn.ReLU, nn.SiLU, nn.ELU, nn.GELU, nn.Identity)
+
+
+def _mlp_plan(root: nn.Module, mlp: nn.Module, params: TensorDictBase) -> list | None:
+    """How :func:`_mlp_apply` evaluates the :class:`MLP` ``mlp`` of the network ``root`` on ``params``, or None.
+
+    One ``(kind, layer, weight key, bias key)`` per layer of ``mlp.net`` (``kind``: "linear", "norm" or
+    "act"), the keys those of ``root``'s parameters in ``params`` (``TensorDict.from_module(root)``'s layout,
+    what ``convert_to_functional`` stores). None if ``mlp`` is not an :class:`MLP` of Linear, affine
+    LayerNorm and elementwise layers, or its parameters are not where its name says.
+    """
+    if not isinstance(mlp, MLP):
+        return None
+    prefix = next((tuple(n.split(".")) for n, m in root.named_modules() if m is mlp and n), None)
+    if prefix is None:
+        return None
+    present = set(params.keys(include_nested=True, leaves_only=True))
+    plan = []
+    for i, layer in enumerate(mlp.net):
+        if isinstance(layer, _ELEMENTWISE):
+            plan.append(("act", layer, None, None))
+            continue
+        if isinstance(layer, nn.Linear) and layer.bias is not None:
+            kind = "linear"
+        elif isinstance(layer, nn.LayerNorm) and layer.elementwise_affine and layer.bias is not None:
+            kind = "norm"
+        else:
+            return None
+        wkey, bkey = (*prefix, "net", str(i), "weight"), (*prefix, "net", str(i), "bias")
+        if wkey not in present or bkey not in present:
+            return None
+        plan.append((kind, layer, wkey, bkey))
+    return plan
+
+
+def _mlp_apply(plan: list, params: TensorDictBase, x: torch.Tensor, *, stacked: bool,
+               detach: bool = False) -> torch.Tensor:  # fmt: skip
+    """An :class:`MLP` evaluated on ``params`` as plain tensor code: ``x [*B, D] -> [*B, out]``.
+
+    The layers' own functions (:func:`~postbc.modules.backbones.linear` for a
+    :class:`~postbc.modules.backbones.Linear`, ``F.linear`` for an ``nn.Linear``, ``F.layer_norm``), on
+    parameters read from ``params``. ``stacked``: ``params`` hold ``K`` copies along a leading dim
+    (``convert_to_functional(expand_dim=K)``), each evaluated on the shared ``x``; the output is
+    ``[K, *B, out]``, what ``vmap`` over the copies computes. ``detach``: the parameters enter detached.
+    """
+    heads = [[] for _ in range(params.batch_size[0] if stacked else 1)]
+    for kind, _, wkey, bkey in plan:
+        if kind == "act":
+            for head in heads:
+                head.append(None)
+            continue
+        w, b = params.get(wkey), params.get(bkey)
+        if detach:
+            w, b = w.detach(), b.detach()
+        for head, pair in zip(heads, zip(w.unbind(0), b.unbind(0)) if stacked else [(w, b)]):
+            head.append(pair)
+    if not stacked:
+        return _mlp_layers(plan, heads[0], x)
+    return torch.stack([_mlp_layers(plan, head, x) for head in heads], 0)  # (K, *B, out)
+
+
+def _mlp_layers(plan: list, weights: list, x: torch.Tensor) -> torch.Tensor:
+    """Run the layers of ``plan`` with one ``(weight, bias)`` per parametrized layer (None for activations)."""
+    h = x
+    for (kind, layer, _, _), wb in zip(plan, weights):
+        if kind == "act":
+            h = layer(h)
+        elif kind == "linear":
+            h = linear(h, *wb) if isinstance(layer, Linear) else F.linear(h, *wb)
+        else:
+            h = F.layer_norm(h, layer.normalized_shape, wb[0], wb[1], layer.eps)
+    return h
 
 
 # ------------------------------------------------------------------------------------ DSRL-NA
@@ -400,6 +495,17 @@ class DSRLNALoss(LossModule):
         alpha_init, fixed_alpha, target_entropy: SAC temperature (target entropy 0, as in DSRL-NA).
         distill: ``"min"`` or ``"mean"`` over the ensemble for the ``Q^W`` target.
         loss_function: ``"l2"`` (default), ``"smooth_l1"`` or ``"l1"``.
+        fused: evaluate the actor and the critics as plain tensor code on their parameters when they are
+            this module's :class:`MLP` s (each ``Q^A`` head on its slice of the stacked parameters, no
+            ``vmap``, no TensorDict per call); the same values and gradients up to float rounding (the
+            actor's bit for bit). Other architectures, or ``fused=False``, go through their modules.
+        distill_cache: take the distillation pairs from the batch instead of drawing them: each row carries
+            its own noise ``("distill_noise")`` and its decoded chunk ``("distill_chunk")``, written once by
+            :meth:`distill_pairs` when the row enters the replay buffer (the frozen policy decodes a stored
+            noise to the same chunk at every update). It halves the decoding of an update but changes the
+            estimator: ``Q^W`` then sees one fixed noise per stored state instead of a fresh one per update
+            (the same objective in expectation over the draws, far fewer distinct ``(s, w)`` pairs). Off by
+            default; :class:`~postbc.train.finetune_dsrl.DSRLFinetuner` writes the pairs when it is on.
 
     Keys (``set_keys``): ``observation``, ``action`` (the noise), ``executed_chunk`` (read at
     ``("next", key)``, also ``Q^A``'s input key), ``executed_steps``, ``reward``, ``terminated`` (read
@@ -446,6 +552,8 @@ class DSRLNALoss(LossModule):
             reward, terminated: read at ``("next", key)``.
             state_action_value: the critics' output key.
             priority: where the ``Q^A`` TD error is written.
+            distill_noise, distill_chunk: a row's cached distillation noise ``[H * A]`` and its decoded
+                executed chunk ``[h * A]`` (``distill_cache=True``; written by :meth:`distill_pairs`).
         """
 
         observation: NestedKey = keys.OBSERVATION
@@ -457,6 +565,8 @@ class DSRLNALoss(LossModule):
         terminated: NestedKey = keys.TERMINATED
         state_action_value: NestedKey = "state_action_value"
         priority: NestedKey = "td_error"
+        distill_noise: NestedKey = "distill_noise"
+        distill_chunk: NestedKey = "distill_chunk"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -498,6 +608,8 @@ class DSRLNALoss(LossModule):
         target_entropy: float = 0.0,
         distill: str = "min",
         loss_function: str = "l2",
+        fused: bool = True,
+        distill_cache: bool = False,
     ) -> None:
         check_noise_policy(policy)
         if distill not in AGGREGATES:
@@ -530,9 +642,58 @@ class DSRLNALoss(LossModule):
             self.register_parameter("log_alpha", nn.Parameter(log_alpha))
         self.register_buffer("target_entropy", torch.tensor(float(target_entropy)))
         self._vmap_qa = _vmap_func(self.action_qvalue_network, (None, 0), randomness=self.vmap_randomness)
+        self.fused, self.distill_cache = bool(fused), bool(distill_cache)
+        self._plans = None
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         self._in_keys = None
+        self._plans = None  # the fused path checks the networks' keys against the loss's
+
+    def _fused_plans(self) -> dict:
+        """The fused evaluation of each network (``"qa"``, ``"qw"``, ``"actor"``), None where it falls back.
+
+        A network is fused when it is an :class:`MLP` reading exactly the loss's keys, in the order its
+        forward concatenates them; the actor when it is ``MLP -> NormalParamExtractor`` feeding the
+        distribution of a ProbabilisticActor (``loc``, ``scale``), as :func:`make_noise_actor` builds it.
+        """
+        if self._plans is not None:
+            return self._plans
+        k = self.tensor_keys
+        plans: dict = {"qa": None, "qw": None, "actor": None}
+        if self.fused:
+            for name, net, params, in_keys in (
+                ("qa", self.action_qvalue_network, self.action_qvalue_network_params,
+                 [k.observation, k.executed_chunk]),
+                ("qw", self.noise_qvalue_network, self.noise_qvalue_network_params, [k.observation, k.action]),
+            ):  # fmt: skip
+                if list(net.in_keys) == in_keys and list(net.out_keys) == [k.state_action_value]:
+                    plans[name] = _mlp_plan(net, getattr(net, "module", None), params)
+            plans["actor"] = self._actor_plan()
+        self._plans = plans
+        return plans
+
+    def _actor_plan(self):
+        """``(MLP plan, NormalParamExtractor, probabilistic module)`` of a fusable actor, else None."""
+        actor, k = self.actor_network, self.tensor_keys
+        parts = list(getattr(actor, "module", []))
+        if len(parts) != 2 or not isinstance(parts[0], TensorDictModule):
+            return None
+        params_module, prob = parts
+        body = params_module.module
+        if not (isinstance(body, nn.Sequential) and len(body) == 2 and isinstance(body[1], NormalParamExtractor)):
+            return None
+        dist_kwargs = getattr(prob, "distribution_kwargs", None)
+        if (
+            list(params_module.in_keys) != [k.observation]
+            or list(params_module.out_keys) != ["loc", "scale"]
+            or list(getattr(prob, "in_keys", [])) != ["loc", "scale"]
+            or list(getattr(prob, "dist_keys", [])) != ["loc", "scale"]
+            or not isinstance(dist_kwargs, dict)
+            or getattr(prob, "safe", False)
+        ):
+            return None
+        plan = _mlp_plan(actor, body[0], self.actor_network_params)
+        return None if plan is None else (plan, body[1], prob)
 
     def make_value_estimator(self, value_type=None, **hyperparams):
         raise NotImplementedError("DSRLNALoss computes its own TD target (gamma ** executed_steps); set gamma=")
@@ -567,18 +728,35 @@ class DSRLNALoss(LossModule):
 
     def _q_action(self, observation: torch.Tensor, chunk: torch.Tensor, params) -> torch.Tensor:
         """``Q^A_j(s, a)`` for every ensemble member: ``[K, *B]``."""
+        plan = self._fused_plans()["qa"]
+        if plan is not None:
+            x = torch.cat([observation, chunk], -1)  # (*B, D + h*A)
+            return _mlp_apply(plan, params, x, stacked=True).squeeze(-1)  # (K, *B)
         k = self.tensor_keys
         td = TensorDict({k.observation: observation, k.executed_chunk: chunk}, batch_size=observation.shape[:-1])
         return self._vmap_qa(td, params).get(k.state_action_value).squeeze(-1)  # (K, *B)
 
-    def _q_noise(self, observation: torch.Tensor, noise: torch.Tensor, params) -> torch.Tensor:
-        """``Q^W(s, w)``: ``[*B]``."""
+    def _q_noise(self, observation: torch.Tensor, noise: torch.Tensor, *, detach: bool = False) -> torch.Tensor:
+        """``Q^W(s, w)``: ``[*B]``; ``detach``: its parameters get no gradient (the actor's loss)."""
+        plan = self._fused_plans()["qw"]
+        params = self.noise_qvalue_network_params
+        if plan is not None:
+            x = torch.cat([observation, noise], -1)  # (*B, D + H*A)
+            return _mlp_apply(plan, params, x, stacked=False, detach=detach).squeeze(-1)  # (*B,)
         k = self.tensor_keys
         td = TensorDict({k.observation: observation, k.action: noise}, batch_size=observation.shape[:-1])
-        with params.to_module(self.noise_qvalue_network):
+        with (params.detach() if detach else params).to_module(self.noise_qvalue_network):
             return self.noise_qvalue_network(td).get(k.state_action_value).squeeze(-1)  # (*B,)
 
     def _actor_sample(self, observation: torch.Tensor, *, reparameterize: bool):
+        """``w ~ pi_W(.|s)`` and its log-probability: ``[*B, H*A]``, ``[*B]`` (no grad unless ``reparameterize``)."""
+        fused = self._fused_plans()["actor"]
+        if fused is not None:
+            plan, extractor, prob = fused
+            with torch.set_grad_enabled(reparameterize and torch.is_grad_enabled()):
+                loc, scale = extractor(_mlp_apply(plan, self.actor_network_params, observation, stacked=False))
+                dist = prob.distribution_class(loc=loc, scale=scale, **prob.distribution_kwargs)
+                return rsample_and_log_prob(dist)  # (*B, H*A), (*B,)
         k = self.tensor_keys
         td = TensorDict({k.observation: observation}, batch_size=observation.shape[:-1])
         with set_exploration_type(ExplorationType.RANDOM), self.actor_network_params.to_module(self.actor_network):
@@ -587,6 +765,25 @@ class DSRLNALoss(LossModule):
                 with torch.no_grad():
                     return rsample_and_log_prob(dist)
             return rsample_and_log_prob(dist)  # (*B, H*A), (*B,)
+
+    @torch.no_grad()
+    def distill_pairs(self, tensordict: TensorDictBase, *, generator: torch.Generator | None = None) -> TensorDictBase:
+        """Write a row's distillation pair: ``w ~ N(0, I)`` clipped to the box, and ``pi_dp(s, w)_{0:h}``.
+
+        Sets ``distill_noise`` ``[*B, H*A]`` and ``distill_chunk`` ``[*B, h*A]`` (decoded from the
+        ``policy_observation``) in ``tensordict`` and returns it; ``generator`` draws the noise (default:
+        the global RNG). What ``distill_cache=True`` reads instead of drawing and decoding per update.
+        """
+        k = self.tensor_keys
+        policy_obs = self._get(tensordict, k.policy_observation)
+        batch, noise_dim = policy_obs.shape[:-1], self.policy.horizon * self.policy.action_dim
+        w = torch.randn(*batch, noise_dim, generator=generator, dtype=policy_obs.dtype, device=policy_obs.device)
+        w = w.clamp(-self.noise_bound, self.noise_bound)  # (*B, H*A)
+        rows = policy_obs.reshape(-1, policy_obs.shape[-1])  # (N, D_policy)
+        chunk = decode_executed(self.policy, rows, w.reshape(rows.shape[0], noise_dim), self.action_steps)  # (N, h*A)
+        tensordict.set(k.distill_noise, w)
+        tensordict.set(k.distill_chunk, chunk.reshape(*batch, chunk.shape[-1]))  # (*B, h*A)
+        return tensordict
 
     def td_target(self, tensordict: TensorDictBase, next_chunk: torch.Tensor | None = None) -> torch.Tensor:
         """``y = R + gamma^{h'} (1 - term) min_j target-Q^A_j(s', a')`` ``[*B]`` (no grad).
@@ -653,16 +850,21 @@ class DSRLNALoss(LossModule):
         chunk = self._get(tensordict, (nxt, k.executed_chunk))
         next_obs = self._get(tensordict, (nxt, k.observation))
 
-        # one batched decode (2B rows) for the TD target's next chunk and the distillation chunk
+        # one batched decode (2B rows) for the TD target's next chunk and the distillation chunk; B rows
+        # when the distillation pairs come with the batch (distill_cache)
         with torch.no_grad():
             next_noise, _ = self._actor_sample(next_obs, reparameterize=False)  # (*B, H*A)
-            w = torch.randn_like(noise).clamp(-self.noise_bound, self.noise_bound)  # w ~ N(0, I) in the box
-            policy_obs = torch.cat([self._get(tensordict, (nxt, k.policy_observation)),
-                                    self._get(tensordict, k.policy_observation)], 0)  # (2B, obs_dim) fmt: skip
-            both = decode_executed(
-                self.policy, policy_obs, torch.cat([next_noise, w], 0), self.action_steps
-            )  # (2B, h*A)
-            next_chunk, chunk_w = both.split(observation.shape[0], 0)  # (B, h*A) each
+            next_policy_obs = self._get(tensordict, (nxt, k.policy_observation))
+            if self.distill_cache:
+                w, chunk_w = self._get(tensordict, k.distill_noise), self._get(tensordict, k.distill_chunk)
+                next_chunk = decode_executed(self.policy, next_policy_obs, next_noise, self.action_steps)  # (B, h*A)
+            else:
+                w = torch.randn_like(noise).clamp(-self.noise_bound, self.noise_bound)  # w ~ N(0, I) in the box
+                policy_obs = torch.cat([next_policy_obs, self._get(tensordict, k.policy_observation)], 0)  # (2B, D)
+                both = decode_executed(
+                    self.policy, policy_obs, torch.cat([next_noise, w], 0), self.action_steps
+                )  # (2B, h*A)
+                next_chunk, chunk_w = both.split(observation.shape[0], 0)  # (B, h*A) each
 
         # Q^A: TD on the executed chunks
         target = self.td_target(tensordict, next_chunk)  # (*B,)
@@ -674,12 +876,12 @@ class DSRLNALoss(LossModule):
         with torch.no_grad():
             q_w_all = self._q_action(observation, chunk_w, self.action_qvalue_network_params)  # (K, *B)
             distill_target = q_w_all.min(0).values if self.distill == "min" else q_w_all.mean(0)
-        q_noise = self._q_noise(observation, w, self.noise_qvalue_network_params)
+        q_noise = self._q_noise(observation, w)
         loss_qw = distance_loss(q_noise, distill_target, loss_function=self.loss_function).mean()
 
         # actor: maximize Q^W (its parameters detached) with a SAC temperature
         w_pi, log_prob = self._actor_sample(observation, reparameterize=True)
-        q_pi = self._q_noise(observation, w_pi, self.noise_qvalue_network_params.detach())
+        q_pi = self._q_noise(observation, w_pi, detach=True)
         loss_actor = (self._alpha * log_prob - q_pi).mean()
         loss_alpha = -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean()
 

@@ -25,6 +25,12 @@ replay buffer with its sampler generator and the counters; resuming from it repr
 update bit-exactly. The frozen pretrained policy is not in the checkpoint (it is not trained):
 rebuild it from its own pretraining checkpoint.
 
+With a DSRL-NA loss built with ``distill_cache=True`` every transition gets its distillation pair
+(:meth:`~postbc.losses.dsrl.DSRLNALoss.distill_pairs`: a noise ``w ~ N(0, I)`` and its decoded chunk)
+when it enters the replay buffer, drawn from a generator of the finetuner's own (``seed``-derived, in the
+checkpoint); demo transitions get theirs when the buffer is built, from another seeded generator, so a
+resume rebuilds the same ones. An update then decodes only the TD target's next chunk.
+
 Example:
     >>> import torch
     >>> from torchrl.envs import TransformedEnv
@@ -277,6 +283,10 @@ def discounted_returns(
     return returns, complete
 
 
+DISTILL_SEED = 0x9E3779B9
+"""Offset of the seeds of the distillation-pair generators from ``seed`` (online rows; demos: +1)."""
+
+
 def _env_keys(env) -> list:
     """The keys of one env transition (what the replay buffer stores)."""
     return list(env.fake_tensordict().keys(include_nested=True, leaves_only=True))
@@ -332,6 +342,14 @@ class DSRLFinetuner(Finetuner):
         self.frames_per_batch = int(frames_per_batch)
         self.mc_prefit_updates, self.batch_size = int(mc_prefit_updates), int(batch_size)
         self.env_keys = _env_keys(self.env)
+        # DSRL-NA with cached distillation pairs: written once per transition, here and in train()
+        self.distill_cache = isinstance(loss, DSRLNALoss) and loss.distill_cache
+        self.distill_generator = None
+        if self.distill_cache:
+            self.distill_generator = torch.Generator().manual_seed(self.seed + DISTILL_SEED)
+            if demos is not None:  # a shallow copy gets the pairs; the same ones again on a resume
+                demo_gen = torch.Generator().manual_seed(self.seed + DISTILL_SEED + 1)
+                demos = loss.distill_pairs(demos.clone(recurse=False), generator=demo_gen)
         if demos is None:
             self.buffer = make_replay_buffer(buffer_size, batch_size, seed=seed)
         else:
@@ -373,6 +391,8 @@ class DSRLFinetuner(Finetuner):
             self.collector.update_policy_weights_()
 
     def train(self, batch: TensorDictBase, env_steps: int) -> dict[str, float]:
+        if self.distill_cache:  # a shallow copy: the driver's batch (a checkpoint's pending one) stays as collected
+            batch = self.loss.distill_pairs(batch.clone(recurse=False), generator=self.distill_generator)
         self.buffer.extend(batch)
         self.counters["decisions"] += batch.numel()
         self.counters["owed"] += self.utd_ratio * env_steps_of(batch)  # warm-up steps too: paid when it ends
@@ -450,14 +470,26 @@ class DSRLFinetuner(Finetuner):
         return {"decisions": self.counters["decisions"]}
 
     def state_dict(self) -> dict[str, Any]:
-        return {
+        state = {
             "loss": self.loss.state_dict(),
             "updater": self.updater.state_dict(),
             "buffer": getattr(self.buffer, "online_buffer", self.buffer).state_dict(),  # demos (offline) are rebuilt
             "counters": dict(self.counters),
         }
+        if self.distill_generator is not None:
+            state["distill_generator"] = self.distill_generator.get_state()
+        return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        if ("distill_generator" in state) != self.distill_cache:
+            written, here = ("with", "without") if "distill_generator" in state else ("without", "with")
+            raise ValueError(
+                f"DSRLFinetuner: the checkpoint was written {written} cached distillation pairs and this loss runs "
+                f"{here} them (DSRLNALoss distill_cache); its replay buffer's rows do not fit: resume with the same "
+                "setting or start over"
+            )
+        if self.distill_generator is not None:
+            self.distill_generator.set_state(state["distill_generator"])
         self.loss.load_state_dict(state["loss"])
         self.updater.load_state_dict(state["updater"])
         getattr(self.buffer, "online_buffer", self.buffer).load_state_dict(state["buffer"])
@@ -522,7 +554,8 @@ def finetune_dsrl(
         lr, alpha_lr, tau, max_grad_norm: see :class:`DSRLUpdater` (``alpha_lr`` defaults to ``lr``).
         eval_every, eval_episodes, eval_seed, logger, log_every: see :func:`~postbc.train.driver.run_finetuning`.
         checkpoint, checkpoint_every, resume, stop_after, progress: see the same.
-        seed: seeds torch, the env (``set_seed``) and the replay buffer's generator.
+        seed: seeds torch, the env (``set_seed``), the replay buffer's generator and, with DSRL-NA's
+            ``distill_cache``, the generators of the distillation pairs (:data:`DISTILL_SEED`).
         demos: DSRL-NA only: demonstrations as chunk transitions in the env's layout (the keys the loss
             reads; the noise entry a placeholder, which ``DSRLNALoss`` never reads); every batch then
             draws ``demo_fraction`` of its rows from them (TorchRL's ``OfflineToOnlineReplayBuffer``),
