@@ -242,3 +242,66 @@ def test_malformed_shapes_name_the_key():
         IsotropicNoise(0.1, seed=0)(TensorDict(batch_size=[2]))
     with pytest.raises(ValueError, match="alpha"):
         PosteriorNoise(-1.0)
+
+
+# --------------------------------------------------------------------------- BC limits and the beta mixture
+
+
+def annotated_chunks(n: int, seed: int = 0) -> TensorDict:
+    gen = torch.Generator().manual_seed(seed)
+    chol = torch.linalg.cholesky(covariances(1))[0]  # (D, D)
+    is_pad = torch.zeros(n, H, dtype=torch.bool)
+    is_pad[::7, 1] = True
+    return TensorDict(
+        action=torch.rand(n, H, A, generator=gen) * 10, action_chol=chol.expand(n, D, D), action_is_pad=is_pad,
+        batch_size=[n],
+    )  # fmt: skip
+
+
+def test_alpha_zero_or_beta_zero_gives_bc_targets_bit_for_bit():
+    td = annotated_chunks(500)
+    norm = box()
+    # the round trip through normalized units is not exact on these actions: a copy of it would fail below
+    assert (norm.denormalize_action(norm.normalize_action(td["action"])) != td["action"]).any()
+    for transform in (
+        PosteriorNoise(0.0, normalizer=norm, seed=0),
+        PosteriorNoise(0.8, beta=0.0, normalizer=norm, seed=0),
+        IsotropicNoise(0.0, normalizer=norm, seed=0),
+    ):
+        out = transform(td.clone())
+        assert torch.equal(out["action_target"], td["action"]), transform
+
+
+def test_beta_one_keeps_every_random_draw():
+    """beta=1 draws exactly what the transform drew before the option: the targets equal a hand computation
+    from a generator of the same seed, and the generator ends in the same state."""
+    td = annotated_chunks(64)
+    norm, alpha = box(), 0.7
+    t = PosteriorNoise(alpha, beta=1.0, normalizer=norm, seed=5)
+    out = t(td.clone())
+    gen = torch.Generator().manual_seed(5)
+    w = torch.randn((64, D), generator=gen)  # the one draw per sample
+    flat = norm.normalize_action(td["action"]).flatten(-2) + alpha * (td["action_chol"] @ w.unsqueeze(-1)).squeeze(-1)
+    expected = norm.denormalize_action(flat.unflatten(-1, (H, A)))
+    expected = torch.where(td["action_is_pad"].unsqueeze(-1), td["action"], expected)
+    assert torch.equal(out["action_target"], expected)
+    assert torch.equal(t.generator.get_state(), gen.get_state())
+    assert torch.equal(PosteriorNoise(alpha, normalizer=norm, seed=5)(td.clone())["action_target"], expected)
+
+
+@pytest.mark.parametrize("beta", [0.3, 0.8])
+def test_beta_mixture_noises_a_beta_fraction_with_the_full_covariance(beta):
+    n, alpha = 20_000, 0.7
+    cov = covariances(1)[0]
+    td = TensorDict(action=torch.full((n, H, A), 4.0), action_chol=torch.linalg.cholesky(cov).expand(n, D, D),
+                    batch_size=[n])  # fmt: skip
+    out = PosteriorNoise(alpha, beta=beta, normalizer=box(), seed=1)(td)
+    noise = ((out["action_target"] - 4.0) / SCALE).flatten(-2)  # (n, D)
+    noised = (noise != 0).any(-1)
+    assert ((noise == 0).all(-1) | (noise != 0).all(-1)).all()  # a sample is noised whole, or not at all
+    frac, se = noised.float().mean().item(), (beta * (1 - beta) / n) ** 0.5
+    assert abs(frac - beta) < 4 * se, (frac, beta, se)  # binomial tolerance (4 SE, 0.013 at beta=0.3)
+    assert_cov_close(noise[noised], alpha**2 * cov, f"beta={beta} noised samples")
+    assert "beta=" in repr(PosteriorNoise(beta=beta)) and "beta" not in repr(PosteriorNoise())
+    with pytest.raises(ValueError, match="beta"):
+        PosteriorNoise(beta=1.5)

@@ -17,6 +17,15 @@ so one Adam over the stacked tensors is exactly K independent Adams; the loss is
 members' mean losses, so each member's gradient is its own. ``benchmarks/ensemble_fit.py`` compares
 this against a loop of K ``nn.Module``s and against ``torch.func`` vmap stacking.
 
+How long the members train sets the scale of Cov: with a fixed step count, under-trained members
+agree (over-confident) and over-trained ones extrapolate apart (over-dispersed). ``fit`` therefore stops
+each member by default on the rows its bootstrap left out (``stopping="oob"``: for the trajectory
+bootstrap, about a third of the episodes, free validation data), keeping each member's parameters at its
+lowest out-of-bag loss, so that the scale no longer depends on the step cap; ``stopping="steps"`` is the
+fixed count. :attr:`PosteriorEnsemble.fit_report` (a :class:`FitReport`) and
+:meth:`PosteriorEnsemble.calibration` measure the spread against out-of-bag and held-out errors, and
+:func:`noise_scale_report` puts ``alpha`` times that spread next to the demonstrator's own scatter.
+
 :meth:`PosteriorEnsemble.annotate` computes, once per demo row, everything
 :class:`~postbc.transforms.posterior_noise.PosteriorNoise` needs, so sampling needs neither an
 ensemble pass nor a factorization.
@@ -24,8 +33,10 @@ ensemble pass nor a factorization.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
+import warnings
 from collections.abc import Sequence
 
 import torch
@@ -44,6 +55,89 @@ logger = logging.getLogger(__name__)
 
 COVARIANCES = ("full", "diag")
 BOOTSTRAPS = ("trajectory", "transition", "noise")
+STOPPINGS = ("oob", "steps")
+CALIBRATION_BAND = (0.7, 1.4)
+"""Out-of-bag (or held-out) error / predicted std outside this band makes ``fit`` and ``calibration`` warn."""
+
+FIT_FORMAT_VERSION = 2
+"""Version of what :meth:`PosteriorEnsemble.fit` computes from its arguments: put it in a stage-cache key so
+that a fit cached by an older version is not reused. 1: a fixed step count; 2: per-member out-of-bag early
+stopping by default (``stopping="oob"``), :attr:`PosteriorEnsemble.fit_report`."""
+
+
+@dataclasses.dataclass
+class FitReport:
+    """What one :meth:`PosteriorEnsemble.fit` did, and how calibrated its spread looks on out-of-bag rows.
+
+    Attributes:
+        stopping, bootstrap: the fit's rules.
+        max_steps: the step cap (``fit``'s ``steps``).
+        steps_run: Adam steps the stacked loop ran (every member trains until the last one has stopped).
+        stop_steps: ``[K]`` the step whose parameters each member kept (0 outside a ``members=`` share).
+        oob_loss: ``[K]`` each member's out-of-bag loss at that step (``nan``: no out-of-bag rows, or
+            ``stopping="steps"``).
+        no_oob_members: members whose resample holds every row (they took the median stopping step).
+        oob_ratio: out-of-bag error / predicted std (:meth:`PosteriorEnsemble.fit`); ``nan`` if no row has
+            two out-of-bag members.
+        oob_rows: rows with at least two out-of-bag members, over which ``oob_ratio`` is measured.
+        demo_std_median: median over the demo rows of ``sqrt(mean_d Cov_dd(s))`` (normalized units, valid
+            entries): the scale of the PostBC noise at ``alpha = 1``.
+        scatter: the demonstrator std removed from the out-of-bag error (``None``: none).
+        format_version: :data:`FIT_FORMAT_VERSION`.
+    """
+
+    stopping: str
+    bootstrap: str
+    max_steps: int
+    steps_run: int
+    stop_steps: list[int]
+    oob_loss: list[float]
+    no_oob_members: list[int]
+    oob_ratio: float
+    oob_rows: int
+    demo_std_median: float
+    scatter: float | None = None
+    format_version: int = FIT_FORMAT_VERSION
+
+    def as_dict(self) -> dict:
+        """A plain (JSON-ready) dict of the fields."""
+        return dataclasses.asdict(self)
+
+
+def noise_scale_report(
+    alpha: float, posterior_std: float, *, scatter: float | None = None, policy_std: float | None = None
+) -> dict[str, float]:
+    """How big the PostBC target noise is next to the demonstrator's own scatter and the policy's spread.
+
+    All in the same (normalized action) units: ``posterior_std`` a typical ``sqrt(Cov)`` (e.g.
+    :attr:`FitReport.demo_std_median`), ``scatter`` the std of the expert's actions around its mean (if
+    known), ``policy_std`` the spread of the trained PostBC / BC policy's actions at a state. Returns
+    "noise_std" (``alpha * posterior_std``) and, where the inputs allow, "noise_over_scatter",
+    "policy_over_scatter" and "noise_over_policy".
+
+    >>> out = noise_scale_report(0.5, 0.2, scatter=0.1, policy_std=0.05)
+    >>> {k: round(v, 3) for k, v in out.items()}
+    {'noise_std': 0.1, 'noise_over_scatter': 1.0, 'policy_over_scatter': 0.5, 'noise_over_policy': 2.0}
+    """
+    noise = float(alpha) * float(posterior_std)
+    out = {"noise_std": noise}
+    if scatter is not None:
+        out["noise_over_scatter"] = noise / float(scatter) if scatter > 0 else math.inf
+    if scatter is not None and policy_std is not None:
+        out["policy_over_scatter"] = float(policy_std) / float(scatter) if scatter > 0 else math.inf
+    if policy_std is not None:
+        out["noise_over_policy"] = noise / float(policy_std) if policy_std > 0 else math.inf
+    return out
+
+
+def _warn_outside(ratio: float, band: tuple[float, float], what: str) -> None:
+    lo, hi = band
+    if math.isfinite(ratio) and not lo <= ratio <= hi:
+        side = "over-confident: Cov too small" if ratio > hi else "over-dispersed: Cov too large"
+        warnings.warn(
+            f"PosteriorEnsemble: {what} error / predicted std = {ratio:.2f} is outside [{lo}, {hi}] ({side})",
+            stacklevel=4,  # the caller of fit / calibration (under their grad-mode decorators)
+        )
 
 
 def psd_factor(cov: torch.Tensor, rel_jitter: float = 1e-6) -> torch.Tensor:
@@ -155,6 +249,77 @@ class StackedMLP(nn.Module):
         return torch.cat(outs)  # (K, M, out)
 
 
+class _EarlyStopping:
+    """Per-member best-checkpoint bookkeeping of one stacked fit with ``stopping="oob"`` (see ``fit``).
+
+    Holds, for the members of ``share``: their out-of-bag evaluation rows, the lowest loss so far, its
+    step, the evaluations since, whether each is still tracked, and a copy of the parameters at that
+    lowest loss (updated by ``torch.where`` over the stacked tensors); for members without out-of-bag
+    rows, snapshots from the running median of the others' stopping steps on.
+    """
+
+    def __init__(self, ens, oob: torch.Tensor, share: slice, eval_rows: int, seed: int, patience: int,
+                 min_delta: float, device):  # fmt: skip
+        rows, mask = ens._eval_rows(oob, eval_rows, seed)
+        self.rows, self.mask = rows.to(device), mask.to(device)  # (K, L)
+        self.share, self.patience, self.min_delta = share, int(patience), float(min_delta)
+        self.members = torch.arange(share.start, share.stop, device=device)  # (K',) global indices
+        self.has_oob = self.mask[share].any(1)  # (K',)
+        self.active = self.has_oob.clone()
+        count = self.members.numel()
+        self.best_loss = torch.full((count,), math.inf, device=device)
+        self.best_step = torch.zeros(count, dtype=torch.long, device=device)
+        self.since = torch.zeros(count, dtype=torch.long, device=device)
+        self.params = list(ens.net.parameters())
+        self.best = [p.detach()[share].clone() for p in self.params]  # (K', ...) each
+        self.orphans = torch.nonzero(~self.has_oob).flatten()  # share-local indices
+        self.tracking = bool(self.has_oob.any())
+        self.snapshots: dict[int, list[torch.Tensor]] = {}
+
+    @torch.no_grad()
+    def update(self, val: torch.Tensor, step: int) -> bool:
+        """Take the evaluation ``val [K']`` at ``step``; True when every tracked member has stopped."""
+        if not self.tracking:
+            return False
+        improved = self.active & (val < self.best_loss * (1 - self.min_delta))  # (K',)
+        self.best_loss = torch.where(improved, val, self.best_loss)
+        self.best_step = torch.where(improved, step, self.best_step)
+        self.since = torch.where(improved, 0, self.since + 1)
+        self.active &= self.since < self.patience
+        for p, best in zip(self.params, self.best):
+            best.copy_(torch.where(improved.view(-1, *[1] * (best.ndim - 1)), p[self.share], best))
+        if self.orphans.numel():
+            self.snapshots[step] = [p[self.share][self.orphans].clone() for p in self.params]
+            floor = int(self.best_step[self.has_oob].median())  # each best step only moves on: so does this
+            for old in [s for s in self.snapshots if s < floor]:
+                del self.snapshots[old]
+        return not bool(self.active.any())
+
+    @torch.no_grad()
+    def restore(self, stop_steps: torch.Tensor, oob_loss: torch.Tensor, steps_run: int) -> None:
+        """Put every member's chosen parameters back and write its stopping step and loss (``[K]``, CPU)."""
+        keep = self.has_oob
+        idx = self.members[keep]
+        for p, best in zip(self.params, self.best):
+            p.index_copy_(0, idx, best[keep])
+        stop_steps[idx.cpu()] = self.best_step[keep].cpu()
+        oob_loss[idx.cpu()] = self.best_loss[keep].cpu()
+        if not self.orphans.numel():
+            return
+        orphans = self.members[self.orphans]
+        if not self.tracking:
+            warnings.warn(
+                "PosteriorEnsemble.fit(stopping='oob'): no member has out-of-bag rows (bootstrap='noise', or "
+                f"every resample holds every episode); every member ran all {steps_run} steps",
+                stacklevel=5,  # the caller of fit
+            )
+            return
+        median = int(self.best_step[keep].median())
+        for p, snap in zip(self.params, self.snapshots[median]):
+            p.index_copy_(0, orphans, snap)
+        stop_steps[orphans.cpu()] = median
+
+
 class PosteriorEnsemble(TensorDictModuleBase):
     """K bootstrapped regressors ``f_l(s) -> a`` whose spread estimates the posterior covariance Cov(s).
 
@@ -167,7 +332,9 @@ class PosteriorEnsemble(TensorDictModuleBase):
     Args:
         obs_dim: observation size.
         action_dim: regression output size ``D``: A for single actions, ``H * A`` for chunks.
-        num_members: K (>= 2).
+        num_members: K (>= 2). The default 64 leaves each demo state about 23 members that did not see
+            its episode (the spread comes from them, ``(1 - 1/E)^E`` of K); at 16 it is about 6. Fit time
+            grows about linearly with K on a CPU (``benchmarks/ensemble_calibration.py``: 3.9x from 16 to 64).
         hidden_sizes: hidden widths of every member's MLP (ReLU).
         covariance: "full" (``[*B, D, D]``) or "diag" (``[*B, D]``).
         gaussian: fit a Gaussian NLL head instead of plain MSE.
@@ -178,11 +345,17 @@ class PosteriorEnsemble(TensorDictModuleBase):
     Keys: reads "observation" ``[*B, obs_dim]``; writes "action_mean" ``[*B, D]`` (flat, env units)
     and "action_cov" ``[*B, D]`` (diag) or ``[*B, D, D]`` (full), normalized units.
 
+    After :meth:`fit`, :attr:`fit_report` holds a :class:`FitReport` (``None`` before; not part of the
+    state dict).
+
     >>> from tensordict import TensorDict
     >>> ens = PosteriorEnsemble(3, 2, num_members=4, hidden_sizes=(16,))
     >>> demos = TensorDict(observation=torch.randn(20, 3), action=torch.randn(20, 2),
     ...                    episode=torch.arange(20) // 5, batch_size=[20])
-    >>> ens = ens.fit(demos, steps=5, batch_size=8, progress=False)
+    >>> ens = ens.fit(demos, steps=50, batch_size=8, eval_every=10, progress=False, band=None)
+    >>> report = ens.fit_report            # early stopped on the episodes each bootstrap left out
+    >>> report.stopping, len(report.stop_steps), max(report.stop_steps) <= report.steps_run <= 50
+    ('oob', 4, True)
     >>> out = ens(TensorDict(observation=torch.randn(6, 3), batch_size=[6]))
     >>> out["action_mean"].shape, out["action_cov"].shape
     (torch.Size([6, 2]), torch.Size([6, 2, 2]))
@@ -196,7 +369,7 @@ class PosteriorEnsemble(TensorDictModuleBase):
         obs_dim: int,
         action_dim: int,
         *,
-        num_members: int = 32,
+        num_members: int = 64,
         hidden_sizes: Sequence[int] = (256, 256, 256),
         covariance: str = "full",
         gaussian: bool = False,
@@ -236,6 +409,7 @@ class PosteriorEnsemble(TensorDictModuleBase):
         self.obs_key, self.mean_key, self.cov_key = obs_key, mean_key, cov_key
         self.in_keys = [obs_key]
         self.out_keys = [mean_key, cov_key]
+        self.fit_report: FitReport | None = None  # set by fit
 
     # ------------------------------------------------------------------ inference
     def members(self, obs: torch.Tensor) -> torch.Tensor:
@@ -384,6 +558,98 @@ class PosteriorEnsemble(TensorDictModuleBase):
             rows[m, : len(r)] = r
         return rows, lengths
 
+    @staticmethod
+    def _out_of_bag(rows: torch.Tensor, lengths: torch.Tensor, n: int) -> torch.Tensor:
+        """``[K, N]`` True where row ``i`` is not in member ``l``'s resample (its free validation data)."""
+        k = rows.shape[0]
+        drawn = torch.arange(rows.shape[1]).unsqueeze(0) < lengths.unsqueeze(1)  # (K, L)
+        in_bag = torch.zeros(k, n, dtype=torch.bool)
+        in_bag[torch.arange(k).unsqueeze(1).expand_as(rows)[drawn], rows[drawn]] = True
+        return ~in_bag
+
+    @staticmethod
+    def _eval_rows(oob: torch.Tensor, cap: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each member's out-of-bag rows, at most ``cap`` (a fixed random subset), padded ``[K, L]``, and a mask.
+
+        The subset is drawn from its own generator so the training draws are those of ``stopping="steps"``.
+        """
+        gen = torch.Generator().manual_seed(int(seed) + 0x5EED)
+        per_member = []
+        for m in range(oob.shape[0]):
+            r = torch.nonzero(oob[m]).flatten()
+            if r.numel() > cap:
+                r = r[torch.randperm(r.numel(), generator=gen)[:cap]].sort().values
+            per_member.append(r)
+        width = max(1, max(r.numel() for r in per_member))
+        rows = torch.zeros(oob.shape[0], width, dtype=torch.long)
+        mask = torch.zeros(oob.shape[0], width, dtype=torch.bool)
+        for m, r in enumerate(per_member):
+            rows[m, : r.numel()], mask[m, : r.numel()] = r, True
+        return rows, mask
+
+    def _member_errors(self, out: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """Per-entry loss ``[K', M, D]``: squared error, or the Gaussian NLL with ``gaussian=True``."""
+        if self.gaussian:
+            mu, log_var = out.chunk(2, dim=-1)  # (K', M, D) each
+            log_var = log_var.clamp(-10.0, 5.0)
+            return 0.5 * (log_var + (mu - y).square() * torch.exp(-log_var))
+        return (out - y).square()
+
+    @torch.no_grad()
+    def _oob_losses(self, obs, target, valid, eval_rows, eval_mask, share, sharded: bool, chunk: int = 1024):
+        """Each share member's mean loss over its out-of-bag rows ``[K']`` (0 where it has none)."""
+        rows, mask = eval_rows[share], eval_mask[share]  # (K', L)
+        total = torch.zeros(rows.shape[0], device=obs.device)
+        count = torch.zeros(rows.shape[0], device=obs.device)
+        for start in range(0, rows.shape[1], chunk):
+            idx = rows[:, start : start + chunk]  # (K', c)
+            weight = valid[idx] * mask[:, start : start + chunk, None]  # (K', c, D)
+            out = self.net(obs[idx], members=share if sharded else None)  # (K', c, D or 2D)
+            total += (self._member_errors(out, target[idx]) * weight).sum((1, 2))
+            count += weight.sum((1, 2))
+        return total / count.clamp_min(1.0)
+
+    @torch.no_grad()
+    def _spread_sums(self, obs, target, valid, oob, share, sharded: bool, chunk: int = 2048) -> dict:
+        """Sums behind the calibration numbers over the rows of ``obs``, for the members in ``share``.
+
+        Per row ``i``, ``O_i`` are the members with ``oob[l, i]`` True (``n_i = |O_i| >= 2`` counted):
+        squared error of the ``O_i`` mean against the target, and the predictive variance of one more draw,
+        ``var_{O_i} (1 + 1/n_i)`` (unbiased), summed over valid entries. Also each row's std over all the
+        share's members, ``sqrt(mean_d Cov_dd(s))`` over its valid entries.
+        """
+        err2 = var = entries = 0.0
+        rows_used, stds = 0, []
+        d = self.action_dim
+        for start in range(0, obs.shape[0], chunk):
+            sl = slice(start, start + chunk)
+            preds = self.net(obs[sl], members=share if sharded else None)[..., :d]  # (K', c, D)
+            v = valid[sl]  # (c, D)
+            if preds.shape[0] >= 2:
+                spread = preds.var(0)  # (c, D) unbiased over the members
+                stds.append(((spread * v).sum(-1) / v.sum(-1).clamp_min(1.0)).sqrt())  # (c,)
+            o = oob[share, sl].to(preds.dtype)  # (K', c)
+            n_o = o.sum(0)  # (c,)
+            used = (n_o >= 2).to(preds.dtype)  # (c,)
+            mean_o = (preds * o.unsqueeze(-1)).sum(0) / n_o.clamp_min(1.0).unsqueeze(-1)  # (c, D)
+            var_o = ((preds - mean_o).square() * o.unsqueeze(-1)).sum(0) / (n_o - 1).clamp_min(1.0).unsqueeze(-1)
+            w = v * used.unsqueeze(-1)  # (c, D)
+            err2 += float(((target[sl] - mean_o).square() * w).sum())
+            var += float((var_o * (1 + 1 / n_o.clamp_min(1.0)).unsqueeze(-1) * w).sum())
+            entries += float(w.sum())
+            rows_used += int(used.sum())
+        std = torch.cat(stds) if stds else torch.full((1,), float("nan"))
+        return {"err2": err2, "var": var, "entries": entries, "rows": rows_used, "std": std}
+
+    @staticmethod
+    def _ratio(sums: dict, scatter: float | None) -> float:
+        """``sqrt((sum err^2 - scatter^2 * entries) / sum var)``, clipped at 0; ``nan`` without counted rows."""
+        if sums["var"] <= 0 or sums["entries"] == 0:
+            return float("nan")
+        err2 = sums["err2"] - (float(scatter) ** 2 * sums["entries"] if scatter else 0.0)
+        return math.sqrt(max(err2, 0.0) / sums["var"])
+
+    @torch.enable_grad()
     def fit(
         self,
         demos: TensorDictBase,
@@ -397,6 +663,13 @@ class PosteriorEnsemble(TensorDictModuleBase):
         noise_std: float = 0.05,
         progress: bool = True,
         members: tuple[int, int] | None = None,
+        stopping: str = "oob",
+        eval_every: int = 25,
+        patience: int = 20,
+        min_delta: float = 0.0,
+        eval_rows: int = 2048,
+        scatter: float | None = None,
+        band: tuple[float, float] | None = CALIBRATION_BAND,
     ) -> PosteriorEnsemble:
         """Re-initialise and fit every member on its own resample of ``demos``; returns ``self``.
 
@@ -407,23 +680,63 @@ class PosteriorEnsemble(TensorDictModuleBase):
             bootstrap: "trajectory" (episodes with replacement, the default), "transition" (rows with
                 replacement) or "noise" (all rows, targets + fixed N(0, noise_std^2) noise per member,
                 normalized units; stores a ``[K, N, D]`` tensor).
-            steps, batch_size, lr: Adam steps, minibatch per member, learning rate.
+            steps: Adam steps: the cap with ``stopping="oob"``, the exact count with ``"steps"``.
+            batch_size, lr: minibatch per member, learning rate.
             seed: seeds initialisation, resampling and minibatches.
             noise_std: target noise for ``bootstrap="noise"``.
             progress: show a tqdm bar.
             members: ``(lo, hi)``: fit only members ``lo <= l < hi`` (one rank's share of a sharded fit,
                 :func:`postbc.distributed.fit_ensemble_sharded`); every random draw is still made for all K,
-                so each fitted member is exactly the member that a fit of all K gives. The others keep
-                their initialization.
+                so each fitted member is exactly the member that a fit of all K gives (with ``"oob"`` too:
+                each member stops by its own rule; only the fallback of members without out-of-bag
+                rows, below, takes its median over the share). The others keep their initialization.
+            stopping: "oob" (default): early stopping of each member on the rows its resample left out
+                (below); "steps": exactly ``steps`` steps, no validation (the behaviour before
+                :data:`FIT_FORMAT_VERSION` 2, bit for bit).
+            eval_every, patience: with "oob", every ``eval_every`` steps (and at ``steps``) each member's
+                out-of-bag loss is evaluated; a member stops once ``patience`` evaluations in a row
+                brought no new minimum, and the fit ends when every member has stopped.
+            min_delta: a new minimum must undercut the old one by this fraction of it to count (and to
+                replace the kept parameters).
+            eval_rows: at most this many out-of-bag rows per member are evaluated (a fixed random subset).
+            scatter: the demonstrator's own action std around its mean (normalized units), if known:
+                removed in quadrature from the out-of-bag error of :attr:`fit_report` ``.oob_ratio``.
+            band: ``warnings.warn`` when ``oob_ratio`` falls outside ``[lo, hi]``; ``None``: never.
 
         Loss per member: mean over the batch of valid (non-padded) entries of
         ``(f_l(s) - norm(a))^2`` (or the Gaussian NLL if ``gaussian``); the K losses are summed.
+
+        Early stopping (``stopping="oob"``): member ``l``'s validation loss is the same loss over its
+        out-of-bag rows (for "trajectory", every row of each episode it did not draw: about
+        ``(1 - 1/E)^E``, ~1/3, of the episodes; for "transition" the rows it did not draw, whose episode
+        neighbours it did see, so that validation is weaker). All K train as one stacked computation;
+        at each evaluation ``torch.where`` over the stacked parameters keeps a copy of every member's
+        parameters at its lowest loss so far, and at the end each member gets that copy back. A
+        member whose resample holds every episode has no validation data: it keeps its parameters
+        at the (lower) median of the other members' stopping steps (its snapshots are held from the
+        running median on, which never decreases); when no member has out-of-bag rows
+        (``bootstrap="noise"``, one episode) every member runs all ``steps`` steps, with a warning.
+
+        After the fit, :attr:`fit_report` (a :class:`FitReport`) holds the stopping steps and the
+        calibration on out-of-bag rows: at row ``i``, the members ``O_i`` that did not see it play the
+        part of an ensemble at a new state, and ``oob_ratio = sqrt(sum (a_i - mean_{O_i})^2 /
+        sum var_{O_i} (1 + 1/|O_i|))`` over valid entries of rows with ``|O_i| >= 2`` (1 when the
+        demonstrated action looks like one more member; > 1 over-confident, < 1 over-dispersed). It is
+        computed for both stopping rules; with "oob" it is measured on the data that chose the stopping
+        steps, so check a fresh set with :meth:`calibration` too.
         """
         if bootstrap not in BOOTSTRAPS:
             raise ValueError(f"bootstrap must be one of {BOOTSTRAPS}, got {bootstrap!r}")
+        if stopping not in STOPPINGS:
+            raise ValueError(f"stopping must be one of {STOPPINGS}, got {stopping!r}")
         if steps < 1 or batch_size < 1 or not lr > 0:
             raise ValueError(
                 f"PosteriorEnsemble.fit: steps, batch_size and lr must be > 0, got {steps}, {batch_size}, {lr}"
+            )
+        if eval_every < 1 or patience < 1 or eval_rows < 1 or not 0 <= min_delta < 1:
+            raise ValueError(
+                f"PosteriorEnsemble.fit: eval_every, patience and eval_rows must be >= 1 and 0 <= min_delta < 1, "
+                f"got {eval_every}, {patience}, {eval_rows}, {min_delta}"
             )
         check_finite(demos.select(keys.OBSERVATION, keys.ACTION, strict=False), "PosteriorEnsemble.fit")
         gen = torch.Generator().manual_seed(int(seed))
@@ -436,14 +749,18 @@ class PosteriorEnsemble(TensorDictModuleBase):
         lo, hi = (0, k) if members is None else (int(members[0]), int(members[1]))
         if not 0 <= lo < hi <= k:
             raise ValueError(f"PosteriorEnsemble.fit: members={members} is not a range inside [0, K={k}]")
-        share = slice(lo, hi)
+        share, sharded = slice(lo, hi), members is not None
         member_noise = None
         if bootstrap == "noise":
             member_noise = (torch.randn(k, n, self.action_dim, generator=gen) * noise_std).to(device)  # (K, N, D)
+        oob = self._out_of_bag(rows, lengths, n)  # (K, N) on the CPU
         obs, target, valid = obs.to(device), target.to(device), valid.to(device)
         rows, lengths = rows.to(device), lengths.to(device)
         member = torch.arange(lo, hi, device=device).unsqueeze(1)  # (K', 1) the members fitted here
         optim = torch.optim.Adam(self.net.parameters(), lr=lr, fused=True)  # one fused kernel for all K
+        early = stopping == "oob"
+        track = _EarlyStopping(self, oob, share, eval_rows, seed, patience, min_delta, device) if early else None
+        steps_run = steps
         self.train()
         bar = tqdm(range(steps), desc="ensemble fit", disable=not progress, leave=False)
         for step in bar:
@@ -453,13 +770,8 @@ class PosteriorEnsemble(TensorDictModuleBase):
             if member_noise is not None:
                 y = y + member_noise[member, idx]  # (K', B, D)
             mask = valid[idx]  # (K', B, D)
-            out = self.net(obs[idx], members=None if members is None else share)  # (K', B, D or 2D)
-            if self.gaussian:
-                mu, log_var = out.chunk(2, dim=-1)  # (K, B, D) each
-                log_var = log_var.clamp(-10.0, 5.0)
-                err = 0.5 * (log_var + (mu - y).square() * torch.exp(-log_var))
-            else:
-                err = (out - y).square()
+            out = self.net(obs[idx], members=share if sharded else None)  # (K', B, D or 2D)
+            err = self._member_errors(out, y)
             loss_per_member = (err * mask).sum((1, 2)) / mask.sum((1, 2)).clamp_min(1.0)  # (K',)
             loss = loss_per_member.sum()
             if not torch.isfinite(loss):
@@ -469,11 +781,90 @@ class PosteriorEnsemble(TensorDictModuleBase):
             optim.zero_grad(set_to_none=True)
             loss.backward()
             optim.step()
+            done = step + 1
+            if early and track.tracking and (done % eval_every == 0 or done == steps):
+                val = self._oob_losses(obs, target, valid, track.rows, track.mask, share, sharded)  # (K',)
+                if track.update(val, done):
+                    steps_run = done
+                    break
             if progress:
-                bar.set_postfix(loss=loss.item() / (hi - lo), refresh=False)
+                postfix = {"loss": loss.item() / (hi - lo)}
+                if early:
+                    postfix["active"] = int(track.active.sum())
+                bar.set_postfix(postfix, refresh=False)
+        bar.close()
         self.eval()
-        logger.info("PosteriorEnsemble.fit: %d steps, final mean member loss %.4g", steps, loss.item() / (hi - lo))
+        stop_steps = torch.zeros(k, dtype=torch.long)
+        stop_steps[share] = steps_run
+        oob_loss = torch.full((k,), float("nan"))
+        if early:
+            track.restore(stop_steps, oob_loss, steps_run)
+        self.fit_report = self._report(
+            obs, target, valid, oob.to(device), share, sharded, stopping=stopping, bootstrap=bootstrap,
+            steps=steps, steps_run=steps_run, stop_steps=stop_steps, oob_loss=oob_loss, scatter=scatter,
+        )  # fmt: skip
+        logger.info(
+            "PosteriorEnsemble.fit: %d steps (%s), final mean member loss %.4g, out-of-bag error/std %.3g, "
+            "demo-state median std %.3g", steps_run, stopping, loss.item() / (hi - lo),
+            self.fit_report.oob_ratio, self.fit_report.demo_std_median,
+        )  # fmt: skip
+        if band is not None:
+            _warn_outside(self.fit_report.oob_ratio, band, "out-of-bag")
         return self
+
+    def _report(self, obs, target, valid, oob, share, sharded, *, stopping, bootstrap, steps, steps_run, stop_steps,
+                oob_loss, scatter) -> FitReport:  # fmt: skip
+        sums = self._spread_sums(obs, target, valid, oob, share, sharded)
+        no_oob = (~oob[share].any(1)).nonzero().flatten() + share.start
+        return FitReport(
+            stopping=stopping,
+            bootstrap=bootstrap,
+            max_steps=int(steps),
+            steps_run=int(steps_run),
+            stop_steps=stop_steps.tolist(),
+            oob_loss=oob_loss.tolist(),
+            no_oob_members=no_oob.tolist(),
+            oob_ratio=self._ratio(sums, scatter),
+            oob_rows=int(sums["rows"]),
+            demo_std_median=float(sums["std"].median()),
+            scatter=None if scatter is None else float(scatter),
+        )
+
+    @torch.no_grad()
+    def calibration(
+        self,
+        demos: TensorDictBase,
+        *,
+        horizon: int = 1,
+        scatter: float | None = None,
+        band: tuple[float, float] | None = CALIBRATION_BAND,
+    ) -> dict[str, float]:
+        """Held-out calibration on ``demos`` that no member saw (nor chose a stopping step or a rescaling).
+
+        Returns "ratio": ``sqrt(sum (a - mean)^2 / sum var (1 + 1/K))`` over valid entries (the error of
+        the ensemble mean against the held-out action over the predictive std of one more member;
+        1: calibrated, > 1: over-confident, < 1: over-dispersed), with ``scatter^2`` per entry removed
+        from the squared error when the demonstrator's own std (normalized units) is known, or pass its
+        mean actions as "action"; "median_std": the median over rows of ``sqrt(mean_d Cov_dd(s))``
+        (normalized units); "rows". ``warnings.warn`` when the ratio is outside ``band``.
+
+        >>> from tensordict import TensorDict
+        >>> ens = PosteriorEnsemble(1, 1, num_members=4, hidden_sizes=(8,))
+        >>> demos = TensorDict(observation=torch.randn(40, 1), action=torch.randn(40, 1),
+        ...                    episode=torch.arange(40) // 4, batch_size=[40])
+        >>> ens = ens.fit(demos, steps=20, progress=False, band=None)
+        >>> sorted(ens.calibration(demos, band=None))
+        ['median_std', 'ratio', 'rows']
+        """
+        _, obs, target, valid = self._training_tensors(demos, horizon)
+        device = self.net.weights[0].device
+        obs, target, valid = obs.to(device), target.to(device), valid.to(device)
+        held_out = torch.ones(self.num_members, obs.shape[0], dtype=torch.bool, device=device)
+        sums = self._spread_sums(obs, target, valid, held_out, slice(0, self.num_members), False)
+        out = {"ratio": self._ratio(sums, scatter), "median_std": float(sums["std"].median()), "rows": sums["rows"]}
+        if band is not None:
+            _warn_outside(out["ratio"], band, "held-out")
+        return out
 
     def extra_repr(self) -> str:
         return (

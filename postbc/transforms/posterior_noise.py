@@ -7,7 +7,9 @@ storage untouched:
     target = denorm(norm(action) + sigma * w),        w ~ N(0, I)                        (IsotropicNoise)
 
 so BC (no transform), sigma-BC and PostBC differ only in the transform; the loss reads the target via
-``loss.set_keys(action="action_target")``. Chunks ``[*B, H, A]`` are flattened time-major
+``loss.set_keys(action="action_target")``. A sample whose noise is off (``alpha = 0``, ``sigma = 0``, or
+not drawn by :class:`PosteriorNoise`'s mixture ``beta``) gets the stored action itself, bit for bit, as
+its target: BC's target, not ``denorm(norm(action))``. Chunks ``[*B, H, A]`` are flattened time-major
 (:mod:`postbc.data.chunks`), noised with the chunk covariance ``[D, D]``, ``D = H * A``, and unflattened.
 Padded chunk entries ("action_is_pad" True) keep the original action in the target (the losses mask
 them anyway, so no noise is wasted on them and they never carry garbage).
@@ -131,6 +133,13 @@ class _TargetNoise(Transform):
     def _get_normalizer(self) -> Normalizer | None:
         return self.normalizer
 
+    def _clean(self, batch: torch.Size, like: torch.Tensor) -> torch.Tensor | None:
+        """``[*B]`` True where the sample keeps its clean action as target; ``None``: every sample is noised.
+
+        Called after ``_noise``, so a draw made here comes after that sample's noise draws.
+        """
+        return None
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get(self.action_key, None)
         if action is None:
@@ -153,6 +162,9 @@ class _TargetNoise(Transform):
             is_pad = tensordict.get(self.pad_key, None) if extra == 2 else None
             if is_pad is not None:
                 target = torch.where(is_pad.unsqueeze(-1), action, target)  # padded entries: original action
+            clean = self._clean(flat.shape[:-1], flat)  # (*B,) or None
+            if clean is not None:  # those samples: the stored action itself (BC's target, bit for bit)
+                target = torch.where(clean.view(*clean.shape, *[1] * extra).to(target.device), action, target)
         tensordict.set(self.out_key, target)
         return tensordict
 
@@ -204,6 +216,9 @@ class IsotropicNoise(_TargetNoise):
     def _noise(self, tensordict: TensorDictBase, flat: torch.Tensor) -> torch.Tensor:
         return self.sigma * self._randn(flat.shape, flat)  # (*B, D)
 
+    def _clean(self, batch: torch.Size, like: torch.Tensor) -> torch.Tensor | None:
+        return torch.ones(batch, dtype=torch.bool, device=like.device) if self.sigma == 0 else None
+
     def __repr__(self) -> str:
         return f"{type(self).__name__}(sigma={self.sigma}, action_key={self.action_key!r}, out_key={self.out_key!r})"
 
@@ -224,8 +239,14 @@ class PosteriorNoise(_TargetNoise):
 
     Anything else raises a ValueError naming the key and its shape.
 
+    The mixture ``beta``: each sample is noised with probability ``beta`` and otherwise keeps its clean
+    action as target (one uniform draw per sample, after its noise draws, from the same generator).
+    ``beta = 1`` (the default) makes no such draw, so its targets and generator stream are those of a
+    transform without the option; ``alpha = 0`` or ``beta = 0`` gives BC's targets bit for bit.
+
     Args:
         alpha: noise scale (the paper uses 0.25-1 on Robomimic).
+        beta: probability that a sample's target is noised (``0 <= beta <= 1``).
         action_key, cov_key, out_key: keys read/written; also ``chol_key``, ``deviations_key``,
             ``obs_key``, ``pad_key``.
         ensemble: a fitted :class:`~postbc.posterior.PosteriorEnsemble` for on-the-fly covariances
@@ -245,12 +266,19 @@ class PosteriorNoise(_TargetNoise):
     >>> _ = rb.extend(TensorDict(action=torch.zeros(10, 2), action_chol=chol, batch_size=[10]))
     >>> rb.sample()["action_target"].shape
     torch.Size([4, 2])
+    >>> half = PosteriorNoise(alpha=0.5, beta=0.5, seed=0)        # about half the samples stay clean
+    >>> out = half(TensorDict(action=torch.zeros(1000, 2), action_chol=chol[:1].expand(1000, 2, 2),
+    ...                       batch_size=[1000]))
+    >>> noised = (out["action_target"] != 0).any(-1).float().mean().item()
+    >>> 0.45 < noised < 0.55
+    True
     """
 
     def __init__(
         self,
         alpha: float = 1.0,
         *,
+        beta: float = 1.0,
         action_key=keys.ACTION,
         cov_key=keys.ACTION_COV,
         out_key=keys.ACTION_TARGET,
@@ -265,6 +293,8 @@ class PosteriorNoise(_TargetNoise):
     ) -> None:
         if alpha < 0:
             raise ValueError(f"alpha must be >= 0, got {alpha}")
+        if not 0 <= beta <= 1:
+            raise ValueError(f"beta (the probability that a target is noised) must be in [0, 1], got {beta}")
         super().__init__(
             action_key=action_key,
             out_key=out_key,
@@ -273,7 +303,7 @@ class PosteriorNoise(_TargetNoise):
             generator=generator,
             seed=seed,
         )
-        self.alpha = float(alpha)
+        self.alpha, self.beta = float(alpha), float(beta)
         self.cov_key, self.chol_key, self.deviations_key, self.obs_key = cov_key, chol_key, deviations_key, obs_key
         self.ensemble = ensemble
 
@@ -336,6 +366,15 @@ class PosteriorNoise(_TargetNoise):
             return self.alpha * (chol @ w.unsqueeze(-1)).squeeze(-1)  # (*B, D, D) @ (*B, D, 1) -> (*B, D)
         return self.alpha * chol * w  # diag std (*B, D)
 
+    def _clean(self, batch: torch.Size, like: torch.Tensor) -> torch.Tensor | None:
+        if self.alpha == 0:
+            return torch.ones(batch, dtype=torch.bool, device=like.device)
+        if self.beta == 1:
+            return None  # no draw: the stream of a transform without the mixture
+        gen = self.generator
+        return torch.rand(batch, generator=gen, device=gen.device).to(like.device) >= self.beta  # (*B,)
+
     def __repr__(self) -> str:
         src = "ensemble" if self.ensemble is not None else "stored"
-        return f"{type(self).__name__}(alpha={self.alpha}, source={src}, out_key={self.out_key!r})"
+        beta = f", beta={self.beta}" if self.beta != 1 else ""
+        return f"{type(self).__name__}(alpha={self.alpha}{beta}, source={src}, out_key={self.out_key!r})"
