@@ -126,7 +126,7 @@ def test_loop_rejects_a_critic_the_loss_does_not_train():
     policy = small_policy()
     q, v = _critics()
     loss = IQLLoss(policy, q, v, num_qvalue_nets=2)
-    with pytest.raises(ValueError, match="trains 2 Q heads"):
+    with pytest.warns(UserWarning, match="template"), pytest.raises(ValueError, match="trains 2 Q heads"):
         finetune_best_of_n(BestOfNActor(policy, q, num_samples=2), loss, None, None, total_steps=1, progress=False)
     other = IQLLoss(policy, *_critics(1), num_qvalue_nets=2)
     with pytest.raises(ValueError, match="another loss"):
@@ -159,6 +159,72 @@ def test_loss_q_ensemble_scores_with_the_losss_own_heads():
     torch.testing.assert_close(LossQEnsemble(loss).heads(td), heads + 1.0)
     with pytest.raises(ValueError, match="aggregate"):
         LossQEnsemble(loss, aggregate="max")
+
+
+def test_the_actor_takes_the_loss_and_warns_on_the_template_it_trains_nothing_of():
+    import warnings
+
+    policy = DiffusionPolicy(2, 2, horizon=1, width=16, num_blocks=1, num_inference_steps=2)
+    q, v = _critics()
+    loss = IQLLoss(policy, q, v, num_qvalue_nets=2)
+    actor = BestOfNActor(policy, loss, num_samples=4)  # a loss: ranks with its own heads
+    assert isinstance(actor.qvalue, LossQEnsemble) and actor.qvalue.loss is loss
+    td = TensorDict(observation=torch.randn(3, 2), action=torch.randn(3, 2), batch_size=[3])
+    expected = LossQEnsemble(loss).heads(td).min(0).values
+    torch.testing.assert_close(actor.qvalue(td.clone())["state_action_value"], expected)
+    with pytest.warns(UserWarning, match="num_qvalue_nets=1"):
+        BestOfNActor(policy, q, num_samples=4)  # the template of the 2 heads
+    obs = TensorDict(observation=torch.randn(3, 2), batch_size=[3])
+    q_late, v_late = _critics(1)
+    late = BestOfNActor(policy, q_late, num_samples=2)  # no loss holds it yet: nothing to say
+    late_loss = IQLLoss(policy, q_late, v_late, num_qvalue_nets=2)  # ... until one is built from it
+    with pytest.warns(UserWarning, match="template"):
+        late(obs.clone())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        late(obs.clone())  # said once
+        q_one, v_one = _critics(2)
+        one = IQLLoss(policy, q_one, v_one, num_qvalue_nets=1)  # trains q_one's own parameters
+        BestOfNActor(policy, q_one, num_samples=2)(obs.clone())
+        q_back, v_back = _critics(3)
+        two = IQLLoss(policy, q_back, v_back, num_qvalue_nets=2)
+        with torch.no_grad():  # a trained head loaded back into the module
+            TensorDict.from_module(q_back).copy_(two.qvalue_network_params[1].detach())
+        BestOfNActor(policy, q_back, num_samples=2)
+    assert late_loss is not None and one is not None
+
+
+def test_demo_rows_keep_the_named_keys_and_mix_with_collected_batches():
+    """chunk_transitions(keys=...) keeps what the critic reads: a demo buffer's 'index' no longer breaks the mix."""
+    torch.manual_seed(0)
+    n = 64
+    steps = TensorDictReplayBuffer(storage=LazyTensorStorage(n), batch_size=n)
+    obs, action = torch.rand(n, 2) * 2 - 1, torch.rand(n, 2) * 2 - 1
+    steps.extend(TensorDict({"observation": obs, "action": action, "episode": torch.arange(n),
+                             ("next", "observation"): obs, ("next", "reward"): -torch.ones(n, 1),
+                             ("next", "done"): torch.ones(n, 1, dtype=torch.bool),
+                             ("next", "terminated"): torch.zeros(n, 1, dtype=torch.bool)}, batch_size=[n]))  # fmt: skip
+    demos = steps[:]  # read back from a TensorDict buffer: an "index" column
+    assert "index" in demos.keys()
+    critic_keys = ["observation", ("next", "observation"), ("next", "done"), ("next", "terminated")]
+    rows = chunk_transitions(demos, 1, gamma=0.9, keys=critic_keys)
+    kept = {"observation", "action", ("next", "observation"), ("next", "reward"), ("next", "done"),
+            ("next", "terminated"), ("next", "executed_steps")}  # fmt: skip
+    assert set(rows.keys(True, True)) == kept
+    policy = DiffusionPolicy(2, 2, horizon=1, width=16, num_blocks=1, num_inference_steps=2)
+    actor = BestOfNActor(policy, distance_q(torch.zeros(2)), num_samples=2)
+    collector = Collector(bandit_train_env(), actor, frames_per_batch=16, total_frames=16,
+                          auto_register_policy_transforms=False)  # fmt: skip
+    batch = next(iter(collector))
+    collector.shutdown()
+    rb = offline_to_online_buffer(rows, online_capacity=100, batch_size=8)
+    rb.extend(batch)
+    assert rb.sample().shape == (8,)
+    every = offline_to_online_buffer(chunk_transitions(demos, 1, gamma=0.9), online_capacity=100, batch_size=8)
+    with pytest.raises(KeyError, match="index"):  # every column kept: the collected batch has no "index"
+        every.extend(batch)
+    with pytest.raises(KeyError, match="nope"):
+        chunk_transitions(demos, 1, keys=["observation", ("next", "nope")])
 
 
 def _bandit_demo_transitions(n=512, seed=0):

@@ -58,3 +58,59 @@ def test_a_first_call_without_is_init_starts_a_chunk_instead_of_raising():
     first = policy(probe.clone())["action"][0]  # the first action of the chunk the policy samples
     torch.manual_seed(0)
     assert torch.equal(actor(probe)["action"], first)
+
+
+# ------------------------------------------------------------------ as_actor: the one adapter for a base env
+def test_as_actor_queues_like_the_wrapper_and_recedes_one_action_at_a_time():
+    from postbc.modules import FirstActionActor, as_actor
+
+    env = TransformedEnv(GymEnv("Pendulum-v1"), InitTracker())
+    policy = _policy()
+    queue = as_actor(policy, REPLAN, env=env)
+    assert isinstance(queue, ChunkQueueActor) and (queue.n_steps, queue.replan_interval) == (H, REPLAN)
+    env.set_seed(0)
+    torch.manual_seed(1)
+    queued = env.rollout(20, queue, break_when_any_done=False)
+    torch.testing.assert_close(queued["action"], _rollout(env, policy)["action"])
+
+    receding = as_actor(policy, mode="receding")
+    assert isinstance(receding, FirstActionActor)
+    bare = GymEnv("Pendulum-v1")  # stateless: no InitTracker needed
+    out = bare.rollout(5, receding)
+    assert out["action"].shape == (5, 1) and torch.equal(out["action"], out["action_chunk"][:, 0])
+    env.set_seed(0)
+    torch.manual_seed(1)
+    one = env.rollout(5, as_actor(policy, 1), break_when_any_done=False)
+    env.set_seed(0)
+    torch.manual_seed(1)
+    torch.testing.assert_close(env.rollout(5, receding, break_when_any_done=False)["action"], one["action"])
+
+    batched = TransformedEnv(SerialEnv(2, lambda: GymEnv("Pendulum-v1")), InitTracker())
+    assert batched.rollout(4, as_actor(policy, REPLAN, env=batched))["action"].shape == (2, 4, 1)
+
+
+def test_as_actor_errors_name_the_fix():
+    import pytest
+
+    from postbc.modules import as_actor
+    from postbc.modules.dppo import DiffusionChainActor
+    from postbc.transforms import ExecuteChunk
+
+    policy = _policy()
+    with pytest.raises(ValueError, match="mode"):
+        as_actor(policy, mode="ensemble")
+    with pytest.raises(ValueError, match=r"action_steps must be in \[1, H=4\]"):
+        as_actor(policy, 0)
+    with pytest.raises(ValueError, match="receding"):
+        as_actor(policy, 2, mode="receding")
+    with pytest.raises(ValueError, match="InitTracker"):
+        as_actor(policy, 2, env=GymEnv("Pendulum-v1"))
+    as_actor(policy, env=GymEnv("Pendulum-v1"), mode="receding")  # the stateless mode needs none
+    with pytest.raises(ValueError, match=r"ChunkActor\(policy, 2\)"):
+        as_actor(policy, 2, env=TransformedEnv(GymEnv("Pendulum-v1"), ExecuteChunk(2)).append_transform(InitTracker()))
+    chain = DiffusionChainActor(policy, finetune_steps=1)
+    with pytest.raises(TypeError, match="chunk_policy"):
+        as_actor(chain)
+    assert as_actor(chain.chunk_policy(), 2).n_steps == H  # the chunk view: H read through it
+    with pytest.raises(TypeError, match="horizon"):
+        as_actor(torch.nn.Identity())

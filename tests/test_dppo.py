@@ -20,7 +20,7 @@ from postbc.evaluate import evaluate
 from postbc.losses import DiffusionLoss
 from postbc.losses.dppo import DPPOLoss, clip_epsilon_schedule
 from postbc.modules import DiffusionPolicy
-from postbc.modules.dppo import DiffusionChainActor
+from postbc.modules.dppo import ChainDistribution, DiffusionChainActor
 from postbc.train import pretrain
 from postbc.train.finetune_dppo import finetune_dppo
 from postbc.transforms.execute_chunk import ExecuteChunk
@@ -119,6 +119,24 @@ def test_actor_keys_shapes_and_stored_log_prob(sampler):
     lp = actor.get_dist(td).log_prob(td["chain"])
     assert (lp - td["action_log_prob"]).abs().max() < 1e-6
     assert (lp >= -5).all() and (lp <= 2).all()
+
+
+def test_chain_distribution_entropy_is_that_of_its_gaussians():
+    """What TorchRL's PPO entropy bonus reads: closed form, -E[log_prob] of the chain's own samples."""
+    from torchrl.modules.distributions.utils import has_analytic_entropy
+
+    torch.manual_seed(0)
+    means, stds, start = torch.randn(5, 3, 4, 2), 0.1 + 0.9 * torch.rand(5, 3, 4, 2), torch.randn(5, 4, 2)
+    dist = ChainDistribution(means, stds, action_steps=3, log_prob_clamp=(-math.inf, math.inf), start=start)
+    assert dist.has_rsample is False and has_analytic_entropy(dist)
+    known = torch.distributions.Normal(means[..., :3, :], stds[..., :3, :]).entropy().mean((-2, -1))  # (B, K')
+    torch.testing.assert_close(dist.entropy(), known)
+    chains = dist.sample((4000,))  # (S, B, K'+1, H, A)
+    assert chains.shape == (4000, 5, 4, 4, 2) and torch.equal(chains[:, :, 0], start.expand(4000, 5, 4, 2))
+    torch.testing.assert_close(-dist.log_prob(chains).mean(0), known, atol=0.03, rtol=0)  # Monte Carlo
+    mean = ChainDistribution(means, stds, action_steps=3, per_step=False)
+    torch.testing.assert_close(mean.entropy(), known.mean(-1))  # [B]: on the scale of its log_prob
+    torch.testing.assert_close(dist.deterministic_sample[..., 1:, :, :], means)
 
 
 def test_log_prob_counts_only_executed_actions():
@@ -259,8 +277,28 @@ def test_stock_clip_ppo_loss_runs_on_the_mean_log_prob_actor():
     (out["loss_objective"] + out["loss_critic"]).backward()
     assert all(p.grad is not None for p in actor.finetuned.parameters())
     assert all(p.grad is None for p in actor.policy.parameters())
-    with pytest.raises(ValueError, match="per_step"):
-        DPPOLoss(actor, value_net())
+
+
+def test_dppo_loss_reads_the_per_step_log_probs_whatever_the_actors_per_step():
+    """A mean-log-prob actor (the default, for stock ClipPPOLoss) still gets DPPO's per-step ratios."""
+    per_step, mean = small_actor(3, per_step=True), small_actor(3, per_step=False)  # same weights (same seed)
+    batch = rollout_batch(per_step)
+    assert batch["action_log_prob"].shape == batch["step_log_prob"].shape == (32, 3)
+    torch.testing.assert_close(batch["action_log_prob"], batch["step_log_prob"])
+    td = rollout_batch(mean)  # same draws: the same chain
+    torch.testing.assert_close(td["chain"], batch["chain"])
+    assert td["action_log_prob"].shape == (32,) and td["step_log_prob"].shape == (32, 3)
+    with torch.no_grad():  # a step from the behaviour policy, so the ratios differ per step
+        for actor in (per_step, mean):
+            for p in actor.finetuned.parameters():
+                p.add_(0.01 * torch.sin(torch.arange(p.numel(), dtype=p.dtype)).reshape(p.shape))
+    torch.manual_seed(0)
+    out_per_step = DPPOLoss(per_step, value_net(), clip_epsilon=(0.05, 0.2))(batch)
+    torch.manual_seed(0)
+    out_mean = DPPOLoss(mean, value_net(), clip_epsilon=(0.05, 0.2))(td)
+    assert out_mean["ratio_per_step"].shape == (3,)
+    for key in ("loss_objective", "loss_critic", "ratio_per_step", "clip_fraction"):
+        torch.testing.assert_close(out_mean[key], out_per_step[key])
 
 
 # ------------------------------------------------------------------ the loop

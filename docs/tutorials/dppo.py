@@ -7,7 +7,8 @@ its support, which is what finetuning needs. ``DiffusionChainActor`` exposes the
 per-step Gaussian policy (so TorchRL's ``ClipPPOLoss`` machinery applies, through its subclass
 ``DPPOLoss``); a stock TorchRL ``Collector`` runs it on an env with :class:`~postbc.transforms.ExecuteChunk`
 (one env step executes a whole chunk), and the shared driver owns the env-step budget, evaluation and
-checkpoints.
+checkpoints. The last section trains the same chain with stock TorchRL pieces only, in a loop written
+out: ``ClipPPOLoss``, ``GAE``, a ``Collector`` and a replay buffer of minibatches.
 """
 
 import math
@@ -15,12 +16,16 @@ import math
 import torch
 from tensordict import TensorDict
 from torchrl.collectors import Collector
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data import LazyTensorStorage, ReplayBuffer, TensorDictReplayBuffer
+from torchrl.data.replay_buffers import SamplerWithoutReplacement
 from torchrl.envs import SerialEnv, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 from torchrl.modules import MLP, ValueOperator
+from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.value import GAE
 
 from postbc.envs.bandit import ContextualBandit
+from postbc.evaluate import evaluate
 from postbc.losses import DiffusionLoss
 from postbc.losses.dppo import DPPOLoss
 from postbc.modules import DiffusionPolicy
@@ -71,3 +76,33 @@ losses = {k: v for k, v in dppo["curve"][-1].items() if k.startswith("loss_")}
 assert losses and all(math.isfinite(v) for v in losses.values()), losses
 steps = env.rollout(2, actor, break_when_any_done=False)  # [16, 2]: the finetuned actor's chunks fit the spec
 assert all(env.action_spec.is_in(steps["action"][:, t]) for t in range(2))
+
+# 4. The same chain under stock TorchRL PPO, in a loop of one's own. ClipPPOLoss reads the actor's
+#    "action_log_prob", the mean of the per-step log-probs over the finetuned steps (one ratio per chunk),
+#    and its entropy bonus reads the chain's Gaussians (fixed by min_std: no gradient). TorchRL's GAE runs
+#    on the collector's [envs, time] batch; the loss gets flat minibatches, over which its statistics reduce.
+torch.manual_seed(1)
+ppo_actor = DiffusionChainActor(policy, finetune_steps=8)
+ppo_critic = ValueOperator(MLP(in_features=2, out_features=1, num_cells=[64, 64]), in_keys=["observation"])
+ppo = ClipPPOLoss(ppo_actor, ppo_critic, normalize_advantage=True)
+gae = GAE(gamma=0.9, lmbda=0.95, value_network=ppo_critic)
+optim = torch.optim.Adam(ppo.parameters(), lr=3e-4)
+minibatches = ReplayBuffer(storage=LazyTensorStorage(256), sampler=SamplerWithoutReplacement(), batch_size=64)
+before = evaluate(ppo_actor.chunk_policy(), eval_env(), 50, progress=False)["success_rate"]
+ppo_collector = Collector(train_env(), ppo_actor, frames_per_batch=256, total_frames=768,
+                          auto_register_policy_transforms=False)  # fmt: skip
+for batch in ppo_collector:  # [16 envs, 16 chunks]
+    with torch.no_grad():
+        gae(batch)  # "advantage", "value_target"
+    minibatches.extend(batch.reshape(-1))
+    for _ in range(8 * 256 // 64):  # 8 epochs of 4 minibatches
+        out = ppo(minibatches.sample())
+        (out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]).backward()
+        torch.nn.utils.clip_grad_norm_(ppo.parameters(), 1.0)
+        optim.step()
+        optim.zero_grad()
+ppo_collector.shutdown()
+after = evaluate(ppo_actor.chunk_policy(), eval_env(), 50, progress=False)["success_rate"]
+print(f"stock PPO    {before:.2f} -> {after:.2f} @ 768")
+assert after > before + 0.2, (before, after)
+assert all(v.numel() == 1 and math.isfinite(v.item()) for v in out.detach().values()), out  # scalars

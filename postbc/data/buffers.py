@@ -13,9 +13,11 @@ This is why a :class:`~torchrl.data.SliceSampler` is not used here: it samples e
 from __future__ import annotations
 
 import warnings
+from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
 from torchrl.data import (
     LazyTensorStorage,
     OfflineToOnlineReplayBuffer,
@@ -208,7 +210,9 @@ def demo_buffer(
     return buffer
 
 
-def chunk_transitions(trajectories: TensorDictBase, action_steps: int, *, gamma: float = 1.0) -> TensorDict:
+def chunk_transitions(
+    trajectories: TensorDictBase, action_steps: int, *, gamma: float = 1.0, keys: Sequence[NestedKey] | None = None
+) -> TensorDict:
     """Step-level episodes as chunk-level transitions, one per start step, in ExecuteChunk's layout.
 
     Row ``t`` executes actions ``t .. t+h'-1`` with ``h' = min(h, steps left in its episode)``: it
@@ -227,6 +231,10 @@ def chunk_transitions(trajectories: TensorDictBase, action_steps: int, *, gamma:
             ``"next"`` entries the critic reads.
         action_steps: ``h``, actions executed per chunk.
         gamma: per-step discount inside a chunk (the ExecuteChunk env's).
+        keys: the entries to keep, root (``"observation"``) or ``("next", ...)`` ones; ``"action"``,
+            ``("next", "reward")`` and ``("next", "executed_steps")``, which this computes, are always kept.
+            ``None`` keeps every entry (a replay buffer's ``"index"`` too: to mix the rows with collected
+            batches in :func:`offline_to_online_buffer`, name the critic's keys, which those batches hold).
 
     Example:
         >>> steps = TensorDict({"observation": torch.arange(5.).unsqueeze(-1), "action": torch.arange(5.).unsqueeze(-1),
@@ -242,9 +250,22 @@ def chunk_transitions(trajectories: TensorDictBase, action_steps: int, *, gamma:
         ([-1.5, -1.5, -1.0, -1.5, -1.0], [2, 2, 1, 2, 1])
         >>> rows["next", "observation"].flatten().tolist(), rows["next", "done"].flatten().tolist()
         ([2.0, 3.0, 3.0, 5.0, 5.0], [False, True, True, True, True])
+        >>> kept = chunk_transitions(steps, 2, keys=["observation", ("next", "done")])  # no "episode"
+        >>> sorted(str(k) for k in kept.keys(True, True))
+        ["('next', 'done')", "('next', 'executed_steps')", "('next', 'reward')", 'action', 'observation']
     """
+    wanted = keys
+    from postbc import keys  # the module of key names (the argument shadows it in here)
+
     if action_steps < 1:
         raise ValueError(f"chunk_transitions: action_steps must be >= 1, got {action_steps}")
+    if wanted is not None:
+        wanted = [k if isinstance(k, str) else (tuple(k) if len(k) > 1 else k[0]) for k in wanted]
+        present = set(trajectories.keys(True)) | {(keys.NEXT, keys.EXECUTED_STEPS)}
+        missing = [k for k in wanted if k not in present]
+        if missing:
+            raise KeyError(f"chunk_transitions: keys {missing} are not in the trajectories; they hold "
+                           f"{sorted(map(str, trajectories.keys(True, True)))}")  # fmt: skip
     _, ends = _check_episodes(trajectories)
     reward_key = (keys.NEXT, keys.REWARD)
     for key in (keys.ACTION, reward_key):
@@ -274,7 +295,10 @@ def chunk_transitions(trajectories: TensorDictBase, action_steps: int, *, gamma:
         nxt.set(keys.SUCCESS, success.any(-1, keepdim=True))
     nxt.set(keys.EXECUTED_STEPS, executed.unsqueeze(-1))  # (N, 1) int64
     out.set(keys.NEXT, nxt)
-    return out
+    if wanted is None:
+        return out
+    computed = [keys.ACTION, reward_key, (keys.NEXT, keys.EXECUTED_STEPS)]
+    return out.select(*dict.fromkeys([*wanted, *computed]))
 
 
 class DemoMixReplayBuffer(OfflineToOnlineReplayBuffer):

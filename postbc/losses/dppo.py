@@ -46,6 +46,7 @@ Example:
 from __future__ import annotations
 
 import math
+from contextlib import nullcontext
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -79,7 +80,8 @@ class DPPOLoss(ClipPPOLoss):
     """ClipPPOLoss over the denoising chain of a :class:`~postbc.modules.dppo.DiffusionChainActor`.
 
     Args:
-        actor_network: a ``DiffusionChainActor`` with ``per_step=True`` (``log_prob`` ``[*B, K']``).
+        actor_network: a ``DiffusionChainActor`` (either ``per_step``: the loss reads the per-step
+            log-probs ``[*B, K']``, "step_log_prob", or "action_log_prob" of a ``per_step=True`` actor).
         critic_network: ``V(s)`` on the env state, writing "state_value" ``[*B, 1]``.
         clip_epsilon: ``(first, last)`` clip range of the noisiest / last finetuned step (DPPO: 1e-3, 1e-2).
         clip_epsilon_rate: curvature of the schedule (see :func:`clip_epsilon_schedule`).
@@ -87,9 +89,10 @@ class DPPOLoss(ClipPPOLoss):
         normalize_advantage: standardize the advantage over the batch (DPPO does).
         executed_steps_key: the chunk length key used as GAE's ``steps_to_next_obs``.
         **kwargs: passed to :class:`~torchrl.objectives.ClipPPOLoss` (``critic_coeff``,
-            ``loss_critic_type``, ``clip_value``, ...); ``entropy_bonus`` is forced off.
+            ``loss_critic_type``, ``clip_value``, ...); ``entropy_bonus`` is forced off (the chain's
+            entropy is fixed by the schedule and ``min_std``: a bonus has no gradient).
 
-    Keys read: "observation", "chain", "action_log_prob" ``[*B, K']`` (behaviour, no grad), and
+    Keys read: "observation", "chain", "step_log_prob" ``[*B, K']`` (behaviour, no grad), and
     "advantage"/"value_target" ``[*B, 1]`` (or the ``next`` keys, then GAE runs inside).
     Output: "loss_objective", "loss_critic" (differentiable), and detached "clip_fraction",
     "kl_approx", "max_ratio", "mean_ratio", "ratio_per_step" ``[K']``, "explained_variance".
@@ -108,15 +111,16 @@ class DPPOLoss(ClipPPOLoss):
         **kwargs,
     ) -> None:
         if kwargs.pop("entropy_bonus", False):
-            raise ValueError("DPPOLoss has no entropy bonus (the chain has no closed-form entropy); use min_std")
+            raise ValueError(
+                "DPPOLoss has no entropy bonus (the chain's entropy is fixed by the schedule and min_std, so a bonus "
+                "has no gradient); set the exploration with the actor's min_std"
+            )
         for name in ("delay_actor", "max_importance_ratio"):
             if kwargs.get(name):
                 raise ValueError(f"DPPOLoss does not support {name}")
         kp = getattr(actor_network, "finetune_steps", None)
         if kp is None or not hasattr(actor_network, "get_dist"):
             raise TypeError("DPPOLoss needs a DiffusionChainActor (finetune_steps, get_dist)")
-        if not getattr(actor_network, "per_step", True):
-            raise ValueError("DPPOLoss needs per-step log-probs: build the actor with per_step=True")
         if not 0 < gamma_denoise <= 1:
             raise ValueError(f"gamma_denoise must be in (0, 1], got {gamma_denoise}")
         first, last = clip_epsilon
@@ -128,6 +132,10 @@ class DPPOLoss(ClipPPOLoss):
             normalize_advantage=normalize_advantage,
             **kwargs,
         )
+        key_attr = "log_prob_key" if getattr(actor_network, "per_step", False) else "step_log_prob_key"
+        per_step_key = getattr(actor_network, key_attr, None)
+        if per_step_key is not None:  # per-step behaviour log-probs [*B, K'], not log_prob_keys
+            self.set_keys(sample_log_prob=per_step_key)
         self.executed_steps_key = executed_steps_key
         self.gamma_denoise = float(gamma_denoise)
         eps = clip_epsilon_schedule(kp, first, last, clip_epsilon_rate)  # (K',)
@@ -141,6 +149,17 @@ class DPPOLoss(ClipPPOLoss):
         if self.executed_steps_key is not None:
             self._value_estimator.set_keys(steps_to_next_obs=self.executed_steps_key)
         return self
+
+    def _get_cur_log_prob(self, tensordict: TensorDictBase, params=None):
+        """The current per-step log-probs ``[*B, K']`` of the stored chain, whatever the actor's ``per_step``."""
+        if params is None:
+            params = self.actor_network_params
+        with params.to_module(self.actor_network, preserve_module_state=False) if self.functional else nullcontext():
+            dist = self.actor_network.get_dist(tensordict)
+        chain = tensordict.get(self.tensor_keys.action)
+        if chain.requires_grad:
+            raise RuntimeError(f"tensordict stored {self.tensor_keys.action} requires grad.")
+        return dist.log_prob_per_step(chain), dist, False
 
     @property
     def out_keys(self):

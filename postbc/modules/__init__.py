@@ -3,14 +3,15 @@
 Every policy follows one contract (``docs/design.md``, contract 1):
 ``Policy(obs_dim, action_dim, *, horizon=1, normalizer=None, ...)`` reads "observation" (and "noise"
 for the families with ``supports_noise``) and writes an "action" chunk ``[*B, H, A]`` in env units;
-``sample(td, N)`` gives ``[N, *B, H, A]``.
+``sample(td, N)`` gives ``[N, *B, H, A]``. :func:`as_actor` turns a policy into an actor of a base env
+(one action ``[*B, A]`` per step) for ``env.rollout`` and TorchRL collectors.
 """
 
 from postbc.modules.backbones import DenoisingMLP, ResidualMLP, SinusoidalTimeEmbedding
 from postbc.modules.base import GBCPolicy
 from postbc.modules.best_of_n import BestOfNActor, RankedNoiseActor
 from postbc.modules.bet import BeTPolicy
-from postbc.modules.chunk_queue import ChunkQueueActor
+from postbc.modules.chunk_queue import ChunkQueueActor, FirstActionActor, as_actor
 from postbc.modules.diffusion import DiffusionPolicy
 from postbc.modules.dppo import ChainDistribution, ChunkPolicy, DiffusionChainActor
 from postbc.modules.flow import FlowPolicy
@@ -52,6 +53,7 @@ __all__ = [
     "DiffusionChainActor",
     "DiffusionPolicy",
     "DiffusionSchedule",
+    "FirstActionActor",
     "FlowPolicy",
     "GBCPolicy",
     "GaussianRegressionPolicy",
@@ -64,6 +66,7 @@ __all__ = [
     "TokenPolicy",
     "WorldModelOptActor",
     "WorldModelScore",
+    "as_actor",
     "exploration_transitions",
     "fit_world_model",
     "kmeans",

@@ -26,11 +26,14 @@ Example:
 
 from __future__ import annotations
 
+import sys
+
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.nn.probabilistic import InteractionType, interaction_type
 from tensordict.utils import NestedKey
+from torchrl.envs import EnvBase
 
 from postbc import keys
 from postbc.data.normalizer import Normalizer
@@ -49,6 +52,33 @@ def self_guided(predict, x: torch.Tensor, obs: torch.Tensor, stale_obs: torch.Te
     pair_obs = torch.stack([obs.expand(*batch, obs.shape[-1]), stale_obs.expand(*batch, stale_obs.shape[-1])])
     pair = predict(x.expand(2, *x.shape), pair_obs)  # (2, *B, H, A)
     return (1 + guidance) * pair[0] - guidance * pair[1]
+
+
+def calling_env(module, depth: int = 8) -> EnvBase | None:
+    """The TorchRL env whose ``rollout`` (or whose collector) calls ``module`` itself, else ``None``.
+
+    Walks up the frames above ``module.forward``: the module's own frames (``nn.Module.__call__``, a
+    subclass's ``forward``) are passed over; the first other frame decides. A frame of an
+    :class:`~torchrl.envs.EnvBase` (``env.rollout``) gives that env, a frame of a TorchRL collector its
+    ``env``; any other caller (a wrapper such as ``as_actor``'s actor, a loss, user code) gives ``None``.
+    """
+    if torch.compiler.is_compiling():
+        return None
+    frame = sys._getframe(1)
+    for _ in range(depth):
+        frame = frame.f_back
+        if frame is None:
+            return None
+        owner = frame.f_locals.get("self", None)
+        if owner is module:
+            continue
+        if isinstance(owner, EnvBase):
+            return owner
+        if type(owner).__module__.startswith("torchrl.collectors"):
+            env = getattr(owner, "env", None)
+            return env if isinstance(env, EnvBase) else None
+        return None
+    return None
 
 
 def acting_deterministically() -> bool:
@@ -141,6 +171,33 @@ class GBCPolicy(TensorDictModuleBase):
                 f"expected obs_dim={self.obs_dim} (shape {tuple(observation.shape)})"
             )
 
+    def _check_env_action(self) -> None:
+        """An env's rollout or a collector calling the policy itself must take chunks ``[H, A]`` as actions.
+
+        A TorchRL env steps the action its spec names; a base env's is one action ``[A]``, and a chunk
+        there fails inside the simulator (Meta-World: "operands could not be broadcast together"). This
+        names the adapter instead. Policies called through a wrapper (``as_actor``, ``ChunkActor``, ...)
+        are not checked.
+        """
+        env = calling_env(self)
+        if env is None or self.action_key not in env.full_action_spec.keys(True):
+            return
+        event = tuple(env.full_action_spec[self.action_key].shape[env.batch_dims :])
+        if event == self.chunk_shape:
+            return
+        name, chunk = type(self).__name__, self.chunk_shape
+        if len(event) == 1 and event[0] != self.action_dim and event[0] % self.action_dim == 0:
+            fix = (f"that env executes a flat chunk of {event[0] // self.action_dim} actions per step (ExecuteChunk): "
+                   f"give it postbc.evaluate.ChunkActor(policy, {event[0] // self.action_dim})")  # fmt: skip
+        else:
+            fix = ("give the env an actor that serves the chunk one action per step: "
+                   "env.rollout(n, postbc.modules.as_actor(policy, action_steps)) or "
+                   "Collector(env, postbc.modules.as_actor(policy, action_steps), ...)")  # fmt: skip
+        raise ValueError(
+            f"{name} writes an action chunk of shape {chunk} ([H, A]) per call, but {type(env).__name__} "
+            f"steps {self.action_key!r} of shape {event} (its action spec): {fix}"
+        )
+
     def _check_noise(self, noise: torch.Tensor, observation: torch.Tensor) -> None:
         expected = (*observation.shape[:-1], *self.chunk_shape)
         if tuple(noise.shape) != expected:
@@ -151,7 +208,13 @@ class GBCPolicy(TensorDictModuleBase):
 
     # ----------------------------------------------------------------------------- public API
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Write ``action_key`` ``[*B, H, A]`` (env units, inside the box) into ``tensordict``."""
+        """Write ``action_key`` ``[*B, H, A]`` (env units, inside the box) into ``tensordict``.
+
+        Called by ``env.rollout`` or a collector directly on an env whose action spec is not ``[H, A]``
+        (a base env steps one action ``[A]``), it raises a ``ValueError`` naming the adapter,
+        :func:`postbc.modules.as_actor`, instead of letting the chunk reach the simulator.
+        """
+        self._check_env_action()
         if self.observation_key not in tensordict.keys(include_nested=True):
             raise KeyError(f"{type(self).__name__}: the input has no {self.observation_key!r} entry")
         observation = tensordict.get(self.observation_key)

@@ -9,12 +9,16 @@ For an observation ``s``, draw ``a^1..a^N ~ pi(. | s)`` (one batched ``policy.sa
 
 (the IDQL / PostBC Best-of-N policy; the paper uses an IQL critic, N = 4-32). ``N = 1`` is the base
 policy itself: the same sample for the same RNG state, whatever the critic says. The critic is trained
-separately (:func:`postbc.train.finetune_best_of_n.finetune_best_of_n`, IQL expectile objective); the
-policy is never updated.
+separately (TorchRL's :class:`~torchrl.objectives.IQLLoss`, in a loop of one's own or in
+:func:`postbc.train.finetune_best_of_n.finetune_best_of_n`); the policy is never updated.
 
-An argmax over N candidates picks whichever one the critic overrates most, so the critic should be
-pessimistic: :class:`LossQEnsemble` scores with the K Q heads of the IQL loss itself (its own trained
-parameters, vmapped) and ranks by their minimum (or mean - k std), as clipped double Q does for SAC.
+A TorchRL loss trains *its own* parameters: ``IQLLoss(actor, q, v, num_qvalue_nets=K)`` (K = 2 by
+default) keeps K freshly drawn copies of ``q``'s parameters (``loss.qvalue_network_params``), and ``q``
+is only their template: its weights never change. So the actor takes the loss, ``BestOfNActor(policy,
+loss, N)``, and scores with the loss's trained heads (:class:`LossQEnsemble`); given a module that a
+live loss holds as such a template, it warns. An argmax over N candidates picks whichever one the
+critic overrates most, so the critic should be pessimistic: :class:`LossQEnsemble` ranks by the
+minimum over the K heads (or mean - k std), as clipped double Q does for SAC.
 
 Example:
     >>> import torch
@@ -32,11 +36,15 @@ Example:
 
 from __future__ import annotations
 
+import gc
+import warnings
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.objectives import LossModule
 
 from postbc import keys
 from postbc.data.chunks import flatten_chunk
@@ -136,13 +144,54 @@ class LossQEnsemble(TensorDictModuleBase):
         return f"aggregate={self.aggregate!r}, heads={tuple(self.loss.qvalue_network_params.batch_size)}"
 
 
+def template_of_a_loss(module) -> str | None:
+    """The attribute (e.g. ``"qvalue_network"``) under which a live TorchRL loss holds ``module`` as the
+    template of parameters it trains elsewhere, or ``None``.
+
+    A TorchRL loss keeps a module it converts to functional form in its ``__dict__`` and trains the
+    parameters ``loss.<name>_params``: the module's own when they are shared (``IQLLoss(...,
+    num_qvalue_nets=1)``), freshly drawn copies otherwise (K >= 2 heads). A module whose parameters are
+    copies, and equal none of the loss's heads (none was loaded back into it), is such a template.
+    Found among the objects referring to ``module`` (one scan of the garbage collector's objects).
+    """
+    own = dict(module.named_parameters())
+    if not own:
+        return None
+    own_ids = {id(p) for p in own.values()}
+    for ref in gc.get_referrers(module):
+        if not isinstance(ref, dict) or "_has_update_associated" not in ref:  # a LossModule's __dict__
+            continue
+        for name, value in list(ref.items()):
+            params = (ref.get("_modules") or {}).get(f"{name}_params") if value is module else None
+            if params is None:
+                continue
+            if own_ids <= {id(p) for p in params.values(True, True)}:
+                continue  # the loss trains the module's own parameters
+            heads = params.unsqueeze(0) if params.batch_dims == 0 else params
+            current = TensorDict.from_module(module)
+            if not any(_same_weights(current, head) for head in heads.unbind(0)):
+                return name
+    return None
+
+
+def _same_weights(current: TensorDictBase, head: TensorDictBase) -> bool:
+    names = [k for k in current.keys(True, True) if k in head.keys(True, True)]
+    return bool(names) and all(torch.equal(current.get(k), head.get(k)) for k in names)
+
+
 class BestOfNActor(TensorDictModuleBase):
     """Execute the best of ``num_samples`` policy chunks under a critic ``Q(s, flat executed chunk)``.
 
     Args:
         policy: a GBC policy with ``sample(td, N) -> [N, *B, H, A]`` (env units) and ``horizon``.
-        qvalue: a TensorDict module reading ``observation_key`` ``[*S, D]`` and ``action_key`` ``[*S, h*A]``
-            and writing ``qvalue_key`` ``[*S, 1]`` (the critic the IQL loss trains).
+        qvalue: the critic. A TorchRL loss with Q heads (``IQLLoss``, ``SACLoss``, ...): the actor ranks
+            with the parameters the loss trains, ``LossQEnsemble(loss)`` (the minimum over its heads). Or a
+            TensorDict module reading ``critic_observation_key`` ``[*S, D]`` and ``action_key`` ``[*S, h*A]``
+            and writing ``qvalue_key`` ``[*S, 1]`` whose own weights are the trained ones (a
+            :class:`LossQEnsemble`, the module of an ``IQLLoss(..., num_qvalue_nets=1)``, which trains its
+            parameters, a known ``Q``). A module that a live loss holds only as the template of its heads
+            (``q`` of ``IQLLoss(actor, q, v)``, whose weights the loss never changes) gets a
+            ``UserWarning``, when the actor is built or at its first call.
         num_samples: N (>= 1; mutable attribute, e.g. 1 to collect with the base policy).
         action_steps: ``h``, executed actions per chunk (default ``H``); Q sees those ``h`` actions.
         critic_observation_key: the observation key the critic reads (default ``observation_key``; e.g. a
@@ -176,7 +225,10 @@ class BestOfNActor(TensorDictModuleBase):
         action_steps = horizon if action_steps is None else int(action_steps)
         if not 1 <= action_steps <= horizon:
             raise ValueError(f"action_steps must be in [1, horizon={horizon}], got {action_steps}")
+        if isinstance(qvalue, LossModule):
+            qvalue = LossQEnsemble(qvalue, qvalue_key=qvalue_key)
         self.policy, self.qvalue = policy, qvalue
+        self._template_checked = self._warn_if_template()
         self.num_samples = num_samples
         self.action_steps = action_steps
         self.observation_key, self.action_key, self.chunk_key = observation_key, action_key, chunk_key
@@ -184,6 +236,24 @@ class BestOfNActor(TensorDictModuleBase):
         self.q_key, self.qvalue_key = q_key, qvalue_key
         self.in_keys = list(dict.fromkeys([observation_key, self.critic_observation_key]))
         self.out_keys = [action_key, chunk_key, q_key]
+
+    def _warn_if_template(self, stacklevel: int = 3) -> bool:
+        """Warn if ``qvalue`` is a live loss's untrained template; True once a loss holding it was seen."""
+        if isinstance(self.qvalue, LossQEnsemble) or not isinstance(self.qvalue, torch.nn.Module):
+            return True
+        name = template_of_a_loss(self.qvalue)
+        if name is not None:
+            warnings.warn(
+                f"BestOfNActor: this {type(self.qvalue).__name__} is the template of a TorchRL loss's {name!r}: the "
+                f"loss trains its own copies of its parameters (loss.{name}_params), never these weights, so the "
+                "actor would rank with an untrained critic. Pass the loss, BestOfNActor(policy, loss, N) (its "
+                "trained heads, through LossQEnsemble), or build the loss with num_qvalue_nets=1 (it then trains "
+                "the module's own parameters)",
+                UserWarning,
+                stacklevel=stacklevel,
+            )
+            return True
+        return False
 
     @property
     def num_samples(self) -> int:
@@ -217,6 +287,9 @@ class BestOfNActor(TensorDictModuleBase):
         for key in self.in_keys:
             if key not in tensordict.keys(include_nested=True):
                 raise KeyError(f"BestOfNActor: the input has no {key!r} entry")
+        if not self._template_checked:  # a loss built after the actor: look once more, at the first call
+            self._warn_if_template(stacklevel=6)  # the line that called the actor
+            self._template_checked = True
         chunks = self.policy.sample(tensordict, self.num_samples)  # (N, *B, H, A)
         q = self.score(tensordict.get(self.critic_observation_key), chunks)  # (N, *B)
         chosen, best_q = pick_best(chunks, q)  # (*B, H, A), (*B,)

@@ -21,10 +21,19 @@ original network. The per-step log-probability that the PPO ratio uses is
     \\operatorname{clip}\\big(\\log \\mathcal{N}(x_{k-1}^{i,a};\\ \\mu_k^{i,a}, \\sigma_k^2),\\ -5,\\ 2\\big)
 
 over the ``h`` *executed* actions of the ``H``-action chunk (the unexecuted tail does not affect the
-env, so it does not enter the ratio), for ``k`` = the ``K'`` finetuned steps: ``log_prob(chain)`` is
-``[*B, K']``. With ``per_step=False`` the log-prob is the mean over those steps, ``[*B]``: one ratio per
-env sample, which stock :class:`~torchrl.objectives.ClipPPOLoss` accepts (a "plain PPO on the chain"
-baseline); :class:`~postbc.losses.dppo.DPPOLoss` uses the per-step form.
+env, so it does not enter the ratio), for ``k`` = the ``K'`` finetuned steps: the actor writes these
+``[*B, K']`` as "step_log_prob", which :class:`~postbc.losses.dppo.DPPOLoss` reads (one ratio per env
+sample and step). What a stock loss sees, "action_log_prob" and ``get_dist(td).log_prob(chain)``, is
+their mean over the steps, ``[*B]`` (``per_step=False``, the default): one ratio per env sample, so
+:class:`~torchrl.objectives.ClipPPOLoss` with its default arguments trains the chain (a "plain PPO on
+the chain" baseline) and reports scalar statistics on a flat batch. ``per_step=True`` makes it
+``[*B, K']``: TorchRL then broadcasts the advantage over the steps (a per-token objective) and its
+``ESS`` is one per step, ``[K']``.
+
+The entropy a PPO entropy bonus reads, ``ChainDistribution.entropy()``, is that of the same Gaussians
+on the same scale as the log-prob (averaged over the executed dims, per step or over the steps),
+``1/2 log(2 pi e) + mean log sigma``: it is fixed by the schedule and ``min_std`` (no gradient), so the
+bonus does not change the update; exploration is set by ``min_std``.
 
 Example:
     >>> import torch
@@ -33,16 +42,27 @@ Example:
     >>> policy = DiffusionPolicy(3, 2, horizon=4, width=16, num_blocks=1, num_inference_steps=4)
     >>> actor = DiffusionChainActor(policy, finetune_steps=2, action_steps=3)
     >>> td = actor(TensorDict(observation=torch.randn(5, 3), batch_size=[5]))
-    >>> td["action"].shape, td["chain"].shape, td["action_log_prob"].shape
-    (torch.Size([5, 6]), torch.Size([5, 3, 4, 2]), torch.Size([5, 2]))
+    >>> td["action"].shape, td["chain"].shape, td["action_log_prob"].shape, td["step_log_prob"].shape
+    (torch.Size([5, 6]), torch.Size([5, 3, 4, 2]), torch.Size([5]), torch.Size([5, 2]))
     >>> lp = actor.get_dist(td).log_prob(td["chain"])
     >>> bool(torch.allclose(lp, td["action_log_prob"], atol=1e-5))
     True
+
+    Stock TorchRL PPO with its default arguments, on a flat batch:
+
+    >>> from torchrl.modules import MLP, ValueOperator
+    >>> from torchrl.objectives import ClipPPOLoss
+    >>> critic = ValueOperator(MLP(in_features=3, out_features=1, num_cells=[16]), in_keys=["observation"])
+    >>> td["advantage"], td["value_target"] = torch.randn(5, 1), torch.randn(5, 1)
+    >>> out = ClipPPOLoss(actor, critic)(td)
+    >>> sorted(k for k, v in out.items() if v.numel() != 1)   # every statistic a scalar
+    []
 """
 
 from __future__ import annotations
 
 import copy
+import math
 
 import torch
 from tensordict import TensorDictBase
@@ -58,24 +78,35 @@ SAMPLERS = ("ddim", "ddpm")
 
 CHAIN = "chain"
 ACTION_LOG_PROB = "action_log_prob"
+STEP_LOG_PROB = "step_log_prob"
 ACTION_CHUNK = "action_chunk"
+HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
 
 class ChainDistribution:
-    """Gaussian reverse steps of a denoising chain; ``log_prob(chain)`` is per step (or its mean).
+    """Gaussian reverse steps of a denoising chain; ``log_prob(chain)`` per step or their mean.
 
     Args:
         means, stds: ``[*B, K', H, A]`` mean and (floored) std of each finetuned reverse step.
         action_steps: ``h``, the executed actions; only ``[..., :h, :]`` enters the log-prob.
         log_prob_clamp: ``(low, high)`` clamp of every per-element Gaussian log-density.
         per_step: ``log_prob`` returns ``[*B, K']`` (True) or the mean over the steps ``[*B]`` (False).
+        start: ``[*B, H, A]``, the state the first finetuned step starts from (``x_{K'}``); only
+            :meth:`sample` uses it (zeros if not given).
 
-    ``log_prob(chain)`` takes ``chain`` ``[*B, K'+1, H, A]`` = ``(x_{K'}, ..., x_0)`` of the finetuned steps.
+    ``log_prob(chain)`` takes ``chain`` ``[*B, K'+1, H, A]`` = ``(x_{K'}, ..., x_0)`` of the finetuned
+    steps. What TorchRL's ``ClipPPOLoss`` asks of a distribution: ``log_prob``, ``has_rsample``
+    (False: the chain is scored, never reparameterized), :meth:`entropy` (closed form) and
+    :meth:`sample` (each step drawn from its Gaussian given the stored states).
 
     >>> dist = ChainDistribution(torch.zeros(2, 3, 4, 1), torch.ones(2, 3, 4, 1), action_steps=2)
-    >>> dist.log_prob(torch.zeros(2, 4, 4, 1)).shape
-    torch.Size([2, 3])
+    >>> dist.log_prob(torch.zeros(2, 4, 4, 1)).shape, dist.entropy().shape, dist.sample((5,)).shape
+    (torch.Size([2, 3]), torch.Size([2, 3]), torch.Size([5, 2, 4, 4, 1]))
+    >>> round(float(dist.entropy()[0, 0]), 4)   # 1/2 log(2 pi e) for sigma = 1
+    1.4189
     """
+
+    has_rsample = False
 
     def __init__(
         self,
@@ -85,11 +116,21 @@ class ChainDistribution:
         action_steps: int,
         log_prob_clamp: tuple[float, float] = (-5.0, 2.0),
         per_step: bool = True,
+        start: torch.Tensor | None = None,
     ) -> None:
         self.means, self.stds = means, stds
         self.action_steps = int(action_steps)
         self.log_prob_clamp = log_prob_clamp
         self.per_step = per_step
+        self.start = start
+
+    @property
+    def batch_shape(self) -> torch.Size:
+        """``*B``: one distribution per env sample."""
+        return self.means.shape[:-3]
+
+    def _reduce(self, per_step: torch.Tensor) -> torch.Tensor:
+        return per_step if self.per_step else per_step.mean(-1)
 
     def log_prob_per_step(self, chain: torch.Tensor) -> torch.Tensor:
         """``[*B, K']``: clamped per-element Gaussian log-densities averaged over the executed dims."""
@@ -101,17 +142,43 @@ class ChainDistribution:
         h = self.action_steps
         x_next = chain[..., 1:, :h, :]  # (*B, K', h, A)
         mean, std = self.means[..., :h, :], self.stds[..., :h, :]
-        lp = -((x_next - mean) ** 2) / (2 * std**2) - std.log() - 0.5 * torch.log(torch.tensor(2 * torch.pi))
+        lp = -((x_next - mean) ** 2) / (2 * std**2) - std.log() - HALF_LOG_2PI
         return lp.clamp(*self.log_prob_clamp).mean((-2, -1))  # (*B, K')
 
     def log_prob(self, chain: torch.Tensor) -> torch.Tensor:
         """``[*B, K']`` (``per_step``) or ``[*B]`` (mean over the finetuned steps)."""
-        lp = self.log_prob_per_step(chain)
-        return lp if self.per_step else lp.mean(-1)
+        return self._reduce(self.log_prob_per_step(chain))
+
+    def entropy_per_step(self) -> torch.Tensor:
+        """``[*B, K']``: each step's Gaussian entropy per executed element, ``1/2 log(2 pi e) + mean log sigma``.
+
+        The negative expected :meth:`log_prob_per_step` of a :meth:`sample` when the clamp does not bite.
+        """
+        return 0.5 + HALF_LOG_2PI + self.stds[..., : self.action_steps, :].log().mean((-2, -1))
+
+    def entropy(self) -> torch.Tensor:
+        """``[*B, K']`` (``per_step``) or ``[*B]``: the entropy on the scale of :meth:`log_prob`."""
+        return self._reduce(self.entropy_per_step())
+
+    def sample(self, sample_shape: torch.Size | tuple[int, ...] = ()) -> torch.Tensor:
+        """A chain ``[*S, *B, K'+1, H, A]``: ``start``, then every step drawn from its Gaussian."""
+        shape = torch.Size(sample_shape)
+        with torch.no_grad():
+            means = self.means.expand(*shape, *self.means.shape)
+            x_next = means + self.stds * torch.randn_like(means)  # (*S, *B, K', H, A)
+            first = means[..., 0, :, :]
+            start = torch.zeros_like(first) if self.start is None else self.start.expand_as(first)
+            return torch.cat([start.unsqueeze(-3), x_next], -3)
 
     @property
     def mode(self) -> torch.Tensor:
         return self.means
+
+    @property
+    def deterministic_sample(self) -> torch.Tensor:
+        """The chain of the means (``start``, then each step's mean)."""
+        start = torch.zeros_like(self.means[..., 0, :, :]) if self.start is None else self.start
+        return torch.cat([start.unsqueeze(-3), self.means], -3)
 
 
 class DiffusionChainActor(TensorDictModuleBase):
@@ -132,18 +199,24 @@ class DiffusionChainActor(TensorDictModuleBase):
         min_std: floor of the std of the finetuned steps (sampling and log-prob).
         log_prob_clamp: clamp of the per-element log-densities.
         action_steps: ``h``, executed actions per chunk (default ``H``); "action" is their flat ``[h*A]``.
-        per_step: ``True``: log-prob ``[*B, K']`` (DPPO); ``False``: its mean ``[*B]`` (stock ClipPPOLoss).
-        observation_key, action_key, chain_key, log_prob_key, chunk_key: tensordict keys.
+        per_step: the shape of "action_log_prob" and of ``get_dist(td).log_prob``: ``False`` (default) their
+            mean over the finetuned steps ``[*B]``, one ratio per env sample for a stock ``ClipPPOLoss``;
+            ``True``: ``[*B, K']``. :class:`~postbc.losses.dppo.DPPOLoss` reads "step_log_prob" either way.
+        observation_key, action_key, chain_key, log_prob_key, step_log_prob_key, chunk_key: tensordict keys.
 
     Keys read: "observation" ``[*B, D]``.
     Keys written: "action" ``[*B, h*A]`` (env units, flat executed chunk for
     :class:`~postbc.transforms.ExecuteChunk`), "chain" ``[*B, K'+1, H, A]`` (normalized states of the
-    finetuned steps), "action_log_prob" ``[*B, K']`` (or ``[*B]``), "action_chunk" ``[*B, H, A]`` (env units).
+    finetuned steps), "action_log_prob" ``[*B]`` (or ``[*B, K']``), "step_log_prob" ``[*B, K']``,
+    "action_chunk" ``[*B, H, A]`` (env units).
 
     Under ``set_exploration_type(DETERMINISTIC)`` the chain is deterministic (DDIM ``eta = 0``;
     DDPM: the means), DPPO's evaluation mode; :meth:`chunk_policy` wraps that for
-    :func:`postbc.evaluate.evaluate`. ``log_prob_keys`` / ``dist_sample_keys`` make
-    :class:`~torchrl.objectives.ClipPPOLoss` pick "action_log_prob" / "chain" by itself.
+    :func:`postbc.evaluate.evaluate` (and ``as_actor(actor.chunk_policy(), h)`` for a base env).
+    ``log_prob_keys`` / ``dist_sample_keys`` make :class:`~torchrl.objectives.ClipPPOLoss` pick
+    "action_log_prob" / "chain" by itself; with its default arguments (entropy bonus included) it trains
+    the chain, and on a flat batch (``data.reshape(-1)``; TorchRL's statistics reduce the first dim
+    only) every statistic it reports is a scalar.
     """
 
     def __init__(
@@ -157,11 +230,12 @@ class DiffusionChainActor(TensorDictModuleBase):
         min_std: float = 0.1,
         log_prob_clamp: tuple[float, float] = (-5.0, 2.0),
         action_steps: int | None = None,
-        per_step: bool = True,
+        per_step: bool = False,
         observation_key: NestedKey = keys.OBSERVATION,
         action_key: NestedKey = keys.ACTION,
         chain_key: NestedKey = CHAIN,
         log_prob_key: NestedKey = ACTION_LOG_PROB,
+        step_log_prob_key: NestedKey = STEP_LOG_PROB,
         chunk_key: NestedKey = ACTION_CHUNK,
     ) -> None:
         super().__init__()
@@ -191,9 +265,9 @@ class DiffusionChainActor(TensorDictModuleBase):
         self.register_buffer("timesteps", timesteps, persistent=False)
         self.register_buffer("prev_timesteps", prev, persistent=False)
         self.observation_key, self.action_key, self.chain_key = observation_key, action_key, chain_key
-        self.log_prob_key, self.chunk_key = log_prob_key, chunk_key
+        self.log_prob_key, self.step_log_prob_key, self.chunk_key = log_prob_key, step_log_prob_key, chunk_key
         self.in_keys = [observation_key]
-        self.out_keys = [action_key, chain_key, log_prob_key, chunk_key]
+        self.out_keys = [action_key, chain_key, log_prob_key, step_log_prob_key, chunk_key]
         self.log_prob_keys = [log_prob_key]
         self.dist_sample_keys = [chain_key]
 
@@ -266,8 +340,10 @@ class DiffusionChainActor(TensorDictModuleBase):
             per_step=self.per_step,
         )
         chunk = self.policy.to_env_action(x)  # (*B, H, A)
+        step_log_prob = dist.log_prob_per_step(chain_t)  # (*B, K')
         tensordict.set(self.chain_key, chain_t)
-        tensordict.set(self.log_prob_key, dist.log_prob(chain_t))
+        tensordict.set(self.log_prob_key, dist._reduce(step_log_prob))
+        tensordict.set(self.step_log_prob_key, step_log_prob)
         tensordict.set(self.chunk_key, chunk)
         tensordict.set(self.action_key, flatten_chunk(chunk[..., : self.action_steps, :]))  # (*B, h*A)
         return tensordict
@@ -299,6 +375,7 @@ class DiffusionChainActor(TensorDictModuleBase):
             action_steps=self.action_steps,
             log_prob_clamp=self.log_prob_clamp,
             per_step=self.per_step,
+            start=chain[..., 0, :, :],
         )
 
     def chunk_policy(self, *, deterministic: bool = True) -> ChunkPolicy:
