@@ -72,8 +72,9 @@ MUTANTS = [
            "return None if hits.numel() == 0 else episode[: int(hits[0]) + 1]",
            "return episode if hits.numel() == 0 else None"),
     Mutant("filtered_bc_never_updates", "no policy update", "postbc/train/finetune_filtered_bc.py",
-           "        if not new:\n            return {\"updates\": 0, **stats}",
-           "        if True:\n            return {\"updates\": 0, **stats}"),
+           "        if not new:  # the round's success rate is the driver's train_success_rate\n"
+           "            return {\"updates\": 0}",
+           "        if True:\n            return {\"updates\": 0}"),
     Mutant("cut_chunk_skips_later_transforms", "chunk reward unscaled where the episode ends inside",
            "postbc/transforms/execute_chunk.py", "        for transform in self._later_transforms():",
            "        for transform in []:"),

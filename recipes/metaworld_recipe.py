@@ -709,7 +709,8 @@ def finetune_stage(cfg, policy, seed: int, ckpt: Path, logger, demos=None) -> di
         def noise_env(split, s):
             """(env, the key the actor and critics read)."""
             env = make_chunk_env(cfg, split, s)
-            env.append_transform(NoiseToAction(policy, noise_bound=float(d.noise_bound), action_steps=h))
+            env.append_transform(NoiseToAction(policy, noise_bound=float(d.noise_bound), action_steps=h,
+                                               unit_box=method == "dsrl" and bool(d.unit_box)))  # fmt: skip
             if d.normalize_obs:
                 env.append_transform(normalized_observation(policy.normalizer))
             return env, append_finetune_tail(cfg, env, NORMALIZED_OBSERVATION if d.normalize_obs else keys.OBSERVATION)

@@ -110,6 +110,7 @@ class DSRLConfig:
     target_entropy: float | None = MISSING  # None: DSRL's 0 on the unit box
     normalize_obs: bool = MISSING
     noise_bound: float = MISSING
+    unit_box: bool = MISSING
     na_demo_fraction: float = MISSING
     mc_prefit_updates: int = MISSING
     time_limit: str = MISSING

@@ -10,6 +10,7 @@ learns to miss (the defect this rung guards against: 0.02 -> 0.085 with it, 0.02
 
 from __future__ import annotations
 
+import pytest
 import torch
 from torchrl.envs import RewardScaling
 
@@ -26,9 +27,9 @@ RADIUS, H = 0.25, 4
 EVAL_CONFIGS = list(range(10_000, 10_200))
 
 
-def late_disc_env(policy, *, configs=None, seed=0):
+def late_disc_env(policy, *, configs=None, seed=0, unit_box=False):
     bandit = LateDiscBandit(max_steps=H, radius=RADIUS, configs=configs, seed=seed)
-    return chunk_env(bandit, H, gamma=0.99, transforms=[NoiseToAction(policy, noise_bound=1.5),
+    return chunk_env(bandit, H, gamma=0.99, transforms=[NoiseToAction(policy, noise_bound=1.5, unit_box=unit_box),
                                                          RewardScaling(loc=0.0, scale=0.1)])  # fmt: skip
 
 
@@ -52,20 +53,23 @@ def test_the_env_pays_a_hit_that_ends_inside_the_chunk_more_than_a_miss():
     del policy
 
 
-def test_dsrl_improves_a_weak_policy_whose_successes_end_inside_chunks():
+@pytest.mark.parametrize("unit_box", [False, True])
+def test_dsrl_improves_a_weak_policy_whose_successes_end_inside_chunks(unit_box):
     """Weak pretrained policy (it hits the disc ~2% of the time), DSRL-SAC for 2400 env steps.
 
     Measured (one thread, success at 0 / 600 / 1200 / 1800 / 2400 env steps, 200 eval episodes): loop
     seed 0 0.02 0.13 0.27 0.56 0.605 (seeds 1, 2: 1.00, 0.90 at the end); with the transforms after the
     chunk skipped on cut chunks (the defect) 0.02 0.005 0.00 0.00 0.085 (seed 1: 0.00). Binomial sd
-    <= 0.035: the threshold 0.45 leaves > 4 sd on either side.
+    <= 0.035: the threshold 0.45 leaves > 4 sd on either side. On the unit box (the actor on [-1, 1],
+    the noise 1.5 x its action; the recipe's DSRL-SAC): 0.02 -> 0.595.
     """
     torch.manual_seed(0)
     demos = weak_chunk_demos()
     policy = DiffusionPolicy(2, 2, horizon=H, width=64, num_blocks=1)
     pretrain(DiffusionLoss(policy), demo_buffer(demos, batch_size=128, horizon=H, seed=0), steps=1500, lr=1e-3,
              progress=False)  # fmt: skip
-    env, eval_env = late_disc_env(policy, seed=0), late_disc_env(policy, configs=EVAL_CONFIGS, seed=1)
+    env = late_disc_env(policy, seed=0, unit_box=unit_box)
+    eval_env = late_disc_env(policy, configs=EVAL_CONFIGS, seed=1, unit_box=unit_box)
     actor, _, loss = make_dsrl_sac(env, hidden=64, num_layers=2, gamma=0.99, alpha_init=0.01,
                                    bootstrap_truncated=False)  # the recipes: a cut ends the TD target
     out = finetune_dsrl(env, eval_env, actor, loss, total_steps=2400, warmup_steps=400, utd_ratio=0.5,

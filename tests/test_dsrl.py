@@ -668,3 +668,56 @@ def test_ranked_noise_actor_over_the_base_policys_noise_ranks_fresh_draws():
     assert noise.shape == (64, 5, 4) and bool(noise.abs().max() <= 1.5)
     assert noise[:, 0].std() > 0.5 and not torch.equal(noise[0], noise[1])
     torch.testing.assert_close(out["action"][:, 0], noise[..., 0].max(0).values)
+
+
+# ------------------------------------------------------------------------------------ DSRL's unit box
+def test_unit_box_env_executes_the_same_chunk_for_u_as_the_b_box_for_b_u():
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(2, 2, horizon=3, width=16, num_blocks=1)
+    unit = TransformedEnv(ContextualBandit(max_steps=4, seed=0), ExecuteChunk(2))
+    unit.append_transform(NoiseToAction(policy, noise_bound=1.5, unit_box=True))
+    box = noise_env(policy, 2, bound=1.5)
+    spec = unit.action_spec
+    assert spec.space.low.min().item() == -1.0 and spec.space.high.max().item() == 1.0
+    check_env_specs(unit)
+    u = torch.rand(6) * 2 - 1
+    a = unit.step(unit.reset().set("action", u.clone()))["next", "executed_chunk"]
+    b = box.step(box.reset().set("action", 1.5 * u))["next", "executed_chunk"]
+    torch.testing.assert_close(a, b)
+    n2a = find_noise_to_action(unit)
+    torch.testing.assert_close(n2a.decode(torch.zeros(2), u), find_noise_to_action(box).decode(torch.zeros(2), 1.5 * u))
+    assert torch.equal(n2a.to_action(n2a.to_noise(u)), u)
+
+
+def test_sac_on_the_unit_box_targets_entropy_zero_and_its_log_probs_drop_the_box_constant():
+    """On [-1, 1] the actor's log-probability is the [-b, b] one plus H A log b (the Jacobian of w = b u):
+    the soft value's bonus loses the constant H A log b per decision, and DSRL's target entropy is 0."""
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(2, 2, horizon=3, width=16, num_blocks=1)
+    unit = TransformedEnv(ContextualBandit(max_steps=4, seed=0), ExecuteChunk(2))
+    unit.append_transform(NoiseToAction(policy, noise_bound=1.5, unit_box=True))
+    actor_u, _, loss_u = make_dsrl_sac(unit, hidden=16, num_layers=1)
+    actor_b, _, loss_b = make_dsrl_sac(noise_env(policy, 2, bound=1.5), hidden=16, num_layers=1)
+    assert loss_u.target_entropy.item() == 0.0
+    assert loss_b.target_entropy.item() == pytest.approx(6 * math.log(1.5))
+    actor_b.load_state_dict(actor_u.state_dict())
+    td = unit.reset()
+    with torch.no_grad():
+        dist_u, dist_b = actor_u.get_dist(td.clone()), actor_b.get_dist(td.clone())
+        u = dist_u.sample((64,)).clamp(-0.999, 0.999)  # (64, 6)
+        gap = dist_u.log_prob(u) - dist_b.log_prob(1.5 * u)  # (64,)
+    torch.testing.assert_close(gap, torch.full_like(gap, 6 * math.log(1.5)), atol=1e-4, rtol=0)
+
+
+def test_na_refuses_the_unit_box_and_the_warmup_policy_scales_to_it():
+    policy = DiffusionPolicy(2, 2, horizon=3, width=16, num_blocks=1)
+    unit = TransformedEnv(ContextualBandit(max_steps=4, seed=0), ExecuteChunk(2))
+    unit.append_transform(NoiseToAction(policy, unit_box=True))
+    with pytest.raises(ValueError, match="unit_box"):
+        make_dsrl_na(unit, hidden=16, num_layers=1)
+    td = TensorDict(observation=torch.zeros(64, 2), batch_size=[64])
+    w = GaussianNoisePolicy(6, noise_bound=1.5, generator=torch.Generator().manual_seed(0))(td.clone())["action"]
+    u = GaussianNoisePolicy(6, noise_bound=1.5, unit_box=True,
+                            generator=torch.Generator().manual_seed(0))(td.clone())["action"]  # fmt: skip
+    torch.testing.assert_close(u * 1.5, w)
+    assert u.abs().max() <= 1.0

@@ -164,7 +164,7 @@ def make_noise_actor(
     torch.Size([6])
     """
     n2a = find_noise_to_action(env)
-    b = n2a.noise_bound
+    b = n2a.action_bound  # b, or 1 on the unit box
     return _tanh_actor(env, -b, b, hidden=hidden, num_layers=num_layers, observation_key=observation_key,
                        action_key=action_key)  # fmt: skip
 
@@ -224,6 +224,10 @@ def make_dsrl_sac(
     * ``target_entropy=None`` is DSRL's target 0 on the unit box (ajwagen/dsrl, ``target_ent: 0.0``),
       written in TorchRL's units: ``TanhNormal(low=-b, high=b)`` counts ``log b`` per dimension, so
       the target is :func:`dsrl_target_entropy` ``= H A log b`` (+6.5 nats for ``H A = 16``, ``b = 1.5``).
+      On a ``NoiseToAction(..., unit_box=True)`` env the actor is a TanhNormal on ``[-1, 1]`` (DSRL's own
+      units, the noise is ``b u``): the target is 0 and the soft value's bonus ``-alpha log pi`` carries no
+      ``H A log b`` per decision (on ``[-b, b]`` that constant, ``alpha x 11.4`` nats for ``H A = 28``, is
+      paid on every decision that goes on and lost at a success, so it favours episodes that do not end).
       SAC's usual ``"auto"`` (``-H A``) lets the noise actor collapse onto whatever a young critic overrates.
     * ``alpha_init=0.02`` keeps the entropy bonus per decision (``alpha * H[pi]``, about 0.4 at the
       initial ~19 nats) well below the reward of one decision (``-h``), so a chunk that ends in success is
@@ -254,7 +258,7 @@ def make_dsrl_sac(
     n2a = find_noise_to_action(env)
     actor = make_noise_actor(env, hidden=hidden, num_layers=num_layers, observation_key=observation_key)
     if target_entropy is None:
-        target_entropy = dsrl_target_entropy(n2a.noise_dim, n2a.noise_bound)
+        target_entropy = dsrl_target_entropy(n2a.noise_dim, n2a.action_bound)  # 0 on the unit box
     sac = {"alpha_init": alpha_init, "max_alpha": max_alpha, "target_entropy": target_entropy,
            "loss_function": loss_function}
     return _sac_with_critic(env, actor, n2a.action_steps, hidden, num_layers, gamma, sac, observation_key,
@@ -361,6 +365,9 @@ def make_dsrl_na(
         ['loss_actor', 'loss_alpha', 'loss_qvalue_action', 'loss_qvalue_noise']
     """
     n2a = find_noise_to_action(env)
+    if n2a.unit_box:
+        raise ValueError("make_dsrl_na: the env's NoiseToAction has unit_box=True; DSRL-NA's noise critic and "
+                         "distillation read the noise in [-b, b] (NoiseToAction(..., unit_box=False))")  # fmt: skip
     if target_entropy is None:
         target_entropy = dsrl_target_entropy(n2a.noise_dim, n2a.noise_bound)
     obs_dim = _obs_dim(env, observation_key)

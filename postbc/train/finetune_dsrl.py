@@ -76,6 +76,8 @@ from postbc.transforms.noise_to_action import NoiseToAction
 class GaussianNoisePolicy(TensorDictModuleBase):
     """DSRL's warm-up policy: ``w ~ N(0, I)`` of size ``noise_dim``, clipped to ``[-b, b]``.
 
+    With ``unit_box`` it writes ``w / b`` (the action of a ``NoiseToAction(..., unit_box=True)`` env).
+
     Through :class:`~postbc.transforms.noise_to_action.NoiseToAction` this plays the pretrained
     policy itself (up to the clip). Draws from ``generator`` if given, else from the global RNG.
 
@@ -92,12 +94,14 @@ class GaussianNoisePolicy(TensorDictModuleBase):
         noise_dim: int,
         *,
         noise_bound: float = 1.5,
+        unit_box: bool = False,
         generator: torch.Generator | None = None,
         observation_key: NestedKey = keys.OBSERVATION,
         action_key: NestedKey = keys.ACTION,
     ) -> None:
         super().__init__()
         self.noise_dim, self.noise_bound, self.generator = int(noise_dim), float(noise_bound), generator
+        self.unit_box = bool(unit_box)
         self.observation_key, self.action_key = observation_key, action_key
         self.in_keys, self.out_keys = [observation_key], [action_key]
 
@@ -105,7 +109,8 @@ class GaussianNoisePolicy(TensorDictModuleBase):
         obs = tensordict.get(self.observation_key)
         shape = (*tensordict.batch_size, self.noise_dim)  # (*B, H*A)
         w = torch.randn(shape, generator=self.generator, device=obs.device, dtype=obs.dtype)
-        return tensordict.set(self.action_key, w.clamp(-self.noise_bound, self.noise_bound))
+        w = w.clamp(-self.noise_bound, self.noise_bound)
+        return tensordict.set(self.action_key, w / self.noise_bound if self.unit_box else w)
 
 
 class _BehaviourPolicy(TensorDictModuleBase):
@@ -362,7 +367,8 @@ class DSRLFinetuner(Finetuner):
         self.updater = DSRLUpdater(loss, lr=lr, alpha_lr=alpha_lr, tau=tau, max_grad_norm=max_grad_norm)
         n2a = find_transform(self.env, NoiseToAction)
         if n2a is not None:
-            self.warmup_policy = GaussianNoisePolicy(n2a.noise_dim, noise_bound=n2a.noise_bound)
+            self.warmup_policy = GaussianNoisePolicy(n2a.noise_dim, noise_bound=n2a.noise_bound,
+                                                     unit_box=n2a.unit_box)
         else:  # plain SAC (e.g. from scratch on the chunk env): uniform over the action box
             self.warmup_policy = RandomPolicy(self.env.full_action_spec)
         self.behaviour = _BehaviourPolicy(actor, self.warmup_policy)

@@ -84,6 +84,9 @@ class NoiseToAction(Transform):
         policy: a pretrained policy with ``supports_noise`` (``DiffusionPolicy``, ``FlowPolicy``); it is
             frozen here (``requires_grad_(False)``, kept in eval mode) and decoded under ``no_grad``.
         noise_bound: ``b``; the action spec becomes ``Bounded(-b, b, [H * A])`` and the noise is clipped to it.
+        unit_box: the action is ``u = w / b`` on ``Bounded(-1, 1, [H * A])`` (the noise is ``b u``): DSRL's
+            actor lives on the unit box, where a TanhNormal's log-probability carries no ``H A log b`` per
+            decision into SAC's soft value (``make_dsrl_sac``); DSRL-NA's loss needs the ``[-b, b]`` action.
         action_steps: ``h``; default: the parent's (``ExecuteChunk``'s) flat action size divided by ``A``.
         executed_key: where the executed chunk ``[h * A]`` is written (an observation-spec entry, so it
             is in ``("next", executed_key)`` of every transition; reset writes zeros).
@@ -116,6 +119,7 @@ class NoiseToAction(Transform):
         policy,
         *,
         noise_bound: float = 1.5,
+        unit_box: bool = False,
         action_steps: int | None = None,
         executed_key: NestedKey = keys.EXECUTED_CHUNK,
         action_key: NestedKey = keys.ACTION,
@@ -131,6 +135,7 @@ class NoiseToAction(Transform):
         policy.eval()
         self.policy = policy
         self.noise_bound = float(noise_bound)
+        self.unit_box = bool(unit_box)
         self._action_steps = None if action_steps is None else int(action_steps)
         self.executed_key, self.action_key = executed_key, action_key
         self.observation_key = observation_key if observation_key is not None else policy.observation_key
@@ -141,6 +146,19 @@ class NoiseToAction(Transform):
         super().train(mode)
         self.policy.eval()
         return self
+
+    @property
+    def action_bound(self) -> float:
+        """The bound of the env's action box: 1 with ``unit_box`` (the action is ``w / b``), else ``b``."""
+        return 1.0 if self.unit_box else self.noise_bound
+
+    def to_noise(self, action: torch.Tensor) -> torch.Tensor:
+        """The policy's noise ``w`` (``[-b, b]``) of an env action: ``b * u`` on the unit box, else the action."""
+        return action * self.noise_bound if self.unit_box else action
+
+    def to_action(self, noise: torch.Tensor) -> torch.Tensor:
+        """The env action of a noise ``w``: ``w / b`` on the unit box, else ``w`` (the inverse of :meth:`to_noise`)."""
+        return noise / self.noise_bound if self.unit_box else noise
 
     @property
     def noise_dim(self) -> int:
@@ -170,9 +188,10 @@ class NoiseToAction(Transform):
     def decode(self, observation: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         """Executed chunk ``[*B, h * A]`` (env units) for ``observation`` ``[*B, D]`` and flat noise ``[*B, H * A]``.
 
-        The noise is clipped to ``[-b, b]`` first, exactly as in an env step.
+        ``noise`` is the env's action (``w``, or ``u = w / b`` with ``unit_box``); ``w`` is clipped to
+        ``[-b, b]`` first, exactly as in an env step.
         """
-        noise = noise.clamp(-self.noise_bound, self.noise_bound)
+        noise = self.to_noise(noise).clamp(-self.noise_bound, self.noise_bound)
         return decode_executed(self.policy, observation, noise, self.action_steps)
 
     # ---- specs -------------------------------------------------------------------------------
@@ -184,7 +203,7 @@ class NoiseToAction(Transform):
             raise ValueError(
                 f"NoiseToAction: the parent's action has shape {tuple(leaf.shape)}, expected [..., {expected}]"
             )
-        b = self.noise_bound
+        b = self.action_bound
         shape = torch.Size([*leaf.shape[:-1], self.noise_dim])  # (*B, H*A)
         action_spec[self.action_key] = Bounded(-b, b, shape=shape, dtype=leaf.dtype, device=leaf.device)
         input_spec["full_action_spec"] = action_spec

@@ -79,6 +79,7 @@ finetune:
     target_entropy: null             # null: DSRL's 0 on the unit box = H*A*log(noise_bound) nats in TorchRL's units
     normalize_obs: true              # DSRL-SAC and DSRL-NA: actor and critics read the observation in the demos' [-1, 1] units (the policy's normalizer)
     noise_bound: 1.5                 # DSRL action magnitude (noise box)
+    unit_box: true                   # DSRL-SAC: the actor acts on [-1, 1] and the noise is noise_bound x its action (DSRL's units: the entropy bonus carries no H*A*log(noise_bound) per decision); DSRL-NA always acts on the [-b, b] box
     na_demo_fraction: 0.0            # DSRL-NA: share of every batch drawn from the demos as executed chunks (Q^A learns from them); 0: none. Not yet tuned
     mc_prefit_updates: 0             # DSRL-NA: regressions of Q^A on the warm-up's Monte Carlo returns when it ends, then a hard target copy (TD alone moves the critic level ~1e-4 of the way per update at tau 0.01 and ~40-decision episodes); 0: none. Probe G
     collector_backend: local         # DSRL-SAC / DSRL-NA collection: local (one TorchRL Collector here) or ray (TorchRL's RayCollector, num_collectors remote collectors of frames_per_batch decisions each, weights sent after every batch; postbc.distributed.make_collector)
