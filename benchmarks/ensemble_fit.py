@@ -177,7 +177,7 @@ def time_defaults(threads: int) -> dict:
     t = {}
     for s in (s1, s2):
         t0 = time.perf_counter()
-        ens.fit(demos, horizon=horizon, steps=s, progress=False)
+        ens.fit(demos, horizon=horizon, steps=s, progress=False, stopping="steps")  # times a fixed step count
         t[s] = time.perf_counter() - t0
     per_step = (t[s2] - t[s1]) / (s2 - s1)
     setup = t[s1] - s1 * per_step

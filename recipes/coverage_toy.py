@@ -150,7 +150,8 @@ def run_seed(seed: int, args) -> dict:
     demos = make_demos(env, args, seed)
     norm = Normalizer.fit(demos, action_low=-torch.ones(2), action_high=torch.ones(2))
     ensemble = PosteriorEnsemble(2, 2, num_members=args.members, hidden_sizes=(args.width,) * 2, normalizer=norm)
-    ensemble.fit(demos, steps=args.ensemble_steps, batch_size=32, lr=3e-3, seed=seed, progress=False)
+    ensemble.fit(demos, steps=args.ensemble_steps, batch_size=32, lr=3e-3, seed=seed, progress=False,
+                 stopping="steps")  # the fixed step count its committed 20-seed results were measured with
     annotated = ensemble.annotate(demos)
     gen = torch.Generator().manual_seed(10_000 + seed)  # held-out contexts, never a demo context
     eval_obs = {half: observe(contexts(args.eval_contexts, half, gen)) for half in HALVES}

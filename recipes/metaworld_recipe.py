@@ -66,7 +66,7 @@ from postbc.losses.diffusion import DiffusionLoss
 from postbc.losses.flow import FlowMatchingLoss
 from postbc.modules.diffusion import DiffusionPolicy
 from postbc.modules.flow import FlowPolicy
-from postbc.posterior import PosteriorEnsemble
+from postbc.posterior import FIT_FORMAT_VERSION, PosteriorEnsemble
 from postbc.train import finetune_best_of_n, finetune_filtered_bc, make_best_of_n, pretrain
 from postbc.transforms import IsotropicNoise, ObservationNoise, PosteriorNoise, chunk_env
 from recipes.common import (
@@ -89,6 +89,9 @@ PRETRAIN_METHODS = ("bc", "sigma_bc", "postbc", "scratch")  # scratch: no pretra
 FINETUNE_METHODS = ("dsrl", "dsrl_na", "dppo", "best_of_n", "filtered_bc", "sac", "none")  # sac: from scratch
 FAMILIES = ("diffusion", "flow")
 MW_EPISODE_LIMIT = 500
+# part of every pretraining stage's cache key: 2 since the policies' activations and linear layers run faster
+# kernels (float rounding differs) and the ensemble's fitting rule gained out-of-bag stopping
+PRETRAIN_FORMAT = 2
 
 
 def task_name(cfg) -> str:
@@ -124,6 +127,10 @@ def check_config(cfg) -> DictConfig:
         raise ValueError(f"policy.family: {cfg.policy.family!r} is not one of {FAMILIES}")
     if cfg.finetune.method == "dppo" and cfg.policy.family != "diffusion":
         raise ValueError("finetune.method=dppo needs policy.family=diffusion (a denoising chain)")
+    if cfg.posterior.stopping not in ("steps", "oob"):
+        raise ValueError(f"posterior.stopping: {cfg.posterior.stopping!r} is not one of ('steps', 'oob')")
+    if not 0.0 <= float(cfg.posterior.beta) <= 1.0:
+        raise ValueError(f"posterior.beta: need a share in [0, 1], got {cfg.posterior.beta!r}")
     if cfg.env.reward not in ("sparse", "dense"):
         raise ValueError(f"env.reward: {cfg.env.reward!r} is not one of ('sparse', 'dense')")
     if cfg.logger.backend not in ("csv", "wandb", "none"):
@@ -323,7 +330,7 @@ def ensemble_inputs(cfg, seed: int) -> dict:
     return {"demos": demo_inputs(cfg, seed), "horizon": int(cfg.policy.horizon),
             "num_members": int(p.num_members), "hidden_sizes": list(p.hidden_sizes), "covariance": p.covariance,
             "bootstrap": p.bootstrap, "steps": int(p.steps), "batch_size": int(p.batch_size),
-            "lr": float(p.lr)}  # fmt: skip
+            "lr": float(p.lr), "stopping": p.stopping, "format": FIT_FORMAT_VERSION}  # fmt: skip
 
 
 def ensemble_stage(cfg, seed: int, demos, normalizer, cache: StageCache):
@@ -341,7 +348,7 @@ def ensemble_stage(cfg, seed: int, demos, normalizer, cache: StageCache):
             normalizer=normalizer,
         )
         ens.fit(demos, horizon=horizon, bootstrap=p.bootstrap, steps=int(p.steps), batch_size=int(p.batch_size),
-                lr=float(p.lr), seed=seed, progress=bool(cfg.progress))  # fmt: skip
+                lr=float(p.lr), seed=seed, progress=bool(cfg.progress), stopping=p.stopping)  # fmt: skip
         return ens.annotate(demos, horizon)
 
     def save(annotated, d: Path):
@@ -370,13 +377,15 @@ def make_policy(cfg, obs_dim: int, act_dim: int, normalizer: Normalizer):
 def pretrain_inputs(cfg, method: str, seed: int) -> dict:
     t = cfg.pretrain
     inputs = {"demos": demo_inputs(cfg, seed), "method": method, "policy": OmegaConf.to_container(cfg.policy),
-              "steps": int(t.steps), "batch_size": int(t.batch_size), "lr": float(t.lr), "seed": int(seed)}  # fmt: skip
+              "steps": int(t.steps), "batch_size": int(t.batch_size), "lr": float(t.lr), "seed": int(seed),
+              "format": PRETRAIN_FORMAT}  # fmt: skip
     inputs["policy"].pop("action_steps", None)  # execution only, not a pretraining input
     if method == "sigma_bc":
         inputs["sigma"] = float(t.sigma)
     if method == "postbc":
         inputs["posterior"] = ensemble_inputs(cfg, seed)
         inputs["alpha"] = float(cfg.posterior.alpha)
+        inputs["beta"] = float(cfg.posterior.beta)
     std = obs_noise_std(cfg)
     if std is not None:  # only when set, so the caches of runs without it stay valid
         inputs["obs_noise_std"] = list(std) if isinstance(std, tuple) else std
@@ -408,7 +417,8 @@ def pretrain_stage(cfg, method: str, seed: int, demos, normalizer, cache: StageC
             transform = IsotropicNoise(float(cfg.pretrain.sigma), normalizer=normalizer, seed=seed)
         elif method == "postbc":
             data = annotated if annotated is not None else ensemble_stage(cfg, seed, demos, normalizer, cache)
-            transform = PosteriorNoise(float(cfg.posterior.alpha), normalizer=normalizer, seed=seed)
+            transform = PosteriorNoise(float(cfg.posterior.alpha), normalizer=normalizer, seed=seed,
+                                       beta=float(cfg.posterior.beta))  # fmt: skip
         noised_targets = transform is not None
         smoothing_std = obs_noise_std(cfg)
         if smoothing_std is not None:  # Gaussian smoothing: the conditioning observation, noised per sample

@@ -64,10 +64,12 @@ class PosteriorConfig:
     hidden_sizes: list[int] = MISSING
     covariance: str = MISSING
     bootstrap: str = MISSING
+    stopping: str = MISSING
     steps: int = MISSING
     batch_size: int = MISSING
     lr: float = MISSING
     alpha: float = MISSING
+    beta: float = MISSING
 
 
 @dataclass

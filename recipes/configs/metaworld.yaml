@@ -36,10 +36,12 @@ posterior:
   hidden_sizes: [128, 128]           # hidden widths of each member
   covariance: full                   # full or diag covariance over the flattened, normalized chunk
   bootstrap: trajectory              # trajectory | transition | noise resampling of the demos
-  steps: 2000                        # Adam steps of the ensemble fit
+  stopping: steps                    # steps: every member trains `steps` Adam steps (the studies so far); oob: each member keeps its parameters at its lowest out-of-bag loss, at most `steps` (PostBC's calibrated rule, not yet chosen by a study for the recipe)
+  steps: 2000                        # Adam steps of the ensemble fit (the maximum with stopping=oob)
   batch_size: 256                    # minibatch per member
   lr: 0.001                          # Adam learning rate
   alpha: 1.0                         # PostBC noise scale (paper: 0.25-1 on Robomimic)
+  beta: 1.0                          # share of samples whose target is noised (the paper's mixture: the clean target with probability 1 - beta); 1: every sample
 
 pretrain:
   method: [bc, sigma_bc, postbc]     # one of bc | sigma_bc | postbc, or a list (all on the same demos); scratch: none (finetune.method=sac)
