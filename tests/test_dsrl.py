@@ -91,15 +91,61 @@ def test_noise_to_action_outside_a_serial_env_decodes_all_envs_in_one_batch():
     torch.testing.assert_close(td["next", "executed_chunk"], ref, rtol=0, atol=1e-6)
 
 
-def test_rejects_policies_without_noise_and_freezes_the_policy():
+def test_rejects_policies_without_noise_and_freezes_its_own_copy_of_the_policy():
     with pytest.raises(TypeError, match="supports_noise"):
         NoiseToAction(RegressionPolicy(2, 2, width=8, num_blocks=1))
-    policy = DiffusionPolicy(2, 2, horizon=2, width=16, num_blocks=1)
+    policy = DiffusionPolicy(2, 2, horizon=2, width=16, num_blocks=1).train()
     env = noise_env(policy, 2)
     env.train()
-    assert not policy.training and not any(p.requires_grad for p in policy.parameters())
+    frozen = find_noise_to_action(env).policy
+    assert frozen is not policy and not frozen.training and not any(p.requires_grad for p in frozen.parameters())
+    assert policy.training and all(p.requires_grad for p in policy.parameters()), "the caller's policy is untouched"
+    for a, b in zip(policy.parameters(), frozen.parameters(), strict=True):
+        assert torch.equal(a, b)
     with pytest.raises(ValueError, match="action_steps"):
         NoiseToAction(policy, action_steps=3)
+
+
+def test_noise_to_action_without_execute_chunk_refuses_to_run_one_action_per_step():
+    policy = DiffusionPolicy(2, 2, horizon=2, width=16, num_blocks=1)
+    env = TransformedEnv(ContextualBandit(max_steps=4), NoiseToAction(policy))
+    with pytest.raises(RuntimeError, match="no ExecuteChunk"):
+        env.rollout(2)
+    one = TransformedEnv(ContextualBandit(max_steps=4), NoiseToAction(policy, action_steps=1))
+    assert one.rollout(2)["next", "executed_chunk"].shape[-1] == 2  # said explicitly: one action per step
+
+
+def test_stock_sac_loss_over_noise_to_action_trains_and_leaves_the_users_policy_as_it_was():
+    """A TorchRL user's loop: stock ProbabilisticActor + SACLoss on the noise env, no postbc builder."""
+    from tensordict.nn import NormalParamExtractor
+    from torchrl.modules import MLP as TorchRLMLP
+    from torchrl.modules import ProbabilisticActor, TanhNormal, ValueOperator
+    from torchrl.objectives import SACLoss
+
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(2, 2, horizon=2, width=16, num_blocks=1).train()
+    before = {k: v.clone() for k, v in policy.state_dict().items()}
+    env = noise_env(policy, 2)
+    spec = env.action_spec
+    dim = spec.shape[-1]
+    net = torch.nn.Sequential(TorchRLMLP(in_features=2, out_features=2 * dim, num_cells=[32]), NormalParamExtractor())
+    actor = ProbabilisticActor(TensorDictModule(net, ["observation"], ["loc", "scale"]), in_keys=["loc", "scale"],
+                               spec=spec, distribution_class=TanhNormal,
+                               distribution_kwargs={"low": spec.space.low, "high": spec.space.high})  # fmt: skip
+    q = ValueOperator(TorchRLMLP(in_features=2 + dim, out_features=1, num_cells=[32]),
+                      in_keys=["observation", "action"])
+    loss = SACLoss(actor, q, num_qvalue_nets=2)
+    opt = torch.optim.Adam(loss.parameters(), lr=1e-3)
+    with torch.no_grad():
+        batch = env.rollout(16, actor, break_when_any_done=False)
+    for _ in range(3):
+        out = loss(batch)
+        (out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]).backward()
+        opt.step()
+        opt.zero_grad()
+    assert all(torch.isfinite(out[k]) for k in ("loss_actor", "loss_qvalue", "loss_alpha"))
+    assert policy.training and all(p.requires_grad for p in policy.parameters())
+    assert all(torch.equal(before[k], v) for k, v in policy.state_dict().items())
 
 
 # ------------------------------------------------------------------------------------ DSRL-NA
@@ -327,6 +373,7 @@ EVAL_CONFIGS = list(range(10_000, 10_200))
 @pytest.mark.parametrize(
     ("kind", "budget", "threshold"), [("sac", 600, 0.4), pytest.param("na", 800, 0.4, marks=pytest.mark.slow)]
 )
+@pytest.mark.learning
 def test_dsrl_improves_a_weak_pretrained_policy(weak_policy, kind, budget, threshold):
     """1-step bandit, H = h = 1, disc radius 0.25; demos 85% in the mirrored (wrong) mode.
 

@@ -26,13 +26,34 @@ critic can train on it from the replay buffer.
 
 from __future__ import annotations
 
+import copy
+
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import Bounded, Composite, Unbounded
-from torchrl.envs.transforms import Transform
+from torchrl.envs import TransformedEnv
+from torchrl.envs.batched_envs import BatchedEnvBase
+from torchrl.envs.transforms import Compose, Transform
 
 from postbc import keys
+from postbc.transforms.execute_chunk import ExecuteChunk
+
+
+def _may_chunk(env) -> bool:
+    """Whether ``env`` executes chunks: an :class:`ExecuteChunk` among its transforms (through ``Compose`` and
+    wrapped envs), or a batched env, whose sub-envs' transforms cannot be seen from here."""
+    stack = []
+    while isinstance(env, TransformedEnv):
+        stack.append(env.transform)
+        env = env.base_env
+    while stack:
+        t = stack.pop()
+        if isinstance(t, ExecuteChunk):
+            return True
+        if isinstance(t, Compose):
+            stack.extend(t.transforms)
+    return isinstance(env, BatchedEnvBase)
 
 
 def check_noise_policy(policy) -> None:
@@ -131,9 +152,8 @@ class NoiseToAction(Transform):
         if action_steps is not None and not 1 <= int(action_steps) <= policy.horizon:
             raise ValueError(f"action_steps must be in [1, H={policy.horizon}], got {action_steps}")
         super().__init__(in_keys=[], out_keys=[executed_key], in_keys_inv=[action_key], out_keys_inv=[action_key])
-        policy.requires_grad_(False)
-        policy.eval()
-        self.policy = policy
+        # its own frozen copy: the caller's policy keeps its gradients and train/eval mode
+        self.policy = copy.deepcopy(policy).requires_grad_(False).eval()
         self.noise_bound = float(noise_bound)
         self.unit_box = bool(unit_box)
         self._action_steps = None if action_steps is None else int(action_steps)
@@ -176,6 +196,11 @@ class NoiseToAction(Transform):
                     "that ends with ExecuteChunk"
                 )
             flat = parent.full_action_spec[self.action_key].shape[-1]
+            if flat == self.policy.action_dim and not _may_chunk(parent):
+                raise RuntimeError(
+                    "NoiseToAction: its env has no ExecuteChunk, so each step would execute one action of the "
+                    "decoded chunk; append ExecuteChunk(h) before NoiseToAction, or pass action_steps=1 to mean it"
+                )
             a = self.policy.action_dim
             if flat % a != 0 or not 1 <= flat // a <= self.policy.horizon:
                 raise ValueError(
