@@ -89,7 +89,10 @@ def check_destination(
     """
     if not (path.exists() or path.is_symlink()):
         return
-    if folder and path.is_dir() and not path.is_symlink() and not any(path.iterdir()):
+    try:
+        if folder and path.is_dir() and not path.is_symlink() and not any(path.iterdir()):
+            return
+    except FileNotFoundError:  # moved aside between the two looks by a concurrent writer: nothing there now
         return
     if not overwrite:
         exists = f"{path} already exists" if label is None else f"{label} already exists at {path}"
