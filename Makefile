@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 export RL_LOGGING_LEVEL ?= WARNING
 export MUJOCO_GL ?= egl
 
-.PHONY: demo test lint venv clean stress docs docs-check
+.PHONY: demo test test-fast lint venv clean stress docs docs-check
 
 venv: $(STAMP)
 
@@ -29,6 +29,9 @@ lint: $(STAMP)
 
 test: lint
 	$(PY) -m pytest
+
+test-fast: lint  # the edit-test loop: everything but the tests marked `learning` (training runs, Ray, the docs build)
+	$(PY) -m pytest -m "not slow and not learning"
 
 docs: $(STAMP)  # the documentation site, offline, warnings as errors -> site/index.html
 	$(PY) -m sphinx -W --keep-going -q -b html docs site

@@ -268,6 +268,7 @@ def test_demo_transitions_join_the_online_data_and_resume_is_bit_exact(tmp_path)
         assert torch.equal(a, b)
 
 
+@pytest.mark.learning
 def test_best_of_n_improves_a_weak_pretrained_policy():
     """Measured (seed 1, 200 held-out episodes): pretrained 0.07 -> 0.815 after one base round of 512 chunks.
 

@@ -53,6 +53,7 @@ def test_the_env_pays_a_hit_that_ends_inside_the_chunk_more_than_a_miss():
     del policy
 
 
+@pytest.mark.learning
 @pytest.mark.parametrize("unit_box", [False, True])
 def test_dsrl_improves_a_weak_policy_whose_successes_end_inside_chunks(unit_box):
     """Weak pretrained policy (it hits the disc ~2% of the time), DSRL-SAC for 2400 env steps.

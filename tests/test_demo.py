@@ -2,9 +2,12 @@
 
 import json
 
+import pytest
+
 from recipes import demo
 
 
+@pytest.mark.learning
 def test_demo_quick_runs_end_to_end(tmp_path, capsys):
     demo.main(["--quick", "--out", str(tmp_path)])
     printed = capsys.readouterr().out

@@ -35,6 +35,7 @@ def grid(**kwargs) -> list[Run]:
     return [Run(f"{m}/seed{s}", bandit_run, {"seed": s, "method": m, **kwargs}) for s, m in cells]
 
 
+@pytest.mark.learning
 def test_study_on_ray_gives_the_in_process_numbers(local_ray, tmp_path):
     from concurrent.futures import ThreadPoolExecutor
 
@@ -64,6 +65,7 @@ def flaky_run(seed: int, marker: str, log: str) -> dict:
     return out
 
 
+@pytest.mark.learning
 def test_a_killed_worker_loses_no_run_and_runs_none_twice(local_ray, tmp_path):
     marker, log = tmp_path / "killed_pid", tmp_path / "completions"
     runs = [Run(f"seed{s}", flaky_run, {"seed": s, "marker": str(marker), "log": str(log)}) for s in range(4)]
@@ -113,6 +115,7 @@ def bandit_noise_env(policy, configs=None, seed=0):
     return env.append_transform(NoiseToAction(policy))
 
 
+@pytest.mark.learning
 def test_dsrl_collects_on_two_ray_collectors_that_play_the_weights_they_are_sent(local_ray, monkeypatch):
     """DSRL's own cycle (collect, train, send the weights) on 2 remote collectors, one RayCollector for all checks."""
     import functools

@@ -57,6 +57,7 @@ def isolated_torch_state(monkeypatch):
     torch.set_num_threads(threads)
 
 
+@pytest.mark.learning
 @pytest.mark.parametrize("script", TUTORIALS, ids=[p.stem for p in TUTORIALS])
 def test_tutorial_runs(script: Path, isolated_torch_state, capsys):
     runpy.run_path(str(script.relative_to(ROOT)), run_name="__main__")
@@ -64,6 +65,7 @@ def test_tutorial_runs(script: Path, isolated_torch_state, capsys):
     assert EXPECTED_OUTPUT[script.name] in out, out[-2000:]
 
 
+@pytest.mark.learning
 def test_docs_build_without_warnings(tmp_path: Path):
     done = run([sys.executable, "-m", "sphinx", "-W", "--keep-going", "-q", "-b", "html", "docs",
                 str(tmp_path / "site")], timeout=600)  # fmt: skip

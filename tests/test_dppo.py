@@ -354,6 +354,7 @@ def test_critic_warmup_batches_train_the_critic_only():
     assert any(not torch.equal(actor0[k], v) for k, v in actor.state_dict().items())  # after it, the actor learns
 
 
+@pytest.mark.learning
 def test_dppo_improves_a_weak_pretrained_policy():
     """Measured (seed 1, 200 held-out episodes): pretrained 0.09 -> 0.90 after 2048 env steps (8 batches of 256).
 

@@ -133,6 +133,7 @@ def test_bad_arguments_are_named():
         FilteredBCFinetuner(DiffusionLoss(tiny_policy()), env, episodes_per_round=0)
 
 
+@pytest.mark.learning
 def test_filtered_bc_improves_a_weak_pretrained_policy(tmp_path):
     """The ladder's rung: the weak bandit policy (~0.1 held-out) after 2048 env steps of filtered BC on its own
     successes (8 rounds of 256 one-step episodes). Measured (seeds 1, 2; 200 held-out episodes, one uninterrupted

@@ -65,6 +65,7 @@ def fractions(a: torch.Tensor) -> tuple[float, float, float]:
     return float((a > 0.4).float().mean()), float((a < -0.4).float().mean()), float((a.abs() < 0.4).float().mean())
 
 
+@pytest.mark.learning
 @pytest.mark.parametrize("name", ["diffusion", "flow"])
 def test_generative_policies_keep_both_modes(trained, name):
     a = trained[name]

@@ -25,6 +25,7 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 import torch
 
 from tests.test_recipes import ROOT, TINY
@@ -53,6 +54,7 @@ def _start(ctx, argv: list[str], log: Path):
     return proc
 
 
+@pytest.mark.learning
 def test_sigkill_in_each_stage_then_resume_completes(tmp_path: Path, monkeypatch):
     run_dir, cache = tmp_path / "run", tmp_path / "cache"
     args = [*TINY, f"run_dir={run_dir}", f"cache_dir={cache}", "pretrain.method=bc", "finetune.method=best_of_n",

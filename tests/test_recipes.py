@@ -49,6 +49,7 @@ def test_statistics():
     assert pass_at(5, 0, 2) == 0.0 and pass_at(5, 5, 1) == 1.0 and pass_at(4, 1, 2) == pytest.approx(0.5)
 
 
+@pytest.mark.learning
 def test_recipe_runs_caches_stages_and_validates(tmp_path):
     from recipes import metaworld_recipe as recipe
 
@@ -112,6 +113,7 @@ def test_sac_from_scratch_needs_no_demos(tmp_path):
     assert len(row["curve"]) >= 3 and row["auc"] is not None
 
 
+@pytest.mark.learning
 def test_recipe_dppo_runs_with_critic_warmup(tmp_path):
     """The recipe's DPPO stage end to end on a tiny config: points at 0 and at each crossing of the schedule."""
     from recipes import metaworld_recipe as recipe
@@ -175,6 +177,7 @@ def test_a_killed_builders_claim_does_not_block_the_next_build(tmp_path):
     assert (obj, hit) == (7, False) and time.time() - t0 < 5
 
 
+@pytest.mark.learning
 def test_recipe_dsrl_na_learns_from_demo_chunks(tmp_path, monkeypatch):
     """DSRL-NA with ``na_demo_fraction``: the demos reach the loop in the noise env's keys, and it runs."""
     import importlib
@@ -203,6 +206,7 @@ def test_recipe_dsrl_na_learns_from_demo_chunks(tmp_path, monkeypatch):
     assert row["curve"][-1]["env_steps"] >= 48
 
 
+@pytest.mark.learning
 def test_recipe_best_of_n_with_terminal_time_limit_cuts(tmp_path, monkeypatch):
     """``finetune.best_of_n.time_limit=terminal``: a cut ends IQL's target and the critic reads the time, demos too."""
     from recipes import metaworld_recipe as recipe

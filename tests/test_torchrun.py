@@ -31,6 +31,7 @@ def world_of_one(tmp_path):
     dist.destroy_process_group()
 
 
+@pytest.mark.learning
 def test_ddp_pretraining_and_sharded_ensemble_match_one_process(tmp_path, world_of_one):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
