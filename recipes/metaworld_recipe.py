@@ -175,6 +175,37 @@ def _check_numbers(cfg) -> None:
         value = OmegaConf.select(cfg, key)
         if not 0 < value < float("inf"):
             raise ValueError(f"{key}: need a finite number > 0, got {value!r}")
+    ranges = {  # key: (low, high, whether low is allowed, whether high is allowed)
+        "threads": (1, float("inf"), True, False), "env.gamma": (0.0, 1.0, False, True),
+        "loss.tau_target": (0.0, 1.0, False, True), "finetune.dsrl.tau": (0.0, 1.0, False, True),
+        "finetune.best_of_n.expectile": (0.0, 1.0, False, False),
+        "finetune.best_of_n.num_qvalue_nets": (1, float("inf"), True, False),
+        "finetune.best_of_n.num_samples": (1, float("inf"), True, False),
+        "finetune.best_of_n.base_rounds": (0, float("inf"), True, False),
+        "finetune.best_of_n.prefit_updates": (0, float("inf"), True, False),
+        "finetune.best_of_n.utd_ratio": (0.0, float("inf"), False, False),
+        "finetune.best_of_n.demo_fraction": (0.0, 1.0, True, False),
+        "finetune.dsrl.utd_ratio": (0.0, float("inf"), False, False),
+        "finetune.dsrl.warmup_steps": (0, float("inf"), True, False),
+        "finetune.dsrl.alpha_init": (0.0, float("inf"), False, False),
+        "finetune.dsrl.alpha_lr": (0.0, float("inf"), False, False),
+        "finetune.dsrl.noise_bound": (0.0, float("inf"), False, False),
+        "finetune.dsrl.reward_scale": (0.0, float("inf"), False, False),
+        "finetune.dsrl.na_demo_fraction": (0.0, 1.0, True, False),
+        "finetune.dsrl.hidden": (1, float("inf"), True, False),
+        "finetune.dsrl.num_layers": (1, float("inf"), True, False),
+    }  # fmt: skip
+    for key, (low, high, low_ok, high_ok) in ranges.items():
+        value = OmegaConf.select(cfg, key)
+        inside = (value >= low if low_ok else value > low) and (value <= high if high_ok else value < high)
+        if not inside:  # NaN is never inside
+            interval = f"{'[' if low_ok else '('}{low}, {high}{']' if high_ok else ')'}"
+            raise ValueError(f"{key}: need a value in {interval}, got {value!r}")
+    if cfg.finetune.dsrl.max_alpha is not None and not cfg.finetune.dsrl.max_alpha > 0:
+        raise ValueError(f"finetune.dsrl.max_alpha: need a number > 0 or null, got {cfg.finetune.dsrl.max_alpha!r}")
+    if cfg.eval.split not in ("eval", "finetune") and not (cfg.eval.split == "demo" and cfg.eval.diagnostic_demo_split):
+        raise ValueError(f"eval.split: {cfg.eval.split!r} is not one of ('eval', 'finetune'); the demo pool "
+                         "measures memorization: eval.diagnostic_demo_split=true means it")  # fmt: skip
     if cfg.policy.action_steps > cfg.policy.horizon:
         raise ValueError(f"policy.action_steps ({cfg.policy.action_steps}) must be <= policy.horizon "
                          f"({cfg.policy.horizon}): a chunk cannot execute more actions than it holds")  # fmt: skip

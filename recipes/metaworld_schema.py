@@ -177,6 +177,7 @@ class EvalConfig:
     episodes: int = MISSING
     split: str = MISSING
     points: int = MISSING
+    diagnostic_demo_split: bool = MISSING
 
 
 @dataclass

@@ -318,6 +318,17 @@ CASES = [
           ("policy.action_steps=8", r"policy.action_steps \(8\) must be <= policy.horizon", "caught after pretraining"),
           ("finetune.dppo.actor_lr=0", r"finetune.dppo.actor_lr: need a finite number > 0, got 0",
            "DPPO ran with a frozen actor"),
+          ("finetune.best_of_n.expectile=1.5", r"finetune.best_of_n.expectile: need a value in \(0.0, 1.0\), got 1.5",
+           "completed silently"),
+          ("finetune.best_of_n.num_qvalue_nets=0", r"finetune.best_of_n.num_qvalue_nets: need a value in \[1, inf\)",
+           "completed silently"),
+          ("finetune.best_of_n.base_rounds=-1", r"finetune.best_of_n.base_rounds: need a value in \[0, inf\)",
+           "completed silently"),
+          ("eval.split=demo", r"eval.split: 'demo' is not one of .*diagnostic_demo_split", "evaluated on the demos"),
+          ("env.gamma=1.5", r"env.gamma: need a value in \(0.0, 1.0\], got 1.5", "failed after pretraining"),
+          ("threads=0", r"threads: need a value in \[1, inf\), got 0", "error not naming the key"),
+          ("loss.tau_target=2", r"loss.tau_target: need a value in \(0.0, 1.0\], got 2", "error not naming the key"),
+          ("finetune.dsrl.utd_ratio=0", r"finetune.dsrl.utd_ratio: need a value in \(0.0, inf\)", "no update ran"),
       ]],
 ]  # fmt: skip
 

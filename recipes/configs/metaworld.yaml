@@ -119,6 +119,7 @@ eval:
   episodes: 20                       # held-out evaluation episodes per curve point
   split: eval                        # config pool of the evaluations: eval (reported runs) or finetune (tuning seeds)
   points: 4                          # evaluation points over the finetuning budget (plus the pretrained policy)
+  diagnostic_demo_split: false       # true: allow split=demo (evaluating on the demos' own configurations measures memorization; diagnostics only)
 
 logger:
   backend: csv                       # csv (torchrl CSVLogger) | wandb (WandbLogger, offline) | none
