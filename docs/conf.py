@@ -6,7 +6,9 @@ TorchRL, which autodoc + napoleon render as written; the hand-written pages are 
 
 project = "postbc"
 author = "postbc developers"
-extensions = ["myst_parser", "sphinx.ext.autodoc", "sphinx.ext.napoleon", "sphinx.ext.mathjax"]
+# sphinx-mathjax-offline copies its bundled MathJax 3 into the site, so formulas render without a network
+extensions = ["myst_parser", "sphinx.ext.autodoc", "sphinx.ext.napoleon", "sphinx.ext.mathjax",
+              "sphinx-mathjax-offline"]
 source_suffix = {".md": "markdown", ".rst": "restructuredtext"}
 exclude_patterns = ["_build", "tutorials/*.py", "screenshots.py", "screenshots", "conf.py"]
 myst_enable_extensions = ["dollarmath"]

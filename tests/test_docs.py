@@ -74,3 +74,8 @@ def test_docs_build_without_warnings(tmp_path: Path):
         assert (tmp_path / "site" / f"{page}.html").exists(), page
     api = (tmp_path / "site" / "api" / "modules.html").read_text()
     assert 'id="postbc.modules.DiffusionPolicy"' in api  # the reference is generated from the docstrings
+    # the math submodules' derivations are on the API pages, and MathJax is served from the site itself
+    losses = (tmp_path / "site" / "api" / "losses.html").read_text()
+    assert "The action-space TD target carries no entropy bonus" in losses and 'class="math' in losses
+    assert 'src="../_static/mathjax/tex-chtml.js"' in losses and "cdn.jsdelivr" not in losses
+    assert (tmp_path / "site" / "_static" / "mathjax" / "tex-chtml.js").exists()
