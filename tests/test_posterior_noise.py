@@ -305,3 +305,19 @@ def test_beta_mixture_noises_a_beta_fraction_with_the_full_covariance(beta):
     assert "beta=" in repr(PosteriorNoise(beta=beta)) and "beta" not in repr(PosteriorNoise())
     with pytest.raises(ValueError, match="beta"):
         PosteriorNoise(beta=1.5)
+
+
+def test_torchrl_in_keys_out_keys_name_the_action_and_the_target_and_non_finite_scales_are_refused():
+    from postbc.transforms import IsotropicNoise, PosteriorNoise
+
+    iso = IsotropicNoise(0.1, in_keys=["clean"], out_keys=[("noised", "target")], seed=0)
+    assert iso.action_key == "clean" and iso.out_key == ("noised", "target")
+    assert iso.in_keys == ["clean"] and iso.out_keys == [("noised", "target")]
+    post = PosteriorNoise(1.0, in_keys=["clean"], out_keys=["target"], seed=0)
+    assert (post.action_key, post.out_key) == ("clean", "target")
+    with pytest.raises(ValueError, match="in_keys takes a list of one key"):
+        IsotropicNoise(0.1, in_keys=["a", "b"])
+    with pytest.raises(ValueError, match="sigma must be a finite number"):
+        IsotropicNoise(float("nan"))
+    with pytest.raises(ValueError, match="alpha must be a finite number"):
+        PosteriorNoise(float("inf"))

@@ -21,8 +21,11 @@ an env (``TransformedEnv``) they raise: they are replay-buffer transforms only.
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
+
 import torch
-from tensordict import TensorDictBase
+from tensordict import NestedKey, TensorDictBase
 from torchrl.envs import Transform
 from torchrl.envs.common import EnvBase
 
@@ -53,7 +56,15 @@ class _TargetNoise(Transform):
         normalizer: Normalizer | None = None,
         generator: torch.Generator | None = None,
         seed: int | None = None,
+        in_keys: Sequence[NestedKey] | None = None,
+        out_keys: Sequence[NestedKey] | None = None,
     ) -> None:
+        # TorchRL's spelling: in_keys=[the clean action], out_keys=[the noised target] (one key each)
+        for name, given in (("in_keys", in_keys), ("out_keys", out_keys)):
+            if given is not None and (isinstance(given, (str, tuple)) or len(list(given)) != 1):
+                raise ValueError(f"{type(self).__name__}: {name} takes a list of one key, got {given!r}")
+        action_key = action_key if in_keys is None else list(in_keys)[0]
+        out_key = out_key if out_keys is None else list(out_keys)[0]
         super().__init__(in_keys=[action_key], out_keys=[out_key])
         self.action_key, self.out_key, self.pad_key = action_key, out_key, pad_key
         self.normalizer = normalizer  # None: identity (no nn.Module needed)
@@ -200,9 +211,11 @@ class IsotropicNoise(_TargetNoise):
         normalizer: Normalizer | None = None,
         generator: torch.Generator | None = None,
         seed: int | None = None,
+        in_keys: Sequence[NestedKey] | None = None,
+        out_keys: Sequence[NestedKey] | None = None,
     ) -> None:
-        if sigma < 0:
-            raise ValueError(f"sigma must be >= 0, got {sigma}")
+        if not 0 <= sigma < math.inf:  # NaN fails too
+            raise ValueError(f"IsotropicNoise: sigma must be a finite number >= 0, got {sigma}")
         super().__init__(
             action_key=action_key,
             out_key=out_key,
@@ -210,6 +223,8 @@ class IsotropicNoise(_TargetNoise):
             normalizer=normalizer,
             generator=generator,
             seed=seed,
+            in_keys=in_keys,
+            out_keys=out_keys,
         )
         self.sigma = float(sigma)
 
@@ -290,9 +305,11 @@ class PosteriorNoise(_TargetNoise):
         deviations_key=keys.ACTION_DEVIATIONS,
         obs_key=keys.OBSERVATION,
         pad_key=keys.ACTION_IS_PAD,
+        in_keys: Sequence[NestedKey] | None = None,
+        out_keys: Sequence[NestedKey] | None = None,
     ) -> None:
-        if alpha < 0:
-            raise ValueError(f"alpha must be >= 0, got {alpha}")
+        if not 0 <= alpha < math.inf:  # NaN fails too
+            raise ValueError(f"PosteriorNoise: alpha must be a finite number >= 0, got {alpha}")
         if not 0 <= beta <= 1:
             raise ValueError(f"beta (the probability that a target is noised) must be in [0, 1], got {beta}")
         super().__init__(
@@ -302,6 +319,8 @@ class PosteriorNoise(_TargetNoise):
             normalizer=normalizer,
             generator=generator,
             seed=seed,
+            in_keys=in_keys,
+            out_keys=out_keys,
         )
         self.alpha, self.beta = float(alpha), float(beta)
         self.cov_key, self.chol_key, self.deviations_key, self.obs_key = cov_key, chol_key, deviations_key, obs_key
