@@ -41,8 +41,6 @@ def weak_chunk_demos(n=200, good_fraction=0.3):
 
 
 def test_the_env_pays_a_hit_that_ends_inside_the_chunk_more_than_a_miss():
-    torch.manual_seed(0)
-    policy = DiffusionPolicy(2, 2, horizon=H, width=16, num_blocks=1)
     bandit = LateDiscBandit(max_steps=H, radius=RADIUS, seed=0)
     env = chunk_env(bandit, H, gamma=1.0, transforms=[RewardScaling(loc=0.0, scale=0.1)])
     hit = env.rollout(3, lambda td: td.set("action", bandit.target(td["observation"]).repeat(H)))
@@ -50,7 +48,6 @@ def test_the_env_pays_a_hit_that_ends_inside_the_chunk_more_than_a_miss():
     assert hit["next", "executed_steps"].flatten().tolist() == [2] and hit["next", "success"].all()
     assert miss["next", "executed_steps"].flatten().tolist() == [4] and not miss["next", "success"].any()
     assert hit["next", "reward"].item() == torch.tensor(-0.1).item() > miss["next", "reward"].item()
-    del policy
 
 
 @pytest.mark.learning

@@ -252,16 +252,11 @@ class NoiseToAction(Transform):
                 f"[..., H * A = {self.noise_dim}]"
             )
         chunk = self.decode(tensordict.get(self.observation_key), noise)  # (*B, h*A)
-        self._last_chunk = chunk
-        # also at the root: when ExecuteChunk ends the episode early the base step is skipped and the
-        # next tensordict is built from these root entries (and _step does not run)
-        tensordict.set(self.executed_key, chunk)
+        self._last_chunk = chunk  # _step writes it to "next" (ExecuteChunk runs _step on a chunk cut short too)
         return tensordict.set(self.action_key, chunk)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         chunk, self._last_chunk = self._last_chunk, None
-        if chunk is None:
-            chunk = tensordict.get(self.executed_key)
         return next_tensordict.set(self.executed_key, chunk)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
