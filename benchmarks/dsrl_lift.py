@@ -96,7 +96,9 @@ def settings(cfg, method: str) -> dict:
     return {**common, "utd_ratio": float(d.utd_ratio), "hidden": int(d.hidden), "num_layers": int(d.num_layers),
             "warmup_steps": int(d.warmup_steps), "alpha_init": float(d.alpha_init),
             "target_entropy": d.target_entropy, "normalize_obs": bool(d.normalize_obs),
-            "time_limit": str(d.time_limit), "frames_per_batch": int(d.frames_per_batch)}  # fmt: skip
+            "time_limit": str(d.time_limit), "frames_per_batch": int(d.frames_per_batch),
+            "alpha_lr": float(d.alpha_lr), "tau": float(d.tau), "distill_cache": bool(d.distill_cache),
+            "unit_box": bool(d.unit_box), "other_actor_episodes": int(cfg.eval.other_actor_episodes)}  # fmt: skip
 
 
 def run(args) -> dict:

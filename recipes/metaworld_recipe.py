@@ -162,7 +162,8 @@ def _check_numbers(cfg) -> None:
     positive = ["demos.num", "eval.episodes", "eval.points", "posterior.steps", "posterior.num_members",
                 "pretrain.steps", "policy.horizon", "policy.action_steps", "replay_buffer.batch_size",
                 "replay_buffer.size", "env.max_episode_steps", "finetune.frames_per_batch"]  # fmt: skip
-    at_least = {**dict.fromkeys(positive, 1), "finetune.env_steps": 0, "finetune.dsrl.mc_prefit_updates": 0}
+    at_least = {**dict.fromkeys(positive, 1), "finetune.env_steps": 0, "finetune.dsrl.mc_prefit_updates": 0,
+                "eval.other_actor_episodes": 0}
     for key, low in at_least.items():
         value = OmegaConf.select(cfg, key)
         if value < low:
@@ -590,6 +591,7 @@ def sac_loop(cfg, env, eval_env, actor, loss, seed: int, ckpt: Path, logger, dem
         progress=bool(cfg.progress), seed=seed, demos=demos, demo_fraction=float(d.na_demo_fraction),
         mc_prefit_updates=int(d.mc_prefit_updates) if isinstance(loss, DSRLNALoss) else 0,
         collector_backend=str(d.collector_backend), num_collectors=int(d.num_collectors),
+        other_actor_episodes=int(cfg.eval.other_actor_episodes),
     )  # fmt: skip
 
 
@@ -768,7 +770,7 @@ def finetune_stage(cfg, policy, seed: int, ckpt: Path, logger, demos=None) -> di
             actor, _, _, loss = make_dsrl_na(env, hidden=int(d.hidden), num_layers=int(d.num_layers),
                                              gamma=float(cfg.env.gamma), alpha_init=float(d.alpha_init),
                                              target_entropy=target, bootstrap_truncated=bootstrap,
-                                             observation_key=obs_key)  # fmt: skip
+                                             observation_key=obs_key, distill_cache=bool(d.distill_cache))  # fmt: skip
         na_demos = None
         if method == "dsrl_na" and demos is not None and float(d.na_demo_fraction) > 0:
             na_demos = demo_noise_env_transitions(cfg, demos, policy, loss)

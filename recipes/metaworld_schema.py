@@ -114,6 +114,7 @@ class DSRLConfig:
     noise_bound: float = MISSING
     unit_box: bool = MISSING
     na_demo_fraction: float = MISSING
+    distill_cache: bool = MISSING
     mc_prefit_updates: int = MISSING
     time_limit: str = MISSING
     collector_backend: str = MISSING
@@ -177,6 +178,7 @@ class EvalConfig:
     episodes: int = MISSING
     split: str = MISSING
     points: int = MISSING
+    other_actor_episodes: int = MISSING
     diagnostic_demo_split: bool = MISSING
 
 

@@ -165,3 +165,45 @@ def test_evaluations_draw_from_their_own_seed_and_leave_the_training_stream_alon
     assert [p["mean_return"] for p in curve_a] == [p["mean_return"] for p in curve_b]  # another global seed
     assert len({p["mean_return"] for p in curve_a}) == 1  # every point: the same draws on the same configs
     assert torch.equal(total_a, total_c)  # fewer evaluation draws, the same training
+
+
+class _ModeRecorder(torch.nn.Module):
+    """A random bandit policy that records the exploration type it was called under."""
+
+    def __init__(self):
+        super().__init__()
+        self.modes, self.random = [], RandomPolicy(ContextualBandit().action_spec)
+
+    def forward(self, td):
+        from torchrl.envs.utils import exploration_type
+
+        self.modes.append(exploration_type())
+        return self.random(td)
+
+
+def test_the_other_actor_is_evaluated_beside_the_curve_on_the_same_first_episodes():
+    """other_actor_episodes: every point after the first also reports the sampled actor, on the first N of the
+    same configurations, and the training stream is the one of a run without it."""
+    from torchrl.envs.utils import ExplorationType
+
+    totals, curves = [], []
+    for other in (0, 3):
+        torch.manual_seed(0)
+        finetuner, recorder = Recording(), _ModeRecorder()
+        finetuner.evaluation_policy = lambda pretrained, r=recorder: r
+        out = _run(finetuner, total_steps=24, eval_every=12, eval_seed=7, other_actor_episodes=other)
+        totals.append(finetuner.total)
+        curves.append(out["curve"])
+    plain, both = curves
+    assert torch.equal(totals[0], totals[1])
+    assert all("other_actor" not in p for p in plain) and "other_actor" not in both[0]
+    assert len(both) == 3
+    for p in both[1:]:
+        o = p["other_actor"]
+        assert o["exploration"] == ExplorationType.RANDOM.value and o["num_episodes"] == 3
+        assert len(o["successes"]) == 3 and o["config_ids"] == p["config_ids"][:3]
+    # the curve's own points are unchanged by the extra evaluations
+    assert [p["mean_return"] for p in plain] == [p["mean_return"] for p in both]
+    assert ExplorationType.DETERMINISTIC in recorder.modes and recorder.modes.count(ExplorationType.RANDOM) > 0
+    with pytest.raises(ValueError, match="other_actor_episodes"):
+        _run(Recording(), total_steps=12, other_actor_episodes=-1)

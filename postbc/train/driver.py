@@ -226,6 +226,15 @@ def _check_finite(stats: dict[str, float], state: dict, checkpoint) -> None:
                                  f"{state['env_steps']} (after {state['updates']} updates){kept}")
 
 
+_OTHER_EXPLORATION = {
+    ExplorationType.DETERMINISTIC: ExplorationType.RANDOM,
+    ExplorationType.MODE: ExplorationType.RANDOM,
+    ExplorationType.MEAN: ExplorationType.RANDOM,
+    ExplorationType.MEDIAN: ExplorationType.RANDOM,
+    ExplorationType.RANDOM: ExplorationType.DETERMINISTIC,
+}  # the second actor a point may report beside the curve's own
+
+
 def run_finetuning(
     finetuner: Finetuner,
     *,
@@ -241,6 +250,7 @@ def run_finetuning(
     resume: bool = True,
     stop_after: int | None = None,
     progress: bool = True,
+    other_actor_episodes: int = 0,
 ) -> dict[str, Any]:
     """Run ``finetuner`` for ``total_steps`` base-env steps (see the module docstring).
 
@@ -261,6 +271,10 @@ def run_finetuning(
         stop_after: return once this many env steps are collected (the batch that reaches it is
             checkpointed, not yet trained on); ignored unless below ``total_steps``.
         progress: tqdm bar over env steps.
+        other_actor_episodes: at every point after the first, also evaluate the actor under the other
+            exploration type (sampled when ``eval_exploration`` is deterministic, and the reverse) on the
+            first this many of the same episodes (same ``eval_seed``); recorded under the point's
+            "other_actor" (0: not evaluated).
 
     Returns:
         dict with "curve" (evaluation points: "env_steps", "updates", "success_rate", "success_ci",
@@ -273,6 +287,8 @@ def run_finetuning(
     """
     if total_steps < 1:
         raise ValueError(f"run_finetuning: total_steps must be >= 1, got {total_steps}")
+    if other_actor_episodes < 0:
+        raise ValueError(f"run_finetuning: other_actor_episodes must be >= 0, got {other_actor_episodes}")
     for name, value in (("eval_every", eval_every), ("checkpoint_every", checkpoint_every), ("log_every", log_every)):
         if value is not None and value < 1:
             raise ValueError(f"run_finetuning: {name} must be >= 1 or None, got {value}")
@@ -320,6 +336,15 @@ def run_finetuning(
         state["last_log"] = state["env_steps"]
         return means
 
+    def evaluate_with(policy, mode: ExplorationType, episodes: int) -> dict[str, Any]:
+        # evaluate runs without gradients itself; its random draws (a sampled policy's noise) come from torch's
+        # generator seeded with eval_seed inside fork_rng: every point sees the same draws for the same configs
+        # whatever ran before it, and the training stream continues as if no evaluation had run
+        with torch.random.fork_rng(devices=[]), set_exploration_type(mode):
+            torch.manual_seed(eval_seed)
+            return evaluate(policy, eval_env, episodes, seed=eval_seed, action_steps=finetuner.eval_action_steps,
+                            progress=False)  # fmt: skip
+
     def evaluate_now() -> None:
         pretrained = not curve
         means = {} if pretrained else point_window.means()
@@ -328,13 +353,7 @@ def run_finetuning(
         point_window.reset()
         policy = finetuner.evaluation_policy(pretrained)
         mode = ExplorationType.RANDOM if pretrained else finetuner.eval_exploration
-        # evaluate runs without gradients itself; its random draws (a sampled policy's noise) come from torch's
-        # generator seeded with eval_seed inside fork_rng: every point sees the same draws for the same configs
-        # whatever ran before it, and the training stream continues as if no evaluation had run
-        with torch.random.fork_rng(devices=[]), set_exploration_type(mode):
-            torch.manual_seed(eval_seed)
-            res = evaluate(policy, eval_env, eval_episodes, seed=eval_seed, action_steps=finetuner.eval_action_steps,
-                           progress=False)  # fmt: skip
+        res = evaluate_with(policy, mode, eval_episodes)
         point = {
             "env_steps": state["env_steps"],
             "updates": state["updates"],
@@ -347,6 +366,14 @@ def run_finetuning(
             "wall_time_s": wall0 + time.perf_counter() - t0,
             **finetuner.point_info(pretrained),
         }
+        if other_actor_episodes and not pretrained:
+            other = _OTHER_EXPLORATION[finetuner.eval_exploration]
+            res = evaluate_with(policy, other, other_actor_episodes)
+            point["other_actor"] = {"exploration": other.value, "success_rate": res["success_rate"],
+                                    "success_ci": tuple(res["success_ci"]), "mean_return": res["mean_return"],
+                                    "num_episodes": other_actor_episodes,
+                                    "successes": [bool(x) for x in res["successes"]],
+                                    "config_ids": [int(c) for c in res["config_ids"]]}  # fmt: skip
         for k, v in means.items():  # the update statistics since the last point, never over an evaluation's entry
             name = k.removeprefix("train/")
             point["train_" + name if name in point else name] = v

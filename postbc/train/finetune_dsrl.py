@@ -539,6 +539,7 @@ def finetune_dsrl(
     mc_prefit_updates: int = 0,
     collector_backend: str = "local",
     num_collectors: int = 1,
+    other_actor_episodes: int = 0,
 ) -> dict[str, Any]:
     """DSRL finetuning of ``actor`` on ``env`` for ``total_steps`` base-env steps.
 
@@ -559,6 +560,8 @@ def finetune_dsrl(
         frames_per_batch: decisions per collector batch (per env for a batched env).
         lr, alpha_lr, tau, max_grad_norm: see :class:`DSRLUpdater` (``alpha_lr`` defaults to ``lr``).
         eval_every, eval_episodes, eval_seed, logger, log_every: see :func:`~postbc.train.driver.run_finetuning`.
+        other_actor_episodes: episodes of the sampled actor (``w ~ pi_W(.|s)``) beside the deterministic one at
+            every point after the first (0: none); see the same.
         checkpoint, checkpoint_every, resume, stop_after, progress: see the same.
         seed: seeds torch, the env (``set_seed``), the replay buffer's generator and, with DSRL-NA's
             ``distill_cache``, the generators of the distillation pairs (:data:`DISTILL_SEED`).
@@ -590,6 +593,7 @@ def finetune_dsrl(
         finetuner, total_steps=total_steps, eval_env=eval_env, eval_every=eval_every, eval_episodes=eval_episodes,
         eval_seed=eval_seed, logger=logger, log_every=log_every, checkpoint=checkpoint,
         checkpoint_every=checkpoint_every, resume=resume, stop_after=stop_after, progress=progress,
+        other_actor_episodes=other_actor_episodes,
     )  # fmt: skip
     out["decisions"] = finetuner.counters["decisions"]
     return out

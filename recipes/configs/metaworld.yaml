@@ -83,6 +83,7 @@ finetune:
     noise_bound: 1.5                 # DSRL action magnitude (noise box)
     unit_box: true                   # DSRL-SAC: the actor acts on [-1, 1] and the noise is noise_bound x its action (DSRL's units: the entropy bonus carries no H*A*log(noise_bound) per decision); DSRL-NA always acts on the [-b, b] box
     na_demo_fraction: 0.0            # DSRL-NA: share of every batch drawn from the demos as executed chunks (Q^A learns from them); 0: none. Not yet tuned
+    distill_cache: false             # DSRL-NA: each transition's distillation pair (a noise and its decoded chunk) drawn once when it enters the buffer, not per update (the policy is frozen): ~1.3x cheaper updates, another estimator of the same distillation loss
     mc_prefit_updates: 0             # DSRL-NA: regressions of Q^A on the warm-up's Monte Carlo returns when it ends, then a hard target copy (TD alone moves the critic level ~1e-4 of the way per update at tau 0.01 and ~40-decision episodes); 0: none. Probe G
     collector_backend: local         # DSRL-SAC / DSRL-NA collection: local (one TorchRL Collector here) or ray (TorchRL's RayCollector, num_collectors remote collectors of frames_per_batch decisions each, weights sent after every batch; postbc.distributed.make_collector)
     num_collectors: 1                # ray only: remote collectors, one CPU and one env each
@@ -119,6 +120,7 @@ eval:
   episodes: 20                       # held-out evaluation episodes per curve point
   split: eval                        # config pool of the evaluations: eval (reported runs) or finetune (tuning seeds)
   points: 4                          # evaluation points over the finetuning budget (plus the pretrained policy)
+  other_actor_episodes: 0            # DSRL-SAC / DSRL-NA: episodes of the sampled actor beside the deterministic one at every point after the first (0: none)
   diagnostic_demo_split: false       # true: allow split=demo (evaluating on the demos' own configurations measures memorization; diagnostics only)
 
 logger:
