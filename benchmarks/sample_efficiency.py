@@ -84,10 +84,15 @@ FINETUNERS = ("best_of_n", "dsrl")
 log = logging.getLogger("sample_efficiency")
 
 
+PRESETS = {"robosuite/lift": "robosuite_lift"}
+"""The recipe's preset of a task (``recipes/configs/<name>.yaml``); a task without one uses ``metaworld``."""
+
+
 def config(task: str, overrides: list[str]):
-    """The recipe's own config, composed with Hydra's API (no run directory side effects), typed and checked."""
+    """The recipe's own config of ``task`` (its preset, if it has one), composed with Hydra's API (no run
+    directory side effects), typed and checked."""
     with initialize_config_dir(config_dir=str(ROOT / "recipes" / "configs"), version_base=None):
-        cfg = compose(config_name="metaworld", overrides=[f"env.task={task}", f"cache_dir={RUNS / 'cache'}",
+        cfg = compose(config_name=PRESETS.get(task, "metaworld"), overrides=[f"env.task={task}", f"cache_dir={RUNS / 'cache'}",
                                                           "progress=false", *overrides])  # fmt: skip
     return recipe.check_config(cfg)
 

@@ -41,3 +41,22 @@ def test_every_yaml_setting_has_a_doc_comment():
             undocumented.append(f"line {number}: {line.strip()}")
     assert checked > 80, f"only {checked} settings read: the pattern no longer matches the YAML's layout"
     assert undocumented == [], undocumented
+
+
+def test_the_robosuite_lift_preset_composes_and_changes_only_its_own_keys():
+    """The preset is the recipe's config plus its stated settings: typed and checked like it, nothing else moved."""
+    from hydra import compose, initialize_config_dir
+
+    from recipes.metaworld_recipe import check_config
+
+    with initialize_config_dir(config_dir=str(YAML.parent), version_base=None):
+        base = OmegaConf.to_container(compose(config_name="metaworld"), resolve=False)
+        preset = compose(config_name="robosuite_lift")
+    check_config(preset)
+    flat = lambda node, p="": {  # noqa: E731
+        k2: v2 for k, v in node.items() for k2, v2 in (flat(v, f"{p}{k}.") if isinstance(v, dict) else {f"{p}{k}": v}).items()
+    }
+    changed = {k for k, v in flat(OmegaConf.to_container(preset, resolve=False)).items() if flat(base).get(k) != v}
+    assert changed == {"run_dir", "cache_dir", "env.task", "env.max_episode_steps", "finetune.dsrl.utd_ratio",
+                       "finetune.dsrl.alpha_init", "finetune.dsrl.distill_cache", "eval.other_actor_episodes"}
+    assert preset.env.task == "robosuite/lift" and preset.finetune.dsrl.distill_cache is True
