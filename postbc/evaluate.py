@@ -227,3 +227,98 @@ def _with_chunks(env: EnvBase, action_steps: int) -> EnvBase:
     else:
         chunked = TransformedEnv(env, auto_unwrap=False)
     return chunk_env(chunked, action_steps, gamma=1.0)
+
+
+def solved_within(
+    policy,
+    env: EnvBase,
+    tries: int,
+    *,
+    seed: int = 0,
+    max_steps: int = 1_000_000,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Per configuration, the first of ``tries`` episodes that succeeds: coverage, batched and early-stopped.
+
+    ``env`` is a batched env (e.g. ``SerialEnv``) whose sub-env ``i`` always plays configuration ``i``; the
+    configurations run side by side (one batched policy call per step for all of them) and each stops at
+    its first success or after ``tries`` failed episodes: its later steps are skipped (TorchRL's partial
+    steps, ``"_step"``), so a solved configuration costs no more simulation. The policy must write the
+    env's own action (on a chunk env: :class:`ChunkActor` over a chunk policy, or a noise policy before
+    :class:`~postbc.transforms.noise_to_action.NoiseToAction`); it runs under the caller's exploration type
+    (sample it: ``set_exploration_type(ExplorationType.RANDOM)``).
+
+    Early stopping gives "solved within k tries", the share of configurations whose first success is among
+    their first k episodes, not the unbiased pass@k estimator of n > k rollouts per configuration
+    (:func:`postbc.metrics.pass_at`); for one configuration both estimate ``1 - (1 - p)^k``, but only this one
+    stops early.
+
+    Args:
+        policy: a TensorDictModule writing the env's action for the whole batch.
+        env: a batched TorchRL env (batch ``[N]``) reporting ``("next", "success")``, one configuration per sub-env.
+        tries: episodes per configuration at most.
+        seed: ``env.set_seed(seed)`` before the first reset.
+        max_steps: guard on the batched steps (env calls) for envs without a step limit.
+        progress: tqdm bar over the configurations that are done.
+
+    Returns:
+        dict with ``first_success`` (per configuration: the 0-based index of its first successful episode, or
+        None), ``solved_within`` (``{k: share of configurations solved within k tries}`` for k = 1, 2, 4, ...
+        up to ``tries``), ``ceiling`` (solved within ``tries``), ``episodes`` (per configuration, episodes run)
+        and ``steps`` (batched env calls).
+
+    Example:
+        >>> from torchrl.envs import SerialEnv
+        >>> from torchrl.envs.utils import RandomPolicy
+        >>> from postbc.envs.bandit import ContextualBandit
+        >>> env = SerialEnv(3, [lambda c=c: ContextualBandit(max_steps=2, configs=[c]) for c in range(3)])
+        >>> out = solved_within(RandomPolicy(env.action_spec), env, 8, progress=False)
+        >>> len(out["first_success"]), sorted(out["solved_within"]), 0.0 <= out["ceiling"] <= 1.0
+        (3, [1, 2, 4, 8], True)
+    """
+    if isinstance(tries, bool) or not isinstance(tries, numbers.Integral) or tries < 1:
+        raise ValueError(f"solved_within: tries must be an integer >= 1, got {tries!r}")
+    if len(env.batch_size) != 1:
+        raise ValueError(f"solved_within: env must be batched along one dim (one configuration per sub-env), got "
+                         f"batch_size {tuple(env.batch_size)}")  # fmt: skip
+    n = int(env.batch_size[0])
+    first: list[int | None] = [None] * n
+    episodes = torch.zeros(n, dtype=torch.long)
+    succeeded = torch.zeros(n, dtype=torch.bool)  # within the current episode
+    active = torch.ones(n, dtype=torch.bool)
+    policy = FiniteActions(policy)
+    env.set_seed(seed)
+    steps = 0
+    bar = tqdm(total=n, desc="solved within", disable=not progress, leave=False)
+    with torch.no_grad():
+        td = env.reset()
+        while bool(active.any()) and steps < max_steps:
+            td = policy(td)
+            td.set("_step", active.clone())  # done configurations are not stepped (TorchRL's partial steps)
+            stepped, td = env.step_and_maybe_reset(td)
+            steps += 1
+            nxt = stepped.get(keys.NEXT)
+            no_success = torch.zeros(n, dtype=torch.bool)
+            success = nxt.get(keys.SUCCESS).reshape(n) if keys.SUCCESS in nxt.keys() else no_success
+            done = nxt.get(keys.DONE).reshape(n)
+            succeeded |= success & active
+            for i in torch.nonzero(done & active).flatten().tolist():
+                if succeeded[i] and first[i] is None:
+                    first[i] = int(episodes[i])
+                episodes[i] += 1
+                succeeded[i] = False
+                if first[i] is not None or episodes[i] >= tries:
+                    active[i] = False
+                    bar.update(1)
+            td.pop("_step", None)
+    bar.close()
+    ks = [k for k in (2**j for j in range(tries.bit_length() + 1)) if k <= tries]
+    if ks[-1] != tries:
+        ks.append(int(tries))
+    return {
+        "first_success": first,
+        "solved_within": {k: sum(f is not None and f < k for f in first) / n for k in ks},
+        "ceiling": sum(f is not None for f in first) / n,
+        "episodes": episodes.tolist(),
+        "steps": steps,
+    }
