@@ -1,6 +1,6 @@
 """Data-parallel pretraining and the sharded ensemble against one process (run by torchrun; checked by the tests).
 
-Every rank builds the same bandit demos (:func:`postbc.distributed.examples.bandit_demos`), fits the
+Every rank builds the same bandit demos (:func:`postbc.examples.bandit_demos`), fits the
 posterior ensemble with its members split across the ranks (:func:`~postbc.distributed.fit_ensemble_sharded`)
 and pretrains a diffusion policy on the posterior-noised targets with ``pretrain(..., data_parallel=True)``:
 each rank takes ``B / W`` rows of every batch. Rank 0 writes ``<out>/world<W>.pt`` (the ensemble's
@@ -26,7 +26,7 @@ import torch.distributed as dist
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from postbc.distributed.ddp import fit_ensemble_sharded, init_from_env
-from postbc.distributed.examples import bandit_demos
+from postbc.examples import bandit_demos
 from postbc.losses import DiffusionLoss
 from postbc.modules import DiffusionPolicy
 from postbc.posterior import PosteriorEnsemble

@@ -2,7 +2,7 @@
 
 Two measurements, side by side in one run (run it on a quiet machine; it uses both cores):
 
-* **study**: the same grid of ``--runs`` complete PostBC runs (:func:`postbc.distributed.examples.bandit_run`)
+* **study**: the same grid of ``--runs`` complete PostBC runs (:func:`postbc.examples.bandit_run`)
   through :func:`postbc.distributed.run_study`, in this process and then on a local Ray with 2 CPUs.
   Reported: runs per hour (Ray's start and stop included, and without them), Ray's start + stop (a fixed
   cost per study), the mean wall of one run inside each backend, and the overhead per run,
@@ -34,7 +34,7 @@ import torch
 from postbc import keys
 from postbc.distributed import Run, run_study
 from postbc.distributed.collectors import make_collector
-from postbc.distributed.examples import bandit_run
+from postbc.examples import bandit_run
 from recipes.common import atomic_write_json
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -18,7 +18,7 @@ import torch
 ray = pytest.importorskip("ray")
 
 from postbc.distributed import Run, run_study  # noqa: E402
-from postbc.distributed.examples import bandit_run  # noqa: E402
+from postbc.examples import bandit_run  # noqa: E402
 
 SMALL = {"demos": 16, "members": 4, "ensemble_steps": 30, "pretrain_steps": 30, "eval_episodes": 6}
 

@@ -7,12 +7,11 @@
   as ``finetune_dsrl(..., collector_backend="ray", num_collectors=2)``.
 - :func:`init_from_env`, :func:`fit_ensemble_sharded` and ``pretrain(..., data_parallel=True)``: one
   process per rank under ``torchrun`` (:mod:`postbc.distributed.ddp`).
-- :func:`~postbc.distributed.examples.bandit_run`: a complete PostBC run of a few seconds, one grid cell.
+- A grid cell to try it with: :func:`postbc.examples.bandit_run`, a complete PostBC run of a few seconds.
 """
 
 from postbc.distributed.collectors import make_collector
 from postbc.distributed.ddp import fit_ensemble_sharded, init_from_env, member_range
-from postbc.distributed.examples import bandit_run
 from postbc.distributed.study import Run, run_study
 
-__all__ = ["Run", "bandit_run", "fit_ensemble_sharded", "init_from_env", "make_collector", "member_range", "run_study"]
+__all__ = ["Run", "fit_ensemble_sharded", "init_from_env", "make_collector", "member_range", "run_study"]

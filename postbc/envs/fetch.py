@@ -57,7 +57,7 @@ from torchrl.envs import DoubleToFloat, TransformedEnv
 
 from postbc import keys
 from postbc.envs.configs import ConfigSchedule
-from postbc.envs.experts import _NoisyExpert
+from postbc.envs.expert_base import _NoisyExpert
 from postbc.envs.wrappers import ConfiguredEnv, to_torchrl
 
 TASKS = {"fetch-push": "FetchPush-v4", "fetch-pick-place": "FetchPickAndPlace-v4"}  # postbc name -> gymnasium id

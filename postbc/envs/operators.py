@@ -44,7 +44,8 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from postbc import keys
-from postbc.envs.experts import IS_INIT, RobosuiteExpert
+from postbc.envs.expert_base import IS_INIT
+from postbc.envs.experts import RobosuiteExpert
 from postbc.envs.robosuite import HOVER, OBJECT_POSITION, Style
 
 OPERATOR = "operator"  # demo key: the operator index (in the operators' list) of every transition

@@ -58,7 +58,7 @@ import torch
 from torchrl.envs import DoubleToFloat, TransformedEnv
 
 from postbc.envs.configs import ConfigSchedule
-from postbc.envs.experts import TwoRouteExpert
+from postbc.envs.expert_base import TwoRouteExpert
 from postbc.envs.wrappers import ConfiguredEnv, to_torchrl
 
 FORK_MAP: list[list[int]] = [

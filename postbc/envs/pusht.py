@@ -47,7 +47,7 @@ from torchrl.envs import DoubleToFloat, TransformedEnv
 
 from postbc import keys
 from postbc.envs.configs import ConfigSchedule
-from postbc.envs.experts import IS_INIT, _NoisyExpert, episode_starts
+from postbc.envs.expert_base import IS_INIT, _NoisyExpert, episode_starts
 from postbc.envs.wrappers import ConfiguredEnv, to_torchrl
 
 EPISODE_STEPS = 300
