@@ -358,6 +358,22 @@ def critic_best_of_n(run_name: str) -> dict:
     return out
 
 
+def snapshot(args) -> dict:
+    """A stopped run's curve as read from its checkpoint, to ``results/dsrl_lift/tried/<run>_to<k>k.json`` (k: the
+    last point's env steps, in thousands)."""
+    # --legacy-pickle: a checkpoint of this project written before the safe format (trusted: your own run)
+    ckpt = torch.load(args.checkpoint, weights_only=False) if args.legacy_pickle else load_checkpoint(args.checkpoint)
+    st = ckpt["driver"]
+    name = Path(args.checkpoint).parent.name
+    last = st["curve"][-1]["env_steps"] if st["curve"] else 0
+    out = OUT / "tried" / f"{name}_to{round(last / 1000)}k.json"
+    res = {"run": name, "stopped": True, "note": args.note, "overrides": list(args.overrides), "curve": st["curve"],
+           "env_steps": st["env_steps"], "grad_steps": st["updates"], "finetune_wall_s": st["wall_time_s"]}  # fmt: skip
+    atomic_write_json(out, res)
+    print(out)
+    return res
+
+
 def critic(args) -> dict:
     """How well the final critic of a run predicts the returns in its own replay buffer.
 
@@ -440,9 +456,14 @@ def main(argv=None) -> None:
                      help="which results to report (dsrl: DSRL-SAC and DSRL-NA)")
     c = sub.add_parser("critic")
     c.add_argument("run", help="a result name, e.g. push-v3_d5_n0.3_seed100_D (DSRL) or a best_of_n_lift one")
+    snap = sub.add_parser("snapshot", help="a stopped run's curve from its checkpoint (tuning runs cut short)")
+    snap.add_argument("checkpoint")
+    snap.add_argument("--note", default="")
+    snap.add_argument("--legacy-pickle", action="store_true", help="read a pre-safe-format checkpoint of your own")
+    snap.add_argument("overrides", nargs="*", help="the overrides the run was started with (recorded)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
-    {"run": run, "report": report, "critic": critic}[args.phase](args)
+    {"run": run, "report": report, "critic": critic, "snapshot": snapshot}[args.phase](args)
 
 
 if __name__ == "__main__":

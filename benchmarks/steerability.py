@@ -25,18 +25,21 @@ Run (one per core; a full env name's "/" becomes "_" in the file name)::
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import logging
 import time
 from pathlib import Path
 
 import torch
+from torchrl.envs import SerialEnv, TransformedEnv
 from torchrl.envs.utils import RandomPolicy
 from tqdm import tqdm
 
 from benchmarks.sample_efficiency import config, study_policy
 from postbc import keys
 from postbc.envs.configs import config_pool
+from postbc.evaluate import solved_within
 from postbc.train.finetune_dsrl import GaussianNoisePolicy
 from postbc.transforms.noise_to_action import NoiseToAction
 from recipes import metaworld_recipe as recipe
@@ -57,6 +60,25 @@ def first_success(env, noise_policy, tries: int, max_decisions: int) -> int | No
     return None
 
 
+def noise_policy(env, n2a: NoiseToAction, args):
+    """Uniform in the box (the noise env's bounded action spec), or the pretrained policy's own w ~ N(0, I)."""
+    if args.sampler == "uniform":
+        return RandomPolicy(env.action_spec)
+    return GaussianNoisePolicy(n2a.noise_dim, noise_bound=args.bound)
+
+
+def batched_first_success(cfg, policy, ids: list[int], args) -> dict[str, int | None]:
+    """The configurations side by side (:func:`postbc.evaluate.solved_within`): one chunk env per configuration in a
+    ``SerialEnv``, the policy's decoding batched over them, each configuration stopped at its first success."""
+    h = int(cfg.policy.action_steps)
+    make = [functools.partial(recipe.make_chunk_env, cfg, [cid], 30_000 + args.seed) for cid in ids]
+    n2a = NoiseToAction(policy, noise_bound=args.bound, action_steps=h)
+    env = TransformedEnv(SerialEnv(len(ids), make), n2a)
+    out = solved_within(noise_policy(env, n2a, args), env, args.rollouts, seed=30_000 + args.seed)
+    env.close()
+    return {str(cid): f for cid, f in zip(ids, out["first_success"])}
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--task", default="push-v3")
@@ -68,13 +90,16 @@ def main(argv=None) -> None:
     parser.add_argument("--rollouts", type=int, default=64)
     parser.add_argument("--sampler", choices=("uniform", "normal"), default="uniform")
     parser.add_argument("--bound", type=float, default=1.5, help="DSRL's noise box")
+    parser.add_argument("--engine", choices=("batched", "sequential"), default="batched",
+                        help="batched: all configurations side by side (solved_within); sequential: one at a time")
+    parser.add_argument("--out", type=Path, default=OUT, help="folder of the result file")
     parser.add_argument("overrides", nargs="*")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     torch.set_num_threads(1)
     cell = f"d{args.demos}_n{args.noise}"
     name = f"{args.task.replace('/', '_')}_{cell}_seed{args.seed}_{args.split}"
-    path = OUT / f"{name}{'' if args.sampler == 'uniform' else '_normal'}.json"
+    path = args.out / f"{name}{'' if args.sampler == 'uniform' else '_normal'}.json"
     cfg = config(args.task, [f"demos.num={args.demos}", f"demos.noise_std={args.noise}", *args.overrides])
     _, policy = study_policy(cfg, "bc", args.seed)
     policy.eval()
@@ -86,24 +111,25 @@ def main(argv=None) -> None:
         "bound": args.bound, "rollouts": args.rollouts, "action_steps": h, "first_success": {}}  # fmt: skip
     t0 = time.perf_counter()
     torch.manual_seed(30_000 + args.seed)
-    for cid in tqdm(ids, desc=f"{args.task} {cell} seed {args.seed}"):
-        if str(cid) in res["first_success"]:
-            continue  # resumed
+    todo = [cid for cid in ids if str(cid) not in res["first_success"]]  # the rest: resumed
+    if args.engine == "batched" and todo:
+        res["first_success"].update(batched_first_success(cfg, policy, todo, args))
+        res["engine"] = "batched"
+    for cid in tqdm(todo if args.engine == "sequential" else [], desc=f"{args.task} {cell} seed {args.seed}"):
         env = recipe.make_chunk_env(cfg, [cid], 30_000 + args.seed)
         n2a = NoiseToAction(policy, noise_bound=args.bound, action_steps=h)
         env.append_transform(n2a)
-        # uniform in the box (the noise env's bounded action spec), or the pretrained policy's own w ~ N(0, I)
-        noise_policy = RandomPolicy(env.action_spec) if args.sampler == "uniform" else \
-            GaussianNoisePolicy(n2a.noise_dim, noise_bound=args.bound)
         with torch.no_grad():
-            res["first_success"][str(cid)] = first_success(env, noise_policy, args.rollouts, max_decisions)
+            res["first_success"][str(cid)] = first_success(env, noise_policy(env, n2a, args), args.rollouts,
+                                                           max_decisions)  # fmt: skip
         log.info("config %d: first success at rollout %s", cid, res["first_success"][str(cid)])
+        res["engine"] = "sequential"
         atomic_write_json(path, res)
     firsts = list(res["first_success"].values())
     res["ceiling"] = sum(f is not None for f in firsts) / len(firsts)
     res["solved_at"] = {k: sum(f is not None and f < k for f in firsts) / len(firsts) for k in (1, 2, 4, 8, 16, 32, 64)
                         if k <= args.rollouts}  # fmt: skip
-    res["wall_s"] = res.get("wall_s", 0.0) + time.perf_counter() - t0
+    res["wall_s"] = res.get("wall_s", 0.0) + time.perf_counter() - t0  # this engine's, across resumes
     atomic_write_json(path, res)
     print(json.dumps({k: res[k] for k in ("task", "cell", "seed", "split", "sampler", "ceiling", "solved_at")}))
 

@@ -29,8 +29,10 @@ Run::
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import hashlib
+import json
 import logging
 import os
 from pathlib import Path
@@ -381,16 +383,24 @@ def ensemble_stage(cfg, seed: int, demos, normalizer, cache: StageCache):
         )
         ens.fit(demos, horizon=horizon, bootstrap=p.bootstrap, steps=int(p.steps), batch_size=int(p.batch_size),
                 lr=float(p.lr), seed=seed, progress=bool(cfg.progress), stopping=p.stopping)  # fmt: skip
-        return ens.annotate(demos, horizon)
+        return ens.annotate(demos, horizon), ens.fit_report
 
-    def save(annotated, d: Path):
+    def save(built, d: Path):
+        annotated, report = built
         atomic_save(annotated.to_dict(), d / "annotated.pt")
+        atomic_write_json(d / "fit_report.json", dataclasses.asdict(report))  # the calibration diagnostics
 
     def load(d: Path):
         return TensorDict.from_dict(torch.load(d / "annotated.pt", weights_only=True), batch_size=demos.batch_size)
 
-    annotated, _ = cache.get("ensemble", ensemble_inputs(cfg, seed), build, save, load)
-    return annotated
+    built, _ = cache.get("ensemble", ensemble_inputs(cfg, seed), build, save, load)
+    return built[0] if isinstance(built, tuple) else built  # a fresh fit returns (annotated, report)
+
+
+def ensemble_report(cfg, seed: int, cache: StageCache) -> dict | None:
+    """The seed's ensemble fit report (:class:`~postbc.posterior.ensemble.FitReport`, a dict) if its stage kept one."""
+    path = cache.dir("ensemble", ensemble_inputs(cfg, seed)) / "fit_report.json"
+    return json.loads(path.read_text()) if path.exists() else None
 
 
 # ------------------------------------------------------------------------------ stage 3: pretraining
