@@ -92,8 +92,8 @@ def config(task: str, overrides: list[str]):
     """The recipe's own config of ``task`` (its preset, if it has one), composed with Hydra's API (no run
     directory side effects), typed and checked."""
     with initialize_config_dir(config_dir=str(ROOT / "recipes" / "configs"), version_base=None):
-        cfg = compose(config_name=PRESETS.get(task, "metaworld"), overrides=[f"env.task={task}", f"cache_dir={RUNS / 'cache'}",
-                                                          "progress=false", *overrides])  # fmt: skip
+        fixed = [f"env.task={task}", f"cache_dir={RUNS / 'cache'}", "progress=false"]
+        cfg = compose(config_name=PRESETS.get(task, "metaworld"), overrides=[*fixed, *overrides])
     return recipe.check_config(cfg)
 
 

@@ -53,9 +53,12 @@ def test_the_robosuite_lift_preset_composes_and_changes_only_its_own_keys():
         base = OmegaConf.to_container(compose(config_name="metaworld"), resolve=False)
         preset = compose(config_name="robosuite_lift")
     check_config(preset)
-    flat = lambda node, p="": {  # noqa: E731
-        k2: v2 for k, v in node.items() for k2, v2 in (flat(v, f"{p}{k}.") if isinstance(v, dict) else {f"{p}{k}": v}).items()
-    }
+    def flat(node, prefix=""):
+        out = {}
+        for k, v in node.items():
+            out.update(flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+        return out
+
     changed = {k for k, v in flat(OmegaConf.to_container(preset, resolve=False)).items() if flat(base).get(k) != v}
     assert changed == {"run_dir", "cache_dir", "env.task", "env.max_episode_steps", "finetune.dsrl.utd_ratio",
                        "finetune.dsrl.alpha_init", "finetune.dsrl.distill_cache", "eval.other_actor_episodes"}
