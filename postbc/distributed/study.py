@@ -85,20 +85,60 @@ def execute(fn: Callable[..., Any], kwargs: Mapping[str, Any], threads: int = 1)
     return out
 
 
-def _write(results_dir, key: str, result: dict[str, Any]) -> None:
-    path = result_path(results_dir, key)
+def run_signature(run: Run) -> dict[str, Any]:
+    """What a result file records of the run that wrote it: the function's import path and its arguments (as JSON
+    writes them), so that a later study with other arguments under the same key is refused, not answered."""
+    fn = run.fn
+    name = f"{getattr(fn, '__module__', '?')}.{getattr(fn, '__qualname__', repr(fn))}"
+    return {"fn": name, "kwargs": json.loads(json.dumps(dict(run.kwargs), default=str))}
+
+
+def _write(results_dir, run: Run, result: dict[str, Any]) -> None:
+    path = result_path(results_dir, run.key)
     path.parent.mkdir(parents=True, exist_ok=True)
+    result = {**result, "study_run": run_signature(run)}
     atomic_write(path, lambda f: f.write(json.dumps(result, indent=1, default=str)), binary=False)
 
 
+def read_result(results_dir: str | os.PathLike, run: Run) -> dict[str, Any]:
+    """The finished result of ``run``, checked against it.
+
+    Raises:
+        ValueError: the file is not readable JSON (e.g. 0 bytes), or it was written by a run with another
+            function or other arguments (both named); move the file away to rerun that run.
+    """
+    path = result_path(results_dir, run.key)
+    try:
+        result = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValueError(f"run_study: {path}: not a readable result ({path.stat().st_size} bytes: {err}); move it "
+                         "away to rerun that run") from err  # fmt: skip
+    recorded, now = result.get("study_run"), run_signature(run)
+    if recorded is not None and recorded != now:  # files of before the signature have none: taken as they are
+        changed = [k for k in sorted(set(recorded["kwargs"]) | set(now["kwargs"]))
+                   if recorded["kwargs"].get(k) != now["kwargs"].get(k)]  # fmt: skip
+        what = [f"fn {recorded['fn']} -> {now['fn']}"] if recorded["fn"] != now["fn"] else []
+        what += [f"{k}: {recorded['kwargs'].get(k)!r} -> {now['kwargs'].get(k)!r}" for k in changed]
+        raise ValueError(f"run_study: {path} was written by another run under the key {run.key!r} ({'; '.join(what)}); "
+                         "give the new run another key, or move the file away to rerun it")  # fmt: skip
+    return result
+
+
 def pending_runs(runs: Sequence[Run], results_dir: str | os.PathLike) -> list[Run]:
-    """The runs of ``runs`` without a result file yet (checks that keys are unique)."""
+    """The runs of ``runs`` without a result file yet (checks that keys are unique, and that every existing result
+    was written by the same run: :func:`read_result`)."""
     seen: set[str] = set()
     for run in runs:
         if run.key in seen:
             raise ValueError(f"run_study: the key {run.key!r} appears twice")
         seen.add(run.key)
-    return [r for r in runs if not result_path(results_dir, r.key).exists()]
+    todo = []
+    for run in runs:
+        if result_path(results_dir, run.key).exists():
+            read_result(results_dir, run)
+        else:
+            todo.append(run)
+    return todo
 
 
 def run_study(
@@ -139,7 +179,7 @@ def run_study(
     if backend == "local":
         for run in todo:
             try:
-                _write(results_dir, run.key, execute(run.fn, run.kwargs, threads))
+                _write(results_dir, run, execute(run.fn, run.kwargs, threads))
             except Exception as err:  # noqa: BLE001 - one run's failure must not lose the others
                 log.exception("run_study: run %s failed", run.key)
                 failures[run.key] = f"{type(err).__name__}: {err}"
@@ -149,7 +189,7 @@ def run_study(
     bar.close()
     if failures:
         raise RuntimeError(f"run_study: {len(failures)} of {len(runs)} runs failed (rerun to retry them): {failures}")
-    return {r.key: json.loads(result_path(results_dir, r.key).read_text()) for r in runs}
+    return {r.key: read_result(results_dir, r) for r in runs}
 
 
 def _run_on_ray(todo, results_dir, address, num_cpus, max_retries, threads, failures, bar) -> None:
@@ -163,12 +203,13 @@ def _run_on_ray(todo, results_dir, address, num_cpus, max_retries, threads, fail
                  log_to_driver=False, configure_logging=False)  # fmt: skip
     try:
         task = ray.remote(num_cpus=1, max_retries=int(max_retries), retry_exceptions=False)(execute)
-        refs = {task.remote(run.fn, dict(run.kwargs), threads): run.key for run in todo}
+        refs = {task.remote(run.fn, dict(run.kwargs), threads): run for run in todo}
         while refs:
             done, _ = ray.wait(list(refs), num_returns=1)
-            key = refs.pop(done[0])
+            run = refs.pop(done[0])
+            key = run.key
             try:
-                _write(results_dir, key, ray.get(done[0]))
+                _write(results_dir, run, ray.get(done[0]))
             except Exception as err:  # noqa: BLE001 - a run that raised, or a worker lost more than max_retries times
                 log.error("run_study: run %s failed: %s", key, err)
                 failures[key] = f"{type(err).__name__}: {err}"

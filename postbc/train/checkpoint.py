@@ -46,6 +46,7 @@ Example:
 
 from __future__ import annotations
 
+import logging
 import os
 import pickle
 import random
@@ -57,6 +58,8 @@ import torch
 from tensordict import NonTensorData, TensorDict, TensorDictBase, is_non_tensor
 
 from postbc.files import atomic_write
+
+log = logging.getLogger(__name__)
 
 TAG = "__postbc__"  # the key that marks a converted object in a checkpoint file
 _PLAIN = (type(None), bool, int, float, complex, str, bytes, torch.dtype, torch.device, torch.Size)
@@ -259,3 +262,27 @@ def set_rng_state(state: dict[str, Any]) -> None:
     random.setstate(state["python"])
     if "cuda" in state and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def check_same_run(recorded: dict | None, now: dict, checkpoint, who: str) -> None:
+    """Refuse to resume ``checkpoint`` under settings other than the ones it was written with.
+
+    ``recorded``: the settings the checkpoint holds (``None``: a checkpoint written before they were recorded,
+    resumed as it is, with a warning); ``now``: this call's. Raises ``ValueError`` naming every setting that
+    differs, with both values.
+
+    Example:
+        >>> check_same_run({"lr": 1e-3}, {"lr": 1e-3}, "c.pt", "pretrain")
+        >>> check_same_run({"lr": 1e-3}, {"lr": 1e-2}, "c.pt", "pretrain")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: pretrain: c.pt was written by a run with other settings (lr: 0.001 -> 0.01); resume ...
+    """
+    if recorded is None:
+        log.warning("%s: %s records no settings (an older checkpoint); resumed without checking them", who, checkpoint)
+        return
+    changed = [k for k in sorted(set(recorded) | set(now)) if recorded.get(k) != now.get(k)]
+    if changed:
+        what = "; ".join(f"{k}: {recorded.get(k)!r} -> {now.get(k)!r}" for k in changed)
+        raise ValueError(f"{who}: {checkpoint} was written by a run with other settings ({what}); resume with the "
+                         "same settings, or move the checkpoint away to start over")  # fmt: skip

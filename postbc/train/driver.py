@@ -67,7 +67,7 @@ from tqdm.auto import tqdm
 
 from postbc import keys
 from postbc.evaluate import evaluate
-from postbc.train.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from postbc.train.checkpoint import check_same_run, load_checkpoint, rng_state, save_checkpoint, set_rng_state
 
 log = logging.getLogger(__name__)
 
@@ -117,6 +117,11 @@ class Finetuner:
 
     def point_info(self, pretrained: bool) -> dict[str, Any]:
         """Extra entries of an evaluation point (e.g. Best-of-N's ``num_samples``)."""
+        return {}
+
+    def settings(self) -> dict[str, Any]:
+        """The algorithm's settings a resume must keep (UTD, batch size, ...), as JSON-like values; a checkpoint
+        records them and a resume under other values is refused (:func:`run_finetuning`)."""
         return {}
 
     def state_dict(self) -> dict[str, Any]:
@@ -267,7 +272,10 @@ def run_finetuning(
         log_every: env steps between two logs of the update statistics' window means.
         checkpoint: path of the checkpoint; written (atomically) after the collection that reaches each
             multiple of ``checkpoint_every`` env steps (default ``eval_every``; 1: after every collection),
-            at ``stop_after``, and at the end. With ``resume`` an existing one is continued.
+            at ``stop_after``, and at the end. With ``resume`` an existing one is continued; it records the
+            evaluation schedule (``eval_every``, ``eval_episodes``, ``eval_seed``, ``checkpoint_every``,
+            ``other_actor_episodes``) and :meth:`Finetuner.settings`, and a resume under other values raises
+            ``ValueError`` naming them. ``total_steps`` may grow (a run extended), never shrink.
         stop_after: return once this many env steps are collected (the batch that reaches it is
             checkpointed, not yet trained on); ignored unless below ``total_steps``.
         progress: tqdm bar over env steps.
@@ -297,6 +305,10 @@ def run_finetuning(
     state: dict[str, Any] = {"env_steps": 0, "iterations": 0, "updates": 0, "curve": [], "history": [],
                              "wall_time_s": 0.0, "window": {}, "point_window": {}, "last_log": 0}  # fmt: skip
     pending, resumed_from = None, None
+    # what a resume must keep: the evaluation schedule and the algorithm's settings (the budget may grow)
+    run = {"total_steps": int(total_steps), "eval_every": eval_every, "eval_episodes": int(eval_episodes),
+           "eval_seed": int(eval_seed), "checkpoint_every": checkpoint_every,
+           "other_actor_episodes": int(other_actor_episodes), "finetuner": finetuner.settings()}  # fmt: skip
     if checkpoint is not None and resume and os.path.exists(checkpoint):
         ckpt = load_checkpoint(checkpoint)
         if ckpt.get("format") == _PRE_CHUNK_FIX_FORMAT:
@@ -307,6 +319,13 @@ def run_finetuning(
             found = ckpt.get("format")
             raise ValueError(f"{checkpoint}: not a finetuning checkpoint of this version (format {found!r}, "
                              f"expected {CHECKPOINT_FORMAT!r}); move it away to start over")  # fmt: skip
+        recorded = ckpt.get("run")
+        if recorded is not None and recorded.get("total_steps", 0) > total_steps:
+            raise ValueError(f"{checkpoint}: written by a run of {recorded['total_steps']} env steps, resumed with "
+                             f"total_steps={total_steps}: a resume extends a run, never shortens it; move the "
+                             "checkpoint away to start over")  # fmt: skip
+        check_same_run(None if recorded is None else {k: v for k, v in recorded.items() if k != "total_steps"},
+                       {k: v for k, v in run.items() if k != "total_steps"}, checkpoint, "run_finetuning")  # fmt: skip
         finetuner.load_state_dict(ckpt["finetuner"])
         state, pending = ckpt["driver"], ckpt["pending"]
         set_rng_state(ckpt["rng"])
@@ -323,7 +342,7 @@ def run_finetuning(
         state["window"] = window.state()
         state["point_window"] = point_window.state()
         save_checkpoint({"format": CHECKPOINT_FORMAT, "driver": state, "finetuner": finetuner.state_dict(),
-                         "pending": batch, "rng": rng_state()}, checkpoint)  # fmt: skip
+                         "pending": batch, "rng": rng_state(), "run": run}, checkpoint)  # fmt: skip
 
     def flush_logs() -> dict[str, float]:
         means = window.means()

@@ -365,6 +365,13 @@ class DSRLFinetuner(Finetuner):
             self.buffer = offline_to_online_buffer(demos, online_capacity=buffer_size, batch_size=batch_size,
                                                    offline_fraction=demo_fraction)  # fmt: skip
         self.updater = DSRLUpdater(loss, lr=lr, alpha_lr=alpha_lr, tau=tau, max_grad_norm=max_grad_norm)
+        self._settings = {"loss": type(loss).__name__, "warmup_steps": self.warmup_steps, "utd_ratio": self.utd_ratio,
+                          "batch_size": self.batch_size, "buffer_size": int(buffer_size),
+                          "frames_per_batch": self.frames_per_batch, "lr": float(lr),
+                          "alpha_lr": None if alpha_lr is None else float(alpha_lr), "tau": float(tau),
+                          "max_grad_norm": None if max_grad_norm is None else float(max_grad_norm),
+                          "demo_fraction": None if demos is None else float(demo_fraction),
+                          "mc_prefit_updates": self.mc_prefit_updates, "distill_cache": self.distill_cache}  # fmt: skip
         n2a = find_transform(self.env, NoiseToAction)
         if n2a is not None:
             self.warmup_policy = GaussianNoisePolicy(n2a.noise_dim, noise_bound=n2a.noise_bound,
@@ -374,6 +381,9 @@ class DSRLFinetuner(Finetuner):
         self.behaviour = _BehaviourPolicy(actor, self.warmup_policy)
         self.counters: dict[str, Any] = {"decisions": 0, "owed": 0.0, "mc_prefit": 0}
         self.collector = self.iterator = None
+
+    def settings(self) -> dict[str, Any]:
+        return dict(self._settings)
 
     def start(self, env_steps: int) -> None:
         from postbc.distributed.collectors import make_collector  # here: Ray and its helpers load only when used

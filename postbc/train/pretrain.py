@@ -55,7 +55,7 @@ from torch import nn
 from torch.optim.swa_utils import AveragedModel
 from tqdm.auto import tqdm
 
-from postbc.train.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from postbc.train.checkpoint import check_same_run, load_checkpoint, rng_state, save_checkpoint, set_rng_state
 
 log = logging.getLogger(__name__)
 
@@ -129,7 +129,10 @@ def pretrain(
         logger: a TorchRL logger (``CSVLogger``, ``WandbLogger``, ...): ``log_scalar(name, value, step=)``.
         log_every: log window means of every scalar output, "lr", "grad_norm", "ema_decay" every this many steps.
         checkpoint: path of the checkpoint file; written every ``checkpoint_every`` steps and at the end.
-        resume: if ``checkpoint`` exists, continue from it (exactly; see the module docstring).
+        resume: if ``checkpoint`` exists, continue from it (exactly; see the module docstring). The checkpoint
+            records the run's settings (``steps``, ``lr``, ``weight_decay``, ``betas``, ``warmup_steps``, ``ema``,
+            ``ema_power``, ``max_grad_norm``, the buffer's ``batch_size``); a resume with other values raises
+            ``ValueError`` naming them (a resume cannot change the schedule it continues).
         stop_after: return after this global step (as a preempted job would; checkpointed if
             ``checkpoint`` is set); a later call with the same arguments resumes.
         progress: show a tqdm progress bar.
@@ -166,9 +169,16 @@ def pretrain(
         else None
     )
 
+    # what a resume must continue unchanged: the schedule, the optimizer, the EMA, the batch
+    run = {"steps": int(steps), "lr": float(lr), "weight_decay": float(weight_decay),
+           "betas": [float(b) for b in betas], "warmup_steps": int(warmup_steps), "ema": bool(ema),
+           "ema_power": float(ema_power),
+           "max_grad_norm": None if max_grad_norm is None else float(max_grad_norm),
+           "batch_size": getattr(buffer, "batch_size", None)}  # fmt: skip
     step, resumed_from = 0, None
     if checkpoint is not None and resume and os.path.exists(checkpoint):
         state = load_checkpoint(checkpoint, map_location=device)
+        check_same_run(state.get("run"), run, checkpoint, "pretrain")
         loss.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
@@ -193,6 +203,7 @@ def pretrain(
                 "scheduler": scheduler.state_dict(),
                 "buffer": buffer.state_dict(),
                 "rng": rng_state(),
+                "run": run,
             },
             checkpoint,
         )
