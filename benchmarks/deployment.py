@@ -47,6 +47,7 @@ from torchrl.envs import InitTracker
 from benchmarks.sample_efficiency import config, study_policy
 from postbc import keys
 from postbc.evaluate import evaluate, wilson_interval
+from postbc.files import atomic_save, atomic_write_json
 from postbc.modules import (
     ChunkQueueActor,
     ChunkWorldModel,
@@ -57,9 +58,9 @@ from postbc.modules import (
 )
 from postbc.modules.best_of_n import BestOfNActor
 from postbc.modules.world_model import exploration_transitions, fit_world_model
+from postbc.pipeline import stream_seed
 from postbc.transforms import ObservationNoise, smoothing_pair
 from recipes import metaworld_recipe as recipe
-from recipes.common import atomic_save, atomic_write_json, stream_seed
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "benchmarks" / "results" / "deployment"

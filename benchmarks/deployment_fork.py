@@ -44,10 +44,11 @@ from postbc.data import Normalizer, demo_buffer
 from postbc.envs import config_pool, make_env
 from postbc.envs import fork as F
 from postbc.evaluate import evaluate
+from postbc.files import atomic_save, atomic_write_json
+from postbc.pipeline import stream_seed
 from postbc.train import pretrain
 from postbc.transforms import smoothing_pair
 from recipes import toy_fork
-from recipes.common import atomic_save, atomic_write_json, stream_seed
 
 ROOT = Path(__file__).resolve().parent.parent
 RUNS = ROOT / "runs" / "deployment_fork"

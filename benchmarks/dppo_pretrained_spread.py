@@ -21,9 +21,10 @@ import torch
 
 from benchmarks.sample_efficiency import study_policy
 from postbc.evaluate import evaluate
+from postbc.files import atomic_write_json
 from postbc.losses.dppo import make_dppo
+from postbc.pipeline import stream_seed
 from recipes import metaworld_recipe as recipe
-from recipes.common import atomic_write_json, stream_seed
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -39,9 +39,10 @@ import numpy as np
 import torch
 
 from benchmarks.sample_efficiency import config, study_policy
+from postbc.files import atomic_write_json
+from postbc.plots import markdown_table, plot_curve_panels
 from postbc.train.checkpoint import load_checkpoint
 from recipes import metaworld_recipe as recipe
-from recipes.common import atomic_write_json, markdown_table, plot_curve_panels
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -35,12 +35,13 @@ from benchmarks.sample_efficiency import config, study_policy
 from postbc import keys
 from postbc.envs.configs import config_pool
 from postbc.evaluate import evaluate
+from postbc.files import atomic_write_json
 from postbc.losses.dsrl import make_dsrl_na
 from postbc.modules.best_of_n import RankedNoiseActor
+from postbc.pipeline import stream_seed
 from postbc.train.finetune_dsrl import GaussianNoisePolicy
 from postbc.transforms.noise_to_action import NoiseToAction
 from recipes import metaworld_recipe as recipe
-from recipes.common import atomic_write_json, stream_seed
 
 ROOT = Path(__file__).resolve().parent.parent
 

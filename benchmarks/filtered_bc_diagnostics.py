@@ -32,10 +32,11 @@ from benchmarks.sample_efficiency import config, study_policy
 from postbc import keys
 from postbc.data import demo_buffer
 from postbc.evaluate import evaluate
+from postbc.files import atomic_write_json
 from postbc.losses import DiffusionLoss, FlowMatchingLoss
+from postbc.pipeline import stream_seed
 from postbc.train import load_checkpoint, pretrain
 from recipes import metaworld_recipe as recipe
-from recipes.common import atomic_write_json, stream_seed
 
 
 def pools(cfg, policy, final_state: dict, seed: int, episodes: int = 100) -> dict:

@@ -35,12 +35,13 @@ from benchmarks.deployment import GPC_SAMPLES, OUT, paired_t
 from benchmarks.deployment_fork import RUNS, fork_policy, world_models
 from postbc.envs import config_pool, make_env
 from postbc.evaluate import evaluate
+from postbc.files import atomic_write_json
 from postbc.losses import DiffusionLoss
 from postbc.modules import WorldModelScore
 from postbc.modules.best_of_n import BestOfNActor
+from postbc.pipeline import stream_seed
 from postbc.train import finetune_filtered_bc
 from recipes import toy_fork
-from recipes.common import atomic_write_json, stream_seed
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402

@@ -30,9 +30,10 @@ from benchmarks.deployment import GPC_SAMPLES, OUT, RUNS, gpc_world_models
 from benchmarks.sample_efficiency import config, study_policy
 from postbc import keys
 from postbc.evaluate import evaluate
+from postbc.files import atomic_write_json
 from postbc.modules import WorldModelScore
+from postbc.pipeline import stream_seed
 from recipes import metaworld_recipe as recipe
-from recipes.common import atomic_write_json, stream_seed
 
 
 def ranks(x: np.ndarray) -> np.ndarray:

@@ -33,7 +33,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from recipes.common import atomic_write_json
+from postbc.files import atomic_write_json
 from tests.test_recipes import TINY  # the test suite's tiny config
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -31,8 +31,9 @@ import torch
 from benchmarks.sample_efficiency import config
 from postbc import keys
 from postbc.evaluate import wilson_interval
+from postbc.files import atomic_write_json
+from postbc.pipeline import StageCache
 from recipes import metaworld_recipe as recipe
-from recipes.common import StageCache, atomic_write_json
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "benchmarks" / "results" / "lift_bc_failures.json"

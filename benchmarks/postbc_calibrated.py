@@ -43,10 +43,11 @@ from benchmarks.sample_efficiency import RUNS, config
 from postbc import keys
 from postbc.envs.configs import config_pool
 from postbc.evaluate import ChunkActor, solved_within
+from postbc.files import atomic_write_json
 from postbc.metrics import stratified_bootstrap_ci
+from postbc.pipeline import StageCache, stream_seed
 from postbc.transforms.noise_to_action import NoiseToAction
 from recipes import metaworld_recipe as recipe
-from recipes.common import StageCache, atomic_write_json, stream_seed
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "benchmarks" / "results" / "postbc_calibrated"

@@ -48,8 +48,9 @@ from postbc.envs.operators import (
 )
 from postbc.envs.robosuite import TASKS as ROBOSUITE_ENV_NAMES
 from postbc.evaluate import evaluate
+from postbc.files import atomic_write_json
+from postbc.pipeline import StageCache
 from recipes import metaworld_recipe as recipe
-from recipes.common import StageCache, atomic_write_json
 
 log = logging.getLogger(__name__)
 ROOT = Path(__file__).resolve().parent.parent

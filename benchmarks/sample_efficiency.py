@@ -56,19 +56,11 @@ from postbc import keys
 from postbc.distributed import Run, run_study
 from postbc.envs import config_pool, make_expert
 from postbc.evaluate import evaluate
-from postbc.metrics import pass_at
+from postbc.files import atomic_write_json
+from postbc.metrics import iqm, pass_at, ratio_ci, steps_to_threshold, stratified_bootstrap_ci
+from postbc.pipeline import StageCache, stream_seed
+from postbc.plots import markdown_table, plot_curve_panels
 from recipes import metaworld_recipe as recipe
-from recipes.common import (
-    StageCache,
-    atomic_write_json,
-    iqm,
-    markdown_table,
-    plot_curve_panels,
-    ratio_ci,
-    steps_to_threshold,
-    stratified_bootstrap_ci,
-    stream_seed,
-)
 
 ROOT = Path(__file__).resolve().parent.parent
 

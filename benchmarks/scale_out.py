@@ -35,7 +35,7 @@ from postbc import keys
 from postbc.distributed import Run, run_study
 from postbc.distributed.collectors import make_collector
 from postbc.examples import bandit_run
-from recipes.common import atomic_write_json
+from postbc.files import atomic_write_json
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "benchmarks" / "results" / "scale_out.json"

@@ -40,10 +40,10 @@ from benchmarks.sample_efficiency import config, study_policy
 from postbc import keys
 from postbc.envs.configs import config_pool
 from postbc.evaluate import solved_within
+from postbc.files import atomic_write_json
 from postbc.train.finetune_dsrl import GaussianNoisePolicy
 from postbc.transforms.noise_to_action import NoiseToAction
 from recipes import metaworld_recipe as recipe
-from recipes.common import atomic_write_json
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -6,6 +6,10 @@ that sibling behind; :func:`remove_stale_temporaries`, called by the next write 
 folder, deletes the ones whose writer process is gone (never a live writer's). Liveness is checked
 on this host: folders that processes on several hosts write at once are not supported.
 
+:func:`atomic_write_text`, :func:`atomic_write_json` and :func:`atomic_save` (a checkpoint through
+:func:`postbc.train.checkpoint.save_checkpoint`) are its shortcuts for text, JSON (numpy values, tensors and
+paths included) and ``torch.save``.
+
 Example:
     >>> import tempfile, pathlib
     >>> d = pathlib.Path(tempfile.mkdtemp())
@@ -18,6 +22,7 @@ Example:
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
@@ -25,7 +30,10 @@ import tempfile
 import uuid
 from collections.abc import Callable
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
+
+import numpy as np
+import torch
 
 _TEMP = re.compile(r"^\..+\.pid(\d+)\.")
 
@@ -122,3 +130,40 @@ def replace_folder(new: str | os.PathLike, final: str | os.PathLike) -> Path:
         if aside is not None:
             shutil.rmtree(aside, ignore_errors=True)
     return final
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
+    """Write ``text`` to ``path`` atomically (:func:`postbc.files.atomic_write`)."""
+    return atomic_write(path, lambda f: f.write(text), binary=False)
+
+
+def atomic_write_json(path: str | os.PathLike, obj: Any) -> Path:
+    """Write ``obj`` as JSON (indent 1) atomically; numpy scalars and arrays, tensors and paths become plain values.
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> d = pathlib.Path(tempfile.mkdtemp())
+        >>> json.loads(atomic_write_json(d / "r.json", {"n": np.int64(3), "x": torch.tensor([0.5])}).read_text())
+        {'n': 3, 'x': [0.5]}
+    """
+    return atomic_write_text(path, json.dumps(obj, indent=1, default=_json_default))
+
+
+def atomic_save(obj: Any, path: str | os.PathLike) -> Path:
+    """``torch.save`` atomically (:func:`postbc.train.checkpoint.save_checkpoint`)."""
+    from postbc.train.checkpoint import save_checkpoint  # here, not at the top: postbc.train imports this module
+
+    save_checkpoint(obj, path)
+    return Path(path)
+
+
+def _json_default(x):
+    if isinstance(x, (np.integer, np.floating)):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if torch.is_tensor(x):
+        return x.tolist()
+    if isinstance(x, Path):
+        return str(x)
+    raise TypeError(f"not JSON serializable: {type(x).__name__}")

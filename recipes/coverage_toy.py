@@ -48,6 +48,7 @@ from torchrl.modules import MLP, ValueOperator
 from postbc.data import Normalizer, demo_buffer
 from postbc.envs.bandit import ContextualBandit
 from postbc.evaluate import evaluate
+from postbc.files import atomic_write_json
 from postbc.losses.diffusion import DiffusionLoss
 from postbc.metrics import stratified_bootstrap_ci
 from postbc.modules.diffusion import DiffusionPolicy
@@ -55,7 +56,6 @@ from postbc.posterior import PosteriorEnsemble
 from postbc.train import finetune_best_of_n, make_best_of_n, pretrain
 from postbc.transforms import ExecuteChunk
 from postbc.transforms.posterior_noise import IsotropicNoise, PosteriorNoise
-from recipes.common import atomic_write_json
 
 METHODS = ("bc", "sigma_bc", "postbc")
 HALVES = ("dense", "sparse")

@@ -64,26 +64,17 @@ from postbc.data import (
 from postbc.data.formats import read_demos
 from postbc.envs import make_env, make_expert
 from postbc.evaluate import evaluate
+from postbc.files import atomic_save, atomic_write_json
 from postbc.losses.diffusion import DiffusionLoss
 from postbc.losses.flow import FlowMatchingLoss
+from postbc.metrics import curve_auc, iqm, stratified_bootstrap_ci
 from postbc.modules.diffusion import DiffusionPolicy
 from postbc.modules.flow import FlowPolicy
+from postbc.pipeline import StageCache, make_run_dir, stream_seed
+from postbc.plots import markdown_table, plot_curves
 from postbc.posterior import FIT_FORMAT_VERSION, PosteriorEnsemble
 from postbc.train import finetune_best_of_n, finetune_filtered_bc, make_best_of_n, pretrain
-from postbc.transforms import IsotropicNoise, ObservationNoise, PosteriorNoise, chunk_env
-from recipes.common import (
-    SparseSuccessReward,
-    StageCache,
-    atomic_save,
-    atomic_write_json,
-    curve_auc,
-    iqm,
-    make_run_dir,
-    markdown_table,
-    plot_curves,
-    stratified_bootstrap_ci,
-    stream_seed,
-)
+from postbc.transforms import IsotropicNoise, ObservationNoise, PosteriorNoise, SparseSuccessReward, chunk_env
 from recipes.metaworld_schema import typed_config
 
 log = logging.getLogger("recipes.metaworld_recipe")

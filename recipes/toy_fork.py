@@ -61,10 +61,10 @@ from postbc.data.buffers import chunk_demos
 from postbc.envs import config_pool, make_env, make_expert
 from postbc.envs import fork as F
 from postbc.evaluate import evaluate, wilson_interval
+from postbc.files import atomic_write_json
 from postbc.losses import BeTLoss, DiffusionLoss, FlowMatchingLoss, RegressionLoss, TokenLoss
 from postbc.modules import BeTPolicy, ChunkQueueActor, DiffusionPolicy, FlowPolicy, RegressionPolicy, TokenPolicy
 from postbc.train import pretrain
-from recipes.common import atomic_write_json
 
 ENV = "toy/fork"
 FAMILIES = ("diffusion", "flow", "bet", "tokens", "regression")

@@ -179,12 +179,13 @@ def test_recipe_trains_bc_and_postbc_from_a_robomimic_file_of_meta_world_demos(t
     """``demos.source``: the recipe reads a robomimic-layout file (obs split into named keys), draws
     ``demos.num`` of its episodes per seed, pretrains BC and PostBC on them and evaluates on ``env.task``."""
     from postbc.data import load_demos
+    from postbc.pipeline import StageCache
     from recipes import metaworld_recipe as recipe
     from tests.test_recipes import TINY, compose_cfg
 
     base = [*TINY, "env.task=reach-v3", "env.max_episode_steps=40"]
     expert = recipe.demo_stage(recipe.check_config(compose_cfg([*base, "demos.num=3"])), 0,
-                               recipe.StageCache(tmp_path / "expert_cache"))  # fmt: skip
+                               StageCache(tmp_path / "expert_cache"))  # fmt: skip
     split = {"robot0_eef_pos": 3, "robot0_gripper_qpos": 1, "object": 35}  # Meta-World's 39 columns, named
     path = write_robomimic(expert, tmp_path / "reach.hdf5", observation_keys=split, env_args={"env_name": "reach-v3"})
     cache = tmp_path / "cache"
@@ -211,12 +212,13 @@ def test_recipe_trains_bc_and_postbc_from_a_robomimic_file_of_meta_world_demos(t
 
 def test_stages_after_a_file_draw_are_keyed_by_what_was_drawn(tmp_path: Path):
     """Two filter keys of one file give two pretrained policies and two ensembles, not one reused."""
+    from postbc.pipeline import StageCache
     from recipes import metaworld_recipe as recipe
     from tests.test_recipes import TINY, compose_cfg
 
     base = [*TINY, "env.task=reach-v3", "env.max_episode_steps=40"]
     expert = recipe.demo_stage(recipe.check_config(compose_cfg([*base, "demos.num=4"])), 0,
-                               recipe.StageCache(tmp_path / "expert_cache"))  # fmt: skip
+                               StageCache(tmp_path / "expert_cache"))  # fmt: skip
     split = {"robot0_eef_pos": 3, "robot0_gripper_qpos": 1, "object": 35}
     path = write_robomimic(expert, tmp_path / "reach.hdf5", observation_keys=split, env_args={"env_name": "reach-v3"},
                            filter_keys={"first": [0, 1], "last": [2, 3]})  # fmt: skip

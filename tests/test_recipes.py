@@ -130,7 +130,7 @@ def test_recipe_dppo_runs_with_critic_warmup(tmp_path):
 
 def _build_stage_in_a_process(args):
     root, counter = args
-    from recipes.common import StageCache
+    from postbc.pipeline import StageCache
 
     def build():
         with open(counter, "a") as f:
@@ -157,10 +157,10 @@ def test_a_killed_builders_claim_does_not_block_the_next_build(tmp_path):
     import subprocess
     import sys
 
-    from recipes.common import StageCache
+    from postbc.pipeline import StageCache
 
     cache = StageCache(tmp_path / "cache")
-    code = ("import time; from recipes.common import StageCache; "
+    code = ("import time; from postbc.pipeline import StageCache; "
             f"StageCache({str(tmp_path / 'cache')!r}).get('stage', {{'x': 1}}, lambda: time.sleep(60), "
             "lambda o, d: None, lambda d: None)")  # fmt: skip
     proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT)
