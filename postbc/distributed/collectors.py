@@ -30,6 +30,7 @@ from typing import Any
 
 import torch
 from torchrl.collectors import Collector
+from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType
 
 BACKENDS = ("local", "ray")
@@ -74,6 +75,9 @@ def make_collector(
     if backend == "local":
         if num_collectors != 1:
             raise ValueError("make_collector: backend='local' runs one collector; batch the env (SerialEnv) instead")
+        if isinstance(env_fn, EnvBase):  # seeded before the collector's first reset: its first episode is seeded too
+            env_fn.set_seed(int(seed))
+            return Collector(env_fn, policy, frames_per_batch=int(frames_per_batch), total_frames=-1, **kwargs)
         collector = Collector(env_fn, policy, frames_per_batch=int(frames_per_batch), total_frames=-1, **kwargs)
         collector.set_seed(int(seed))
         return collector

@@ -119,6 +119,15 @@ class Finetuner:
         """Extra entries of an evaluation point (e.g. Best-of-N's ``num_samples``)."""
         return {}
 
+    restart_after_checkpoint: bool = False
+    """True: the run restarts its collection (:meth:`close`, then :meth:`start`) right after every checkpoint, as a
+    resumed process does, so that a resume from any checkpoint is bit-exact (see :meth:`at_episode_boundary`)."""
+
+    def at_episode_boundary(self, batch: TensorDictBase) -> bool:
+        """Whether no episode is in progress after ``batch``: checkpoints wait for such a batch (a resumed process
+        starts new episodes, so a checkpoint inside one could not be continued exactly). Default: always."""
+        return True
+
     def settings(self) -> dict[str, Any]:
         """The algorithm's settings a resume must keep (UTD, batch size, ...), as JSON-like values; a checkpoint
         records them and a resume under other values is refused (:func:`run_finetuning`)."""
@@ -272,12 +281,17 @@ def run_finetuning(
         log_every: env steps between two logs of the update statistics' window means.
         checkpoint: path of the checkpoint; written (atomically) after the collection that reaches each
             multiple of ``checkpoint_every`` env steps (default ``eval_every``; 1: after every collection),
-            at ``stop_after``, and at the end. With ``resume`` an existing one is continued; it records the
+            at ``stop_after``, and at the end; each waits for the first batch after which no episode is in progress
+            (:meth:`Finetuner.at_episode_boundary`), and with :attr:`Finetuner.restart_after_checkpoint` the
+            collection restarts after it as a resumed process's does, so that a resume (after ``kill -9``
+            too) continues the run bit for bit. With ``resume`` an existing one is continued; it records the
             evaluation schedule (``eval_every``, ``eval_episodes``, ``eval_seed``, ``checkpoint_every``,
             ``other_actor_episodes``) and :meth:`Finetuner.settings`, and a resume under other values raises
             ``ValueError`` naming them. ``total_steps`` may grow (a run extended), never shrink.
-        stop_after: return once this many env steps are collected (the batch that reaches it is
-            checkpointed, not yet trained on); ignored unless below ``total_steps``.
+        stop_after: return once this many env steps are collected, checkpointing the batch that gets there (not
+            yet trained on); with :attr:`Finetuner.restart_after_checkpoint`, at the schedule's first checkpoint
+            from there on instead (a preempted job's last checkpoint is one of the schedule's). Ignored unless
+            below ``total_steps``.
         progress: tqdm bar over env steps.
         other_actor_episodes: at every point after the first, also evaluate the actor under the other
             exploration type (sampled when ``eval_exploration`` is deterministic, and the reverse) on the
@@ -405,16 +419,17 @@ def run_finetuning(
     bar = tqdm(total=total_steps, initial=min(state["env_steps"], total_steps), disable=not progress,
                desc=finetuner.name, dynamic_ncols=True)  # fmt: skip
     stopped, stop_inside = False, stop_after is not None and stop_after < total_steps
+    owed = False  # a checkpoint (or a stop) is due and waits for the end of the episode in progress
     finetuner.start(state["env_steps"])
     try:
         if eval_env is not None and not curve:
             evaluate_now()
-        while pending is not None or state["env_steps"] < total_steps:
+        # a call resumed at or past stop_after returns at once: its checkpoint is where the run stopped
+        stopped = stop_inside and resumed_from is not None and state["env_steps"] >= stop_after
+        while not stopped and (pending is not None or state["env_steps"] < total_steps):
             if pending is None:
-                if stop_inside and state["env_steps"] >= stop_after:
-                    stopped = True  # reached by a resumed call: keep what it trained
-                    if checkpoint is not None:
-                        save(None)
+                if stop_inside and checkpoint is None and state["env_steps"] >= stop_after:
+                    stopped = True
                     break
                 before = state["env_steps"]
                 batch = finetuner.collect()
@@ -422,10 +437,24 @@ def run_finetuning(
                 state["iterations"] += 1
                 bar.update(min(state["env_steps"], total_steps) - min(before, total_steps))
                 crossed = checkpoint_every is not None and state["env_steps"] >= next_multiple(before, checkpoint_every)
+                # a finetuner that restarts after its checkpoints stops at a checkpoint of the schedule (with none:
+                # it makes one), as a preempted job's last checkpoint is one of the schedule's, so that the
+                # uninterrupted run restarts at the same points; the others checkpoint the batch that reaches it
                 stop = stop_inside and state["env_steps"] >= stop_after
-                if checkpoint is not None and (crossed or stop or state["env_steps"] >= total_steps):
-                    save(batch)
-                if stop:
+                last = state["env_steps"] >= total_steps
+                own_stop = not finetuner.restart_after_checkpoint or checkpoint_every is None
+                owed = owed or crossed or (stop and own_stop)
+                if checkpoint is not None and (owed or last):
+                    if last or finetuner.at_episode_boundary(batch):  # else the checkpoint waits for the episode's end
+                        save(batch)
+                        owed = False
+                        if stop:
+                            stopped = True
+                            break
+                        if finetuner.restart_after_checkpoint and not last:  # as a process resuming from it would
+                            finetuner.close()
+                            finetuner.start(state["env_steps"])
+                elif stop and checkpoint is None:
                     stopped = True
                     break
             else:

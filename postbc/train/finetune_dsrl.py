@@ -385,6 +385,15 @@ class DSRLFinetuner(Finetuner):
     def settings(self) -> dict[str, Any]:
         return dict(self._settings)
 
+    @property
+    def restart_after_checkpoint(self) -> bool:  # a local collector on one env: resumes are bit-exact
+        return self.collector_backend == "local" and self.env.batch_size.numel() <= 1
+
+    def at_episode_boundary(self, batch: TensorDictBase) -> bool:
+        if self.env.batch_size.numel() > 1:  # a batched env's episodes rarely end together: checkpoint anyway
+            return True
+        return bool(batch.get((keys.NEXT, keys.DONE))[-1].all())
+
     def start(self, env_steps: int) -> None:
         from postbc.distributed.collectors import make_collector  # here: Ray and its helpers load only when used
 
