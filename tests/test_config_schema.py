@@ -61,5 +61,5 @@ def test_the_robosuite_lift_preset_composes_and_changes_only_its_own_keys():
 
     changed = {k for k, v in flat(OmegaConf.to_container(preset, resolve=False)).items() if flat(base).get(k) != v}
     assert changed == {"run_dir", "cache_dir", "env.task", "env.max_episode_steps", "finetune.dsrl.utd_ratio",
-                       "finetune.dsrl.alpha_init", "finetune.dsrl.distill_cache", "eval.other_actor_episodes"}
-    assert preset.env.task == "robosuite/lift" and preset.finetune.dsrl.distill_cache is True
+                       "finetune.dsrl.alpha_init", "eval.other_actor_episodes"}
+    assert preset.env.task == "robosuite/lift" and preset.finetune.dsrl.distill_cache is False

@@ -1,7 +1,7 @@
 # robosuite Lift: the recipe's defaults plus what DSRL needs on this task (the preset a user gets by naming it).
 # Run: .venv/bin/python -m recipes.metaworld_recipe --config-name robosuite_lift finetune.method=dsrl_na [key=value ...]
-# The DSRL settings: tuned on seeds >= 100 and the "finetune" pool only (docs/studies/dsrl_lift.md; the tuning runs of
-# 2026-12-24 ran these values, UTD 0.6 and alpha_init 0.1, against UTD 0.3 and alpha_init 0.005).
+# The DSRL settings were chosen on tuning seeds >= 100 and the "finetune" pool only, before the reported seeds ran
+# (docs/studies/dsrl_lift.md, "After the chunk-reward fix").
 defaults:
   - metaworld                        # every other setting: recipes/configs/metaworld.yaml
   - _self_
@@ -15,9 +15,8 @@ env:
 
 finetune:
   dsrl:
-    utd_ratio: 0.6                   # gradient steps per env step (reference: 1.875 at width 2048; ~0.6 fits the 80-minute cap per 50k steps at width 256)
+    utd_ratio: 0.3                   # gradient steps per env step (reference: 1.875 at width 2048); 0.6 was no better on the tuning seed
     alpha_init: 0.1                  # DSRL-NA temperature at start in scaled-reward units: the reference's 1.0 on the unscaled reward x reward_scale 0.1
-    distill_cache: true              # DSRL-NA: one distillation pair per transition, drawn when it enters the buffer (~1.3x cheaper updates)
 
 eval:
   other_actor_episodes: 20           # the sampled actor beside the deterministic one at every point after the first
