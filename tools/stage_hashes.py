@@ -96,7 +96,8 @@ def main(argv=None) -> None:
             result["cells"][name] = {"command": " ".join(cmd[1:]), "stages": stage_files(cache)}
             print(name, json.dumps(result["cells"][name]["stages"], indent=1), flush=True)
         text = run([sys.executable, "-m", "recipes.demo", "--quick", "--out", str(Path(tmp) / "demo")], ROOT)
-        kept = [line for line in text.splitlines() if not re.search(r"\bin \d+ s\b|finished in|wall", line)]
+        timed = r"\bin \d+ s\b|finished in|wall|\d{4}-\d\d-\d\d \d\d:\d\d:\d\d"  # wall times, log timestamps
+        kept = [line for line in text.splitlines() if not re.search(timed, line)]
         kept = [line.replace(tmp, "<tmp>") for line in kept]
         result["demo"] = {"lines": len(kept), "sha256": hashlib.sha256("\n".join(kept).encode()).hexdigest()}
     args.out.parent.mkdir(parents=True, exist_ok=True)
