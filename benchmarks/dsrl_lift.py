@@ -362,9 +362,7 @@ def critic_best_of_n(run_name: str) -> dict:
 def snapshot(args) -> dict:
     """A stopped run's curve as read from its checkpoint, to ``results/dsrl_lift/tried/<run>_to<k>k.json`` (k: the
     last point's env steps, in thousands)."""
-    # --legacy-pickle: a checkpoint of this project written before the safe format (trusted: your own run)
-    ckpt = torch.load(args.checkpoint, weights_only=False) if args.legacy_pickle else load_checkpoint(args.checkpoint)
-    st = ckpt["driver"]
+    st = load_checkpoint(args.checkpoint)["driver"]
     name = Path(args.checkpoint).parent.name
     last = st["curve"][-1]["env_steps"] if st["curve"] else 0
     out = OUT / "tried" / f"{name}_to{round(last / 1000)}k.json"
@@ -460,7 +458,6 @@ def main(argv=None) -> None:
     snap = sub.add_parser("snapshot", help="a stopped run's curve from its checkpoint (tuning runs cut short)")
     snap.add_argument("checkpoint")
     snap.add_argument("--note", default="")
-    snap.add_argument("--legacy-pickle", action="store_true", help="read a pre-safe-format checkpoint of your own")
     snap.add_argument("overrides", nargs="*", help="the overrides the run was started with (recorded)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")

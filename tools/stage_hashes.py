@@ -67,7 +67,7 @@ def stage_files(cache: Path) -> dict[str, str]:
         label = f"{d.parent.name}/{inputs.get('method', '-')}/seed{inputs.get('seed', '-')}"
         files = sorted(p for p in d.iterdir() if p.suffix == ".pt")
         for f in files:
-            obj = torch.load(f, weights_only=False, map_location="cpu")
+            obj = torch.load(f, weights_only=True, map_location="cpu")  # the stages write tensors and plain values
             out[f"{label}/{f.name}"] = tensor_hash(obj if isinstance(obj, dict) else {"obj": obj})
     return out
 
