@@ -27,7 +27,6 @@ Run (one process per core; results under ``benchmarks/results/postbc_calibrated/
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import logging
 import time
@@ -36,10 +35,11 @@ from pathlib import Path
 import numpy as np
 import torch
 from tensordict import TensorDict
-from torchrl.envs import SerialEnv, TransformedEnv
+from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import ExplorationType, RandomPolicy, set_exploration_type
 
 from benchmarks.sample_efficiency import RUNS, config
+from benchmarks.steerability import configuration_envs
 from postbc import keys
 from postbc.envs.configs import config_pool
 from postbc.evaluate import ChunkActor, solved_within
@@ -63,20 +63,14 @@ def parse_method(spec: str) -> tuple[str, list[str]]:
     return name, overrides
 
 
-def chunk_envs(cfg, ids: list[int], seed: int):
-    """One chunk env per configuration, side by side (sub-env ``i`` always plays ``ids[i]``)."""
-    make = [functools.partial(recipe.make_chunk_env, cfg, [cid], seed) for cid in ids]
-    return SerialEnv(len(ids), make)
-
-
 def coverage(cfg, policy, ids: list[int], tries: int, seed: int, sampler: str) -> dict:
     """Solved within k tries of the policy's own samples ("own") or of uniform noise in DSRL's box ("ceiling")."""
     h = int(cfg.policy.action_steps)
     if sampler == "own":
-        env, actor = chunk_envs(cfg, ids, seed), ChunkActor(policy, h)
+        env, actor = configuration_envs(cfg, ids, seed), ChunkActor(policy, h)
     else:
         n2a = NoiseToAction(policy, noise_bound=float(cfg.finetune.dsrl.noise_bound), action_steps=h)
-        env = TransformedEnv(chunk_envs(cfg, ids, seed), n2a)
+        env = TransformedEnv(configuration_envs(cfg, ids, seed), n2a)
         actor = RandomPolicy(env.action_spec)
     torch.manual_seed(seed)
     t0 = time.perf_counter()

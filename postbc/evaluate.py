@@ -286,6 +286,7 @@ def solved_within(
     episodes = torch.zeros(n, dtype=torch.long)
     succeeded = torch.zeros(n, dtype=torch.bool)  # within the current episode
     active = torch.ones(n, dtype=torch.bool)
+    never = torch.zeros(n, dtype=torch.bool)  # an env that reports no success
     policy = FiniteActions(policy)
     env.set_seed(seed)
     steps = 0
@@ -298,8 +299,7 @@ def solved_within(
             stepped, td = env.step_and_maybe_reset(td)
             steps += 1
             nxt = stepped.get(keys.NEXT)
-            no_success = torch.zeros(n, dtype=torch.bool)
-            success = nxt.get(keys.SUCCESS).reshape(n) if keys.SUCCESS in nxt.keys() else no_success
+            success = nxt.get(keys.SUCCESS).reshape(n) if keys.SUCCESS in nxt.keys() else never
             done = nxt.get(keys.DONE).reshape(n)
             succeeded |= success & active
             for i in torch.nonzero(done & active).flatten().tolist():

@@ -381,11 +381,12 @@ def ensemble_stage(cfg, seed: int, demos, normalizer, cache: StageCache):
         atomic_save(annotated.to_dict(), d / "annotated.pt")
         atomic_write_json(d / "fit_report.json", dataclasses.asdict(report))  # the calibration diagnostics
 
-    def load(d: Path):
-        return TensorDict.from_dict(torch.load(d / "annotated.pt", weights_only=True), batch_size=demos.batch_size)
+    def load(d: Path):  # the report stays on disk (ensemble_report reads it)
+        annotated = TensorDict.from_dict(torch.load(d / "annotated.pt", weights_only=True), batch_size=demos.batch_size)
+        return annotated, None
 
-    built, _ = cache.get("ensemble", ensemble_inputs(cfg, seed), build, save, load)
-    return built[0] if isinstance(built, tuple) else built  # a fresh fit returns (annotated, report)
+    (annotated, _), _ = cache.get("ensemble", ensemble_inputs(cfg, seed), build, save, load)
+    return annotated
 
 
 def ensemble_report(cfg, seed: int, cache: StageCache) -> dict | None:

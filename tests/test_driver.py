@@ -186,7 +186,7 @@ def test_the_other_actor_is_evaluated_beside_the_curve_on_the_same_first_episode
     same configurations, and the training stream is the one of a run without it."""
     from torchrl.envs.utils import ExplorationType
 
-    totals, curves = [], []
+    totals, curves, modes = [], [], []
     for other in (0, 3):
         torch.manual_seed(0)
         finetuner, recorder = Recording(), _ModeRecorder()
@@ -194,6 +194,7 @@ def test_the_other_actor_is_evaluated_beside_the_curve_on_the_same_first_episode
         out = _run(finetuner, total_steps=24, eval_every=12, eval_seed=7, other_actor_episodes=other)
         totals.append(finetuner.total)
         curves.append(out["curve"])
+        modes.append(recorder.modes)
     plain, both = curves
     assert torch.equal(totals[0], totals[1])
     assert all("other_actor" not in p for p in plain) and "other_actor" not in both[0]
@@ -204,6 +205,10 @@ def test_the_other_actor_is_evaluated_beside_the_curve_on_the_same_first_episode
         assert len(o["successes"]) == 3 and o["config_ids"] == p["config_ids"][:3]
     # the curve's own points are unchanged by the extra evaluations
     assert [p["mean_return"] for p in plain] == [p["mean_return"] for p in both]
-    assert ExplorationType.DETERMINISTIC in recorder.modes and recorder.modes.count(ExplorationType.RANDOM) > 0
+    # the extra episodes ran sampled, and only they: the deterministic calls are the same in both runs
+    (plain_modes, both_modes) = modes
+    R, D = ExplorationType.RANDOM, ExplorationType.DETERMINISTIC
+    assert both_modes.count(D) == plain_modes.count(D) > 0
+    assert both_modes.count(R) - plain_modes.count(R) >= 2 * 3  # two points x 3 episodes, each >= 1 policy call
     with pytest.raises(ValueError, match="other_actor_episodes"):
         _run(Recording(), total_steps=12, other_actor_episodes=-1)

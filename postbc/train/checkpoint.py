@@ -264,12 +264,12 @@ def set_rng_state(state: dict[str, Any]) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
-def check_same_run(recorded: dict | None, now: dict, checkpoint, who: str) -> None:
+def check_same_run(recorded: dict | None, now: dict, checkpoint, who: str, *, ignore: tuple[str, ...] = ()) -> None:
     """Refuse to resume ``checkpoint`` under settings other than the ones it was written with.
 
     ``recorded``: the settings the checkpoint holds (``None``: a checkpoint written before they were recorded,
-    resumed as it is, with a warning); ``now``: this call's. Raises ``ValueError`` naming every setting that
-    differs, with both values.
+    resumed as it is, with a warning); ``now``: this call's; ``ignore``: settings a resume may change. Raises
+    ``ValueError`` naming every other setting that differs, with both values.
 
     Example:
         >>> check_same_run({"lr": 1e-3}, {"lr": 1e-3}, "c.pt", "pretrain")
@@ -281,7 +281,7 @@ def check_same_run(recorded: dict | None, now: dict, checkpoint, who: str) -> No
     if recorded is None:
         log.warning("%s: %s records no settings (an older checkpoint); resumed without checking them", who, checkpoint)
         return
-    changed = [k for k in sorted(set(recorded) | set(now)) if recorded.get(k) != now.get(k)]
+    changed = [k for k in sorted(set(recorded) | set(now)) if k not in ignore and recorded.get(k) != now.get(k)]
     if changed:
         what = "; ".join(f"{k}: {recorded.get(k)!r} -> {now.get(k)!r}" for k in changed)
         raise ValueError(f"{who}: {checkpoint} was written by a run with other settings ({what}); resume with the "

@@ -338,8 +338,7 @@ def run_finetuning(
             raise ValueError(f"{checkpoint}: written by a run of {recorded['total_steps']} env steps, resumed with "
                              f"total_steps={total_steps}: a resume extends a run, never shortens it; move the "
                              "checkpoint away to start over")  # fmt: skip
-        check_same_run(None if recorded is None else {k: v for k, v in recorded.items() if k != "total_steps"},
-                       {k: v for k, v in run.items() if k != "total_steps"}, checkpoint, "run_finetuning")  # fmt: skip
+        check_same_run(recorded, run, checkpoint, "run_finetuning", ignore=("total_steps",))  # the budget may grow
         finetuner.load_state_dict(ckpt["finetuner"])
         state, pending = ckpt["driver"], ckpt["pending"]
         set_rng_state(ckpt["rng"])
