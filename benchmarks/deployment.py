@@ -45,7 +45,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import InitTracker
 
 from benchmarks.sample_efficiency import config, study_policy
-from postbc import keys
+from postbc import keys, pipeline
 from postbc.evaluate import evaluate, wilson_interval
 from postbc.files import atomic_save, atomic_write_json
 from postbc.modules import (
@@ -60,7 +60,6 @@ from postbc.modules.best_of_n import BestOfNActor
 from postbc.modules.world_model import exploration_transitions, fit_world_model
 from postbc.pipeline import stream_seed
 from postbc.transforms import ObservationNoise, smoothing_pair
-from recipes import metaworld_recipe as recipe
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "benchmarks" / "results" / "deployment"
@@ -192,7 +191,7 @@ def max_coverage(rollout) -> float | None:
 def run_cell(cfg, policy, method: str, obs_noise: float, seed: int, episodes: int, models: dict | None = None,
              smoothing_std=SMOOTHING_STD) -> dict:  # fmt: skip
     eval_seed = stream_seed("eval", seed)
-    env = recipe.make_base_env(cfg, "eval", eval_seed)
+    env = pipeline.make_base_env(cfg, "eval", eval_seed)
     env.append_transform(ObservationNoise(obs_noise, seed=eval_seed))
     if method == "smoothing_pair":  # the pair's execution side: the training std on every observation too
         env.append_transform(smoothing_pair(smoothing_std, seed=stream_seed("obs_noise", seed))[1])
@@ -316,7 +315,7 @@ def main(argv=None) -> None:
         smoothed = study_policy(smoothed_cfg, "bc", seed)[1] if set(args.methods) & set(SMOOTHED) else None
         models = None
         if set(args.methods) & set(GPC_METHODS):  # the dense task reward: the world model's reward head learns it
-            explore_env = recipe.make_base_env(cfg, "finetune", stream_seed("exploration", seed), reward=False)
+            explore_env = pipeline.make_base_env(cfg, "finetune", stream_seed("exploration", seed), reward=False)
             RUNS.mkdir(parents=True, exist_ok=True)
             models = gpc_world_models(RUNS, f"_{name}", seed, plain.eval(), demos, explore_env,
                                       horizon=int(cfg.policy.horizon),

@@ -20,11 +20,11 @@ import dsrl_lift as lift
 import torch
 
 from benchmarks.sample_efficiency import study_policy
+from postbc import pipeline
 from postbc.evaluate import evaluate
 from postbc.files import atomic_write_json
 from postbc.losses.dppo import make_dppo
 from postbc.pipeline import stream_seed
-from recipes import metaworld_recipe as recipe
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -50,7 +50,7 @@ def main(argv=None) -> dict:
     out = {"task": args.task, "cell": f"d{args.demos}_n{args.noise}", "seed": args.seed, "split": args.split,
            "episodes": args.episodes, "eval_seed": eval_seed, "success_rate": {}}  # fmt: skip
     for name, view in views.items():
-        env = recipe.make_base_env(cfg, args.split, eval_seed)
+        env = pipeline.make_base_env(cfg, args.split, eval_seed)
         result = evaluate(view, env, args.episodes, seed=eval_seed, action_steps=int(cfg.policy.action_steps),
                           progress=False)  # fmt: skip
         out["success_rate"][name] = result["success_rate"]

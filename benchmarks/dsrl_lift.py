@@ -39,10 +39,10 @@ import numpy as np
 import torch
 
 from benchmarks.sample_efficiency import config, study_policy
+from postbc import pipeline
 from postbc.files import atomic_write_json
 from postbc.plots import markdown_table, plot_curve_panels
 from postbc.train.checkpoint import load_checkpoint
-from recipes import metaworld_recipe as recipe
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -119,7 +119,7 @@ def run(args) -> dict:
     ckpt = out_dirs(args.method)[1] / path.stem / "checkpoint.pt"
     ckpt.parent.mkdir(parents=True, exist_ok=True)
     cfg.progress = bool(args.progress)
-    out = recipe.finetune_stage(cfg, policy, args.seed, ckpt, logger=None, demos=demos)
+    out = pipeline.finetune_stage(cfg, policy, args.seed, ckpt, logger=None, demos=demos)
     result = {
         "task": args.task, "cell": cell, "seed": args.seed, "split": args.split, "tag": args.tag, "method": args.method,
         "overrides": list(args.overrides), "budget": args.env_steps, "episodes_per_point": args.episodes,
@@ -325,7 +325,7 @@ def critic_best_of_n(run_name: str) -> dict:
     state = run_state(BON_RUNS / run_name / "checkpoint.pt")
     storage = state["buffer"]["_storage"]
     n, data = int(storage["_len"]), dict(storage["_storage"])
-    key = recipe.TIMED_OBSERVATION if st.get("time_limit") == "terminal" else recipe.NORMALIZED_OBSERVATION
+    key = pipeline.TIMED_OBSERVATION if st.get("time_limit") == "terminal" else pipeline.NORMALIZED_OBSERVATION
     obs, chunk = data[key][:n], data["action"][:n]  # (N, D), (N, h*A)
     reward, done = data["next.reward"][:n].squeeze(-1), data["next.done"][:n].squeeze(-1)  # (N,)
     steps, terminated = data["next.executed_steps"][:n].squeeze(-1), data["next.terminated"][:n].squeeze(-1)
@@ -335,7 +335,7 @@ def critic_best_of_n(run_name: str) -> dict:
     for i in range(n - 1, -1, -1):
         flag = bool(terminated[i]) if done[i] else flag
         success[i] = flag
-    q, v = recipe.critics(None, obs.shape[-1], chunk.shape[-1], int(st["width"]), observation_key=key)
+    q, v = pipeline.critics(None, obs.shape[-1], chunk.shape[-1], int(st["width"]), observation_key=key)
     loss = best_of_n_loss(q, v, num_qvalue_nets=int(st["num_qvalue_nets"]), expectile=float(st["expectile"]),
                           critic_observation_key=key)  # fmt: skip
     loss.make_value_estimator(ValueEstimators.TD0, gamma=float(st["gamma_per_step"]))  # as the loop did

@@ -32,7 +32,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from benchmarks.dsrl_lift import run_state
 from benchmarks.sample_efficiency import config, study_policy
-from postbc import keys
+from postbc import keys, pipeline
 from postbc.envs.configs import config_pool
 from postbc.evaluate import evaluate
 from postbc.files import atomic_write_json
@@ -41,7 +41,6 @@ from postbc.modules.best_of_n import RankedNoiseActor
 from postbc.pipeline import stream_seed
 from postbc.train.finetune_dsrl import GaussianNoisePolicy
 from postbc.transforms.noise_to_action import NoiseToAction
-from recipes import metaworld_recipe as recipe
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -68,10 +67,10 @@ def main(argv=None) -> None:
         return evaluate_final(cfg, policy, state, seed, run, int(args.episodes), args.rank, args.proposal)
     rows, actor, t0 = {}, None, time.perf_counter()
     for cid in config_pool("robosuite/lift", "eval", 20):
-        env = recipe.make_chunk_env(cfg, [cid], 30_000 + seed)
+        env = pipeline.make_chunk_env(cfg, [cid], 30_000 + seed)
         env.append_transform(NoiseToAction(policy, noise_bound=1.5, action_steps=4))
-        env.append_transform(recipe.normalized_observation(policy.normalizer))
-        obs_key = recipe.append_finetune_tail(cfg, env, recipe.NORMALIZED_OBSERVATION)
+        env.append_transform(pipeline.normalized_observation(policy.normalizer))
+        obs_key = pipeline.append_finetune_tail(cfg, env, pipeline.NORMALIZED_OBSERVATION)
         if actor is None:
             actor, _, _, loss = make_dsrl_na(env, hidden=256, num_layers=3, gamma=float(cfg.env.gamma),
                                              alpha_init=0.005, target_entropy=None, bootstrap_truncated=False,
@@ -99,10 +98,10 @@ def main(argv=None) -> None:
 
 def noise_env(cfg, policy, configs, env_seed):
     """The run's noise-action env (recipe construction) on ``configs``; returns ``(env, observation key)``."""
-    env = recipe.make_chunk_env(cfg, configs, env_seed)
+    env = pipeline.make_chunk_env(cfg, configs, env_seed)
     env.append_transform(NoiseToAction(policy, noise_bound=1.5, action_steps=4))
-    env.append_transform(recipe.normalized_observation(policy.normalizer))
-    return env, recipe.append_finetune_tail(cfg, env, recipe.NORMALIZED_OBSERVATION)
+    env.append_transform(pipeline.normalized_observation(policy.normalizer))
+    return env, pipeline.append_finetune_tail(cfg, env, pipeline.NORMALIZED_OBSERVATION)
 
 
 def evaluate_final(cfg, policy, state, seed: int, run: str, episodes: int, rank: int | None = None,

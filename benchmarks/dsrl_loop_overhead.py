@@ -33,12 +33,12 @@ from pathlib import Path
 import torch
 
 from benchmarks.sample_efficiency import config
+from postbc import pipeline
 from postbc.data import Normalizer
 from postbc.losses.dsrl import make_dsrl_na, make_dsrl_sac
 from postbc.modules.diffusion import DiffusionPolicy
 from postbc.train.finetune_dsrl import DSRLUpdater, finetune_dsrl, make_replay_buffer
 from postbc.transforms.noise_to_action import NoiseToAction
-from recipes import metaworld_recipe as recipe
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -79,15 +79,15 @@ def main(argv=None) -> None:
     torch.manual_seed(0)
     cfg = config("push-v3", ["finetune.method=dsrl"])
     h = int(cfg.policy.action_steps)
-    base = recipe.make_base_env(cfg, "finetune", 0)
+    base = pipeline.make_base_env(cfg, "finetune", 0)
     obs_dim, act_dim = base.observation_spec["observation"].shape[-1], base.action_spec.shape[-1]
     normalizer = Normalizer(-torch.ones(obs_dim), torch.ones(obs_dim), base.action_spec.space.low,
                             base.action_spec.space.high)  # fmt: skip
-    policy = recipe.make_policy(cfg, obs_dim, act_dim, normalizer).eval()
+    policy = pipeline.make_policy(cfg, obs_dim, act_dim, normalizer).eval()
     assert isinstance(policy, DiffusionPolicy)
 
     def noise_env(split, seed):
-        env = recipe.make_chunk_env(cfg, split, seed)
+        env = pipeline.make_chunk_env(cfg, split, seed)
         env.append_transform(NoiseToAction(policy, noise_bound=1.5, action_steps=h))
         return env
 

@@ -29,14 +29,13 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from benchmarks.dsrl_lift import out_dirs, result_path
 from benchmarks.sample_efficiency import config, study_policy
-from postbc import keys
+from postbc import keys, pipeline
 from postbc.data import demo_buffer
 from postbc.evaluate import evaluate
 from postbc.files import atomic_write_json
 from postbc.losses import DiffusionLoss, FlowMatchingLoss
 from postbc.pipeline import stream_seed
 from postbc.train import load_checkpoint, pretrain
-from recipes import metaworld_recipe as recipe
 
 
 def pools(cfg, policy, final_state: dict, seed: int, episodes: int = 100) -> dict:
@@ -48,7 +47,7 @@ def pools(cfg, policy, final_state: dict, seed: int, episodes: int = 100) -> dic
             s = stream_seed("finetune_env" if split == "finetune" else "eval", seed)
             torch.manual_seed(0)
             with set_exploration_type(ExplorationType.RANDOM):
-                r = evaluate(policy, recipe.make_base_env(cfg, split, s), episodes, seed=s,
+                r = evaluate(policy, pipeline.make_base_env(cfg, split, s), episodes, seed=s,
                              action_steps=int(cfg.policy.action_steps), progress=False)  # fmt: skip
             out[f"{label}/{split}"] = r["success_rate"]
     return out
@@ -57,12 +56,12 @@ def pools(cfg, policy, final_state: dict, seed: int, episodes: int = 100) -> dic
 def refit(cfg, demos, policy, kept, seed: int, steps: int) -> dict:
     data = torch.cat([demos.select(keys.OBSERVATION, keys.ACTION, keys.EPISODE), kept])
     torch.manual_seed(seed)
-    fresh = recipe.make_policy(cfg, policy.obs_dim, policy.action_dim, policy.normalizer)
+    fresh = pipeline.make_policy(cfg, policy.obs_dim, policy.action_dim, policy.normalizer)
     loss = DiffusionLoss(fresh) if cfg.policy.family == "diffusion" else FlowMatchingLoss(fresh)
     buffer = demo_buffer(data, batch_size=int(cfg.pretrain.batch_size), horizon=int(cfg.policy.horizon), seed=seed)
     pretrain(loss, buffer, steps=steps, lr=float(cfg.pretrain.lr), progress=False)
     fresh.eval()
-    return {"success_rate": recipe.eval_point(cfg, fresh, seed)["success_rate"], "rows": int(data.shape[0])}
+    return {"success_rate": pipeline.eval_point(cfg, fresh, seed)["success_rate"], "rows": int(data.shape[0])}
 
 
 def smoothness(data, action_steps: int) -> dict:
@@ -118,7 +117,7 @@ def main(argv=None) -> None:
             for n in args.demos_list:
                 more = config(args.task, [f"demos.num={n}", "eval.split=eval", *base])
                 _, bc = study_policy(more, "bc", args.bc_seed)
-                point = recipe.eval_point(more, bc, args.bc_seed)
+                point = pipeline.eval_point(more, bc, args.bc_seed)
                 out[str(n)] = {"success_rate": point["success_rate"], "ci": point["success_ci"]}
         res[part] = {**out, "wall_s": time.perf_counter() - t}
         print(part, res[part], flush=True)

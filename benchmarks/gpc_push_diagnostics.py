@@ -28,12 +28,11 @@ from tensordict import TensorDict
 
 from benchmarks.deployment import GPC_SAMPLES, OUT, RUNS, gpc_world_models
 from benchmarks.sample_efficiency import config, study_policy
-from postbc import keys
+from postbc import keys, pipeline
 from postbc.evaluate import evaluate
 from postbc.files import atomic_write_json
 from postbc.modules import WorldModelScore
 from postbc.pipeline import stream_seed
-from recipes import metaworld_recipe as recipe
 
 
 def ranks(x: np.ndarray) -> np.ndarray:
@@ -66,11 +65,11 @@ def main(argv=None) -> None:
     for seed in args.seeds:
         demos, policy = study_policy(cfg, "bc", seed)
         policy.eval()
-        explore_env = recipe.make_base_env(cfg, "finetune", stream_seed("exploration", seed), reward=False)
+        explore_env = pipeline.make_base_env(cfg, "finetune", stream_seed("exploration", seed), reward=False)
         model = gpc_world_models(RUNS, f"_{name}", seed, policy, demos, explore_env, horizon=int(cfg.policy.horizon),
                                  action_steps=h)["explore"]  # fmt: skip
         eval_seed = stream_seed("eval", seed)
-        env = recipe.make_base_env(cfg, "eval", eval_seed, reward=False)  # the dense reward the model learned
+        env = pipeline.make_base_env(cfg, "eval", eval_seed, reward=False)  # the dense reward the model learned
         action_dim = int(env.action_spec.shape[-1])
         score = WorldModelScore(model, action_dim=action_dim, gamma=1.0, failure_cost=1.0)  # what GPC-RANK ranks by
         torch.manual_seed(eval_seed)

@@ -29,11 +29,10 @@ from pathlib import Path
 import torch
 
 from benchmarks.sample_efficiency import config
-from postbc import keys
+from postbc import keys, pipeline
 from postbc.evaluate import wilson_interval
 from postbc.files import atomic_write_json
 from postbc.pipeline import StageCache
-from recipes import metaworld_recipe as recipe
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "benchmarks" / "results" / "lift_bc_failures.json"
@@ -61,14 +60,15 @@ def run_arm(task: str, overrides: list[str], seed: int, episodes: int, reach: fl
     cfg = config(task, [f"cache_dir={cache_dir}", "demos.num=5", "demos.noise_std=0.1", "env.max_episode_steps=200",
                         f"eval.episodes={episodes}", *overrides])  # fmt: skip
     cache = StageCache(cache_dir)
-    demos = recipe.demo_stage(cfg, seed, cache)
-    policy = recipe.pretrain_stage(cfg, "bc", seed, demos, recipe.fit_normalizer(cfg, demos), cache)
+    demos = pipeline.demo_stage(cfg, seed, cache)
+    policy = pipeline.pretrain_stage(cfg, "bc", seed, demos, pipeline.fit_normalizer(cfg, demos), cache)
     h = int(cfg.policy.action_steps)
 
     def episode(rollout) -> dict:
         return {**funnel(rollout, reach, h), "config_id": int(rollout["config_id"][0]), "decisions": rollout.shape[0]}
 
-    rows = recipe.eval_point(cfg, policy, seed, episode_info=episode)["episode_info"]  # the pretrained point's episodes
+    # the pretrained point's episodes
+    rows = pipeline.eval_point(cfg, policy, seed, episode_info=episode)["episode_info"]
     counts = {k: sum(r[k] for r in rows) for k in ("reached", "closed", "lifted", "success")}
     return {"seed": seed, "overrides": overrides, "episodes": episodes, "counts": counts,
             "success_ci": list(wilson_interval(counts["success"], episodes)), "demo_transitions": int(demos.shape[0]),

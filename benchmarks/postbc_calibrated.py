@@ -40,14 +40,13 @@ from torchrl.envs.utils import ExplorationType, RandomPolicy, set_exploration_ty
 
 from benchmarks.sample_efficiency import RUNS, config
 from benchmarks.steerability import configuration_envs
-from postbc import keys
+from postbc import keys, pipeline
 from postbc.envs.configs import config_pool
 from postbc.evaluate import ChunkActor, solved_within
 from postbc.files import atomic_write_json
 from postbc.metrics import stratified_bootstrap_ci
 from postbc.pipeline import StageCache, stream_seed
 from postbc.transforms.noise_to_action import NoiseToAction
-from recipes import metaworld_recipe as recipe
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "benchmarks" / "results" / "postbc_calibrated"
@@ -101,21 +100,21 @@ def unit(args, name: str, overrides: list[str], seed: int) -> dict:
     method = str(cfg.pretrain.method if isinstance(cfg.pretrain.method, str) else cfg.pretrain.method[0])
     cache = StageCache(RUNS / "cache")
     t0 = time.perf_counter()
-    demos = recipe.demo_stage(cfg, seed, cache)
-    normalizer = recipe.fit_normalizer(cfg, demos)
-    policy = recipe.pretrain_stage(cfg, method, seed, demos, normalizer, cache)
+    demos = pipeline.demo_stage(cfg, seed, cache)
+    normalizer = pipeline.fit_normalizer(cfg, demos)
+    policy = pipeline.pretrain_stage(cfg, method, seed, demos, normalizer, cache)
     build_s = time.perf_counter() - t0
-    ids = config_pool(recipe.task_name(cfg), args.split, args.configs)
+    ids = config_pool(pipeline.task_name(cfg), args.split, args.configs)
     cov_seed = stream_seed("pass_at_k", seed)
     res = {
         "task": args.task, "cell": cell, "method": name, "recipe_method": method, "seed": seed, "split": args.split,
         "overrides": [*args.overrides, *overrides], "build_s": build_s,
-        "pass@1": recipe.eval_point(cfg, policy, seed), "episodes": args.episodes,
+        "pass@1": pipeline.eval_point(cfg, policy, seed), "episodes": args.episodes,
         "own": coverage(cfg, policy, ids, args.tries, cov_seed, "own"),
         "ceiling": coverage(cfg, policy, ids, args.tries, cov_seed, "ceiling"),
         "noise_bound": float(cfg.finetune.dsrl.noise_bound),
         "policy_action_std": action_std(policy, demos),
-        "fit_report": recipe.ensemble_report(cfg, seed, cache) if method == "postbc" else None,
+        "fit_report": pipeline.ensemble_report(cfg, seed, cache) if method == "postbc" else None,
         "wall_s": time.perf_counter() - t0,
     }  # fmt: skip
     atomic_write_json(path, res)

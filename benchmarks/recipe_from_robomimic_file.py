@@ -23,10 +23,10 @@ from pathlib import Path
 import torch
 from hydra import compose, initialize_config_dir
 
+from postbc import pipeline
 from postbc.data import collect_demos
 from postbc.data.formats import read_robomimic, robomimic_env_args, write_robomimic
 from postbc.envs import make_env, make_expert
-from recipes import metaworld_recipe as recipe
 
 ROOT = Path(__file__).resolve().parent.parent
 KEYS = {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2, "object": 10}  # robomimic Lift
@@ -59,7 +59,7 @@ def main(argv=None) -> None:
                  f"cache_dir={work / 'cache'}", "resume=true", "resume_force=true"]  # fmt: skip
     with initialize_config_dir(config_dir=str(ROOT / "recipes" / "configs"), version_base=None):
         cfg = compose(config_name="metaworld", overrides=overrides)
-    results = recipe.run(cfg)
+    results = pipeline.run(cfg)
     out = {
         "file": str(path.relative_to(ROOT)), "file_env_args": robomimic_env_args(path),
         "file_episodes": args.demos, "file_transitions": int(demos.shape[0]), "expert_noise": args.noise,

@@ -34,7 +34,7 @@ import torch
 from hydra import compose, initialize_config_dir
 
 from benchmarks.sample_efficiency import noise_std_ratios
-from postbc import keys
+from postbc import keys, pipeline
 from postbc.data.formats import write_robomimic
 from postbc.envs import config_pool, make_env
 from postbc.envs.operators import (
@@ -50,7 +50,6 @@ from postbc.envs.robosuite import TASKS as ROBOSUITE_ENV_NAMES
 from postbc.evaluate import evaluate
 from postbc.files import atomic_write_json
 from postbc.pipeline import StageCache
-from recipes import metaworld_recipe as recipe
 
 log = logging.getLogger(__name__)
 ROOT = Path(__file__).resolve().parent.parent
@@ -170,12 +169,12 @@ def pretrain_arms(task: str, file: Path, num: int, seeds: list[int], episodes: i
                 continue
             cfg, overrides = pretrain_config(task, file, filter_key, num, episodes)
             t0 = time.perf_counter()
-            demos = recipe.demo_stage(cfg, seed, cache)
-            normalizer = recipe.fit_normalizer(cfg, demos)
+            demos = pipeline.demo_stage(cfg, seed, cache)
+            normalizer = pipeline.fit_normalizer(cfg, demos)
             mixture = filter_key == "train"  # the ensemble annotates the mixture: PostBC's targets, the std ratio
-            annotated = recipe.ensemble_stage(cfg, seed, demos, normalizer, cache) if mixture else None
-            policy = recipe.pretrain_stage(cfg, method, seed, demos, normalizer, cache, annotated=annotated)
-            point = recipe.eval_point(cfg, policy, seed)
+            annotated = pipeline.ensemble_stage(cfg, seed, demos, normalizer, cache) if mixture else None
+            policy = pipeline.pretrain_stage(cfg, method, seed, demos, normalizer, cache, annotated=annotated)
+            point = pipeline.eval_point(cfg, policy, seed)
             row = {"arm": arm, "method": method, "filter_key": filter_key, "seed": seed, "num_demos": num,
                    "demo_transitions": int(demos.shape[0]), "success": point["success_rate"],
                    "success_ci": point["success_ci"], "wall_s": round(time.perf_counter() - t0, 1)}  # fmt: skip

@@ -52,7 +52,7 @@ import torch
 from hydra import compose, initialize_config_dir
 from tensordict import TensorDict
 
-from postbc import keys
+from postbc import keys, pipeline
 from postbc.distributed import Run, run_study
 from postbc.envs import config_pool, make_expert
 from postbc.evaluate import evaluate
@@ -60,7 +60,6 @@ from postbc.files import atomic_write_json
 from postbc.metrics import iqm, pass_at, ratio_ci, steps_to_threshold, stratified_bootstrap_ci
 from postbc.pipeline import StageCache, stream_seed
 from postbc.plots import markdown_table, plot_curve_panels
-from recipes import metaworld_recipe as recipe
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -86,14 +85,14 @@ def config(task: str, overrides: list[str]):
     with initialize_config_dir(config_dir=str(ROOT / "recipes" / "configs"), version_base=None):
         fixed = [f"env.task={task}", f"cache_dir={RUNS / 'cache'}", "progress=false"]
         cfg = compose(config_name=PRESETS.get(task, "metaworld"), overrides=[*fixed, *overrides])
-    return recipe.check_config(cfg)
+    return pipeline.check_config(cfg)
 
 
 def study_policy(cfg, method: str, seed: int):
     """``(demos, policy)`` of one (cell, method, seed) of the study, from its stage cache (built on first use)."""
     cache = StageCache(RUNS / "cache")
-    demos = recipe.demo_stage(cfg, seed, cache)
-    return demos, recipe.pretrain_stage(cfg, method, seed, demos, recipe.fit_normalizer(cfg, demos), cache)
+    demos = pipeline.demo_stage(cfg, seed, cache)
+    return demos, pipeline.pretrain_stage(cfg, method, seed, demos, pipeline.fit_normalizer(cfg, demos), cache)
 
 
 def load(path: Path) -> dict:
@@ -132,8 +131,8 @@ def pilot(args) -> dict:
     cfg0 = config(args.task, args.overrides)
     if "expert" not in res:
         t0 = time.perf_counter()
-        env = recipe.make_base_env(cfg0, "eval", 10_000)
-        ex = evaluate(make_expert(recipe.task_name(cfg0), noise_std=0.0, seed=0), env, int(cfg0.eval.episodes),
+        env = pipeline.make_base_env(cfg0, "eval", 10_000)
+        ex = evaluate(make_expert(pipeline.task_name(cfg0), noise_std=0.0, seed=0), env, int(cfg0.eval.episodes),
                       seed=10_000, progress=False)  # fmt: skip
         res["expert"] = {"success_rate": ex["success_rate"], "success_ci": list(ex["success_ci"]),
                          "mean_length": ex["mean_length"], "seconds": time.perf_counter() - t0}  # fmt: skip
@@ -150,21 +149,21 @@ def pilot(args) -> dict:
         torch.set_num_threads(1)
         cache = StageCache(cfg.cache_dir)
         row, t = {"num_demos": num, "noise": noise}, time.perf_counter()
-        demos = recipe.demo_stage(cfg, 0, cache)
-        normalizer = recipe.fit_normalizer(cfg, demos)
+        demos = pipeline.demo_stage(cfg, 0, cache)
+        normalizer = pipeline.fit_normalizer(cfg, demos)
         row["demo_transitions"], row["t_demos_s"] = int(demos.shape[0]), time.perf_counter() - t
         t = time.perf_counter()
-        policy = recipe.pretrain_stage(cfg, "bc", 0, demos, normalizer, cache)
+        policy = pipeline.pretrain_stage(cfg, "bc", 0, demos, normalizer, cache)
         row["t_pretrain_s"] = time.perf_counter() - t
         t = time.perf_counter()
-        point = recipe.eval_point(cfg, policy, 0)
+        point = pipeline.eval_point(cfg, policy, 0)
         row["bc_success"], row["bc_ci"], row["t_eval_s"] = (
             point["success_rate"],
             point["success_ci"],
             time.perf_counter() - t,
         )
         t = time.perf_counter()
-        annotated = recipe.ensemble_stage(cfg, 0, demos, normalizer, cache)
+        annotated = pipeline.ensemble_stage(cfg, 0, demos, normalizer, cache)
         row["t_ensemble_s"] = time.perf_counter() - t
         row.update(noise_std_ratios(policy, annotated, float(cfg.posterior.alpha), float(cfg.pretrain.sigma)))
         log.info("pilot %s: %s", key, row)
@@ -215,7 +214,7 @@ def tune(args) -> dict:
                                          f"seeds=[{seed}]", "resume=true", f"pretrain.method=[{method}]",
                                          f"finetune.method={args.finetuners[0]}"])  # fmt: skip
                 log.info("tune: cell %s seed %d %s", key, seed, name)
-                row = recipe.run(cfg)["runs"][method][str(seed)]
+                row = pipeline.run(cfg)["runs"][method][str(seed)]
                 res = load(path) or res
                 res["runs"].setdefault(key, {}).setdefault(name, {})[str(seed)] = row["auc"]
                 atomic_write_json(path, res)
@@ -249,7 +248,7 @@ def tuned_overrides(task: str) -> list[str]:
 
 def recipe_run(task: str, overrides: list[str]) -> dict:
     """One recipe run of the study's grid (in this process or as a Ray task): its per-method, per-seed results."""
-    results = recipe.run(config(task, overrides))
+    results = pipeline.run(config(task, overrides))
     finals = {m: {s: r["final_success"] for s, r in runs.items()} for m, runs in results["runs"].items()}
     return {"task": task, "overrides": overrides, "final_success": finals}
 
@@ -302,10 +301,11 @@ def coverage(args) -> dict:
                 cfg = config(args.task, [*args.overrides, *cell_overrides(pilot_res, key), *tuned_overrides(args.task)])
                 torch.set_num_threads(1)
                 cache = StageCache(cfg.cache_dir)
-                demos = recipe.demo_stage(cfg, seed, cache)
-                policy = recipe.pretrain_stage(cfg, method, seed, demos, recipe.fit_normalizer(cfg, demos), cache)
-                ids = config_pool(recipe.task_name(cfg), "eval", args.configs)
-                env = recipe.make_base_env(cfg, ids, stream_seed("pass_at_k", seed))  # every id visited once per cycle
+                demos = pipeline.demo_stage(cfg, seed, cache)
+                policy = pipeline.pretrain_stage(cfg, method, seed, demos, pipeline.fit_normalizer(cfg, demos), cache)
+                ids = config_pool(pipeline.task_name(cfg), "eval", args.configs)
+                # every id visited once per cycle
+                env = pipeline.make_base_env(cfg, ids, stream_seed("pass_at_k", seed))
                 torch.manual_seed(stream_seed("pass_at_k", seed))
                 out = evaluate(policy, env, args.configs * args.rollouts, seed=stream_seed("pass_at_k", seed),
                                action_steps=int(cfg.policy.action_steps), progress=False)  # fmt: skip

@@ -37,13 +37,12 @@ from torchrl.envs.utils import RandomPolicy
 from tqdm import tqdm
 
 from benchmarks.sample_efficiency import config, study_policy
-from postbc import keys
+from postbc import keys, pipeline
 from postbc.envs.configs import config_pool
 from postbc.evaluate import solved_within
 from postbc.files import atomic_write_json
 from postbc.train.finetune_dsrl import GaussianNoisePolicy
 from postbc.transforms.noise_to_action import NoiseToAction
-from recipes import metaworld_recipe as recipe
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -69,7 +68,7 @@ def noise_policy(env, n2a: NoiseToAction, args):
 
 def configuration_envs(cfg, ids: list[int], seed: int) -> SerialEnv:
     """One chunk env per configuration, side by side (sub-env ``i`` always plays ``ids[i]``)."""
-    return SerialEnv(len(ids), [functools.partial(recipe.make_chunk_env, cfg, [cid], seed) for cid in ids])
+    return SerialEnv(len(ids), [functools.partial(pipeline.make_chunk_env, cfg, [cid], seed) for cid in ids])
 
 
 def batched_first_success(cfg, policy, ids: list[int], args) -> dict[str, int | None]:
@@ -107,7 +106,7 @@ def main(argv=None) -> None:
     _, policy = study_policy(cfg, "bc", args.seed)
     policy.eval()
     h = int(cfg.policy.action_steps)
-    ids = config_pool(recipe.task_name(cfg), args.split, args.configs)
+    ids = config_pool(pipeline.task_name(cfg), args.split, args.configs)
     max_decisions = -(-int(cfg.env.max_episode_steps) // h)  # ceil: a cut chunk still counts as a decision
     res = json.loads(path.read_text()) if path.exists() else {
         "task": args.task, "cell": cell, "seed": args.seed, "split": args.split, "sampler": args.sampler,
@@ -119,7 +118,7 @@ def main(argv=None) -> None:
         res["first_success"].update(batched_first_success(cfg, policy, todo, args))
         res["engine"] = "batched"
     for cid in tqdm(todo if args.engine == "sequential" else [], desc=f"{args.task} {cell} seed {args.seed}"):
-        env = recipe.make_chunk_env(cfg, [cid], 30_000 + args.seed)
+        env = pipeline.make_chunk_env(cfg, [cid], 30_000 + args.seed)
         n2a = NoiseToAction(policy, noise_bound=args.bound, action_steps=h)
         env.append_transform(n2a)
         with torch.no_grad():

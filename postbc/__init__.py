@@ -22,6 +22,10 @@ expert might have taken where it is sparse. Everything is a TorchRL / tensordict
 ``postbc.evaluate``         ``evaluate``: success rate with a Wilson interval, chunked execution
 ``postbc.envs``             Meta-World and toy envs with explicit configuration pools, scripted experts
 ``postbc.keys``             the tensordict key names every class defaults to
+``postbc.pipeline``         the recipe's stages (demos, ensemble, pretraining, finetuning, ``run``) from a typed
+                            config, the stage cache, seeded streams, run directories
+``postbc.metrics``,         IQM / stratified bootstrap intervals, learning-curve AUC;
+``postbc.plots``            learning curves and markdown tables
 ==========================  =================================================================
 
 >>> import postbc

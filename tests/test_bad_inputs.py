@@ -334,10 +334,10 @@ CASES = [
 
 
 def recipe_config(override: str):
-    from recipes import metaworld_recipe as recipe
+    from postbc import pipeline
     from tests.test_recipes import compose_cfg
 
-    return recipe.check_config(compose_cfg([override]))
+    return pipeline.check_config(compose_cfg([override]))
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])

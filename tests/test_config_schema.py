@@ -7,7 +7,7 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
-from recipes.metaworld_schema import MetaWorldConfig
+from postbc.pipeline import RecipeConfig
 
 YAML = Path(__file__).resolve().parent.parent / "recipes" / "configs" / "metaworld.yaml"
 
@@ -23,7 +23,7 @@ def leaf_keys(node, prefix=""):
 
 def test_every_yaml_key_is_in_the_schema_and_every_schema_field_in_the_yaml():
     yaml = OmegaConf.to_container(OmegaConf.load(YAML), resolve=False)
-    schema = OmegaConf.to_container(OmegaConf.structured(MetaWorldConfig), resolve=False)
+    schema = OmegaConf.to_container(OmegaConf.structured(RecipeConfig), resolve=False)
     yaml.pop("hydra", None)  # Hydra's own settings (the run directory), not the recipe's
     in_yaml, in_schema = leaf_keys(yaml), leaf_keys(schema)
     assert in_yaml - in_schema == set(), "YAML keys the schema does not type"
@@ -47,7 +47,7 @@ def test_the_robosuite_lift_preset_composes_and_changes_only_its_own_keys():
     """The preset is the recipe's config plus its stated settings: typed and checked like it, nothing else moved."""
     from hydra import compose, initialize_config_dir
 
-    from recipes.metaworld_recipe import check_config
+    from postbc.pipeline import check_config
 
     with initialize_config_dir(config_dir=str(YAML.parent), version_base=None):
         base = OmegaConf.to_container(compose(config_name="metaworld"), resolve=False)

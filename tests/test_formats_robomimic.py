@@ -178,13 +178,13 @@ def test_unsupported_requests_say_what_is_supported(tmp_path: Path):
 def test_recipe_trains_bc_and_postbc_from_a_robomimic_file_of_meta_world_demos(tmp_path: Path):
     """``demos.source``: the recipe reads a robomimic-layout file (obs split into named keys), draws
     ``demos.num`` of its episodes per seed, pretrains BC and PostBC on them and evaluates on ``env.task``."""
+    from postbc import pipeline
     from postbc.data import load_demos
     from postbc.pipeline import StageCache
-    from recipes import metaworld_recipe as recipe
     from tests.test_recipes import TINY, compose_cfg
 
     base = [*TINY, "env.task=reach-v3", "env.max_episode_steps=40"]
-    expert = recipe.demo_stage(recipe.check_config(compose_cfg([*base, "demos.num=3"])), 0,
+    expert = pipeline.demo_stage(pipeline.check_config(compose_cfg([*base, "demos.num=3"])), 0,
                                StageCache(tmp_path / "expert_cache"))  # fmt: skip
     split = {"robot0_eef_pos": 3, "robot0_gripper_qpos": 1, "object": 35}  # Meta-World's 39 columns, named
     path = write_robomimic(expert, tmp_path / "reach.hdf5", observation_keys=split, env_args={"env_name": "reach-v3"})
@@ -192,7 +192,7 @@ def test_recipe_trains_bc_and_postbc_from_a_robomimic_file_of_meta_world_demos(t
     cfg = compose_cfg([*base, f"demos.source={path}", f"demos.observation_keys=[{','.join(split)}]",
                        f"cache_dir={cache}", f"run_dir={tmp_path / 'run'}", "pretrain.method=[bc,postbc]",
                        "finetune.method=none"])  # fmt: skip
-    out = recipe.run(cfg)
+    out = pipeline.run(cfg)
     assert {r["method"] for r in out["summary"]} == {"bc", "postbc"}
     row = out["runs"]["postbc"]["0"]
     assert row["num_demos"] == 2 and out["runs"]["bc"]["0"]["demo_transitions"] == row["demo_transitions"]  # paired
@@ -207,17 +207,17 @@ def test_recipe_trains_bc_and_postbc_from_a_robomimic_file_of_meta_world_demos(t
     wrong = [*base, f"demos.source={path}", "demos.observation_keys=[object]", f"cache_dir={cache}",
              f"run_dir={tmp_path / 'run2'}", "finetune.method=none"]  # fmt: skip
     with pytest.raises(ValueError, match=r"sizes \{'observation': 35, 'action': 4\}, but env.task metaworld/reach-v3"):
-        recipe.run(compose_cfg(wrong))
+        pipeline.run(compose_cfg(wrong))
 
 
 def test_stages_after_a_file_draw_are_keyed_by_what_was_drawn(tmp_path: Path):
     """Two filter keys of one file give two pretrained policies and two ensembles, not one reused."""
+    from postbc import pipeline
     from postbc.pipeline import StageCache
-    from recipes import metaworld_recipe as recipe
     from tests.test_recipes import TINY, compose_cfg
 
     base = [*TINY, "env.task=reach-v3", "env.max_episode_steps=40"]
-    expert = recipe.demo_stage(recipe.check_config(compose_cfg([*base, "demos.num=4"])), 0,
+    expert = pipeline.demo_stage(pipeline.check_config(compose_cfg([*base, "demos.num=4"])), 0,
                                StageCache(tmp_path / "expert_cache"))  # fmt: skip
     split = {"robot0_eef_pos": 3, "robot0_gripper_qpos": 1, "object": 35}
     path = write_robomimic(expert, tmp_path / "reach.hdf5", observation_keys=split, env_args={"env_name": "reach-v3"},
@@ -226,13 +226,13 @@ def test_stages_after_a_file_draw_are_keyed_by_what_was_drawn(tmp_path: Path):
     for key in ("first", "last"):
         cfg = compose_cfg([*base, f"demos.source={path}", f"demos.observation_keys=[{','.join(split)}]",
                            f"demos.filter_key={key}", "demos.num=2"])  # fmt: skip
-        keyed[key] = (recipe.pretrain_inputs(cfg, "postbc", 0), recipe.ensemble_inputs(cfg, 0))
+        keyed[key] = (pipeline.pretrain_inputs(cfg, "postbc", 0), pipeline.ensemble_inputs(cfg, 0))
         assert keyed[key][0]["demos"]["filter_key"] == key
-        assert recipe.pretrain_inputs(cfg, "postbc", 0) == keyed[key][0]  # the same draw hits the same entry
+        assert pipeline.pretrain_inputs(cfg, "postbc", 0) == keyed[key][0]  # the same draw hits the same entry
     assert keyed["first"][0] != keyed["last"][0] and keyed["first"][1] != keyed["last"][1]
     cfg = compose_cfg([*base, f"demos.source={path}", f"demos.observation_keys=[{','.join(split)}]", "demos.num=2"])
-    before = recipe.pretrain_inputs(cfg, "bc", 0)
+    before = pipeline.pretrain_inputs(cfg, "bc", 0)
     write_robomimic(expert, path, observation_keys=split, env_args={"env_name": "reach-v3"}, overwrite=True,
                     filter_keys={"first": [1, 0], "last": [3, 2]})  # fmt: skip
-    assert recipe.pretrain_inputs(cfg, "bc", 0) != before  # the file changed: its fingerprint is in the key
+    assert pipeline.pretrain_inputs(cfg, "bc", 0) != before  # the file changed: its fingerprint is in the key
 

@@ -51,23 +51,23 @@ def test_statistics():
 
 @pytest.mark.learning
 def test_recipe_runs_caches_stages_and_validates(tmp_path):
-    from recipes import metaworld_recipe as recipe
+    from postbc import pipeline
 
     with pytest.raises(ValueError, match="pretrain.method"):
-        recipe.check_config(compose_cfg(["pretrain.method=[bc,gail]"]))
+        pipeline.check_config(compose_cfg(["pretrain.method=[bc,gail]"]))
     with pytest.raises(ValueError, match="finetune.method"):
-        recipe.check_config(compose_cfg(["finetune.method=td3"]))
+        pipeline.check_config(compose_cfg(["finetune.method=td3"]))
     with pytest.raises(ValueError, match="pretrain.method=scratch"):
-        recipe.check_config(compose_cfg(["finetune.method=sac", "pretrain.method=[bc,scratch]"]))
+        pipeline.check_config(compose_cfg(["finetune.method=sac", "pretrain.method=[bc,scratch]"]))
     with pytest.raises(ValueError, match="pretrain.method=scratch"):
-        recipe.check_config(compose_cfg(["finetune.method=best_of_n", "pretrain.method=scratch"]))
+        pipeline.check_config(compose_cfg(["finetune.method=best_of_n", "pretrain.method=scratch"]))
     with pytest.raises(ValueError, match="collector_backend: 'slurm'"):
-        recipe.check_config(compose_cfg(["finetune.dsrl.collector_backend=slurm"]))
+        pipeline.check_config(compose_cfg(["finetune.dsrl.collector_backend=slurm"]))
     with pytest.raises(ValueError, match="num_collectors=2: >= 1, and 1 with collector_backend=local"):
-        recipe.check_config(compose_cfg(["finetune.dsrl.num_collectors=2"]))
+        pipeline.check_config(compose_cfg(["finetune.dsrl.num_collectors=2"]))
     cache = tmp_path / "cache"
     base = [*TINY, f"cache_dir={cache}", "pretrain.method=[bc,postbc]", "finetune.method=none"]
-    out = recipe.run(compose_cfg([*base, f"run_dir={tmp_path / 'a'}"]))
+    out = pipeline.run(compose_cfg([*base, f"run_dir={tmp_path / 'a'}"]))
     run_dir = tmp_path / "a"
     for name in ("config.yaml", "commit.txt", "seeds.json", "results.json", "curves.png"):
         assert (run_dir / name).exists(), name
@@ -77,12 +77,12 @@ def test_recipe_runs_caches_stages_and_validates(tmp_path):
     assert stages == {"demos": 1, "ensemble": 1, "pretrain": 2}
     # a second run: bc's inputs are unchanged (demos, ensemble and bc weights reused: the same pretrained
     # success), postbc's alpha changed (re-pretrained on the cached ensemble annotations)
-    out2 = recipe.run(compose_cfg([*base, f"run_dir={tmp_path / 'b'}", "posterior.alpha=0.5"]))
+    out2 = pipeline.run(compose_cfg([*base, f"run_dir={tmp_path / 'b'}", "posterior.alpha=0.5"]))
     assert cached_stages(cache) == {"demos": 1, "ensemble": 1, "pretrain": 3}
     assert out2["runs"]["bc"]["0"]["pretrained_success"] == out["runs"]["bc"]["0"]["pretrained_success"]
     # Gaussian smoothing: observation noise on the pretraining samples is a pretraining input (bc and postbc
     # re-pretrained, on the cached demos and ensemble), the PostBC targets still noised
-    recipe.run(compose_cfg([*base, f"run_dir={tmp_path / 'c'}", "pretrain.obs_noise_std=0.05"]))
+    pipeline.run(compose_cfg([*base, f"run_dir={tmp_path / 'c'}", "pretrain.obs_noise_std=0.05"]))
     assert cached_stages(cache) == {"demos": 1, "ensemble": 1, "pretrain": 5}
     # the noise reaches the samples: had it not (its own generator, not the global RNG), the smoothed
     # policies would equal bc's / postbc's weight for weight
@@ -92,22 +92,22 @@ def test_recipe_runs_caches_stages_and_validates(tmp_path):
         for j in range(i):
             assert any(not torch.equal(weights[i][k], weights[j][k]) for k in weights[i]), (i, j)
     with pytest.raises(FileExistsError):
-        recipe.run(compose_cfg([*base, f"run_dir={run_dir}"]))
+        pipeline.run(compose_cfg([*base, f"run_dir={run_dir}"]))
     before = {p.name: p.read_bytes() for p in run_dir.iterdir() if p.is_file()}
     with pytest.raises(ValueError, match=r"pretrain.steps: 30 -> 40\n.*resume_force=true"):
-        recipe.run(compose_cfg([*base, f"run_dir={run_dir}", "resume=true", "pretrain.steps=40"]))
+        pipeline.run(compose_cfg([*base, f"run_dir={run_dir}", "resume=true", "pretrain.steps=40"]))
     assert {p.name: p.read_bytes() for p in run_dir.iterdir() if p.is_file()} == before  # refused: untouched
 
 
 def test_sac_from_scratch_needs_no_demos(tmp_path):
-    from recipes import metaworld_recipe as recipe
+    from postbc import pipeline
 
     cache = tmp_path / "cache"
     cfg = compose_cfg([*TINY, f"cache_dir={cache}", f"run_dir={tmp_path / 'sac'}", "pretrain.method=scratch",
                        "finetune.method=sac", "finetune.env_steps=48", "finetune.dsrl.warmup_steps=16",
                        "finetune.dsrl.hidden=16", "finetune.dsrl.num_layers=1", "finetune.dsrl.utd_ratio=0.5",
                        "eval.points=2"])  # fmt: skip
-    row = recipe.run(cfg)["runs"]["scratch"]["0"]
+    row = pipeline.run(cfg)["runs"]["scratch"]["0"]
     assert row["num_demos"] == 0 and not cache.exists()  # no demo, ensemble or pretraining stage ran
     assert [p["env_steps"] for p in row["curve"]][0] == 0 and row["curve"][-1]["env_steps"] >= 48
     assert len(row["curve"]) >= 3 and row["auc"] is not None
@@ -116,12 +116,12 @@ def test_sac_from_scratch_needs_no_demos(tmp_path):
 @pytest.mark.learning
 def test_recipe_dppo_runs_with_critic_warmup(tmp_path):
     """The recipe's DPPO stage end to end on a tiny config: points at 0 and at each crossing of the schedule."""
-    from recipes import metaworld_recipe as recipe
+    from postbc import pipeline
 
     cfg = compose_cfg([*TINY, f"cache_dir={tmp_path / 'cache'}", f"run_dir={tmp_path / 'run'}", "pretrain.method=bc",
                        "finetune.method=dppo", "finetune.env_steps=200", "finetune.dppo.minibatch_size=8",
                        "finetune.dppo.finetune_steps=2"])  # fmt: skip
-    out = recipe.run(cfg)
+    out = pipeline.run(cfg)
     curve = json.loads((tmp_path / "run" / "results.json").read_text())["runs"]["bc"]["0"]["curve"]
     steps = [p["env_steps"] for p in curve]
     assert steps[0] == 0 and steps == sorted(set(steps)) and steps[-1] >= 150, steps
@@ -182,7 +182,7 @@ def test_recipe_dsrl_na_learns_from_demo_chunks(tmp_path, monkeypatch):
     """DSRL-NA with ``na_demo_fraction``: the demos reach the loop in the noise env's keys, and it runs."""
     import importlib
 
-    from recipes import metaworld_recipe as recipe
+    from postbc import pipeline
 
     loop = importlib.import_module("postbc.train.finetune_dsrl")  # the module (the package exports the function)
     passed = {}
@@ -197,7 +197,7 @@ def test_recipe_dsrl_na_learns_from_demo_chunks(tmp_path, monkeypatch):
                        "finetune.method=dsrl_na", "finetune.env_steps=48", "finetune.dsrl.warmup_steps=16",
                        "finetune.dsrl.hidden=16", "finetune.dsrl.num_layers=1", "finetune.dsrl.utd_ratio=0.25",
                        "finetune.dsrl.na_demo_fraction=0.25", "eval.points=2"])  # fmt: skip
-    row = recipe.run(cfg)["runs"]["bc"]["0"]
+    row = pipeline.run(cfg)["runs"]["bc"]["0"]
     demos = passed["demos"]
     assert passed["fraction"] == 0.25 and demos.shape[0] > 0
     chunk = demos["next", "executed_chunk"]
@@ -209,39 +209,40 @@ def test_recipe_dsrl_na_learns_from_demo_chunks(tmp_path, monkeypatch):
 @pytest.mark.learning
 def test_recipe_best_of_n_with_terminal_time_limit_cuts(tmp_path, monkeypatch):
     """``finetune.best_of_n.time_limit=terminal``: a cut ends IQL's target and the critic reads the time, demos too."""
-    from recipes import metaworld_recipe as recipe
+    from postbc import pipeline
+    from postbc.pipeline import finetuning  # the module whose stage calls the loop
 
     passed = {}
-    real = recipe.finetune_best_of_n
+    real = finetuning.finetune_best_of_n
 
     def spy(actor, loss, collector, replay_buffer, **kwargs):
         passed.update(loss=loss, actor=actor, demos=replay_buffer.offline_buffer[:])
         return real(actor, loss, collector, replay_buffer, **kwargs)
 
-    monkeypatch.setattr(recipe, "finetune_best_of_n", spy)
+    monkeypatch.setattr(finetuning, "finetune_best_of_n", spy)
     cfg = compose_cfg([*TINY, f"cache_dir={tmp_path / 'cache'}", f"run_dir={tmp_path / 'run'}", "pretrain.method=bc",
                        "finetune.method=best_of_n", "finetune.env_steps=64", "finetune.best_of_n.time_limit=terminal",
                        "eval.points=2"])  # fmt: skip
-    row = recipe.run(cfg)["runs"]["bc"]["0"]
+    row = pipeline.run(cfg)["runs"]["bc"]["0"]
     assert passed["loss"].tensor_keys.terminated == "done"
     assert passed["loss"].value_estimator.tensor_keys.terminated == "done"  # what the TD target reads
-    assert passed["actor"].critic_observation_key == recipe.TIMED_OBSERVATION
+    assert passed["actor"].critic_observation_key == pipeline.TIMED_OBSERVATION
     demos = passed["demos"]
-    now, nxt = demos[recipe.TIMED_OBSERVATION][:, -1:], demos["next", recipe.TIMED_OBSERVATION][:, -1:]  # (N, 1)
+    now, nxt = demos[pipeline.TIMED_OBSERVATION][:, -1:], demos["next", pipeline.TIMED_OBSERVATION][:, -1:]  # (N, 1)
     elapsed = demos["next", "executed_steps"].float() / cfg.env.max_episode_steps  # (N, 1)
-    assert demos[recipe.TIMED_OBSERVATION].shape[-1] == 40  # Meta-World's 39 + the time
+    assert demos[pipeline.TIMED_OBSERVATION].shape[-1] == 40  # Meta-World's 39 + the time
     torch.testing.assert_close(nxt - now, elapsed)
     assert bool((now >= 0).all()) and bool((nxt <= 1).all())
     assert row["curve"][-1]["env_steps"] >= 64
     with pytest.raises(ValueError, match="finetune.best_of_n.time_limit"):
-        recipe.check_config(compose_cfg(["finetune.best_of_n.time_limit=never"]))
+        pipeline.check_config(compose_cfg(["finetune.best_of_n.time_limit=never"]))
 
 
 def test_the_schema_types_every_key_of_the_yaml_and_changes_no_default():
     """``typed_config`` keeps every default value and its Python type; a wrong type or an unknown key fails."""
     from omegaconf import OmegaConf
 
-    from recipes.metaworld_schema import typed_config
+    from postbc.pipeline import typed_config
 
     cfg = compose_cfg([])
     plain = OmegaConf.to_container(cfg, resolve=True)
@@ -262,14 +263,31 @@ def test_the_sparse_reward_is_success_minus_one_on_meta_world_and_its_specs_hold
     """The recipe's base env pays ``success - 1`` per step; its chunk env's reward spec covers the chunk sums."""
     from torchrl.envs import check_env_specs
 
+    from postbc import pipeline
     from postbc.envs import make_expert
-    from recipes import metaworld_recipe as recipe
 
-    cfg = recipe.check_config(compose_cfg([]))
-    env = recipe.make_base_env(cfg, "eval", 0)
+    cfg = pipeline.check_config(compose_cfg([]))
+    env = pipeline.make_base_env(cfg, "eval", 0)
     check_env_specs(env)
     rollout = env.rollout(150, make_expert("metaworld/push-v3", noise_std=0.0, seed=0), break_when_any_done=True)
     success = rollout["next", "success"]
     assert bool(success[-1]) and not bool(success[:-1].any())  # the noiseless expert ends the episode in success
     assert torch.equal(rollout["next", "reward"], success.to(torch.float32) - 1)  # -1 per step, 0 at success
-    check_env_specs(recipe.make_chunk_env(cfg, "eval", 0))
+    check_env_specs(pipeline.make_chunk_env(cfg, "eval", 0))
+
+
+def test_the_recipes_old_names_resolve_to_the_pipeline_with_a_deprecation_warning():
+    """``recipes.metaworld_recipe.<stage>`` (the names the recipe held before its stages moved) still works."""
+    from postbc import pipeline
+    from postbc.pipeline import schema
+    from recipes import metaworld_recipe as recipe
+
+    for name in ("demo_stage", "pretrain_stage", "make_base_env", "check_config", "TIMED_OBSERVATION"):
+        with pytest.warns(DeprecationWarning, match=f"recipes.metaworld_recipe.{name} moved: import it from postbc"):
+            assert getattr(recipe, name) is getattr(pipeline, name)
+    with pytest.warns(DeprecationWarning):
+        assert recipe.MW_EPISODE_LIMIT == pipeline.EPISODE_LIMIT == 500
+    with pytest.warns(DeprecationWarning):
+        assert recipe.MetaWorldConfig is schema.MetaWorldConfig is pipeline.RecipeConfig
+    with pytest.raises(AttributeError, match="no attribute 'no_such_stage'"):
+        recipe.no_such_stage  # noqa: B018

@@ -1,7 +1,23 @@
-"""The recipe's building blocks: seeded streams, the stage cache, run directories.
+"""The recipe as library code: its config, its stages, the stage cache, seeded streams and run directories.
 
-Recipes (and the benchmarks built on them) own configs; these helpers take plain Python values, so they are
-importable without Hydra.
+A recipe (``recipes/metaworld_recipe.py`` and its presets under ``recipes/configs/``) is a thin Hydra entry
+point over :func:`run`; studies and benchmarks import the stages from here. Every stage takes the typed,
+checked config (:func:`check_config`) and plain built objects:
+
+==================================  ====================================================================
+``postbc.pipeline.schema``          :class:`RecipeConfig` (every key with its type), :func:`typed_config`
+``postbc.pipeline.config_checks``   :func:`check_config` (switches and ranges), :func:`task_name`
+``postbc.pipeline.envs``            :func:`make_base_env`, :func:`make_chunk_env`, the finetuning transforms
+``postbc.pipeline.demos``           stage 1: :func:`demo_stage` (scripted expert or a file), :func:`fit_normalizer`
+``postbc.pipeline.ensemble``        stage 2: :func:`ensemble_stage` (posterior ensemble, annotated demos)
+``postbc.pipeline.pretraining``     stage 3: :func:`pretrain_stage` (BC, sigma-BC, PostBC)
+``postbc.pipeline.finetune_data``   the demos as chunk transitions for the finetuning critics
+``postbc.pipeline.finetuning``      stage 4: :func:`finetune_stage` (DSRL, DSRL-NA, DPPO, Best-of-N, ...)
+``postbc.pipeline.evaluation``      :func:`eval_point`, :func:`make_logger`
+``postbc.pipeline.runner``          :func:`run` (the whole recipe), :func:`run_one`, :func:`summarize`
+==================================  ====================================================================
+
+The building blocks take plain Python values, so they are importable without Hydra:
 
 * :func:`stream_seed`: the seed of one named random stream of a run (training envs, evaluation, ...).
 * :class:`StageCache` keys a stage's output (demos, ensemble annotations, checkpoints) by a hash of the
@@ -19,10 +35,70 @@ Example:
 """
 
 from postbc.pipeline.cache import StageCache, stable_hash
+from postbc.pipeline.config_checks import (
+    EPISODE_LIMIT,
+    FAMILIES,
+    FINETUNE_METHODS,
+    PRETRAIN_METHODS,
+    as_list,
+    check_config,
+    obs_noise_std,
+    task_name,
+)
+from postbc.pipeline.demos import (
+    check_demo_sizes,
+    demo_inputs,
+    demo_stage,
+    expert_demo_inputs,
+    file_demo_inputs,
+    file_demo_stage,
+    fit_normalizer,
+    source_fingerprint,
+)
+from postbc.pipeline.ensemble import ensemble_inputs, ensemble_report, ensemble_stage
+from postbc.pipeline.envs import (
+    NORMALIZED_OBSERVATION,
+    TIMED_OBSERVATION,
+    action_spec,
+    append_finetune_tail,
+    append_reward_scale,
+    make_base_env,
+    make_chunk_env,
+    normalized_observation,
+    with_time_feature,
+    with_time_feature_rows,
+)
+from postbc.pipeline.evaluation import eval_point, make_logger
+from postbc.pipeline.finetune_data import (
+    BEST_OF_N_NEXT_KEYS,
+    best_of_n_critic_key,
+    demo_chunk_rows,
+    demo_critic_transitions,
+    demo_noise_env_transitions,
+)
+from postbc.pipeline.finetuning import (
+    best_of_n_stage,
+    critics,
+    filtered_bc_stage,
+    finetune_stage,
+    sac_from_scratch,
+    sac_loop,
+)
+from postbc.pipeline.pretraining import PRETRAIN_FORMAT, make_policy, pretrain_inputs, pretrain_stage
 from postbc.pipeline.run_dir import RESUME_IGNORED, config_diff, git_commit, make_run_dir
+from postbc.pipeline.runner import run, run_one, summarize
+from postbc.pipeline.schema import RecipeConfig, typed_config
 from postbc.pipeline.seeds import SEED_STREAMS, stream_seed
 
 __all__ = [
-    "RESUME_IGNORED", "SEED_STREAMS", "StageCache", "config_diff", "git_commit", "make_run_dir", "stable_hash",
-    "stream_seed",
-]
+    "BEST_OF_N_NEXT_KEYS", "EPISODE_LIMIT", "FAMILIES", "FINETUNE_METHODS", "NORMALIZED_OBSERVATION",
+    "PRETRAIN_FORMAT", "PRETRAIN_METHODS", "RESUME_IGNORED", "SEED_STREAMS", "TIMED_OBSERVATION", "RecipeConfig",
+    "StageCache", "action_spec", "append_finetune_tail", "append_reward_scale", "as_list", "best_of_n_critic_key",
+    "best_of_n_stage", "check_config", "check_demo_sizes", "config_diff", "critics", "demo_chunk_rows",
+    "demo_critic_transitions", "demo_inputs", "demo_noise_env_transitions", "demo_stage", "ensemble_inputs",
+    "ensemble_report", "ensemble_stage", "eval_point", "expert_demo_inputs", "file_demo_inputs", "file_demo_stage",
+    "filtered_bc_stage", "finetune_stage", "fit_normalizer", "git_commit", "make_base_env", "make_chunk_env",
+    "make_logger", "make_policy", "make_run_dir", "normalized_observation", "obs_noise_std", "pretrain_inputs",
+    "pretrain_stage", "run", "run_one", "sac_from_scratch", "sac_loop", "source_fingerprint", "stable_hash",
+    "stream_seed", "summarize", "task_name", "typed_config", "with_time_feature", "with_time_feature_rows",
+]  # fmt: skip

@@ -1,10 +1,10 @@
-"""The Meta-World recipe's config schema: every key of ``configs/metaworld.yaml`` with its type.
+"""The recipe's config schema: every key of ``recipes/configs/metaworld.yaml`` (and its presets) with its type.
 
 The YAML holds the values and, in its comments, where each comes from; this module holds the types, as
 OmegaConf structured configs (dataclasses). :func:`typed_config` merges a composed config onto the schema,
 so a value of the wrong type (``demos.num=abc``), a key the recipe does not know (``demos.nmu=3``) or a key
 missing from a user's own YAML fails before any work, with the key named; ranges and the allowed words of
-the string switches are checked by the recipe's ``check_config`` after it.
+the string switches are checked by :func:`postbc.pipeline.config_checks.check_config` after it.
 
 Example:
     >>> from omegaconf import OmegaConf
@@ -189,7 +189,9 @@ class LoggerConfig:
 
 
 @dataclass
-class MetaWorldConfig:
+class RecipeConfig:
+    """The whole config of the recipe (every benchmark: Meta-World, robosuite, Push-T, PointMaze, Fetch)."""
+
     run_dir: str = MISSING
     cache_dir: str = MISSING
     resume: bool = MISSING
@@ -211,18 +213,21 @@ class MetaWorldConfig:
     logger: LoggerConfig = field(default_factory=LoggerConfig)
 
 
+MetaWorldConfig = RecipeConfig  # deprecated name (the schema serves every benchmark, not only Meta-World)
+
+
 def typed_config(cfg: DictConfig) -> DictConfig:
-    """``cfg`` merged onto :class:`MetaWorldConfig`: every value converted to its key's type, or a ``ValueError``.
+    """``cfg`` merged onto :class:`RecipeConfig`: every value converted to its key's type, or a ``ValueError``.
 
     The error names the key (``seeds[1]: Value 'abc' ...``, ``demos.nmu: Key 'nmu' not in 'DemosConfig'``,
     ``missing keys: env.gamma``). The result is in struct mode like Hydra's config, and its interpolations
     (``run_dir``) are kept.
     """
     try:
-        typed = OmegaConf.merge(OmegaConf.structured(MetaWorldConfig), cfg)
+        typed = OmegaConf.merge(OmegaConf.structured(RecipeConfig), cfg)
     except OmegaConfBaseException as e:
         raise ValueError(f"{e.full_key}: {str(e).splitlines()[0]}") from e
     missing = sorted(OmegaConf.missing_keys(typed))
     if missing:
-        raise ValueError(f"missing keys: {', '.join(missing)} (the recipe's config sets every key of MetaWorldConfig)")
+        raise ValueError(f"missing keys: {', '.join(missing)} (the recipe's config sets every key of RecipeConfig)")
     return typed
