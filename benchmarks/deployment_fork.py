@@ -46,9 +46,9 @@ from postbc.envs import fork as F
 from postbc.evaluate import evaluate
 from postbc.files import atomic_save, atomic_write_json
 from postbc.pipeline import stream_seed
+from postbc.toys import fork_study
 from postbc.train import pretrain
 from postbc.transforms import smoothing_pair
-from recipes import toy_fork
 
 ROOT = Path(__file__).resolve().parent.parent
 RUNS = ROOT / "runs" / "deployment_fork"
@@ -64,10 +64,10 @@ def fork_policy(seed: int, args, obs_noise=None):
     ``obs_noise`` (a buffer transform, e.g. smoothing's :class:`~postbc.transforms.ObservationNoise`) noises
     the conditioning observation of every pretraining sample; that policy has its own cache file.
     """
-    demos = toy_fork.make_demos(args)
-    env = make_env(toy_fork.ENV, seed=seed, configs="demo")
+    demos = fork_study.make_demos(args)
+    env = make_env(fork_study.ENV, seed=seed, configs="demo")
     normalizer = Normalizer.fit(demos, action_spec=env.action_spec)
-    policy, loss, lr, obs_history = toy_fork.build("diffusion", args, normalizer, demos)
+    policy, loss, lr, obs_history = fork_study.build("diffusion", args, normalizer, demos)
     path = RUNS / (f"policy_seed{seed}.pt" if obs_noise is None else f"policy_smoothed{obs_noise.std}_seed{seed}.pt")
     if path.exists():
         policy.load_state_dict(torch.load(path, weights_only=True))
@@ -82,7 +82,7 @@ def fork_policy(seed: int, args, obs_noise=None):
 
 def world_models(seed: int, policy, demos, args) -> dict:
     """GPC's two world models of the seed (``benchmarks.deployment.gpc_world_models``), explored on "finetune"."""
-    env = make_env(toy_fork.ENV, seed=seed, configs=config_pool(toy_fork.ENV, "finetune", 100))
+    env = make_env(fork_study.ENV, seed=seed, configs=config_pool(fork_study.ENV, "finetune", 100))
     return gpc_world_models(RUNS, "", seed, policy, demos, env, horizon=args.horizon, action_steps=args.action_steps)
 
 
@@ -98,7 +98,7 @@ def make_method(method: str, policy, models: dict, args):
 def run_cell(policy, models: dict, method: str, seed: int, args, env_noise=None) -> dict:
     """One (method, seed) on the held-out episodes; ``env_noise`` (smoothing's env transform) noises observations."""
     eval_seed = stream_seed("eval", seed)
-    env = make_env(toy_fork.ENV, seed=eval_seed, configs=config_pool(toy_fork.ENV, "eval", args.eval_episodes))
+    env = make_env(fork_study.ENV, seed=eval_seed, configs=config_pool(fork_study.ENV, "eval", args.eval_episodes))
     if env_noise is not None:
         env.append_transform(env_noise)
     actor, steps, passes, rollouts = make_method(method, policy, models, args)
@@ -132,7 +132,8 @@ def main(argv=None) -> None:
     if "smoothing" in args.methods:
         res["settings"]["smoothing_std"] = SMOOTHING_STD
     for seed in args.seeds:
-        recipe_args = toy_fork.parse_args(["--seed", str(seed), "--eval-episodes", str(args.episodes), "--no-progress"])
+        recipe_args = fork_study.parse_args(["--seed", str(seed), "--eval-episodes", str(args.episodes),
+                                             "--no-progress"])  # fmt: skip
         policy, demos = fork_policy(seed, recipe_args)
         models = world_models(seed, policy, demos, recipe_args)
         for method in args.methods:

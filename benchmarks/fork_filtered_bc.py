@@ -40,8 +40,8 @@ from postbc.losses import DiffusionLoss
 from postbc.modules import WorldModelScore
 from postbc.modules.best_of_n import BestOfNActor
 from postbc.pipeline import stream_seed
+from postbc.toys import fork_study
 from postbc.train import finetune_filtered_bc
-from recipes import toy_fork
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -58,17 +58,18 @@ def rank_actor(policy, model, args) -> BestOfNActor:
 
 
 def eval_env(seed: int, episodes: int):
-    return make_env(toy_fork.ENV, seed=stream_seed("eval", seed), configs=config_pool(toy_fork.ENV, "eval", episodes))
+    env = fork_study.ENV
+    return make_env(env, seed=stream_seed("eval", seed), configs=config_pool(env, "eval", episodes))
 
 
 def run_arm(arm: str, seed: int, episodes: int) -> dict:
-    args = toy_fork.parse_args(["--seed", str(seed), "--no-progress"])
+    args = fork_study.parse_args(["--seed", str(seed), "--no-progress"])
     base, demos = fork_policy(seed, args)
     model = world_models(seed, base, demos, args)["explore"]
     policy = copy.deepcopy(base)
     rollout = rank_actor(policy, model, args).chunk_policy() if arm == "gpc_rank" else None
-    pool = config_pool(toy_fork.ENV, "finetune", 100)
-    env = make_env(toy_fork.ENV, seed=stream_seed("finetune_env", seed), configs=pool)
+    pool = config_pool(fork_study.ENV, "finetune", 100)
+    env = make_env(fork_study.ENV, seed=stream_seed("finetune_env", seed), configs=pool)
     torch.manual_seed(seed)
     t0 = time.perf_counter()
     out = finetune_filtered_bc(

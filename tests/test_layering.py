@@ -68,3 +68,21 @@ def test_scale_out_does_not_import_training():
     back = {m: sorted(d for d in deps if d.startswith("postbc.train")) for m, deps in edges.items()
             if m.startswith("postbc.distributed")}  # fmt: skip
     assert {m: d for m, d in back.items() if d} == {}
+
+
+def test_nothing_outside_recipes_imports_a_recipe():
+    """Recipes are thin entry points over postbc.pipeline: the library, benchmarks, tools and tests import the
+    library (the tests of a recipe's own command line excepted)."""
+    root = PKG.parent
+    recipe_cli_tests = {"tests/test_demo.py", "tests/test_toy_fork_recipe.py", "tests/test_recipes.py"}
+    found = []
+    for folder in ("postbc", "benchmarks", "tools", "tests", "docs"):
+        for path in sorted((root / folder).rglob("*.py")):
+            if str(path.relative_to(root)) in recipe_cli_tests:
+                continue
+            for node in ast.walk(ast.parse(path.read_text())):
+                names = [a.name for a in node.names] if isinstance(node, ast.Import) else []
+                if isinstance(node, ast.ImportFrom) and node.module and not node.level:
+                    names = [node.module]
+                found += [f"{path.relative_to(root)}: {n}" for n in names if n == "recipes" or n.startswith("recipes.")]
+    assert found == []

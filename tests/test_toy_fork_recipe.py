@@ -11,6 +11,8 @@ import json
 
 import pytest
 
+from postbc.toys import fork_study
+
 TINY = [
     "--demos", "8", "--steps", "20", "--token-steps", "20", "--batch-size", "32", "--horizon", "4",
     "--action-steps", "2",
@@ -38,7 +40,7 @@ def test_writes_results_and_plots(run, recipe):
     for name in ("toy_fork.json", "toy_fork_histogram.png", "toy_fork_trajectories.png"):
         assert (out / name).stat().st_size > 0, name
     on_disk = json.loads((out / "toy_fork.json").read_text())
-    assert [r["family"] for r in on_disk["table"]] == ["expert", *recipe.FAMILIES]
+    assert [r["family"] for r in on_disk["table"]] == ["expert", *fork_study.FAMILIES]
     assert "paths" not in on_disk["results"]["diffusion"]["eval"]  # the raw paths stay in <family>.json
 
 
@@ -49,7 +51,7 @@ def test_metrics_are_well_formed(run, recipe):
         assert abs(row["success"] + row["collision"] + row["timeout"] - 1) < 1e-6, row
         lo, hi = row["success_ci"]
         assert 0 <= lo <= row["success"] <= hi <= 1, row
-    for name in recipe.FAMILIES:
+    for name in fork_study.FAMILIES:
         result = json.loads((out / f"{name}.json").read_text())
         assert result["fork"]["samples"] == len(result["fork"]["a_x"]) == 10
         assert result["eval"]["episodes"] == 3 and len(result["eval"]["paths"]) == 2
@@ -64,9 +66,9 @@ def test_expert_row_is_the_reference(run):
 
 def test_finished_families_are_not_retrained(run, recipe):
     _, out = run
-    before = {n: (out / f"{n}.json").stat().st_mtime_ns for n in recipe.FAMILIES}
+    before = {n: (out / f"{n}.json").stat().st_mtime_ns for n in fork_study.FAMILIES}
     recipe.main([*TINY, "--out", str(out)])
-    assert {n: (out / f"{n}.json").stat().st_mtime_ns for n in recipe.FAMILIES} == before
+    assert {n: (out / f"{n}.json").stat().st_mtime_ns for n in fork_study.FAMILIES} == before
 
 
 def test_help(recipe, capsys):
@@ -101,16 +103,16 @@ class _RecordingChunkPolicy:
 
 
 @pytest.mark.parametrize("history", [1, 2])
-def test_closed_loop_executes_receding_horizon_and_feeds_the_history(recipe, history):
+def test_closed_loop_executes_receding_horizon_and_feeds_the_history(history):
     """Two of every four actions, then a new query (the path's x steps alternate 1, -0.5 times STEP), with
     the observation history padded at the start by the first observation, newest frame last."""
     import torch
 
     from postbc.envs import fork as F
 
-    args = recipe.parse_args([*TINY, "--eval-episodes", "2", "--plot-trajectories", "2"])
+    args = fork_study.parse_args([*TINY, "--eval-episodes", "2", "--plot-trajectories", "2"])
     policy = _RecordingChunkPolicy()
-    out = recipe.closed_loop(policy, args, obs_history=history, desc="test")
+    out = fork_study.closed_loop(policy, args, obs_history=history, desc="test")
     for episode in out["paths"]:
         xy = torch.tensor(episode["xy"])  # (T+1, 2)
         assert xy.shape == (F.MAX_STEPS + 1, 2)  # never reaches the goal: truncated at 80 steps
