@@ -291,3 +291,9 @@ def test_the_recipes_old_names_resolve_to_the_pipeline_with_a_deprecation_warnin
         assert recipe.MetaWorldConfig is schema.MetaWorldConfig is pipeline.RecipeConfig
     with pytest.raises(AttributeError, match="no attribute 'no_such_stage'"):
         recipe.no_such_stage  # noqa: B018
+    from recipes import metaworld_schema
+
+    with pytest.warns(DeprecationWarning, match="recipes.metaworld_schema.typed_config moved"):
+        assert metaworld_schema.typed_config is pipeline.typed_config
+    with pytest.warns(DeprecationWarning):
+        assert metaworld_schema.MetaWorldConfig is pipeline.RecipeConfig
