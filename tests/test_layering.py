@@ -86,3 +86,11 @@ def test_nothing_outside_recipes_imports_a_recipe():
                     names = [node.module]
                 found += [f"{path.relative_to(root)}: {n}" for n in names if n == "recipes" or n.startswith("recipes.")]
     assert found == []
+
+
+def test_the_recipe_pipeline_is_the_top_layer():
+    """postbc.pipeline (the recipe's stages) builds on the rest of the library; nothing below it imports it."""
+    edges = graph()
+    up = {m: sorted(d for d in deps if d.startswith("postbc.pipeline")) for m, deps in edges.items()
+          if not m.startswith("postbc.pipeline")}  # fmt: skip
+    assert {m: d for m, d in up.items() if d} == {}
