@@ -1,8 +1,9 @@
 """Atomic writes, through temporary files that name their writer (so what a killed process left can be removed).
 
 Every atomic write in postbc (checkpoints, demo sets, run files, plots; :func:`atomic_write`) first writes a
-temporary sibling named ``.<name>.pid<PID>.<random>`` and renames it into place. A ``kill -9`` between the two leaves
-that sibling behind; :func:`remove_stale_temporaries`, called by the next write into the same
+temporary sibling named ``.<name>.pid<PID>.<random>`` and renames it into place (a name too long to leave room
+for that is shortened in the temporary's name: ``<its first 64 characters>~<a hash of it>``). A ``kill -9``
+between the two leaves that sibling behind; :func:`remove_stale_temporaries`, called by the next write into the same
 folder, deletes the ones whose writer process is gone (never a live writer's). Liveness is checked
 on this host: folders that processes on several hosts write at once are not supported.
 
@@ -22,11 +23,13 @@ Example:
 
 from __future__ import annotations
 
+import errno
+import hashlib
 import json
 import os
 import re
 import shutil
-import tempfile
+import stat
 import uuid
 from collections.abc import Callable
 from pathlib import Path
@@ -36,11 +39,57 @@ import numpy as np
 import torch
 
 _TEMP = re.compile(r"^\..+\.pid(\d+)\.")
+_LONGEST = 128  # the longest name kept whole in a temporary's name (file names end at 255 bytes)
 
 
 def temp_prefix(name: str) -> str:
-    """The prefix of this process's temporary siblings of ``name``."""
+    """The prefix of this process's temporary siblings of ``name`` (a long name shortened: it ends at 255 bytes).
+
+    >>> len(temp_prefix("a" * 245)) < 200, temp_prefix("a" * 245).startswith(".aaaa")
+    (True, True)
+    """
+    if len(name.encode()) > _LONGEST:
+        name = f"{name[:64]}~{hashlib.sha256(name.encode()).hexdigest()[:12]}"
     return f".{name}.pid{os.getpid()}."
+
+
+def disk_full(err: BaseException) -> OSError | None:
+    """The ENOSPC (or EDQUOT) ``OSError`` behind ``err`` (itself, or its cause or context, as torch's zip writer
+    wraps it in "unexpected pos"), or None."""
+    seen = set()
+    while err is not None and id(err) not in seen:
+        seen.add(id(err))
+        if isinstance(err, OSError) and err.errno in (errno.ENOSPC, errno.EDQUOT):
+            return err
+        err = err.__cause__ or err.__context__
+    return None
+
+
+def disk_full_error(err: OSError, path: str | os.PathLike, what: str = "") -> OSError:
+    """An ``OSError`` (errno ENOSPC) whose message names ENOSPC and ``path``; raise it ``from`` the original."""
+    name = errno.errorcode.get(err.errno, "ENOSPC")
+    return OSError(err.errno, f"{name}: no space left on the device while writing {what or path} ({path}); "
+                              "nothing was replaced and the temporary files were removed", str(path))  # fmt: skip
+
+
+def kept_mode(path: str | os.PathLike, *, folder: bool = False) -> int:
+    """The permission bits a rewrite of ``path`` gives it: its own if it exists, else the umask's default
+    (``0o666 & ~umask``, ``0o777`` for a folder), as a plain ``open`` or ``mkdir`` would."""
+    try:
+        return stat.S_IMODE(os.stat(path).st_mode)
+    except FileNotFoundError:
+        pass
+    mask = None
+    try:  # Linux: read the umask without changing it
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                mask = int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    if mask is None:
+        mask = os.umask(0o022)
+        os.umask(mask)
+    return (0o777 if folder else 0o666) & ~mask
 
 
 def _alive(pid: int) -> bool:
@@ -79,6 +128,10 @@ def atomic_write(path: str | os.PathLike, write: Callable[[IO], object], *, bina
 
     A crash at any point leaves either the old file or the new one, never a half-written one; the
     temporary of a killed writer is removed by the next write into the folder. Creates the folder.
+    A file that exists keeps its permission bits; a new one gets the umask's default (``0o666 & ~umask``).
+    A symbolic link at ``path`` is written through: its target gets the new content, the link stays.
+    A full disk raises ``OSError`` (errno ENOSPC) naming ENOSPC and ``path``; the old file is kept and the
+    temporary removed.
 
     Example:
         >>> import json, tempfile, pathlib
@@ -86,21 +139,35 @@ def atomic_write(path: str | os.PathLike, write: Callable[[IO], object], *, bina
         >>> atomic_write(d / "run.json", lambda f: json.dump({"a": 1}, f), binary=False).read_text()
         '{"a": 1}'
     """
-    path = Path(path)
+    given = path = Path(path)
+    if path.is_symlink():
+        path = Path(os.path.realpath(path))  # the link's target (os.replace would replace the link itself)
     path.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_temporaries(path.parent)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=temp_prefix(path.name), suffix=".tmp")
+    mode = kept_mode(path)
+    tmp = None
     try:
+        while tmp is None:
+            candidate = path.parent / f"{temp_prefix(path.name)}{uuid.uuid4().hex[:8]}.tmp"
+            try:
+                fd = os.open(candidate, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)  # private until written
+                tmp = candidate
+            except FileExistsError:
+                continue
         with os.fdopen(fd, "wb" if binary else "w") as f:
+            os.fchmod(f.fileno(), mode)
             write(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
+    except BaseException as err:
+        if tmp is not None and os.path.exists(tmp):
             os.unlink(tmp)
+        full = disk_full(err)
+        if full is not None:
+            raise disk_full_error(full, given) from err
         raise
-    return path
+    return given
 
 
 def replace_folder(new: str | os.PathLike, final: str | os.PathLike) -> Path:

@@ -7,12 +7,14 @@ are generated from (``python -m tests.test_bad_inputs``).
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from unittest import mock
 
 import numpy as np
 import pytest
@@ -28,6 +30,7 @@ from postbc.evaluate import evaluate
 from postbc.posterior import PosteriorEnsemble
 from postbc.train import pretrain
 from postbc.train.checkpoint import UnsafeCheckpointError, load_checkpoint, save_checkpoint
+from postbc.transforms.posterior_noise import IsotropicNoise, PosteriorNoise
 from tests.test_checkpoint_safety import planted_payload
 
 
@@ -203,6 +206,207 @@ def nan_at_step_2_of_episode_1():
     return TensorDictModule(act, in_keys=["observation"], out_keys=["action"])
 
 
+class DiskFull:
+    """A file whose writes fail with ENOSPC after ``room`` bytes (a full disk, where no tmpfs can be mounted)."""
+
+    def __init__(self, file, room: int = 0):
+        self.file, self.room = file, room
+
+    def write(self, data) -> int:
+        size = len(data.encode()) if isinstance(data, str) else memoryview(data).nbytes
+        if size > self.room:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        self.room -= size
+        return self.file.write(data)
+
+    def __getattr__(self, name):
+        return getattr(self.file, name)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.file.close()
+
+
+def on_a_full_disk(module, name: str, room: int = 0):
+    """Patch ``module.name`` (``open`` or ``os.fdopen``) to hand out files of a disk with ``room`` bytes left."""
+    real = getattr(module, name, None) or open
+
+    def full(*args, **kwargs):
+        return DiskFull(real(*args, **kwargs), room)
+
+    return mock.patch.object(module, name, full, create=True)
+
+
+def save_demos_on_a_full_disk(tmp: Path) -> None:
+    import postbc.data.demos as demos_module
+
+    with on_a_full_disk(demos_module, "open"):
+        try:
+            save_demos(demos(), tmp / "d")
+        finally:
+            assert sorted(p.name for p in tmp.iterdir()) == [], "the staging folder was left behind"
+
+
+def checkpoint_on_a_full_disk(tmp: Path) -> None:
+    save_checkpoint({"w": torch.ones(3)}, tmp / "ckpt.pt")
+    with on_a_full_disk(os, "fdopen", room=200):  # torch's zip writer gets a few records in, then ENOSPC
+        try:
+            save_checkpoint({"w": torch.ones(10_000)}, tmp / "ckpt.pt")
+        finally:
+            assert sorted(p.name for p in tmp.iterdir()) == ["ckpt.pt"], "a temporary file was left behind"
+            assert torch.equal(load_checkpoint(tmp / "ckpt.pt")["w"], torch.ones(3)), "the previous checkpoint changed"
+
+
+def run_file_on_a_full_disk(tmp: Path) -> None:
+    from postbc.files import atomic_write_json
+
+    with on_a_full_disk(os, "fdopen"):
+        atomic_write_json(tmp / "run" / "result.json", {"success": 0.5})
+
+
+def robomimic_mask_listing_a_demo_twice(tmp: Path):
+    import h5py
+
+    from postbc.data.formats import read_robomimic
+
+    path = write_robomimic(format_demos(), tmp / "d.hdf5", filter_keys={"train": [0]})
+    with h5py.File(path, "a") as f:
+        del f["mask/train"]
+        f.create_dataset("mask/train", data=np.array([b"demo_0", b"demo_1", b"demo_0"]))
+    return read_robomimic(path, filter_key="train")
+
+
+def minari_with_a_wrong_total_steps(tmp: Path):
+    from postbc.data.formats import read_minari
+
+    write_minari(format_demos(), "x-v0", root=tmp)
+    metadata = tmp / "x-v0" / "data" / "metadata.json"
+    edited = json.loads(metadata.read_text())
+    assert edited["total_steps"] == 6
+    metadata.write_text(json.dumps({**edited, "total_steps": 99}))
+    return read_minari("x-v0", root=tmp)
+
+
+def flip_a_bit_after_dropping_the_checksums(tmp: Path, *, write_id: bool = True) -> Path:
+    path = flip_a_bit(tmp)
+    header = json.loads((path / "header.json").read_text())
+    del header["checksums"]
+    if not write_id:  # a set of a postbc before checksums (and write ids) were recorded
+        del header["write_id"]
+    (path / "header.json").write_text(json.dumps(header))
+    return path
+
+
+def an_older_set_without_checksums_loads_with_a_warning(tmp: Path) -> None:
+    path = flip_a_bit_after_dropping_the_checksums(tmp, write_id=False)
+    with pytest.warns(UserWarning, match=r"header\.json: records no checksums .*corrupted data file cannot be"):
+        assert load_demos(path, retries=0).shape == (12,)
+
+
+def lerobot_data_path_outside_the_dataset(tmp: Path):
+    import shutil
+
+    from postbc.data.formats import read_lerobot
+
+    root = write_lerobot(format_demos(), tmp / "ds")
+    shutil.copytree(root / "data", tmp / "outside" / "data")  # a readable file there: only the check refuses it
+    info = json.loads((root / "meta" / "info.json").read_text())
+    (root / "meta" / "info.json").write_text(json.dumps({**info, "data_path": "../outside/" + info["data_path"]}))
+    return read_lerobot(root)
+
+
+def a_245_character_name(tmp: Path) -> None:
+    from postbc.files import atomic_write_text
+
+    name = "a" * 245
+    atomic_write_text(tmp / f"{name}.json", "{}")
+    save_checkpoint({"w": torch.ones(2)}, tmp / f"{name}.pt")
+    save_demos(demos(), tmp / name)
+    assert sorted(p.name for p in tmp.iterdir()) == sorted([name, f"{name}.json", f"{name}.pt"])
+
+
+def rewrites_keep_the_mode(tmp: Path) -> None:
+    from postbc.files import atomic_write_text
+
+    old = os.umask(0o027)
+    try:
+        (tmp / "shared.json").write_text("{}")
+        os.chmod(tmp / "shared.json", 0o644)
+        atomic_write_text(tmp / "shared.json", "[1]")
+        atomic_write_text(tmp / "new.json", "[1]")
+        save_demos(demos(), tmp / "demos")
+        os.chmod(tmp / "demos", 0o755)
+        save_demos(demos(), tmp / "demos", overwrite=True)
+        save_demos(demos(), tmp / "new_demos")
+    finally:
+        os.umask(old)
+    modes = {p.name: oct(p.stat().st_mode & 0o777) for p in tmp.iterdir()}
+    assert modes == {"shared.json": "0o644", "new.json": "0o640", "demos": "0o755", "new_demos": "0o750"}, modes
+
+
+def write_through_a_symlink(tmp: Path) -> None:
+    from postbc.files import atomic_write_text
+
+    (tmp / "real").mkdir()
+    (tmp / "real" / "result.json").write_text("{}")
+    (tmp / "result.json").symlink_to(tmp / "real" / "result.json")
+    atomic_write_text(tmp / "result.json", "[1]")
+    save_checkpoint({"w": torch.ones(2)}, tmp / "real" / "ckpt.pt")
+    (tmp / "ckpt.pt").symlink_to(tmp / "real" / "ckpt.pt")
+    save_checkpoint({"w": torch.zeros(2)}, tmp / "ckpt.pt")
+    assert (tmp / "result.json").is_symlink() and (tmp / "real" / "result.json").read_text() == "[1]"
+    assert (tmp / "ckpt.pt").is_symlink()
+    assert torch.equal(load_checkpoint(tmp / "real" / "ckpt.pt")["w"], torch.zeros(2))
+
+
+def demos_through_a_symlink(tmp: Path):
+    real = save_demos(demos(), tmp / "real")
+    (tmp / "link").symlink_to(real)
+    try:
+        save_demos(demos(), tmp / "link", overwrite=True)
+    finally:
+        assert (tmp / "link").is_symlink() and load_demos(real, retries=0).shape == (12,)
+
+
+def a_truncated_cached_policy_is_rebuilt(tmp: Path) -> None:
+    from postbc.files import atomic_save
+    from postbc.pipeline.cache import StageCache
+
+    cache, built = StageCache(tmp), []
+
+    def build():
+        built.append(1)
+        return {"policy": torch.full((1000,), float(len(built)))}
+
+    def get():  # the pretraining stage's save and load
+        return cache.get("pretrain", {"seed": 0}, build, lambda obj, d: atomic_save(obj, d / "policy.pt"),
+                         lambda d: torch.load(d / "policy.pt", weights_only=True))  # fmt: skip
+
+    get()
+    policy = cache.dir("pretrain", {"seed": 0}) / "policy.pt"
+    policy.write_bytes(policy.read_bytes()[:100])  # a disk that lost the end of the file; DONE is still there
+    with pytest.warns(UserWarning, match=r"pretrain/[0-9a-f]+ is marked DONE but cannot be loaded .*rebuilding it"):
+        obj, hit = get()
+    assert not hit and len(built) == 2 and torch.equal(obj["policy"], torch.full((1000,), 2.0))
+    assert get()[1] and torch.equal(load_checkpoint(policy)["policy"], obj["policy"])
+
+
+def float64_demos_are_cast(tmp: Path) -> None:
+    wide = demos().apply(lambda x: x.double() if x.is_floating_point() else x)
+    with pytest.warns(UserWarning, match=r"demo_buffer: 'observation', 'action' of dtype float64 cast to float32"):
+        batch = demo_buffer(wide, batch_size=4, horizon=2).sample()
+    assert batch["observation"].dtype == batch["action"].dtype == torch.float32
+
+
+def actions_outside_the_box(tmp: Path) -> None:
+    wide = demos()
+    wide["action"] = wide["action"] * 5  # demos in other units than the env's [-1, 1] box
+    with pytest.warns(UserWarning, match=r"Normalizer.fit: 'action' reaches max \|a\| = 4\.8.*outside the action box"):
+        Normalizer.fit(wide, action_low=-torch.ones(2), action_high=torch.ones(2))
+
+
 @dataclass(frozen=True)
 class Case:
     id: str
@@ -299,6 +503,56 @@ CASES = [
          ValueError, r"evaluate: num_episodes must be an integer >= 1, got -2", "success -0.0, CI (2.09, 0.0)"),
     Case("evaluate: num_episodes 0", lambda t: evaluate(nan_policy(), counting_env(), 0, progress=False),
          ValueError, r"evaluate: num_episodes must be an integer >= 1, got 0", "ZeroDivisionError"),
+    Case("save_demos: a full disk (ENOSPC on write)", save_demos_on_a_full_disk, OSError,
+         r"ENOSPC: no space left on the device while writing the demo set \(12 rows\) \(.*/d\)",
+         "SIGBUS on a real full disk (exit 135, no message), its staging folder left filling the disk"),
+    Case("save_checkpoint: a full disk (ENOSPC on write)", checkpoint_on_a_full_disk, OSError,
+         r"ENOSPC: no space left on the device while writing .*/ckpt\.pt", "RuntimeError 'unexpected pos' from "
+         "torch's zip writer"),
+    Case("atomic_write_json (a run file): a full disk", run_file_on_a_full_disk, OSError,
+         r"ENOSPC: .*run/result\.json", "OSError [Errno 28] naming no file"),
+    Case("read_robomimic: a mask listing a demo twice", robomimic_mask_listing_a_demo_twice, DemoFileError,
+         r"d\.hdf5: 'mask/train' lists 'demo_0' more than once", "read the demo twice, silently"),
+    Case("write_robomimic: a filter key naming an episode twice",
+         lambda t: write_robomimic(format_demos(), t / "d.hdf5", filter_keys={"train": [0, 1, 0]}), ValueError,
+         r"filter key 'train' names episode 0 more than once", "wrote the mask"),
+    Case("read_minari: a wrong total_steps", minari_with_a_wrong_total_steps, DemoFileError,
+         r"data/metadata\.json records total_steps = 99, but the episodes in data/main_data\.hdf5 hold 6", "loaded"),
+    Case("load_demos: checksums removed from the header, then a bit flip",
+         lambda t: load_demos(flip_a_bit_after_dropping_the_checksums(t), retries=0), DemoFileError,
+         r"header\.json: no checksum for key 'observation', though the set was written by a postbc that records them",
+         "loaded the flipped bit"),
+    Case("load_demos: a set of an older postbc (no checksums, no write_id)",
+         an_older_set_without_checksums_loads_with_a_warning, None,
+         "loads, with a warning that a corrupted data file cannot be detected", "loaded without a word"),
+    Case("read_lerobot: a data_path outside the dataset folder", lerobot_data_path_outside_the_dataset, DemoFileError,
+         r"info\.json: data_path '\.\./outside/.*' leads to '\.\./outside/.*', outside the dataset folder",
+         "read the files outside"),
+    Case("atomic writes: a 245-character file name", a_245_character_name, None,
+         "written (the temporary sibling's name is shortened)", "OSError: File name too long (the temporary's name)"),
+    Case("atomic writes: rewriting a 0644 file, creating new files", rewrites_keep_the_mode, None,
+         "an existing file or demo folder keeps its mode; new ones get the umask's default",
+         "0644 became 0600; new files 0600, new demo folders 0700"),
+    Case("atomic writes: a symbolic link to a file", write_through_a_symlink, None,
+         "written through: the link's target gets the new content, the link stays", "replaced the link by a file"),
+    Case("save_demos: overwrite through a symbolic link", demos_through_a_symlink, DestinationExistsError,
+         r"link is not a postbc demo set \(a symbolic link\); refusing", "refused (the same)"),
+    Case("stage cache: a truncated policy.pt with its DONE marker", a_truncated_cached_policy_is_rebuilt, None,
+         "rebuilt, with a warning naming the stage folder", "raw zip error on every run, never rebuilt"),
+    Case("demo_buffer: float64 demos", float64_demos_are_cast, None,
+         "cast to float32, with a warning naming the keys", "raw dtype mismatch in pretrain (Double and Float)"),
+    Case("Normalizer.fit: demo actions 5x outside the action box", actions_outside_the_box, None,
+         "kept, with a warning naming the key and the max |a|", "normalized silently"),
+    Case("demo_buffer: an empty demo set", lambda t: demo_buffer(demos(0), batch_size=4), ValueError,
+         r"demo_buffer: the demos have no rows", "raw TorchRL size error at the first sample"),
+    Case("IsotropicNoise: sigma NaN", lambda t: IsotropicNoise(float("nan")), ValueError,
+         r"IsotropicNoise: sigma must be a finite number >= 0, got nan", "refused (the same)"),
+    Case("PosteriorNoise: alpha inf", lambda t: PosteriorNoise(float("inf")), ValueError,
+         r"PosteriorNoise: alpha must be a finite number >= 0, got inf", "refused (the same)"),
+    Case("PosteriorEnsemble.fit: lr inf",
+         lambda t: PosteriorEnsemble(3, 2, num_members=2).fit(demos(), steps=2, lr=float("inf"), progress=False),
+         ValueError, r"PosteriorEnsemble.fit: lr must be a finite number > 0, got inf",
+         "FloatingPointError naming no setting"),
     *[Case(f"recipe config: {override}", lambda t, o=override: recipe_config(o), ValueError, names, before)
       for override, names, before in [
           ("eval.episodes=0", r"eval.episodes: need an integer >= 1, got 0", "ZeroDivisionError after pretraining"),
@@ -334,10 +588,10 @@ CASES = [
 
 
 def recipe_config(override: str):
-    from postbc import pipeline
+    from recipes import metaworld_recipe as recipe
     from tests.test_recipes import compose_cfg
 
-    return pipeline.check_config(compose_cfg([override]))
+    return recipe.check_config(compose_cfg([override]))
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
@@ -419,6 +673,61 @@ def test_a_diverging_pretraining_keeps_finite_weights(tmp_path: Path):
     with pytest.raises(FloatingPointError):
         pretrain(loss, demo_buffer(demos(), batch_size=4), steps=5, progress=False)
     assert torch.isfinite(loss.w).all()
+
+
+@pytest.fixture
+def full_disk(tmp_path: Path):
+    """A real 1 MiB filesystem (a tmpfs: root and a working ``mount`` needed, as in CI; skipped elsewhere)."""
+    import subprocess
+
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    if os.geteuid() != 0:
+        pytest.skip("mounting a tmpfs needs root")
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(disk)], capture_output=True)
+    if mounted.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {mounted.stderr.decode().strip()}")
+    yield disk
+    subprocess.run(["umount", "-l", str(disk)], check=False)
+
+
+def test_save_demos_on_a_real_full_disk_names_enospc_and_removes_its_staging(full_disk: Path):
+    n = 60_000  # 11 MB of rows for a 1 MiB disk
+    rows = TensorDict(observation=torch.randn(n, 39), action=torch.rand(n, 4), episode=torch.arange(n) // 100,
+                      batch_size=[n])  # fmt: skip
+    read, write = os.pipe()
+    child = os.fork()  # in a child: a write through a memory map ends it with SIGBUS, not this test run
+    if child == 0:
+        code = 0
+        try:
+            save_demos(rows, full_disk / "demos")
+        except OSError as err:
+            os.write(write, str(err).encode())
+            code = 3
+        finally:
+            os._exit(code)
+    os.close(write)
+    with os.fdopen(read) as f:
+        message = f.read()
+    _, status = os.waitpid(child, 0)
+    assert os.waitstatus_to_exitcode(status) == 3, f"exit {os.waitstatus_to_exitcode(status)} (-7: SIGBUS)"
+    assert "ENOSPC" in message and str(full_disk / "demos") in message, message
+    assert list(full_disk.iterdir()) == [], "the staging folder was left filling the disk"
+
+
+def test_a_checkpoint_or_run_file_on_a_real_full_disk_names_enospc_and_keeps_the_old_file(full_disk: Path):
+    from postbc.files import atomic_write_json
+
+    save_checkpoint({"w": torch.ones(3)}, full_disk / "ckpt.pt")
+    atomic_write_json(full_disk / "result.json", {"success": 0.5})
+    with pytest.raises(OSError, match=rf"ENOSPC: .*\({full_disk}/ckpt\.pt\)") as raised:
+        save_checkpoint({"w": torch.ones(600_000)}, full_disk / "ckpt.pt")  # 2.4 MB
+    assert raised.value.errno == errno.ENOSPC
+    with pytest.raises(OSError, match=rf"ENOSPC: .*\({full_disk}/result\.json\)"):
+        atomic_write_json(full_disk / "result.json", {"curve": list(range(300_000))})
+    assert sorted(p.name for p in full_disk.iterdir()) == ["ckpt.pt", "result.json"], "a temporary was left behind"
+    assert torch.equal(load_checkpoint(full_disk / "ckpt.pt")["w"], torch.ones(3))
+    assert json.loads((full_disk / "result.json").read_text()) == {"success": 0.5}
 
 
 if __name__ == "__main__":  # the case table of the reliability notes

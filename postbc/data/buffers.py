@@ -181,7 +181,9 @@ def demo_buffer(
             is part of ``buffer.state_dict()``).
 
     Samples hold ``"observation"`` ``[B, D]`` or ``[B, To, D]``, ``"action"`` ``[B, H, A]``,
-    ``"action_is_pad"`` ``[B, H]``, ``"index"`` and the demos' other root columns.
+    ``"action_is_pad"`` ``[B, H]``, ``"index"`` and the demos' other root columns. A float64
+    ``"observation"`` or ``"action"`` is cast to float32 (the policies' dtype), with a warning naming it;
+    demos without rows raise ``ValueError``.
 
     Example:
         >>> demos = TensorDict(observation=torch.randn(10, 3), action=torch.randn(10, 2),
@@ -195,6 +197,15 @@ def demo_buffer(
         raise ValueError(f"demo_buffer: batch_size must be >= 1, got {batch_size}")
     from postbc.data.demos import check_finite
 
+    if demos.batch_size.numel() == 0:
+        raise ValueError(f"demo_buffer: the demos have no rows (batch size {tuple(demos.batch_size)})")
+    wide = [k for k in (keys.OBSERVATION, keys.ACTION) if k in demos.keys() and demos.get(k).dtype == torch.float64]
+    if wide:
+        warnings.warn(f"demo_buffer: {', '.join(repr(k) for k in wide)} of dtype float64 cast to float32, the dtype "
+                      "of postbc's policies", stacklevel=2)  # fmt: skip
+        demos = demos.clone(recurse=False)
+        for k in wide:
+            demos.set(k, demos.get(k).float())
     check_finite(demos.select(keys.OBSERVATION, keys.ACTION, strict=False), "demo_buffer")
     rows = chunk_demos(demos, horizon, obs_history=obs_history)
     generator = None if seed is None else torch.Generator().manual_seed(seed)

@@ -25,6 +25,7 @@ import shutil
 import tempfile
 import time
 import uuid
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -36,7 +37,7 @@ from torchrl.envs import EnvBase
 from tqdm.auto import tqdm
 
 from postbc import keys
-from postbc.files import remove_stale_temporaries, temp_prefix
+from postbc.files import disk_full, disk_full_error, kept_mode, remove_stale_temporaries, temp_prefix
 
 FORMAT = "postbc-demos"
 VERSION = 1
@@ -310,15 +311,30 @@ def save_demos(
     remove_stale_temporaries(path.parent)
     staging = Path(tempfile.mkdtemp(prefix=temp_prefix(path.name), dir=path.parent))
     try:
-        demos.memmap(staging / _DATA)
+        os.chmod(staging, kept_mode(path, folder=True))  # mkdtemp's 0o700 is not the folder's mode
+        _write_data(demos, staging / _DATA)
         header["checksums"] = {name: _checksum(staging / _DATA / f"{name}.memmap") for name in header["keys"]}
         with open(staging / _HEADER, "w") as f:
             json.dump(header, f, indent=1)
         _swap_into_place(staging, path)
-    except BaseException:
+    except BaseException as err:
         shutil.rmtree(staging, ignore_errors=True)
+        full = disk_full(err)
+        if full is not None:
+            raise disk_full_error(full, path, f"the demo set ({demos.shape[0]} rows)") from err
         raise
     return path
+
+
+def _write_data(demos: TensorDictBase, data_dir: Path) -> None:
+    """tensordict's memmap layout, written through file handles: a full disk raises ENOSPC, where the
+    stores of a memory-mapped write (``demos.memmap``) would kill the process with SIGBUS."""
+    demos.memmap_like(data_dir)  # the layout (meta.json files, sparse .memmap files), no page touched
+    for key, value in demos.items(include_nested=True, leaves_only=True):
+        name = "/".join((key,) if isinstance(key, str) else key)
+        raw = value.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy()
+        with open(data_dir / f"{name}.memmap", "r+b") as f:
+            f.write(raw)
 
 
 def _not_a_demo_set(path: Path, attempts: int = 10) -> str | None:
@@ -404,10 +420,10 @@ def load_demos(path: str | os.PathLike, *, retries: int = 3) -> TensorDict:
     """Load a demo directory written by :func:`save_demos`, memory-mapped copy-on-write: the files never change.
 
     Every data file is checked against the header first: a missing file, a file whose size does not
-    match its declared shape and dtype (truncated), a checksum mismatch (corrupted; sets written
-    before checksums existed skip this check) or a non-finite value raises :class:`DemoFileError`
-    naming the file. ``retries`` re-reads (20 ms apart) ride out a concurrent :func:`save_demos`
-    replacing the set.
+    match its declared shape and dtype (truncated), a checksum mismatch (corrupted), a header without
+    checksums that records a ``write_id`` (edited; a set of a postbc before both loads with a warning)
+    or a non-finite value raises :class:`DemoFileError` naming the file. ``retries`` re-reads (20 ms apart)
+    ride out a concurrent :func:`save_demos` replacing the set.
 
     Each entry is a private (copy-on-write) mapping of its file, built from the header's shapes and
     dtypes alone (no pickle, nothing else of the folder is read): reading copies nothing, and an
@@ -460,13 +476,31 @@ def _map_copy_on_write(data_dir: Path, schema: dict[str, dict]) -> TensorDict:
     return demos
 
 
+def _checksums(path: Path, header: dict) -> dict[str, str | None]:
+    """The header's checksum of each key. Every set this postbc writes records them (and a ``write_id``, added
+    with them): a header with a ``write_id`` but without (all) checksums was edited and is refused; one with
+    neither, from a postbc before both, loads with a warning that corruption cannot be detected."""
+    recorded = header.get("checksums")
+    if recorded is None and header.get("write_id") is None:
+        warnings.warn(f"{path / _HEADER}: records no checksums (a demo set of an older postbc): a corrupted data "
+                      "file cannot be detected; save the set again to add them", stacklevel=4)  # fmt: skip
+        return dict.fromkeys(header["keys"])
+    missing = [name for name in header["keys"] if not isinstance(recorded, dict) or name not in recorded]
+    if missing:
+        raise DemoFileError(f"{path / _HEADER}: no checksum for key {missing[0]!r}, though the set was written by a "
+                            "postbc that records them (it has a write_id): the header was edited; its data "
+                            "cannot be checked")  # fmt: skip
+    return recorded
+
+
 def _load_once(path: Path) -> TensorDict:
     header = read_header(path)
     data_dir = path / _DATA
+    checksums = _checksums(path, header)
     for name, info in header["keys"].items():
         file = data_dir / f"{name}.memmap"
         try:
-            _check_data_file(file, name, info, header.get("checksums", {}).get(name))
+            _check_data_file(file, name, info, checksums[name])
         except FileNotFoundError as err:  # also when a concurrent writer moves the set away mid-check
             raise DemoFileError(f"{file}: missing data file for key {name!r}") from err
     demos = _map_copy_on_write(data_dir, header["keys"])

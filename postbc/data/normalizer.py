@@ -22,11 +22,31 @@ Example:
 
 from __future__ import annotations
 
+import warnings
+
 import torch
 from tensordict import TensorDictBase
 from torch import nn
 
 from postbc import keys
+
+
+def _warn_outside_box(act: torch.Tensor, low, high, key, eps: float) -> None:
+    """Warn when the actions ``act`` ``(N, A)`` lie beyond the box ``[low, high]`` by over 0.1% of its half-range."""
+    low = torch.as_tensor(low, dtype=torch.float32).reshape(-1)
+    high = torch.as_tensor(high, dtype=torch.float32).reshape(-1)
+    if low.shape[0] != act.shape[-1]:
+        return  # the constructor names the mismatch
+    half = ((high - low) / 2).clamp_min(eps)
+    reach = ((act - (high + low) / 2).abs() / half).max(0).values  # per dim, in half-ranges
+    if bool((reach > 1.001).any()):
+        dim = int(reach.argmax())
+        warnings.warn(
+            f"Normalizer.fit: {key!r} reaches max |a| = {float(act.abs().max()):.4g}, outside the action box "
+            f"(dim {dim}: [{float(low[dim]):.4g}, {float(high[dim]):.4g}], reached {float(reach[dim]):.3g}x its "
+            "half-range); the normalized targets lie beyond [-1, 1]: are the demos in the env's action units?",
+            stacklevel=3,
+        )
 
 
 def _bounds_from_spec(action_spec) -> tuple[torch.Tensor, torch.Tensor] | None:
@@ -107,7 +127,9 @@ class Normalizer(nn.Module):
         """Fit on clean demos: observation range from the data, action range from the env.
 
         The action range is taken, in order, from ``action_low``/``action_high``, from a bounded
-        ``action_spec``, or else from the demo actions themselves.
+        ``action_spec``, or else from the demo actions themselves. Demo actions beyond the box (by more
+        than 0.1% of its half-range: demos in other units than the env's?) are kept as they are, with a
+        warning naming the key and their largest ``|a|``.
         """
         for key in (obs_key, action_key):
             if key not in demos.keys(include_nested=True):
@@ -129,6 +151,8 @@ class Normalizer(nn.Module):
                 action_low, action_high = bounds
         if action_low is None:
             action_low, action_high = act.min(0).values, act.max(0).values
+        else:
+            _warn_outside_box(act, action_low, action_high, action_key, eps)
         return cls(obs.min(0).values, obs.max(0).values, action_low, action_high, eps=eps)
 
     @property

@@ -21,6 +21,7 @@ import json
 import os
 import socket
 import time
+import warnings
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -39,7 +40,10 @@ class StageCache:
 
     ``get(stage, inputs, build, save, load)``: if ``<dir>/DONE`` exists, return ``load(dir)``; else
     ``obj = build()``, ``save(obj, dir)``, write ``inputs.json`` and then ``DONE`` (the marker is written
-    last, so a stage killed half-way is rebuilt, never half-loaded).
+    last, so a stage killed half-way is rebuilt, never half-loaded). A stage marked ``DONE`` whose files
+    ``load`` cannot read (truncated or damaged: an ``OSError``, ``EOFError``, ``ValueError``, ``KeyError`` or
+    ``RuntimeError``, e.g. torch's zip reader) is rebuilt, with a warning naming the folder and the error; a
+    file that asks to run code (:class:`~postbc.train.checkpoint.UnsafeCheckpointError`) is refused instead.
 
     Two processes never build the same stage twice: the builder holds an exclusive ``flock`` on
     ``<dir>/CLAIM`` (which records its pid, host and start time), and a second process blocks on it,
@@ -67,14 +71,21 @@ class StageCache:
     ) -> tuple[Any, bool]:
         """Returns ``(obj, hit)``; ``hit`` is True when the stage was loaded from disk."""
         d = self.dir(stage, inputs)
+        warned = False
         if (d / "DONE").exists():
-            return load(d), True
+            loaded = _load_or_damaged(d, load, warn=True)
+            if loaded is not _DAMAGED:
+                return loaded, True
+            warned = True
         d.mkdir(parents=True, exist_ok=True)
         with open(d / "CLAIM", "a+") as claim:
             fcntl.flock(claim, fcntl.LOCK_EX)  # blocks while another process builds this stage
             try:
-                if (d / "DONE").exists():  # built by the process we waited for
-                    return load(d), True
+                if (d / "DONE").exists():  # built by the process we waited for (or damaged: rebuilt below)
+                    loaded = _load_or_damaged(d, load, warn=not warned)
+                    if loaded is not _DAMAGED:
+                        return loaded, True
+                    (d / "DONE").unlink()
                 claim.seek(0)
                 claim.truncate()
                 json.dump({"pid": os.getpid(), "host": socket.gethostname(), "since": time.time()}, claim)
@@ -86,3 +97,21 @@ class StageCache:
                 return obj, False
             finally:
                 fcntl.flock(claim, fcntl.LOCK_UN)
+
+
+_DAMAGED = object()
+
+
+def _load_or_damaged(d: Path, load: Callable[[Path], Any], *, warn: bool) -> Any:
+    """``load(d)``, or ``_DAMAGED`` (with a warning naming ``d`` if ``warn``) when its files cannot be read."""
+    from postbc.train.checkpoint import UnsafeCheckpointError  # here: importing postbc.train loads every finetuner
+
+    try:
+        return load(d)
+    except UnsafeCheckpointError:
+        raise
+    except (OSError, EOFError, ValueError, KeyError, RuntimeError) as err:
+        if warn:
+            warnings.warn(f"stage cache: {d} is marked DONE but cannot be loaded ({type(err).__name__}: "
+                          f"{str(err)[:300]}); rebuilding it", stacklevel=3)  # fmt: skip
+        return _DAMAGED

@@ -80,7 +80,7 @@ from tensordict import TensorDict, TensorDictBase
 
 from postbc.data.demos import DemoFileError, check_destination
 from postbc.data.formats._episodes import demos_to_episodes, episodes_to_demos
-from postbc.files import remove_stale_temporaries, replace_folder, temp_prefix
+from postbc.files import kept_mode, remove_stale_temporaries, replace_folder, temp_prefix
 
 VERSIONS = ("v2.1", "v3.0")
 INFO_PATH = "meta/info.json"
@@ -354,6 +354,7 @@ def write_lerobot(
     root.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=temp_prefix(root.name), dir=root.parent))
     try:
+        os.chmod(staging, kept_mode(root, folder=True))  # mkdtemp's 0o700 is not the folder's mode
         meta = staging / "meta"
         meta.mkdir()
         if codebase_version == "v2.1":
@@ -569,10 +570,16 @@ def _episode_row(row: Any, need: Sequence[str], where: str) -> dict[str, Any]:
 
 
 def _data_file(root: Path, template: str, info_file: Path, **fields: int) -> Path:
+    """The data file ``template`` names, which must lie inside ``root`` (checked on the path as written, so a
+    dataset whose files are symbolic links elsewhere, as in a Hugging Face cache, still reads)."""
     try:
-        return root / template.format(**fields)
+        relative = template.format(**fields)
     except (KeyError, IndexError, ValueError) as err:
         raise DemoFileError(f"{info_file}: data_path {template!r} cannot be filled with {fields} ({err!r})") from err
+    if os.path.isabs(relative) or os.path.normpath(relative).split(os.sep)[0] == os.pardir:
+        raise DemoFileError(f"{info_file}: data_path {template!r} leads to {relative!r}, outside the dataset folder "
+                            f"{root}; refusing to read it")  # fmt: skip
+    return root / relative
 
 
 def _read_frames(

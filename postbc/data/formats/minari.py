@@ -304,6 +304,12 @@ def read_minari(
             raise DemoFileError(
                 f"{source}: {data_files} cannot be read ({type(err).__name__}: {err}); files: {_files(folder)}"
             ) from err
+        steps = sum(len(e["action"]) for e in episodes)
+        for field, actual in (("total_episodes", len(episodes)), ("total_steps", steps)):
+            recorded = getattr(dataset, field)
+            if recorded != actual:
+                raise DemoFileError(f"{source}: data/metadata.json records {field} = {recorded}, but the episodes "
+                                    f"in {data_files} hold {actual}; the metadata and the data disagree")  # fmt: skip
     return episodes_to_demos(episodes, source=source)
 
 

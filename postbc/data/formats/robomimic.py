@@ -97,6 +97,10 @@ def _demo_names(path: Path, f, filter_key: str | None) -> list[str]:
         unknown = sorted(set(wanted) - set(names))
         if unknown:
             raise DemoFileError(f"{path}: 'mask/{filter_key}' names demos that 'data' lacks: {unknown[:5]}")
+        twice = sorted({n for n in wanted if wanted.count(n) > 1})
+        if twice:
+            raise DemoFileError(f"{path}: 'mask/{filter_key}' lists {twice[0]!r} more than once (a filter key names "
+                                "each demo at most once)")  # fmt: skip
         names = wanted
     try:
         names = sorted(names, key=lambda n: int(n[len("demo_"):]))
@@ -313,4 +317,7 @@ def write_robomimic(
         bad = [j for j in indices if not 0 <= j < len(episodes)]
         if bad:
             raise ValueError(f"filter key {name!r} names episodes {bad}, the demos have {len(episodes)}")
+        twice = sorted({j for j in indices if indices.count(j) > 1})
+        if twice:
+            raise ValueError(f"filter key {name!r} names episode {twice[0]} more than once")
     return atomic_write(path, write)
