@@ -20,6 +20,7 @@ from torchrl.envs import EnvBase, TransformedEnv
 from tqdm.auto import tqdm
 
 from postbc import keys
+from postbc.devices import OnDevice, module_device
 from postbc.transforms.execute_chunk import chunk_env
 
 
@@ -113,6 +114,13 @@ class FiniteActions(TensorDictModuleBase):
         return out
 
 
+def _on_policy_device(policy, env: EnvBase):
+    """``policy``, or :class:`~postbc.devices.OnDevice` around it when its parameters live off the env's device."""
+    device = module_device(policy)
+    env_device = env.device if env.device is not None else torch.device("cpu")
+    return policy if device is None or device == env_device else OnDevice(policy, device)
+
+
 def _policy_horizon(policy, env: EnvBase) -> int | None:
     """Chunk length of ``policy``'s action, or None for a one-step policy."""
     td = env.fake_tensordict()
@@ -142,7 +150,9 @@ def evaluate(
     """Success rate (Wilson 95% CI), mean return and episode lengths over ``num_episodes`` rollouts.
 
     Args:
-        policy: a TensorDictModule writing ``"action"``, one step ``[A]`` or a chunk ``[H, A]``.
+        policy: a TensorDictModule writing ``"action"``, one step ``[A]`` or a chunk ``[H, A]``; when its
+            parameters live on another device than the env (a GPU policy, a CPU env) it runs there and its
+            action is handed back on the env's device (:class:`~postbc.devices.OnDevice`).
         env: an unbatched TorchRL env reporting ``("next", "success")``; evaluate on held-out
             configurations (``make_env(..., configs="eval")``), never on the demos' own.
         num_episodes: rollouts.
@@ -178,6 +188,7 @@ def evaluate(
     if isinstance(num_episodes, bool) or not isinstance(num_episodes, numbers.Integral) or num_episodes < 1:
         raise ValueError(f"evaluate: num_episodes must be an integer >= 1, got {num_episodes!r}")
     num_episodes = int(num_episodes)
+    policy = _on_policy_device(policy, env)
     horizon = _policy_horizon(policy, env)
     if horizon is not None:
         steps = horizon if action_steps is None else action_steps

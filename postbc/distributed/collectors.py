@@ -53,6 +53,7 @@ def make_collector(
     exploration_type: ExplorationType = ExplorationType.RANDOM,
     ray_init_config: dict[str, Any] | None = None,
     memory: int = 1024**3,
+    policy_device: torch.device | str | None = None,
 ):
     """A TorchRL collector of ``frames_per_batch`` frames per batch (all collectors together), endless.
 
@@ -68,13 +69,21 @@ def make_collector(
         ray_init_config: ``ray.init`` keywords when this call starts Ray (default: a local Ray with
             ``num_collectors`` CPUs, no dashboard); an initialized Ray is used as it is.
         memory: Ray only: the memory each remote collector reserves (bytes).
+        policy_device: local only: where the policy runs (``Collector(policy_device=..., env_device=...,
+            storing_device=...)``: the env stays on its own device, the CPU for postbc's envs, the collector moves
+            the data across and stores the batch on ``policy_device``); ``None``: TorchRL's default (no move).
     """
     if backend not in BACKENDS:
         raise ValueError(f"make_collector: backend must be one of {BACKENDS}, got {backend!r}")
     kwargs = {"exploration_type": exploration_type, "auto_register_policy_transforms": False}
+    if policy_device is not None and backend != "local":
+        raise ValueError("make_collector: policy_device is for backend='local' (remote collectors run on the CPU)")
     if backend == "local":
         if num_collectors != 1:
             raise ValueError("make_collector: backend='local' runs one collector; batch the env (SerialEnv) instead")
+        if policy_device is not None:
+            env_device = env_fn.device if isinstance(env_fn, EnvBase) and env_fn.device is not None else "cpu"
+            kwargs.update(policy_device=policy_device, env_device=env_device, storing_device=policy_device)
         if isinstance(env_fn, EnvBase):  # seeded before the collector's first reset: its first episode is seeded too
             env_fn.set_seed(int(seed))
             return Collector(env_fn, policy, frames_per_batch=int(frames_per_batch), total_frames=-1, **kwargs)

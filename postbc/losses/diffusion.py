@@ -69,7 +69,7 @@ class DiffusionLoss(ChunkBCLoss):
         x_t = policy.schedule.add_noise(x0, eps, t)
         err = (policy.predict_epsilon(x_t, t, obs_n) - eps).pow(2)  # (*B, H, A)
         loss = masked_mean(err, valid)
-        pad_fraction = torch.zeros(()) if valid is None else 1 - valid.float().mean()
+        pad_fraction = torch.zeros((), device=loss.device) if valid is None else 1 - valid.float().mean()
         return TensorDict(
             {
                 self.loss_name: loss,

@@ -784,8 +784,9 @@ class DSRLNALoss(LossModule):
         k = self.tensor_keys
         policy_obs = self._get(tensordict, k.policy_observation)
         batch, noise_dim = policy_obs.shape[:-1], self.policy.horizon * self.policy.action_dim
-        w = torch.randn(*batch, noise_dim, generator=generator, dtype=policy_obs.dtype, device=policy_obs.device)
-        w = w.clamp(-self.noise_bound, self.noise_bound)  # (*B, H*A)
+        draw_on = policy_obs.device if generator is None else generator.device  # a CPU generator draws on the CPU
+        w = torch.randn(*batch, noise_dim, generator=generator, dtype=policy_obs.dtype, device=draw_on)
+        w = w.to(policy_obs.device).clamp(-self.noise_bound, self.noise_bound)  # (*B, H*A)
         rows = policy_obs.reshape(-1, policy_obs.shape[-1])  # (N, D_policy)
         chunk = decode_executed(self.policy, rows, w.reshape(rows.shape[0], noise_dim), self.action_steps)  # (N, h*A)
         tensordict.set(k.distill_noise, w)
@@ -808,7 +809,8 @@ class DSRLNALoss(LossModule):
                 next_policy_obs = self._get(tensordict, (nxt, k.policy_observation))
                 next_chunk = decode_executed(self.policy, next_policy_obs, next_noise, self.action_steps)  # (*B, h*A)
             next_q = self._q_action(next_obs, next_chunk, self.target_action_qvalue_network_params).min(0).values
-            discount = torch.pow(torch.as_tensor(self.gamma, dtype=next_q.dtype), steps.to(next_q.dtype))
+            gamma = torch.as_tensor(self.gamma, dtype=next_q.dtype, device=next_q.device)
+            discount = torch.pow(gamma, steps.to(next_q.dtype))
             return reward.to(next_q.dtype) + discount * (~terminated.bool()).to(next_q.dtype) * next_q
 
     def return_regression_loss(self, tensordict: TensorDictBase, returns: torch.Tensor) -> torch.Tensor:

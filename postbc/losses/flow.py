@@ -59,5 +59,5 @@ class FlowMatchingLoss(ChunkBCLoss):
         x_t = (1 - tb) * x0 + tb * x1
         err = (self.policy.predict_velocity(x_t, t, obs_n) - (x1 - x0)).pow(2)  # (*B, H, A)
         loss = masked_mean(err, valid)
-        pad_fraction = torch.zeros(()) if valid is None else 1 - valid.float().mean()
+        pad_fraction = torch.zeros((), device=loss.device) if valid is None else 1 - valid.float().mean()
         return TensorDict({self.loss_name: loss, "pad_fraction": pad_fraction.detach()}, batch_size=[])

@@ -264,6 +264,8 @@ class DiffusionChainActor(TensorDictModuleBase):
         prev = torch.cat([timesteps[1:], timesteps.new_full((1,), -1)])  # (K,) t_prev, -1 = clean
         self.register_buffer("timesteps", timesteps, persistent=False)
         self.register_buffer("prev_timesteps", prev, persistent=False)
+        # the same steps as Python ints: the sampling loop reads them without a device round trip
+        self._steps, self._prev_steps = timesteps.tolist(), prev.tolist()
         self.observation_key, self.action_key, self.chain_key = observation_key, action_key, chain_key
         self.log_prob_key, self.step_log_prob_key, self.chunk_key = log_prob_key, step_log_prob_key, chunk_key
         self.in_keys = [observation_key]
@@ -316,7 +318,7 @@ class DiffusionChainActor(TensorDictModuleBase):
         x = torch.randn(*batch, self.policy.horizon, self.policy.action_dim, device=observation.device)
         first_ft = self.num_steps - self.finetune_steps
         chain, means, stds = [], [], []
-        steps, prev_steps = self.timesteps.tolist(), self.prev_timesteps.tolist()
+        steps, prev_steps = self._steps, self._prev_steps
         for i in range(self.num_steps):
             t, t_prev = steps[i], prev_steps[i]
             finetuned = i >= first_ft

@@ -341,6 +341,9 @@ class PosteriorEnsemble(TensorDictModuleBase):
         normalizer: the shared :class:`~postbc.data.normalizer.Normalizer` (its ``action_dim`` is A,
             and must divide D); ``None`` is the identity.
         obs_key, mean_key, cov_key: tensordict keys.
+        device: where the members and the normalizer live (built on the CPU, with the CPU's random draws,
+            then moved); ``None``: the CPU. Inference moves the observations here and :meth:`annotate`
+            returns its factors on the demos' device.
 
     Keys: reads "observation" ``[*B, obs_dim]``; writes "action_mean" ``[*B, D]`` (flat, env units)
     and "action_cov" ``[*B, D]`` (diag) or ``[*B, D, D]`` (full), normalized units.
@@ -377,6 +380,7 @@ class PosteriorEnsemble(TensorDictModuleBase):
         obs_key=keys.OBSERVATION,
         mean_key=keys.ACTION_MEAN,
         cov_key=keys.ACTION_COV,
+        device: torch.device | str | None = None,
     ) -> None:
         super().__init__()
         if covariance not in COVARIANCES:
@@ -410,6 +414,8 @@ class PosteriorEnsemble(TensorDictModuleBase):
         self.in_keys = [obs_key]
         self.out_keys = [mean_key, cov_key]
         self.fit_report: FitReport | None = None  # set by fit
+        if device is not None:
+            self.to(device)
 
     # ------------------------------------------------------------------ inference
     def members(self, obs: torch.Tensor) -> torch.Tensor:
@@ -670,6 +676,7 @@ class PosteriorEnsemble(TensorDictModuleBase):
         eval_rows: int = 2048,
         scatter: float | None = None,
         band: tuple[float, float] | None = CALIBRATION_BAND,
+        device: torch.device | str | None = None,
     ) -> PosteriorEnsemble:
         """Re-initialise and fit every member on its own resample of ``demos``; returns ``self``.
 
@@ -702,6 +709,9 @@ class PosteriorEnsemble(TensorDictModuleBase):
             scatter: the demonstrator's own action std around its mean (normalized units), if known:
                 removed in quadrature from the out-of-bag error of :attr:`fit_report` ``.oob_ratio``.
             band: ``warnings.warn`` when ``oob_ratio`` falls outside ``[lo, hi]``; ``None``: never.
+            device: move the ensemble there first (``self.to(device)``) and fit there; the demos may stay on
+                the CPU (every random draw is made on the CPU, so a fit draws the same resamples and initial
+                weights on any device); ``None``: where the ensemble's parameters are.
 
         Loss per member: mean over the batch of valid (non-padded) entries of
         ``(f_l(s) - norm(a))^2`` (or the Gaussian NLL if ``gaussian``); the K losses are summed.
@@ -741,6 +751,8 @@ class PosteriorEnsemble(TensorDictModuleBase):
                 f"got {eval_every}, {patience}, {eval_rows}, {min_delta}"
             )
         check_finite(demos.select(keys.OBSERVATION, keys.ACTION, strict=False), "PosteriorEnsemble.fit")
+        if device is not None:
+            self.to(device)
         gen = torch.Generator().manual_seed(int(seed))
         self.net.reset_parameters(gen)
         device = self.net.weights[0].device

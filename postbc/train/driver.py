@@ -91,11 +91,15 @@ class Finetuner:
             evaluated policy writes env actions, or evaluate runs whole chunks).
         eval_exploration: the exploration type of the evaluations after the first
             (``ExplorationType.DETERMINISTIC``: the actor's mode; the first point is always sampled).
+        device: where the algorithm's modules live (its ``device=`` argument; ``None``: not moved, the CPU
+            for fresh modules). The evaluations fork this device's random generator too, so that a point's
+            draws on an accelerator leave the training stream as it was.
     """
 
     name: str = "finetune"
     eval_action_steps: int | None = None
     eval_exploration: ExplorationType = ExplorationType.DETERMINISTIC
+    device: torch.device | None = None
 
     def start(self, env_steps: int) -> None:
         """Called once before the first :meth:`collect` of a call (after a resume: with its env steps)."""
@@ -148,11 +152,29 @@ class CollectorFinetuner(Finetuner):
 
     ``start`` iterates the collector; ``close`` shuts it down if ``shutdown_collector`` and restores torch's
     thread count, which closing a TorchRL batched env raises (oversubscribing a small machine).
+
+    ``device`` (not None): the collector must run its policy there (``Collector(env, actor,
+    policy_device=device, env_device="cpu")``, built once the actor is on ``device``: TorchRL acts with a
+    copy of a policy that lives elsewhere); a ``ValueError`` says so otherwise. :meth:`to_device` moves a
+    batch there.
     """
 
-    def __init__(self, collector, *, shutdown_collector: bool = True) -> None:
+    def __init__(self, collector, *, shutdown_collector: bool = True, device: torch.device | str | None = None) -> None:
         self.collector, self.shutdown_collector = collector, shutdown_collector
         self.iterator = None  # set by start, with the thread count close restores
+        self.device = None if device is None else torch.device(device)
+        if self.device is not None:
+            ran = getattr(collector, "policy_device", None)
+            if ran is None or torch.device(ran) != self.device:
+                raise ValueError(
+                    f"{type(self).__name__}: device={self.device}, but the collector runs its policy on {ran}; build "
+                    f"it with Collector(env, actor, ..., policy_device={str(self.device)!r}, env_device='cpu') once "
+                    "the actor is on that device"
+                )
+
+    def to_device(self, batch: TensorDictBase) -> TensorDictBase:
+        """``batch`` on :attr:`device` (itself when ``device`` is None or it is there already)."""
+        return batch if self.device is None or batch.device == self.device else batch.to(self.device)
 
     def start(self, env_steps: int) -> None:
         self.num_threads = torch.get_num_threads()
@@ -344,6 +366,11 @@ def run_finetuning(
         set_rng_state(ckpt["rng"])
         resumed_from = state["env_steps"]
         log.info("run_finetuning: resumed from %s at env step %d", checkpoint, resumed_from)
+    # the evaluation forks the global generators: the CPU's always, the finetuner's accelerator's when it has one
+    device = getattr(finetuner, "device", None)
+    on_accelerator = device is not None and device.type not in ("cpu", "meta")
+    forked = [device] if on_accelerator else []
+    forked_type = device.type if on_accelerator else None
     window = _Window(state["window"])  # since the last log
     point_window = _Window(state.get("point_window", {}))  # since the last evaluation point
     t0, wall0 = time.perf_counter(), state["wall_time_s"]
@@ -372,7 +399,7 @@ def run_finetuning(
         # evaluate runs without gradients itself; its random draws (a sampled policy's noise) come from torch's
         # generator seeded with eval_seed inside fork_rng: every point sees the same draws for the same configs
         # whatever ran before it, and the training stream continues as if no evaluation had run
-        with torch.random.fork_rng(devices=[]), set_exploration_type(mode):
+        with torch.random.fork_rng(devices=forked, device_type=forked_type), set_exploration_type(mode):
             torch.manual_seed(eval_seed)
             return evaluate(policy, eval_env, episodes, seed=eval_seed, action_steps=finetuner.eval_action_steps,
                             progress=False)  # fmt: skip

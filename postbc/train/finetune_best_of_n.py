@@ -176,15 +176,19 @@ class BestOfNFinetuner(CollectorFinetuner):
         max_grad_norm: float | None = None,
         gamma: float = 0.99,
         shutdown_collector: bool = True,
+        device: torch.device | str | None = None,
     ) -> None:
         if utd_ratio < 0 or prefit_updates < 0:
             raise ValueError("finetune_best_of_n: utd_ratio and prefit_updates must be >= 0")
         _check_critic(actor, loss)
+        if device is not None:  # the critics, their targets and the actor's policy, before the optimizer is built
+            loss.to(device)
+            actor.to(device)
         loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
         loss.value_estimator.set_keys(steps_to_next_obs=(keys.NEXT, keys.EXECUTED_STEPS))
         self.params = [p for p in loss.qvalue_network_params.values(True, True) if p.requires_grad]
         self.params += [p for p in loss.value_network_params.values(True, True) if p.requires_grad]
-        super().__init__(collector, shutdown_collector=shutdown_collector)
+        super().__init__(collector, shutdown_collector=shutdown_collector, device=device)
         self.actor, self.loss, self.replay_buffer = actor, loss, replay_buffer
         self.online = getattr(replay_buffer, "online_buffer", replay_buffer)  # the part that grows and is saved
         self.optimizer = torch.optim.Adam(self.params, lr=lr)
@@ -206,7 +210,7 @@ class BestOfNFinetuner(CollectorFinetuner):
         num_updates = int(round(self.utd_ratio * batch.numel())) + prefit
         sums = {"loss_qvalue": 0.0, "loss_value": 0.0}
         for _ in range(num_updates):
-            sample = self.replay_buffer.sample()
+            sample = self.to_device(self.replay_buffer.sample())
             loss_q, _ = self.loss.qvalue_loss(sample)
             loss_v, _ = self.loss.value_loss(sample)
             self.optimizer.zero_grad(set_to_none=True)
@@ -268,6 +272,7 @@ def finetune_best_of_n(
     stop_after: int | None = None,
     shutdown_collector: bool = True,
     progress: bool = True,
+    device: torch.device | str | None = None,
 ) -> dict[str, Any]:
     """Fit the Best-of-N critic in collect / fit / evaluate rounds (see the module docstring).
 
@@ -294,6 +299,11 @@ def finetune_best_of_n(
             writes the checkpoint after every round's collection.
         shutdown_collector: call ``collector.shutdown()`` at the end (then restore torch's thread count,
             which closing a TorchRL batched env raises).
+        device: where the critics (``loss``) and the actor live and train (both moved there); the replay buffer's
+            samples are moved there (its storage may stay on the CPU, or be ``LazyTensorStorage(..., device=device)``).
+            The collector must run the actor there: build it with ``Collector(env, actor, ..., policy_device=device,
+            env_device="cpu")`` after ``actor.to(device)`` (else ``ValueError``; TorchRL would act with a copy whose
+            ``num_samples`` this loop does not set). ``None``: where the modules already are.
 
     Returns:
         :func:`~postbc.train.driver.run_finetuning`'s dict; its points also carry "num_samples".
@@ -301,7 +311,7 @@ def finetune_best_of_n(
     finetuner = BestOfNFinetuner(
         actor, loss, collector, replay_buffer, utd_ratio=utd_ratio, base_rounds=base_rounds,
         prefit_updates=prefit_updates, lr=lr, tau=tau, max_grad_norm=max_grad_norm, gamma=gamma,
-        shutdown_collector=shutdown_collector,
+        shutdown_collector=shutdown_collector, device=device,
     )  # fmt: skip
     return run_finetuning(
         finetuner, total_steps=total_steps, eval_env=eval_env, eval_every=eval_every, eval_episodes=eval_episodes,

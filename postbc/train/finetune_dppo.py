@@ -74,10 +74,13 @@ class DPPOFinetuner(CollectorFinetuner):
         lmbda: float = 0.95,
         eval_policy=None,
         shutdown_collector: bool = True,
+        device: torch.device | str | None = None,
     ) -> None:
         if num_epochs < 1 or minibatch_size < 1 or critic_warmup_batches < 0:
             raise ValueError("finetune_dppo: num_epochs and minibatch_size must be >= 1, critic_warmup_batches >= 0")
-        super().__init__(collector, shutdown_collector=shutdown_collector)
+        super().__init__(collector, shutdown_collector=shutdown_collector, device=device)
+        if self.device is not None:  # the actor (its chain) and the critic with it, before the optimizer is built
+            loss.to(self.device)
         self.loss = loss
         self.actor, critic = loss.actor_network, loss.critic_network
         loss.make_value_estimator(ValueEstimators.GAE, gamma=gamma, lmbda=lmbda)
@@ -96,7 +99,7 @@ class DPPOFinetuner(CollectorFinetuner):
         self.batches = 0
 
     def collect(self):
-        batch = next(self.iterator)
+        batch = self.to_device(next(self.iterator))
         with torch.no_grad():
             self.loss.value_estimator(batch)  # advantage, value_target (*B, T, 1) with gamma ** h
         return batch.reshape(-1)  # (envs * T,) chunk transitions, after GAE ran along T
@@ -163,6 +166,7 @@ def finetune_dppo(
     stop_after: int | None = None,
     shutdown_collector: bool = True,
     progress: bool = True,
+    device: torch.device | str | None = None,
 ) -> dict[str, Any]:
     """Finetune ``loss.actor_network`` (a DiffusionChainActor) with DPPO (or stock PPO) on ``collector``.
 
@@ -190,6 +194,10 @@ def finetune_dppo(
             writes the checkpoint after every batch's collection.
         shutdown_collector: call ``collector.shutdown()`` at the end (the caller's torch thread count is
             restored afterwards: closing a TorchRL batched env raises it, which oversubscribes small machines).
+        device: where the actor, the critic and the updates live (``loss.to(device)``; every batch is moved
+            there before GAE); the collector must run the actor there: build it with ``Collector(env, actor, ...,
+            policy_device=device, env_device="cpu")`` after ``actor.to(device)`` (else ``ValueError``). ``None``:
+            where the loss already is.
 
     Returns:
         :func:`~postbc.train.driver.run_finetuning`'s dict.
@@ -198,7 +206,7 @@ def finetune_dppo(
         loss, collector, num_epochs=num_epochs, minibatch_size=minibatch_size,
         critic_warmup_batches=critic_warmup_batches, actor_lr=actor_lr, critic_lr=critic_lr,
         max_grad_norm=max_grad_norm, gamma=gamma, lmbda=lmbda, eval_policy=eval_policy,
-        shutdown_collector=shutdown_collector,
+        shutdown_collector=shutdown_collector, device=device,
     )  # fmt: skip
     return run_finetuning(
         finetuner, total_steps=total_steps, eval_env=eval_env, eval_every=eval_every, eval_episodes=eval_episodes,

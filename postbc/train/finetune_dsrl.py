@@ -68,6 +68,7 @@ from torchrl.objectives import SoftUpdate
 
 from postbc import keys
 from postbc.data import offline_to_online_buffer
+from postbc.devices import as_device
 from postbc.losses.dsrl import DSRLNALoss, find_transform
 from postbc.train.driver import Finetuner, env_steps_of, run_finetuning
 from postbc.transforms.noise_to_action import NoiseToAction
@@ -108,7 +109,8 @@ class GaussianNoisePolicy(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         obs = tensordict.get(self.observation_key)
         shape = (*tensordict.batch_size, self.noise_dim)  # (*B, H*A)
-        w = torch.randn(shape, generator=self.generator, device=obs.device, dtype=obs.dtype)
+        draw_on = obs.device if self.generator is None else self.generator.device  # the generator's own device
+        w = torch.randn(shape, generator=self.generator, device=draw_on, dtype=obs.dtype).to(obs.device)
         w = w.clamp(-self.noise_bound, self.noise_bound)
         return tensordict.set(self.action_key, w / self.noise_bound if self.unit_box else w)
 
@@ -252,10 +254,20 @@ class DSRLUpdater:
         self.num_updates = int(state["num_updates"])
 
 
-def make_replay_buffer(size: int, batch_size: int, *, seed: int = 0) -> TensorDictReplayBuffer:
-    """Uniform ``TensorDictReplayBuffer`` of ``size`` transitions with its own seeded generator."""
+def make_replay_buffer(
+    size: int, batch_size: int, *, seed: int = 0, device: torch.device | str | None = None
+) -> TensorDictReplayBuffer:
+    """Uniform ``TensorDictReplayBuffer`` of ``size`` transitions with its own seeded generator.
+
+    ``device``: where the storage lives (``LazyTensorStorage(device=...)``; what is extended is moved there,
+    samples come from there); ``None``: the CPU. The sampler's generator draws the indices on the CPU either way.
+
+    >>> rb = make_replay_buffer(10, 4, device="cpu")
+    >>> rb.storage.device, rb.batch_size
+    (device(type='cpu'), 4)
+    """
     return TensorDictReplayBuffer(
-        storage=LazyTensorStorage(int(size)),
+        storage=LazyTensorStorage(int(size)) if device is None else LazyTensorStorage(int(size), device=device),
         sampler=RandomSampler(),
         batch_size=int(batch_size),
         generator=torch.Generator().manual_seed(int(seed)),
@@ -279,10 +291,10 @@ def discounted_returns(
     """
     returns = torch.zeros_like(reward)
     complete = torch.zeros_like(done, dtype=torch.bool)
-    running, ended = torch.zeros((), dtype=reward.dtype), False
+    running, ended = torch.zeros((), dtype=reward.dtype, device=reward.device), False
     for t in range(reward.shape[0] - 1, -1, -1):
         if bool(done[t]):
-            running, ended = torch.zeros((), dtype=reward.dtype), True
+            running, ended = torch.zeros((), dtype=reward.dtype, device=reward.device), True
         running = reward[t] + gamma ** float(steps[t]) * running
         returns[t], complete[t] = running, ended
     return returns, complete
@@ -330,6 +342,7 @@ class DSRLFinetuner(Finetuner):
         mc_prefit_updates: int = 0,
         collector_backend: str = "local",
         num_collectors: int = 1,
+        device: torch.device | str | None = None,
     ) -> None:
         if utd_ratio < 0 or warmup_steps < 0 or mc_prefit_updates < 0:
             raise ValueError("finetune_dsrl: utd_ratio, warmup_steps and mc_prefit_updates must be >= 0")
@@ -342,6 +355,15 @@ class DSRLFinetuner(Finetuner):
         if collector_backend == "ray" and self.env_fn is None:
             raise TypeError("finetune_dsrl(collector_backend='ray'): give env as a picklable callable that builds it")
         self.collector_backend, self.num_collectors = collector_backend, int(num_collectors)
+        if device is not None and collector_backend != "local":
+            raise ValueError("finetune_dsrl: device= needs collector_backend='local' (the remote collectors run on "
+                             "the CPU, where the weights they are sent must live)")  # fmt: skip
+        # the actor, the loss (critics, targets, temperature) and a DSRL-NA loss's frozen decoder on `device`
+        self.device = as_device(device)
+        if self.device is not None:
+            for module in (actor, loss, getattr(loss, "policy", None)):
+                if module is not None:
+                    module.to(self.device)
         self.actor, self.loss = actor, loss
         self.warmup_steps, self.utd_ratio, self.seed = int(warmup_steps), float(utd_ratio), int(seed)
         self.frames_per_batch = int(frames_per_batch)
@@ -356,7 +378,7 @@ class DSRLFinetuner(Finetuner):
                 demo_gen = torch.Generator().manual_seed(self.seed + DISTILL_SEED + 1)
                 demos = loss.distill_pairs(demos.clone(recurse=False), generator=demo_gen)
         if demos is None:
-            self.buffer = make_replay_buffer(buffer_size, batch_size, seed=seed)
+            self.buffer = make_replay_buffer(buffer_size, batch_size, seed=seed, device=self.device)
         else:
             if not isinstance(loss, DSRLNALoss):
                 raise ValueError(
@@ -379,6 +401,8 @@ class DSRLFinetuner(Finetuner):
         else:  # plain SAC (e.g. from scratch on the chunk env): uniform over the action box
             self.warmup_policy = RandomPolicy(self.env.full_action_spec)
         self.behaviour = _BehaviourPolicy(actor, self.warmup_policy)
+        if self.device is not None:  # all of it on the collector's policy_device, or TorchRL would act with a copy
+            self.behaviour.to(self.device)
         self.counters: dict[str, Any] = {"decisions": 0, "owed": 0.0, "mc_prefit": 0}
         self.collector = self.iterator = None
 
@@ -404,6 +428,7 @@ class DSRLFinetuner(Finetuner):
             self.env_fn if remote else self.env, self.behaviour, frames_per_batch=per_env * self.num_collectors,
             backend=self.collector_backend, num_collectors=self.num_collectors,
             seed=self.seed + self.counters["decisions"], exploration_type=ExplorationType.RANDOM,
+            policy_device=self.device,
         )  # fmt: skip
         self.iterator = iter(self.collector)
 
@@ -439,7 +464,10 @@ class DSRLFinetuner(Finetuner):
         n = 0
         while self.counters["owed"] >= 1.0:
             # the warm-up's own updates fit the critic alone (to the pretrained policy's values)
-            stats = self.updater.update(self.buffer.sample(), critic_only=self.updater.num_updates < prefit_updates)
+            sample = self.buffer.sample()
+            if self.device is not None and sample.device != self.device:  # demos mixed in: sampled on the CPU
+                sample = sample.to(self.device)
+            stats = self.updater.update(sample, critic_only=self.updater.num_updates < prefit_updates)
             self.counters["owed"] -= 1.0
             n += 1
             for k, v in stats.items():
@@ -481,7 +509,10 @@ class DSRLFinetuner(Finetuner):
         total = 0.0
         for _ in range(self.mc_prefit_updates):
             idx = torch.randint(rows.numel(), (self.batch_size,), generator=gen)
-            loss = self.loss.return_regression_loss(rows[idx], returns[idx])
+            picked, target = rows[idx], returns[idx]
+            if self.device is not None:
+                picked, target = picked.to(self.device), target.to(self.device)
+            loss = self.loss.return_regression_loss(picked, target)
             self.updater.apply_gradients(loss, ("critic",))
             total += float(loss.detach())
         self.loss.sync_target_critics()
@@ -559,6 +590,7 @@ def finetune_dsrl(
     collector_backend: str = "local",
     num_collectors: int = 1,
     other_actor_episodes: int = 0,
+    device: torch.device | str | None = None,
 ) -> dict[str, Any]:
     """DSRL finetuning of ``actor`` on ``env`` for ``total_steps`` base-env steps.
 
@@ -596,6 +628,11 @@ def finetune_dsrl(
             (``num_collectors`` remote collectors through TorchRL's ``RayCollector``, the actor's weights
             sent after every batch of updates; ``env`` must then be a picklable callable). See
             :func:`postbc.distributed.make_collector`. ``frames_per_batch`` is per collector.
+        device: where the actor, the loss (critics, targets, temperature; DSRL-NA's frozen decoder ``loss.policy``)
+            and the replay buffer live and train (they are moved there); the envs stay on the CPU and the
+            collector moves the data to and from the actor (``Collector(policy_device=device)``), evaluations
+            too. Demos (``demos``) stay on the CPU and their batches are moved. ``None``: where the modules
+            already are (the CPU for fresh ones); the local collector backend only.
 
     Returns:
         :func:`~postbc.train.driver.run_finetuning`'s dict; its points also carry "decisions" and the
@@ -607,6 +644,7 @@ def finetune_dsrl(
         buffer_size=buffer_size, frames_per_batch=frames_per_batch, lr=lr, alpha_lr=alpha_lr, tau=tau,
         max_grad_norm=max_grad_norm, seed=seed, demos=demos, demo_fraction=demo_fraction,
         mc_prefit_updates=mc_prefit_updates, collector_backend=collector_backend, num_collectors=num_collectors,
+        device=device,
     )  # fmt: skip
     out = run_finetuning(
         finetuner, total_steps=total_steps, eval_env=eval_env, eval_every=eval_every, eval_episodes=eval_episodes,

@@ -49,6 +49,7 @@ from torchrl.modules import AdditiveGaussianModule
 
 from postbc import keys
 from postbc.data.buffers import demo_buffer
+from postbc.devices import OnDevice, as_device
 from postbc.modules.chunk_queue import ChunkQueueActor
 from postbc.train.driver import Finetuner, run_finetuning
 from postbc.train.pretrain import pretrain
@@ -96,6 +97,9 @@ class FilteredBCFinetuner(Finetuner):
             that were executed. 0: the policy's own samples only.
         max_episode_steps: guard for envs without a step limit.
         seed: seeds each round's replay buffer (``seed + round``).
+        device: where the policy (``loss`` and ``rollout_policy``, moved there) rolls out and trains; the env,
+            the demos and the kept episodes stay on the CPU (:class:`~postbc.devices.OnDevice` at the policy;
+            :func:`~postbc.train.pretrain` moves each batch). ``None``: where the loss already is.
     """
 
     name = "filtered_bc"
@@ -116,11 +120,15 @@ class FilteredBCFinetuner(Finetuner):
         exploration_std: float = 0.0,
         max_episode_steps: int = 10_000,
         seed: int = 0,
+        device: torch.device | str | None = None,
     ) -> None:
         if exploration_std < 0:
             raise ValueError(f"filtered BC: exploration_std must be >= 0, got {exploration_std}")
         if episodes_per_round < 1 or updates_per_round < 1 or batch_size < 1:
             raise ValueError("filtered BC: episodes_per_round, updates_per_round and batch_size must be >= 1")
+        self.device = as_device(device)
+        if self.device is not None:
+            loss.to(self.device)
         self.loss, self.policy = loss, loss.policy
         horizon = int(self.policy.horizon)
         self.action_steps = horizon if action_steps is None else int(action_steps)
@@ -131,6 +139,8 @@ class FilteredBCFinetuner(Finetuner):
             env = TransformedEnv(env, InitTracker())
         self.env = env
         chunks = self.policy if rollout_policy is None else rollout_policy
+        if self.device is not None:  # the env's data crosses to the policy's device and the chunk comes back
+            chunks = OnDevice(chunks.to(self.device), self.device)
         self.actor = ChunkQueueActor(chunks, n_steps=horizon, replan_interval=self.action_steps,
                                      action_keys=[keys.ACTION])  # fmt: skip
         if exploration_std > 0:
@@ -177,7 +187,7 @@ class FilteredBCFinetuner(Finetuner):
         data = torch.cat([self.demos, self.kept]) if self.demos is not None else self.kept
         buffer = demo_buffer(data, batch_size=self.batch_size, horizon=int(self.policy.horizon),
                              seed=self.seed + self.rounds)  # fmt: skip
-        out = pretrain(self.loss, buffer, steps=self.updates_per_round, lr=self.lr, progress=False)
+        out = pretrain(self.loss, buffer, steps=self.updates_per_round, lr=self.lr, progress=False, device=self.device)
         self.policy.eval()
         return {"updates": self.updates_per_round, **{k: v for k, v in out.items() if k.startswith("loss_")}}
 
@@ -226,18 +236,24 @@ def finetune_filtered_bc(
     resume: bool = True,
     stop_after: int | None = None,
     progress: bool = True,
+    device: torch.device | str | None = None,
 ) -> dict[str, Any]:
     """Finetune ``loss.policy`` by success-filtered BC for ``total_steps`` base-env steps.
 
     Builds a :class:`FilteredBCFinetuner` (its arguments) and runs it with
     :func:`~postbc.train.driver.run_finetuning` (the others; ``checkpoint_every=1``, the default here,
     writes the checkpoint after every round's rollouts). Returns run_finetuning's dict.
+
+    ``device``: where the policy (``loss``, moved there) rolls out and trains; the env stays on the CPU (the
+    rollouts cross over at the policy, :class:`~postbc.devices.OnDevice`) and so do the demos and kept
+    episodes (each update's batch is moved, :func:`~postbc.train.pretrain`'s ``device``). ``None``: where the
+    loss already is.
     """
     finetuner = FilteredBCFinetuner(
         loss, env, demos, episodes_per_round=episodes_per_round, updates_per_round=updates_per_round,
         batch_size=batch_size, lr=lr, action_steps=action_steps, rollout_policy=rollout_policy,
         exploration_std=exploration_std,
-        max_episode_steps=max_episode_steps, seed=seed,
+        max_episode_steps=max_episode_steps, seed=seed, device=device,
     )  # fmt: skip
     return run_finetuning(
         finetuner, total_steps=total_steps, eval_env=eval_env, eval_every=eval_every, eval_episodes=eval_episodes,

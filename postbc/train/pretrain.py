@@ -114,6 +114,7 @@ def pretrain(
     stop_after: int | None = None,
     progress: bool = True,
     data_parallel: bool = False,
+    device: torch.device | str | None = None,
 ) -> dict[str, Any]:
     """Train ``loss``'s parameters (the policy's) on ``buffer.sample()`` batches for ``steps`` updates.
 
@@ -138,6 +139,9 @@ def pretrain(
         progress: show a tqdm progress bar.
         data_parallel: DDP over the initialized default process group (see the module docstring); the
             buffer's ``batch_size`` is the global batch and must divide by the world size.
+        device: where the loss (the policy) lives and trains: it is moved there first (``loss.to(device)``) and
+            every sampled batch is moved to it (the buffer may stay on the CPU); ``None``: where the loss's
+            parameters already are (a freshly built one: the CPU).
 
     Returns:
         Final stats: "step", the last window's mean of every scalar loss output, "lr", "grad_norm",
@@ -149,6 +153,8 @@ def pretrain(
         raise ValueError(f"pretrain: lr must be a finite number > 0, got {lr}")
     if log_every < 1 or checkpoint_every < 1:
         raise ValueError("pretrain: log_every and checkpoint_every must be >= 1")
+    if device is not None:
+        loss.to(device)
     params = [p for p in loss.parameters() if p.requires_grad]
     if not params:
         raise ValueError("pretrain: the loss module has no trainable parameters")
@@ -211,7 +217,7 @@ def pretrain(
     end = steps if stop_after is None else min(steps, int(stop_after))
     window: dict[str, list[float]] = {}
     last: dict[str, float] = {}
-    grad_norm = torch.zeros(())
+    grad_norm = torch.zeros((), device=device)
     t0, start_step = time.perf_counter(), step
     bar = tqdm(total=steps, initial=step, disable=not progress or rank != 0, desc="pretrain", dynamic_ncols=True)
     loss.train()

@@ -37,6 +37,7 @@ from torchrl.envs.batched_envs import BatchedEnvBase
 from torchrl.envs.transforms import Compose, Transform
 
 from postbc import keys
+from postbc.devices import module_device
 from postbc.transforms.execute_chunk import ExecuteChunk
 
 
@@ -75,7 +76,9 @@ def decode_executed(policy, observation: torch.Tensor, noise: torch.Tensor, acti
         noise: flat noise ``[*B, H * A]`` (time-major, like :func:`postbc.data.chunks.flatten_chunk`).
         action_steps: ``h <= H``.
 
-    Runs under ``torch.no_grad()`` (the policy is frozen).
+    Runs under ``torch.no_grad()`` (the policy is frozen), on the policy's device: ``observation`` and ``noise``
+    are moved there and the chunk comes back on ``observation``'s device (an env on the CPU can decode with a
+    policy on a GPU).
 
     >>> from postbc.modules.diffusion import DiffusionPolicy
     >>> policy = DiffusionPolicy(3, 2, horizon=4, width=16, num_blocks=1)
@@ -88,9 +91,10 @@ def decode_executed(policy, observation: torch.Tensor, noise: torch.Tensor, acti
             f"noise has last dim {noise.shape[-1]}, expected H * A = {horizon} * {action_dim} "
             f"(shape {tuple(noise.shape)})"
         )
+    home, device = observation.device, module_device(policy, observation.device)
     with torch.no_grad():
-        chunk = policy.decode(observation, noise.unflatten(-1, (horizon, action_dim)))  # (*B, H, A)
-    return chunk[..., :action_steps, :].flatten(-2)  # (*B, h*A)
+        chunk = policy.decode(observation.to(device), noise.to(device).unflatten(-1, (horizon, action_dim)))
+    return chunk[..., :action_steps, :].flatten(-2).to(home)  # (*B, h*A)
 
 
 class NoiseToAction(Transform):
