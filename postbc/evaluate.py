@@ -16,6 +16,7 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
 from torchrl.envs import EnvBase, TransformedEnv
 from tqdm.auto import tqdm
 
@@ -59,7 +60,7 @@ class ChunkActor(TensorDictModuleBase):
         (torch.Size([4, 2]), torch.Size([2]), torch.Size([4, 4, 1]))
     """
 
-    def __init__(self, policy, action_steps: int, *, action_key=keys.ACTION) -> None:
+    def __init__(self, policy, action_steps: int, *, action_key: NestedKey = keys.ACTION) -> None:
         super().__init__()
         self.policy, self.action_steps, self.action_key = policy, int(action_steps), action_key
         self.in_keys = list(getattr(policy, "in_keys", [keys.OBSERVATION]))
@@ -93,7 +94,7 @@ class FiniteActions(TensorDictModuleBase):
         ValueError: evaluate: the policy's 'action' holds non-finite values at step 0 of episode 0 (nan)
     """
 
-    def __init__(self, policy, *, action_key=keys.ACTION) -> None:
+    def __init__(self, policy, *, action_key: NestedKey = keys.ACTION) -> None:
         super().__init__()
         self.policy, self.action_key = policy, action_key
         self.in_keys = list(getattr(policy, "in_keys", [keys.OBSERVATION]))

@@ -82,8 +82,8 @@ def chunk_demos(
     horizon: int = 1,
     *,
     obs_history: int = 1,
-    action_key=keys.ACTION,
-    obs_key=keys.OBSERVATION,
+    action_key: NestedKey = keys.ACTION,
+    obs_key: NestedKey = keys.OBSERVATION,
 ) -> TensorDict:
     """One training row per transition: observation (history), the action chunk and its pad mask.
 

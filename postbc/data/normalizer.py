@@ -26,12 +26,13 @@ import warnings
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
 from torch import nn
 
 from postbc import keys
 
 
-def _warn_outside_box(act: torch.Tensor, low, high, key, eps: float) -> None:
+def _warn_outside_box(act: torch.Tensor, low, high, key: NestedKey, eps: float) -> None:
     """Warn when the actions ``act`` ``(N, A)`` lie beyond the box ``[low, high]`` by over 0.1% of its half-range."""
     low = torch.as_tensor(low, dtype=torch.float32).reshape(-1)
     high = torch.as_tensor(high, dtype=torch.float32).reshape(-1)
@@ -120,8 +121,8 @@ class Normalizer(nn.Module):
         action_spec=None,
         action_low: torch.Tensor | None = None,
         action_high: torch.Tensor | None = None,
-        obs_key=keys.OBSERVATION,
-        action_key=keys.ACTION,
+        obs_key: NestedKey = keys.OBSERVATION,
+        action_key: NestedKey = keys.ACTION,
         eps: float = 1e-4,
     ) -> Normalizer:
         """Fit on clean demos: observation range from the data, action range from the env.

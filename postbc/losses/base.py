@@ -101,7 +101,7 @@ class ChunkBCLoss(LossModule):
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
 
-    def set_keys(self, **kwargs) -> None:
+    def set_keys(self, **kwargs: NestedKey) -> None:
         super().set_keys(**kwargs)
         self._in_keys = None  # invalidate the cached in_keys
 
@@ -130,7 +130,7 @@ class ChunkBCLoss(LossModule):
         """Write this loss's per-row random draws into ``tensordict`` (in place; a deterministic loss draws none)."""
         return tensordict
 
-    def _get(self, tensordict: TensorDictBase, key, *, required: bool = True):
+    def _get(self, tensordict: TensorDictBase, key: NestedKey, *, required: bool = True):
         value = tensordict.get(key, None)
         if value is None and required:
             raise KeyError(

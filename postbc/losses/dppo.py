@@ -50,6 +50,7 @@ from contextlib import nullcontext
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.utils import ValueEstimators
 
@@ -107,7 +108,7 @@ class DPPOLoss(ClipPPOLoss):
         clip_epsilon_rate: float = 3.0,
         gamma_denoise: float = 0.99,
         normalize_advantage: bool = True,
-        executed_steps_key=(keys.NEXT, keys.EXECUTED_STEPS),
+        executed_steps_key: NestedKey = (keys.NEXT, keys.EXECUTED_STEPS),
         **kwargs,
     ) -> None:
         if kwargs.pop("entropy_bonus", False):
@@ -231,7 +232,7 @@ def make_dppo(
     critic_width: int = 256,
     critic_layers: int = 2,
     clip_epsilon: tuple[float, float] = (1e-3, 1e-2),
-    observation_key=keys.OBSERVATION,
+    observation_key: NestedKey = keys.OBSERVATION,
     **actor_kwargs,
 ):
     """The TorchRL pieces of DPPO: ``(actor, critic, loss)`` for :func:`postbc.train.finetune_dppo`.

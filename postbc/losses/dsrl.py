@@ -132,7 +132,7 @@ def find_noise_to_action(env) -> NoiseToAction:
     return n2a
 
 
-def _obs_dim(env, observation_key) -> int:
+def _obs_dim(env, observation_key: NestedKey) -> int:
     return int(env.observation_spec[observation_key].shape[-1])
 
 
@@ -169,7 +169,9 @@ def make_noise_actor(
                        action_key=action_key)  # fmt: skip
 
 
-def _tanh_actor(env, low, high, *, hidden, num_layers, observation_key, action_key) -> ProbabilisticActor:
+def _tanh_actor(
+    env, low, high, *, hidden, num_layers, observation_key: NestedKey, action_key: NestedKey
+) -> ProbabilisticActor:
     """``s -> (loc, scale)`` (LayerNorm + Tanh MLP) -> TanhNormal on ``[low, high]`` of the env's action."""
     spec = env.full_action_spec[action_key]
     mlp = MLP(_obs_dim(env, observation_key), 2 * int(spec.shape[-1]), hidden=hidden, num_layers=num_layers)
@@ -265,7 +267,7 @@ def make_dsrl_sac(
                             bootstrap_truncated)
 
 
-def _sac_with_critic(env, actor, action_steps, hidden, num_layers, gamma, sac_kwargs, observation_key,
+def _sac_with_critic(env, actor, action_steps, hidden, num_layers, gamma, sac_kwargs, observation_key: NestedKey,
                      bootstrap_truncated=True):
     """``(actor, Q(s, action), SACLoss)`` with 2 LayerNorm-Tanh critics and a ``gamma ** h`` TD(0) target.
 
@@ -727,7 +729,7 @@ class DSRLNALoss(LossModule):
         with torch.no_grad():
             return self.log_alpha.exp()
 
-    def _get(self, tensordict: TensorDictBase, key) -> torch.Tensor:
+    def _get(self, tensordict: TensorDictBase, key: NestedKey) -> torch.Tensor:
         value = tensordict.get(key, None)
         if value is None:
             raise KeyError(f"DSRLNALoss: the batch has no {key!r} entry (keys: {list(tensordict.keys(True))})")

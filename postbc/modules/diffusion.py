@@ -24,6 +24,7 @@ Example:
 from __future__ import annotations
 
 import torch
+from tensordict.utils import NestedKey
 from torch import nn
 
 from postbc.data.normalizer import Normalizer
@@ -68,7 +69,7 @@ class DiffusionPolicy(GBCPolicy):
         eta: float = 0.0,
         width: int = 256,
         num_blocks: int = 3,
-        **keys,
+        **keys: NestedKey,
     ) -> None:
         super().__init__(obs_dim, action_dim, horizon=horizon, normalizer=normalizer, **keys)
         self.schedule = schedule if schedule is not None else DiffusionSchedule.cosine(num_train_steps)

@@ -406,7 +406,14 @@ class ChunkPolicy(TensorDictModuleBase):
     torch.Size([4, 2])
     """
 
-    def __init__(self, actor, *, deterministic: bool = True, action_key=keys.ACTION, chunk_key=ACTION_CHUNK) -> None:
+    def __init__(
+        self,
+        actor,
+        *,
+        deterministic: bool = True,
+        action_key: NestedKey = keys.ACTION,
+        chunk_key: NestedKey = ACTION_CHUNK,
+    ) -> None:
         super().__init__()
         self.actor, self.deterministic = actor, deterministic
         self.action_key, self.chunk_key = action_key, chunk_key

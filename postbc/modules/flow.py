@@ -20,6 +20,7 @@ Example:
 from __future__ import annotations
 
 import torch
+from tensordict.utils import NestedKey
 from torch import nn
 
 from postbc.data.normalizer import Normalizer
@@ -54,7 +55,7 @@ class FlowPolicy(GBCPolicy):
         num_steps: int = 10,
         width: int = 256,
         num_blocks: int = 3,
-        **keys,
+        **keys: NestedKey,
     ) -> None:
         super().__init__(obs_dim, action_dim, horizon=horizon, normalizer=normalizer, **keys)
         if num_steps < 1:

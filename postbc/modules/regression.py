@@ -20,6 +20,7 @@ Example:
 from __future__ import annotations
 
 import torch
+from tensordict.utils import NestedKey
 from torch import nn
 
 from postbc.data.normalizer import Normalizer
@@ -50,7 +51,7 @@ class RegressionPolicy(GBCPolicy):
         backbone: nn.Module | None = None,
         width: int = 256,
         num_blocks: int = 3,
-        **keys,
+        **keys: NestedKey,
     ) -> None:
         super().__init__(obs_dim, action_dim, horizon=horizon, normalizer=normalizer, **keys)
         self.backbone = (
@@ -100,7 +101,7 @@ class GaussianRegressionPolicy(GBCPolicy):
         num_blocks: int = 3,
         log_std_min: float = -5.0,
         log_std_max: float = 1.0,
-        **keys,
+        **keys: NestedKey,
     ) -> None:
         super().__init__(obs_dim, action_dim, horizon=horizon, normalizer=normalizer, **keys)
         self.backbone = (

@@ -28,6 +28,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
 
 from postbc import keys
 from postbc.modules.base import acting_deterministically
@@ -88,7 +89,7 @@ class SelfGuidedChunkActor(TensorDictModuleBase):
         delay: int = 1,
         threshold: float = 0.9,
         sample_every: int = 1,
-        action_key=keys.ACTION,
+        action_key: NestedKey = keys.ACTION,
     ) -> None:
         super().__init__()
         if not isinstance(policy, (DiffusionPolicy, FlowPolicy)):

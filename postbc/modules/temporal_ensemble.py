@@ -21,6 +21,7 @@ import math
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
 
 from postbc import keys
 
@@ -56,9 +57,9 @@ class TemporalEnsembleActor(TensorDictModuleBase):
         horizon: int,
         m: float = 0.01,
         *,
-        action_key=keys.ACTION,
-        history_key="te_history",
-        age_key="te_age",
+        action_key: NestedKey = keys.ACTION,
+        history_key: NestedKey = "te_history",
+        age_key: NestedKey = "te_age",
     ) -> None:
         super().__init__()
         if horizon < 1:

@@ -42,6 +42,7 @@ from collections.abc import Sequence
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
 from torch import nn
 from tqdm.auto import tqdm
 
@@ -377,9 +378,9 @@ class PosteriorEnsemble(TensorDictModuleBase):
         covariance: str = "full",
         gaussian: bool = False,
         normalizer: Normalizer | None = None,
-        obs_key=keys.OBSERVATION,
-        mean_key=keys.ACTION_MEAN,
-        cov_key=keys.ACTION_COV,
+        obs_key: NestedKey = keys.OBSERVATION,
+        mean_key: NestedKey = keys.ACTION_MEAN,
+        cov_key: NestedKey = keys.ACTION_COV,
         device: torch.device | str | None = None,
     ) -> None:
         super().__init__()
@@ -470,8 +471,8 @@ class PosteriorEnsemble(TensorDictModuleBase):
         *,
         batch_size: int = 4096,
         store_cov: bool = False,
-        chol_key=keys.ACTION_CHOL,
-        deviations_key=keys.ACTION_DEVIATIONS,
+        chol_key: NestedKey = keys.ACTION_CHOL,
+        deviations_key: NestedKey = keys.ACTION_DEVIATIONS,
     ) -> TensorDictBase:
         """Per-row noise factors for :class:`PosteriorNoise`, computed once: a shallow copy of ``demos`` plus
 

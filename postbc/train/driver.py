@@ -62,6 +62,7 @@ from typing import Any
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm.auto import tqdm
 
@@ -186,7 +187,7 @@ class CollectorFinetuner(Finetuner):
             torch.set_num_threads(self.num_threads)
 
 
-def env_steps_of(batch: TensorDictBase, executed_key=(keys.NEXT, keys.EXECUTED_STEPS)) -> int:
+def env_steps_of(batch: TensorDictBase, executed_key: NestedKey = (keys.NEXT, keys.EXECUTED_STEPS)) -> int:
     """Base-env steps in a batch of chunk transitions: ``sum(executed_steps)`` (1 per row without the key)."""
     executed = batch.get(executed_key, None)
     return int(batch.numel()) if executed is None else int(executed.sum())

@@ -66,6 +66,7 @@ from typing import Any
 
 import torch
 from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.envs.utils import ExplorationType
 from torchrl.objectives import IQLLoss, SoftUpdate
@@ -86,7 +87,7 @@ def make_best_of_n(
     expectile: float = 0.7,
     aggregate: str = "min",
     action_steps: int | None = None,
-    critic_observation_key=keys.OBSERVATION,
+    critic_observation_key: NestedKey = keys.OBSERVATION,
     bootstrap_truncated: bool = True,
 ) -> tuple[BestOfNActor, IQLLoss]:
     """The TorchRL pieces of Q-ranked Best-of-N: ``(actor, loss)`` for :func:`finetune_best_of_n`.
@@ -120,7 +121,8 @@ def make_best_of_n(
 
 
 def best_of_n_loss(qvalue, value, *, num_qvalue_nets: int = 2, expectile: float = 0.7,
-                   critic_observation_key=keys.OBSERVATION, bootstrap_truncated: bool = True) -> IQLLoss:  # fmt: skip
+                   critic_observation_key: NestedKey = keys.OBSERVATION,
+                   bootstrap_truncated: bool = True) -> IQLLoss:  # fmt: skip
     """The critic half of :func:`make_best_of_n`: ``IQLLoss`` with a parameter-free stand-in actor.
 
     ``bootstrap_truncated=False`` makes a time-limit cut end the TD target (the loss reads ``"done"`` as its

@@ -62,10 +62,10 @@ class ExecuteChunk(Transform):
         action_steps: int,
         gamma: float = 1.0,
         *,
-        action_key=keys.ACTION,
-        reward_key=keys.REWARD,
-        success_key=keys.SUCCESS,
-        executed_key=keys.EXECUTED_STEPS,
+        action_key: NestedKey = keys.ACTION,
+        reward_key: NestedKey = keys.REWARD,
+        success_key: NestedKey = keys.SUCCESS,
+        executed_key: NestedKey = keys.EXECUTED_STEPS,
         any_keys: Sequence[NestedKey] = (),
     ) -> None:
         if action_steps < 1:

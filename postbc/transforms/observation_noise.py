@@ -32,6 +32,7 @@ from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
 from torchrl.envs.transforms import ObservationTransform
 
 from postbc import keys
@@ -48,7 +49,9 @@ class ObservationNoise(ObservationTransform):
         seed: seeds the transform's generator (None: a random seed from the global RNG).
     """
 
-    def __init__(self, std: float | Sequence[float], *, in_keys=None, seed: int | None = None) -> None:
+    def __init__(
+        self, std: float | Sequence[float], *, in_keys: Sequence[NestedKey] | None = None, seed: int | None = None
+    ) -> None:
         values = [float(v) for v in std] if isinstance(std, Sequence) else [float(std)]
         if not values or not all(v >= 0 for v in values):
             raise ValueError(f"ObservationNoise: std must be >= 0 (a float or a non-empty sequence), got {std}")
@@ -92,7 +95,7 @@ class ObservationNoise(ObservationTransform):
 
 
 def smoothing_pair(
-    std: float | Sequence[float], *, seed: int = 0, in_keys=None
+    std: float | Sequence[float], *, seed: int = 0, in_keys: Sequence[NestedKey] | None = None
 ) -> tuple[ObservationNoise, ObservationNoise]:
     """``(buffer_transform, env_transform)``: one ``std`` for training-time and execution-time observation noise.
 

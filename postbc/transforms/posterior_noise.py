@@ -50,9 +50,9 @@ class _TargetNoise(Transform):
     def __init__(
         self,
         *,
-        action_key=keys.ACTION,
-        out_key=keys.ACTION_TARGET,
-        pad_key=keys.ACTION_IS_PAD,
+        action_key: NestedKey = keys.ACTION,
+        out_key: NestedKey = keys.ACTION_TARGET,
+        pad_key: NestedKey = keys.ACTION_IS_PAD,
         normalizer: Normalizer | None = None,
         generator: torch.Generator | None = None,
         seed: int | None = None,
@@ -205,9 +205,9 @@ class IsotropicNoise(_TargetNoise):
         self,
         sigma: float,
         *,
-        action_key=keys.ACTION,
-        out_key=keys.ACTION_TARGET,
-        pad_key=keys.ACTION_IS_PAD,
+        action_key: NestedKey = keys.ACTION,
+        out_key: NestedKey = keys.ACTION_TARGET,
+        pad_key: NestedKey = keys.ACTION_IS_PAD,
         normalizer: Normalizer | None = None,
         generator: torch.Generator | None = None,
         seed: int | None = None,
@@ -294,17 +294,17 @@ class PosteriorNoise(_TargetNoise):
         alpha: float = 1.0,
         *,
         beta: float = 1.0,
-        action_key=keys.ACTION,
-        cov_key=keys.ACTION_COV,
-        out_key=keys.ACTION_TARGET,
+        action_key: NestedKey = keys.ACTION,
+        cov_key: NestedKey = keys.ACTION_COV,
+        out_key: NestedKey = keys.ACTION_TARGET,
         ensemble=None,
         normalizer: Normalizer | None = None,
         generator: torch.Generator | None = None,
         seed: int | None = None,
-        chol_key=keys.ACTION_CHOL,
-        deviations_key=keys.ACTION_DEVIATIONS,
-        obs_key=keys.OBSERVATION,
-        pad_key=keys.ACTION_IS_PAD,
+        chol_key: NestedKey = keys.ACTION_CHOL,
+        deviations_key: NestedKey = keys.ACTION_DEVIATIONS,
+        obs_key: NestedKey = keys.OBSERVATION,
+        pad_key: NestedKey = keys.ACTION_IS_PAD,
         in_keys: Sequence[NestedKey] | None = None,
         out_keys: Sequence[NestedKey] | None = None,
     ) -> None:
@@ -331,7 +331,7 @@ class PosteriorNoise(_TargetNoise):
             return self.ensemble.action_normalizer
         return self.normalizer
 
-    def _check(self, key, value: torch.Tensor, batch_dims: int, dim: int, allowed: dict[int, str]) -> int:
+    def _check(self, key: NestedKey, value: torch.Tensor, batch_dims: int, dim: int, allowed: dict[int, str]) -> int:
         extra = value.ndim - batch_dims
         square_ok = extra != 2 or key == self.deviations_key or value.shape[-2] == dim
         shape_ok = extra in allowed and value.shape[-1] == dim and square_ok

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import torch
+from tensordict.utils import NestedKey
 from torchrl.data import TensorSpec, Unbounded
 from torchrl.envs.transforms import SuccessReward
 
@@ -27,7 +28,7 @@ class SparseSuccessReward(SuccessReward):
         [0.0, -1.0]
     """
 
-    def __init__(self, success_key=keys.SUCCESS, reward_key=keys.REWARD) -> None:
+    def __init__(self, success_key: NestedKey = keys.SUCCESS, reward_key: NestedKey = keys.REWARD) -> None:
         super().__init__(success_key, reward_key, scale=1.0)
 
     def _apply_transform(self, success: torch.Tensor) -> torch.Tensor:
