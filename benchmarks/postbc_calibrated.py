@@ -8,7 +8,9 @@ its config pool (``--split``: "finetune" for tuning seeds >= 100, "eval" for the
 * ``own``: each of ``--configs`` configurations tried with the policy's own samples until its first success
   or ``--tries`` failures (:func:`postbc.evaluate.solved_within`, batched): "solved within k tries";
 * ``ceiling``: the same with the diffusion noise of every chunk uniform in DSRL's box ``[-b, b]``
-  (``finetune.dsrl.noise_bound``): what a noise-space finetuner could reach;
+  (``finetune.dsrl.noise_bound``): what a noise-space finetuner could reach (``--ceiling-methods``: the
+  methods that measure it, default all; the tuning phase measures it for BC only, its selection rule
+  reads pass@1 and own@16);
 * the policy's action std at the demo states (normalized units) and, for PostBC, the ensemble's fit report
   (out-of-bag error / std, demo-state std, stopping steps).
 
@@ -111,15 +113,17 @@ def unit(args, name: str, overrides: list[str], seed: int) -> dict:
         "overrides": [*args.overrides, *overrides], "build_s": build_s,
         "pass@1": pipeline.eval_point(cfg, policy, seed), "episodes": args.episodes,
         "own": coverage(cfg, policy, ids, args.tries, cov_seed, "own"),
-        "ceiling": coverage(cfg, policy, ids, args.tries, cov_seed, "ceiling"),
+        "ceiling": (coverage(cfg, policy, ids, args.tries, cov_seed, "ceiling")
+                    if args.ceiling_methods is None or name in args.ceiling_methods else None),
         "noise_bound": float(cfg.finetune.dsrl.noise_bound),
         "policy_action_std": action_std(policy, demos),
         "fit_report": pipeline.ensemble_report(cfg, seed, cache) if method == "postbc" else None,
         "wall_s": time.perf_counter() - t0,
     }  # fmt: skip
     atomic_write_json(path, res)
-    log.info("%s %s seed %d: pass@1 %.2f, own %.2f, ceiling %.2f (%.0f s)", args.task, name, seed,
-             res["pass@1"]["success_rate"], res["own"]["ceiling"], res["ceiling"]["ceiling"],
+    log.info("%s %s seed %d: pass@1 %.2f, own %.2f, ceiling %s (%.0f s)", args.task, name, seed,
+             res["pass@1"]["success_rate"], res["own"]["ceiling"],
+             "-" if res["ceiling"] is None else f"{res['ceiling']['ceiling']:.2f}",
              res["wall_s"])  # fmt: skip
     return res
 
@@ -170,7 +174,7 @@ def _has(f, r) -> bool:
     try:
         f(r)
         return True
-    except KeyError:
+    except (KeyError, TypeError):  # a measure the unit did not take (e.g. no ceiling: None)
         return False
 
 
@@ -187,6 +191,8 @@ def main(argv=None) -> None:
     r.add_argument("--episodes", type=int, default=100, help="pass@1 episodes")
     r.add_argument("--configs", type=int, default=20, help="coverage configurations")
     r.add_argument("--tries", type=int, default=64, help="coverage tries per configuration")
+    r.add_argument("--ceiling-methods", nargs="+", default=None,
+                   help="the methods whose uniform-noise ceiling is measured (default: every method)")
     r.add_argument("overrides", nargs="*", help="recipe overrides shared by every method")
     sub.add_parser("report")
     args = parser.parse_args(argv)
