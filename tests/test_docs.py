@@ -79,3 +79,7 @@ def test_docs_build_without_warnings(tmp_path: Path):
     assert "The action-space TD target carries no entropy bonus" in losses and 'class="math' in losses
     assert 'src="../_static/mathjax/tex-chtml.js"' in losses and "cdn.jsdelivr" not in losses
     assert (tmp_path / "site" / "_static" / "mathjax" / "tex-chtml.js").exists()
+    # TorchRL's classes link to its docs through the committed inventories (docs/make_inventories.py)
+    transforms = (tmp_path / "site" / "api" / "transforms.html").read_text()
+    transform_page = "https://docs.pytorch.org/rl/stable/reference/generated/torchrl.envs.transforms.Transform.html"
+    assert f'href="{transform_page}' in transforms
