@@ -23,6 +23,8 @@ autodoc_typehints = "none"  # the signatures carry them; descriptions stay as wr
 autodoc_mock_imports = ["metaworld"]
 html_theme = "furo"
 html_title = "postbc"
+html_static_path = ["_static"]
+html_css_files = ["wrap_code.css"]  # code blocks wrap at the column's width (furo scrolls them sideways)
 autodoc_inherit_docstrings = False  # nn.Module.forward's generic text would document every forward
 
 # Links to TorchRL, tensordict and torch, offline: the inventories are built from the installed packages by

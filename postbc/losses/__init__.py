@@ -1,4 +1,4 @@
-"""Pretraining and finetuning losses, all TorchRL ``LossModule``s with ``set_keys``.
+"""Pretraining and finetuning losses, all TorchRL :class:`~torchrl.objectives.LossModule` subclasses with ``set_keys``.
 
 PostBC is a key remap on any pretraining loss: ``loss.set_keys(action="action_target")`` on a buffer
 whose transform is :class:`postbc.transforms.PosteriorNoise`.

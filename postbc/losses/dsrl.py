@@ -15,7 +15,8 @@ executed chunk ``a = pi_dp(s, w)_{0:h}``.
 
       y = R + \\gamma^{h'} (1 - \\text{term}) \\min_j \\bar Q^A_j\\big(s', \\pi_{dp}(s', w')_{0:h}\\big),
       \\quad w' \\sim \\pi_W(\\cdot | s'),
-      \\qquad \\mathcal{L}_{Q^A} = \\sum_j \\mathbb{E}\\,(Q^A_j(s, a) - y)^2,
+
+      \\mathcal{L}_{Q^A} = \\sum_j \\mathbb{E}\\,(Q^A_j(s, a) - y)^2,
 
   with ``R`` the chunk's discounted reward sum, ``h'`` its executed length (``("next",
   "executed_steps")``) and ``bar Q^A`` a Polyak-averaged target (``SoftUpdate``). A noise-space
@@ -24,15 +25,18 @@ executed chunk ``a = pi_dp(s, w)_{0:h}``.
   .. math::
 
       \\mathcal{L}_{Q^W} = \\mathbb{E}_{w \\sim N(0, I)}\\big(Q^W(s, w) - \\operatorname{agg}_j
-      Q^A_j(s, \\pi_{dp}(s, w)_{0:h})\\big)^2 \\qquad (\\operatorname{agg} = \\min \\text{ or mean, no grad}),
+      Q^A_j(s, \\pi_{dp}(s, w)_{0:h})\\big)^2,
+
+      \\operatorname{agg} = \\min \\text{ or mean (no gradient through it)},
 
   so ``Q^W`` learns from every noise, not only the ones the agent tried. The actor ``pi_W`` (a
   TanhNormal over the noise box) maximizes ``Q^W`` with a SAC temperature whose target entropy is 0:
 
   .. math::
 
-      \\mathcal{L}_\\pi = \\mathbb{E}\\big[\\alpha \\log \\pi_W(w|s) - Q^W(s, w)\\big],\\ w \\sim \\pi_W
-      \\qquad \\mathcal{L}_\\alpha = -\\mathbb{E}\\big[\\log\\alpha\\,(\\log \\pi_W(w|s) + \\bar{\\mathcal H})\\big],
+      \\mathcal{L}_\\pi = \\mathbb{E}\\big[\\alpha \\log \\pi_W(w|s) - Q^W(s, w)\\big],\\ w \\sim \\pi_W,
+
+      \\mathcal{L}_\\alpha = -\\mathbb{E}\\big[\\log\\alpha\\,(\\log \\pi_W(w|s) + \\bar{\\mathcal H})\\big],
       \\ \\bar{\\mathcal H} = 0.
 
 The action-space TD target carries no entropy bonus: ``Q^A`` values actions, and the noise entropy

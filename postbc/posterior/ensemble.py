@@ -15,7 +15,7 @@ The K members are one stacked computation: every layer holds one ``[K, in, out]`
 runs as a single batched matmul (``torch.baddbmm``), never as K Python modules. Adam is elementwise,
 so one Adam over the stacked tensors is exactly K independent Adams; the loss is the sum of the
 members' mean losses, so each member's gradient is its own. ``benchmarks/ensemble_fit.py`` compares
-this against a loop of K ``nn.Module``s and against ``torch.func`` vmap stacking.
+this against a loop of K ``nn.Module`` instances and against ``torch.func`` vmap stacking.
 
 How long the members train sets the scale of Cov: with a fixed step count, under-trained members
 agree (over-confident) and over-trained ones extrapolate apart (over-dispersed). ``fit`` therefore stops
