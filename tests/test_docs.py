@@ -12,6 +12,7 @@ docstring that does not parse, a missing page or a broken internal link fails th
 from __future__ import annotations
 
 import os
+import re
 import runpy
 import subprocess
 import sys
@@ -83,3 +84,16 @@ def test_docs_build_without_warnings(tmp_path: Path):
     transforms = (tmp_path / "site" / "api" / "transforms.html").read_text()
     transform_page = "https://docs.pytorch.org/rl/stable/reference/generated/torchrl.envs.transforms.Transform.html"
     assert f'href="{transform_page}' in transforms
+
+
+def test_every_results_row_links_a_study_page():
+    """docs/results.md is an index of one-line claims: each table row links an existing page of docs/studies/."""
+    text = (ROOT / "docs" / "results.md").read_text()
+    rows = [line for line in text.splitlines() if line.startswith("| ") and not line.startswith("| claim |")]
+    assert len(rows) >= 20, "the results table lost its rows"
+    for row in rows:
+        pages = re.findall(r"\]\((studies/[^)#]+\.md)", row)
+        assert pages, f"docs/results.md: a row links no study page: {row[:100]}"
+        for page in pages:
+            assert (ROOT / "docs" / page).exists(), f"docs/results.md links a missing page {page}"
+        assert len(row) <= 400, f"docs/results.md: a row is {len(row)} characters (a one-line claim): {row[:100]}"
