@@ -69,8 +69,10 @@ class Normalizer(nn.Module):
     """Per-dimension affine map of observations and actions to [-1, 1], stored as buffers.
 
     Args:
-        obs_low, obs_high: observation range ``[D_obs]``.
-        action_low, action_high: action range ``[A]`` (the env's action box).
+        obs_low: lower end of the observation range ``[D_obs]``.
+        obs_high: upper end of the observation range ``[D_obs]``.
+        action_low: lower end of the action range ``[A]`` (the env's action box).
+        action_high: upper end of the action range ``[A]``.
         eps: half-ranges below this are treated as constant (scale 1, centred only).
 
     Works on any leading shape: ``[*B, D]``, ``[*B, To, D]`` and chunks ``[*B, H, A]`` all broadcast

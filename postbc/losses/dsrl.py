@@ -505,7 +505,9 @@ class DSRLNALoss(LossModule):
         noise_bound: ``b`` (the distillation noise is clipped to it).
         num_qvalue_nets: size ``K`` of the ``Q^A`` ensemble (2).
         gamma: per-base-step discount; the bootstrap is discounted by ``gamma ** executed_steps``.
-        alpha_init, fixed_alpha, target_entropy: SAC temperature (target entropy 0, as in DSRL-NA).
+        alpha_init: the SAC temperature's initial value (default 1).
+        fixed_alpha: keep the temperature at ``alpha_init`` (a buffer, not trained).
+        target_entropy: the temperature's target entropy (default 0, as in DSRL-NA).
         distill: ``"min"`` or ``"mean"`` over the ensemble for the ``Q^W`` target.
         loss_function: ``"l2"`` (default), ``"smooth_l1"`` or ``"l1"``.
         fused: evaluate the actor and the critics as plain tensor code on their parameters when they are

@@ -290,7 +290,8 @@ class ResidualMLP(nn.Module):
     """Residual MLP ``[*B, in_dim] -> [*B, out_dim]``.
 
     Args:
-        in_dim, out_dim: input and output sizes.
+        in_dim: the input size.
+        out_dim: the output size.
         width: hidden width (default 256, sized for a CPU; the PostBC paper uses 512-1024).
         num_blocks: residual blocks (default 3).
         activation: activation class (default :class:`Mish`; ``nn.Mish`` computes the same within 1e-6).
@@ -365,7 +366,10 @@ class DenoisingMLP(nn.Module):
     Args:
         action_size: F, the flattened chunk size ``H * A``.
         cond_dim: C, the (normalized, flattened) observation size.
-        width, num_blocks, activation, linear: of the residual MLP (and of the time MLP).
+        width: the residual MLP's hidden width (default 256).
+        num_blocks: the residual MLP's number of blocks (default 3).
+        activation: the activation class of the residual MLP and of the time MLP (default :class:`Mish`).
+        linear: the linear layer class of both MLPs (default :class:`Linear`).
         time_dim: size of the time embedding (default 32).
         time_scale: see :class:`SinusoidalTimeEmbedding` (1 for diffusion steps, 1000 for flow times).
 

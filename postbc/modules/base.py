@@ -95,7 +95,9 @@ class GBCPolicy(TensorDictModuleBase):
         action_dim: action size A.
         horizon: chunk length H; the policy writes ``[*B, H, A]``.
         normalizer: a fitted :class:`~postbc.data.normalizer.Normalizer`; ``None`` means identity.
-        observation_key, action_key, noise_key: tensordict keys (defaults from :mod:`postbc.keys`).
+        observation_key: the observation read (default "observation", as in :mod:`postbc.keys`).
+        action_key: where the chunk is written (default "action").
+        noise_key: the optional initial noise read (default "noise").
 
     Keys read: ``observation_key`` ``[*B, D]``; if :attr:`supports_noise` and present, ``noise_key``
     ``[*B, H, A]`` (normalized-space initial noise). Keys written: ``action_key`` ``[*B, H, A]``.

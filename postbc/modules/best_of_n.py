@@ -196,7 +196,12 @@ class BestOfNActor(TensorDictModuleBase):
         action_steps: ``h``, executed actions per chunk (default ``H``); Q sees those ``h`` actions.
         critic_observation_key: the observation key the critic reads (default ``observation_key``; e.g. a
             normalized copy written by an env transform).
-        observation_key, action_key, chunk_key, q_key, qvalue_key: tensordict keys.
+        observation_key: the observation the policy reads (default "observation").
+        action_key: where the flat executed chunk is written (default "action"); the critic reads its
+            candidates under the same key.
+        chunk_key: where the chosen chunk ``[*B, H, A]`` is written (default "action_chunk").
+        q_key: where the chosen chunk's Q value is written (default "bon_q").
+        qvalue_key: the key the critic writes its value under (default "state_action_value").
 
     Keys read: "observation" ``[*B, D]`` (and ``critic_observation_key``).
     Keys written: "action" ``[*B, h*A]`` (flat executed chunk, env units, for
@@ -324,7 +329,8 @@ class RankedNoiseActor(TensorDictModuleBase):
             or any module that writes a sampled noise under ``action_key``.
         score: callable ``(tensordict, noise [N, *B, D]) -> [N, *B]``.
         num_samples: N (>= 1), the mode included.
-        action_key, q_key: where the chosen noise ``[*B, D]`` and its score ``[*B, 1]`` are written.
+        action_key: where the chosen noise ``[*B, D]`` is written (default "action").
+        q_key: where its score ``[*B, 1]`` is written (default "bon_q").
 
     Keys read: the actor's in_keys (and whatever ``score`` reads). Keys written: ``action_key``, ``q_key``.
 

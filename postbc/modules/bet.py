@@ -53,11 +53,15 @@ class BeTPolicy(GBCPolicy):
         obs_history: To, number of observation frames read (1: ``"observation"`` is ``[*B, D]``;
             To > 1: ``[*B, To, D]`` as written by ``demo_buffer(obs_history=To)``).
         num_bins: K (BeT: 24 BlockPush, 64 Kitchen).
-        width, depth, num_heads, dropout: the :class:`~postbc.modules.transformer.CausalTransformer`
-            trunk (minGPT-style; BeT uses history 10).
+        width: the :class:`~postbc.modules.transformer.CausalTransformer` trunk's embedding width (default
+            64; the trunk is minGPT-style, and BeT uses history 10).
+        depth: the trunk's number of blocks (default 2).
+        num_heads: the trunk's attention heads per block (default 4).
+        dropout: the trunk's dropout (default 0.1).
         temperature: sampling temperature of the bin categorical (0 = argmax bin); a plain attribute,
             change it at will for evaluation.
-        observation_key, action_key: keys read / written.
+        observation_key: the observation read (default "observation").
+        action_key: where the chunk is written (default "action").
 
     Keys: reads ``"observation"``; writes ``"action"`` ``[*B, H, A]`` (env units, inside the box).
 
@@ -126,7 +130,8 @@ class BeTPolicy(GBCPolicy):
             actions: env-unit chunks ``[N, H, A]`` (e.g. the "action" of a large ``demo_buffer``
                 sample), or ``[N, A]`` when H = 1.
             is_pad: optional ``[N, H]`` pad mask; chunks with any padded step are left out.
-            num_iters, seed: passed to :func:`~postbc.modules.kmeans.kmeans` (seeded, deterministic).
+            num_iters: passed to :func:`~postbc.modules.kmeans.kmeans`.
+            seed: passed to :func:`~postbc.modules.kmeans.kmeans` (seeded, deterministic).
         """
         if actions.ndim == 2 and self.horizon == 1:
             actions = actions.unsqueeze(-2)  # (N, 1, A)

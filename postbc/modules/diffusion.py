@@ -39,14 +39,18 @@ class DiffusionPolicy(GBCPolicy):
     """Epsilon-prediction diffusion policy with DDIM (default, eta = 0) and DDPM sampling.
 
     Args:
-        obs_dim, action_dim, horizon, normalizer: see :class:`~postbc.modules.base.GBCPolicy`.
+        obs_dim: see :class:`~postbc.modules.base.GBCPolicy`.
+        action_dim: see :class:`~postbc.modules.base.GBCPolicy`.
+        horizon: see :class:`~postbc.modules.base.GBCPolicy`.
+        normalizer: see :class:`~postbc.modules.base.GBCPolicy`.
         backbone: a built denoiser ``(x [*B, H*A], t [*B] (float diffusion step), obs [*B, D]) -> [*B, H*A]``;
             default :class:`~postbc.modules.backbones.DenoisingMLP` of ``width`` x ``num_blocks``.
         schedule: a :class:`~postbc.modules.schedules.DiffusionSchedule`; default cosine, ``num_train_steps``.
         num_train_steps: T for the default schedule (100).
         num_inference_steps: K of the default DDIM sampler (8).
         eta: DDIM eta used by ``forward``/``sample``/``decode`` (0: deterministic).
-        width, num_blocks: size of the default backbone (256 x 3).
+        width: the default backbone's width (256).
+        num_blocks: the default backbone's number of residual blocks (3).
         **keys: ``observation_key``, ``action_key``, ``noise_key``.
 
     Keys read: "observation" ``[*B, D]``, optional "noise" ``[*B, H, A]`` (x_T, normalized units).
@@ -141,10 +145,11 @@ class DiffusionPolicy(GBCPolicy):
             eta: DDIM eta (default ``self.eta``); ignored by "ddpm".
             return_chain: also return ``chain`` ``[*B, K+1, H, A]`` (x_T .. x_0), and the per-step
                 ``means``/``stds`` ``[*B, K, H, A]`` for a chain log-probability.
-            guidance, stale_obs: self-guidance (So et al. 2025): every step denoises along
-                ``(1 + w) eps(x_k, k, o_t) - w eps(x_k, k, o_stale)`` with ``w = guidance`` and the
-                normalized ``stale_obs`` ``[*B, D]`` (both passes in one batched network call). ``w = 0``
-                (or no ``stale_obs``) is the plain chain, computed exactly as without these arguments.
+            guidance: self-guidance's weight ``w`` (So et al. 2025): every step denoises along
+                ``(1 + w) eps(x_k, k, o_t) - w eps(x_k, k, o_stale)`` (both passes in one batched
+                network call). ``w = 0`` (or no ``stale_obs``) is the plain chain, computed exactly as
+                without these arguments.
+            stale_obs: the normalized stale observation ``o_stale`` ``[*B, D]`` of self-guidance.
 
         Returns:
             ``x_0`` ``[*B, H, A]`` (in [-1, 1]), or ``(x_0, chain, means, stds)``.

@@ -87,7 +87,8 @@ class ChainDistribution:
     """Gaussian reverse steps of a denoising chain; ``log_prob(chain)`` per step or their mean.
 
     Args:
-        means, stds: ``[*B, K', H, A]`` mean and (floored) std of each finetuned reverse step.
+        means: ``[*B, K', H, A]`` mean of each finetuned reverse step.
+        stds: ``[*B, K', H, A]`` (floored) std of each finetuned reverse step.
         action_steps: ``h``, the executed actions; only ``[..., :h, :]`` enters the log-prob.
         log_prob_clamp: ``(low, high)`` clamp of every per-element Gaussian log-density.
         per_step: ``log_prob`` returns ``[*B, K']`` (True) or the mean over the steps ``[*B]`` (False).
@@ -202,7 +203,12 @@ class DiffusionChainActor(TensorDictModuleBase):
         per_step: the shape of "action_log_prob" and of ``get_dist(td).log_prob``: ``False`` (default) their
             mean over the finetuned steps ``[*B]``, one ratio per env sample for a stock ``ClipPPOLoss``;
             ``True``: ``[*B, K']``. :class:`~postbc.losses.dppo.DPPOLoss` reads "step_log_prob" either way.
-        observation_key, action_key, chain_key, log_prob_key, step_log_prob_key, chunk_key: tensordict keys.
+        observation_key: the observation read (default "observation").
+        action_key: where the flat executed chunk is written (default "action").
+        chain_key: where the chain's states are written (default "chain").
+        log_prob_key: where the chain's log-prob is written (default "action_log_prob").
+        step_log_prob_key: where the per-step log-probs are written (default "step_log_prob").
+        chunk_key: where the full chunk is written (default "action_chunk").
 
     Keys read: "observation" ``[*B, D]``.
     Keys written: "action" ``[*B, h*A]`` (env units, flat executed chunk for

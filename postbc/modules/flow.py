@@ -32,11 +32,15 @@ class FlowPolicy(GBCPolicy):
     """Flow-matching policy integrated with Euler steps from the "noise" ``x_0``.
 
     Args:
-        obs_dim, action_dim, horizon, normalizer: see :class:`~postbc.modules.base.GBCPolicy`.
+        obs_dim: see :class:`~postbc.modules.base.GBCPolicy`.
+        action_dim: see :class:`~postbc.modules.base.GBCPolicy`.
+        horizon: see :class:`~postbc.modules.base.GBCPolicy`.
+        normalizer: see :class:`~postbc.modules.base.GBCPolicy`.
         backbone: a built network ``(x [*B, H*A], t [*B] in [0, 1], obs [*B, D]) -> [*B, H*A]``;
             default :class:`~postbc.modules.backbones.DenoisingMLP` (time scaled by 1000).
         num_steps: Euler steps at sampling time (default 10).
-        width, num_blocks: size of the default backbone (256 x 3).
+        width: the default backbone's width (256).
+        num_blocks: the default backbone's number of residual blocks (3).
         **keys: ``observation_key``, ``action_key``, ``noise_key``.
 
     Keys read: "observation" ``[*B, D]``, optional "noise" ``[*B, H, A]``. Keys written: "action" ``[*B, H, A]``.

@@ -32,7 +32,10 @@ class RegressionPolicy(GBCPolicy):
     """Deterministic chunk regressor ``f_theta(s) -> [H, A]`` (normalized units).
 
     Args:
-        obs_dim, action_dim, horizon, normalizer: see :class:`~postbc.modules.base.GBCPolicy`.
+        obs_dim: see :class:`~postbc.modules.base.GBCPolicy`.
+        action_dim: see :class:`~postbc.modules.base.GBCPolicy`.
+        horizon: see :class:`~postbc.modules.base.GBCPolicy`.
+        normalizer: see :class:`~postbc.modules.base.GBCPolicy`.
         backbone: a built network ``[*B, D] -> [*B, H*A]``; default
             :class:`~postbc.modules.backbones.ResidualMLP` ``width`` x ``num_blocks`` (256 x 3).
 
@@ -82,9 +85,13 @@ class GaussianRegressionPolicy(GBCPolicy):
     ``[log_std_min, log_std_max]``.
 
     Args:
-        obs_dim, action_dim, horizon, normalizer: see :class:`~postbc.modules.base.GBCPolicy`.
+        obs_dim: see :class:`~postbc.modules.base.GBCPolicy`.
+        action_dim: see :class:`~postbc.modules.base.GBCPolicy`.
+        horizon: see :class:`~postbc.modules.base.GBCPolicy`.
+        normalizer: see :class:`~postbc.modules.base.GBCPolicy`.
         backbone: a built network ``[*B, D] -> [*B, 2*H*A]``; default ResidualMLP 256 x 3.
-        log_std_min, log_std_max: clamp of ``log sigma`` (default -5, 1).
+        log_std_min: the lower clamp of ``log sigma`` (default -5).
+        log_std_max: the upper clamp of ``log sigma`` (default 1).
     """
 
     supports_noise = False

@@ -34,8 +34,8 @@ class TemporalEnsembleActor(TensorDictModuleBase):
         horizon: the policy's chunk length ``H`` (how many past chunks overlap the present step).
         m: ACT's weight exponent (``w_i = exp(-m i)``, ``i = 0`` the oldest prediction; ACT uses 0.01).
         action_key: the policy's (and the env's) action key.
-        history_key, age_key: where the past chunks ``[*B, H, H, A]`` (newest first) and the number of
-            steps since the episode started (int64 ``[*B, 1]``) are kept between steps.
+        history_key: where the past chunks ``[*B, H, H, A]`` (newest first) are kept between steps.
+        age_key: where the number of steps since the episode started (int64 ``[*B, 1]``) is kept.
 
     The env needs an :class:`~torchrl.envs.InitTracker` (``"is_init"``) so that a new episode drops the
     previous one's chunks; without it, the first call starts the history and it is never cleared.

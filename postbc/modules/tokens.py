@@ -44,10 +44,14 @@ class TokenPolicy(GBCPolicy):
         obs_dim: D. action_dim: A. horizon: chunk length H (the sequence has L = H*A tokens).
         normalizer: :class:`~postbc.data.normalizer.Normalizer` (``None`` = identity).
         num_bins: M uniform bins per entry over [-1, 1] (normalized units).
-        width, depth, num_heads, dropout: the :class:`CausalTransformer` trunk.
+        width: the :class:`CausalTransformer` trunk's embedding width (default 64).
+        depth: the trunk's number of blocks (default 2).
+        num_heads: the trunk's attention heads per block (default 4).
+        dropout: the trunk's dropout (default 0.1).
         temperature: sampling temperature per token (0 = greedy argmax).
         dither: de-quantize to a uniform draw inside the bin instead of its centre.
-        observation_key, action_key: keys read / written.
+        observation_key: the observation read (default "observation").
+        action_key: where the chunk is written (default "action").
 
     Keys: reads ``"observation"`` ``[*B, D]``; writes ``"action"`` ``[*B, H, A]`` (env units, in the box).
     Sampling runs L forward passes of the batch (no KV cache; L is small here); ``sample`` (from

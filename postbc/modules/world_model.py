@@ -67,8 +67,10 @@ class ChunkWorldModel(nn.Module):
     action (normalization statistics set by :func:`fit_world_model` from its data).
 
     Args:
-        obs_dim, action_dim: state and action sizes.
-        hidden, num_layers: the MLP's width and depth (SiLU activations).
+        obs_dim: the state size.
+        action_dim: the action size.
+        hidden: the MLP's width (SiLU activations).
+        num_layers: the MLP's depth.
 
     Example:
         >>> model = ChunkWorldModel(3, 2, hidden=16, num_layers=1)
@@ -224,7 +226,10 @@ class WorldModelScore(TensorDictModuleBase):
         action_dim: ``A`` (the flat action ``[*S, h*A]`` is unflattened to ``[*S, h, A]``).
         gamma: per-step discount of the predicted rewards.
         failure_cost: weight of the predicted failure probability.
-        observation_key, action_key, qvalue_key: tensordict keys (:class:`BestOfNActor`'s critic interface).
+        observation_key: the observation read (default "observation"; :class:`BestOfNActor`'s critic
+            interface).
+        action_key: the flat candidate chunk read (default "action").
+        qvalue_key: where the score is written (default "state_action_value").
 
     Keys read: ``observation_key`` ``[*S, D]``, ``action_key`` ``[*S, h*A]``. Keys written: ``qvalue_key`` ``[*S, 1]``.
     """
@@ -262,10 +267,13 @@ class WorldModelOptActor(TensorDictModuleBase):
     Args:
         proposal: module writing the chunk ``[*B, H, A]`` (env units).
         score: a :class:`WorldModelScore` (its ``score(observation, actions)``).
-        steps, lr: gradient steps and Adam learning rate.
+        steps: gradient steps.
+        lr: the Adam learning rate.
         action_steps: ``h``, the refined (executed) actions.
-        low, high: the action box (floats or ``[A]`` tensors).
-        observation_key, action_key: tensordict keys.
+        low: the action box's lower end (a float or an ``[A]`` tensor; default -1).
+        high: the action box's upper end (a float or an ``[A]`` tensor; default 1).
+        observation_key: the observation read (default "observation").
+        action_key: where the refined chunk is written (default "action").
 
     Keys written: ``action_key`` (the refined chunk) and ``"gpc_score"`` ``[*B, 1]`` (its score).
     """

@@ -341,7 +341,9 @@ class PosteriorEnsemble(TensorDictModuleBase):
         gaussian: fit a Gaussian NLL head instead of plain MSE.
         normalizer: the shared :class:`~postbc.data.normalizer.Normalizer` (its ``action_dim`` is A,
             and must divide D); ``None`` is the identity.
-        obs_key, mean_key, cov_key: tensordict keys.
+        obs_key: the observation read (default "observation").
+        mean_key: where the posterior mean is written (default "action_mean").
+        cov_key: where the posterior covariance is written (default "action_cov").
         device: where the members and the normalizer live (built on the CPU, with the CPU's random draws,
             then moved); ``None``: the CPU. Inference moves the observations here and :meth:`annotate`
             returns its factors on the demos' device.
@@ -689,7 +691,8 @@ class PosteriorEnsemble(TensorDictModuleBase):
                 replacement) or "noise" (all rows, targets + fixed N(0, noise_std^2) noise per member,
                 normalized units; stores a ``[K, N, D]`` tensor).
             steps: Adam steps: the cap with ``stopping="oob"``, the exact count with ``"steps"``.
-            batch_size, lr: minibatch per member, learning rate.
+            batch_size: the minibatch per member.
+            lr: the learning rate.
             seed: seeds initialisation, resampling and minibatches.
             noise_std: target noise for ``bootstrap="noise"``.
             progress: show a tqdm bar.
@@ -701,9 +704,10 @@ class PosteriorEnsemble(TensorDictModuleBase):
             stopping: "oob" (default): early stopping of each member on the rows its resample left out
                 (below); "steps": exactly ``steps`` steps, no validation (the behaviour before
                 :data:`FIT_FORMAT_VERSION` 2, bit for bit).
-            eval_every, patience: with "oob", every ``eval_every`` steps (and at ``steps``) each member's
-                out-of-bag loss is evaluated; a member stops once ``patience`` evaluations in a row
-                brought no new minimum, and the fit ends when every member has stopped.
+            eval_every: with "oob", every ``eval_every`` steps (and at ``steps``) each member's
+                out-of-bag loss is evaluated.
+            patience: with "oob", a member stops once ``patience`` evaluations in a row brought no new
+                minimum, and the fit ends when every member has stopped.
             min_delta: a new minimum must undercut the old one by this fraction of it to count (and to
                 replace the kept parameters).
             eval_rows: at most this many out-of-bag rows per member are evaluated (a fixed random subset).

@@ -122,7 +122,9 @@ def pretrain(
         loss: a loss module (e.g. :class:`~postbc.losses.DiffusionLoss`); its ``loss_*`` outputs are summed.
         buffer: a replay buffer with a ``batch_size`` (``sample()`` returns one batch) and ``state_dict()``.
         steps: total number of optimizer updates of the run (the LR schedule spans them).
-        lr, weight_decay, betas: AdamW (defaults of Chi et al.: 1e-4, 1e-6, (0.95, 0.999)).
+        lr: AdamW's learning rate (default 1e-4, Chi et al.'s).
+        weight_decay: AdamW's weight decay (default 1e-6, Chi et al.'s).
+        betas: AdamW's betas (default (0.95, 0.999), Chi et al.'s).
         warmup_steps: linear LR warm-up; default ``min(500, steps // 10)``.
         ema: keep an EMA (see the module docstring) and load it into the policy at the end.
         ema_power: ``p`` of the EMA warm-up (0.75).

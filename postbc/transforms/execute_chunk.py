@@ -37,7 +37,10 @@ class ExecuteChunk(Transform):
     Args:
         action_steps: actions executed per env step (h).
         gamma: discount applied inside the chunk to the summed reward.
-        action_key, reward_key, success_key: the base env's keys.
+        action_key: the base env's action key (default "action"): a flat chunk in, one action per sub-step
+            to the base env.
+        reward_key: the base env's reward key (default "reward"), summed with the discount over the sub-steps.
+        success_key: the base env's success key (default "success"), OR-ed over the sub-steps.
         executed_key: where the number of executed sub-steps is written (int64 ``[1]``).
         any_keys: more boolean keys of the base env's ``"next"`` that the chunk reports OR-ed over its
             sub-steps, as it does ``success`` (otherwise a key reports the chunk's last sub-step).

@@ -185,10 +185,14 @@ class IsotropicNoise(_TargetNoise):
 
     Args:
         sigma: noise std in normalized units (the paper sweeps 0.025-0.1).
-        action_key, out_key, pad_key: keys read ("action", "action_is_pad") and written ("action_target").
+        action_key: the clean action read (default "action").
+        out_key: where the noised target is written (default "action_target").
+        pad_key: the pad mask read, optional (default "action_is_pad"): padded chunk entries keep the action.
         normalizer: the shared :class:`~postbc.data.normalizer.Normalizer` (``None``: identity).
-        generator: the ``torch.Generator`` to own; else a new one seeded with ``seed``
-            (``seed=None``: drawn from the global torch RNG).
+        generator: the ``torch.Generator`` to own; else a new one seeded with ``seed``.
+        seed: seeds the new generator (or reseeds a given one); ``None``: a seed drawn from the global torch RNG.
+        in_keys: TorchRL's spelling of ``action_key``: a list of one key.
+        out_keys: TorchRL's spelling of ``out_key``: a list of one key.
 
     >>> import torch
     >>> from tensordict import TensorDict
@@ -262,12 +266,20 @@ class PosteriorNoise(_TargetNoise):
     Args:
         alpha: noise scale (the paper uses 0.25-1 on Robomimic).
         beta: probability that a sample's target is noised (``0 <= beta <= 1``).
-        action_key, cov_key, out_key: keys read/written; also ``chol_key``, ``deviations_key``,
-            ``obs_key``, ``pad_key``.
+        action_key: the clean action read (default "action").
+        cov_key: the covariance read (default "action_cov"), the third source above.
+        out_key: where the noised target is written (default "action_target").
         ensemble: a fitted :class:`~postbc.posterior.PosteriorEnsemble` for on-the-fly covariances
             (a submodule: its weights travel with the replay buffer's state dict).
         normalizer: the shared normalizer; ``None``: the ensemble's if given, else identity.
-        generator, seed: as in :class:`IsotropicNoise`.
+        generator: as in :class:`IsotropicNoise`.
+        seed: as in :class:`IsotropicNoise`.
+        chol_key: the Cholesky factor (or diagonal std) read (default "action_chol"), the second source.
+        deviations_key: the ensemble deviations read (default "action_deviations"), the first source.
+        obs_key: the observation the ensemble reads (default "observation"), the fourth source.
+        pad_key: as in :class:`IsotropicNoise`.
+        in_keys: as in :class:`IsotropicNoise`.
+        out_keys: as in :class:`IsotropicNoise`.
 
     Keys read: "action" ``[*B, A]`` or ``[*B, H, A]``, "action_is_pad" (optional), one noise factor as above;
     written: "action_target" like "action".
