@@ -87,7 +87,8 @@ def action_std(policy, demos, num_samples: int = 16, max_states: int = 256) -> f
     idx = torch.randperm(demos.shape[0], generator=g)[: min(demos.shape[0], max_states)]
     obs = demos[keys.OBSERVATION][idx]  # (B, D)
     torch.manual_seed(0)
-    chunks = policy.sample(TensorDict(observation=obs, batch_size=[obs.shape[0]]), num_samples)  # (N, B, H, A)
+    with torch.no_grad():
+        chunks = policy.sample(TensorDict(observation=obs, batch_size=[obs.shape[0]]), num_samples)  # (N, B, H, A)
     return float(policy.normalize_action(chunks).flatten(-2).std(0).mean(-1).median())
 
 
