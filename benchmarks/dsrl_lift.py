@@ -317,8 +317,8 @@ def critic_best_of_n(run_name: str) -> dict:
     from tensordict import TensorDict
     from torchrl.objectives.utils import ValueEstimators
 
+    from postbc.losses import best_of_n_loss
     from postbc.modules.best_of_n import LossQEnsemble
-    from postbc.train import best_of_n_loss
 
     res = json.loads((BON_OUT / f"{run_name}.json").read_text())
     st = res["settings"]
@@ -385,7 +385,7 @@ def critic(args) -> dict:
     from scipy.stats import spearmanr
     from torch.func import functional_call
 
-    from postbc.losses.dsrl import MLP
+    from postbc.modules.mlp import MLP
 
     if (BON_OUT / f"{args.run}.json").exists():
         return critic_best_of_n(args.run)

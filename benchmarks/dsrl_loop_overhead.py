@@ -37,6 +37,7 @@ from postbc import pipeline
 from postbc.data import Normalizer
 from postbc.losses.dsrl import make_dsrl_na, make_dsrl_sac
 from postbc.modules.diffusion import DiffusionPolicy
+from postbc.train import FinetuneSchedule
 from postbc.train.finetune_dsrl import DSRLUpdater, finetune_dsrl, make_replay_buffer
 from postbc.transforms.noise_to_action import NoiseToAction
 
@@ -129,8 +130,9 @@ def main(argv=None) -> None:
     parts = build(loop_env, hidden=args.hidden, num_layers=3, gamma=float(cfg.env.gamma))
     actor, loss = parts[0], parts[-1]
     t = time.perf_counter()
-    out = finetune_dsrl(loop_env, None, actor, loss, total_steps=warmup + args.decisions * h, warmup_steps=warmup,
-                        utd_ratio=args.utd, batch_size=256, frames_per_batch=1, progress=False)  # fmt: skip
+    schedule = FinetuneSchedule(total_steps=warmup + args.decisions * h, progress=False)
+    out = finetune_dsrl(loop_env, None, actor, loss, schedule, warmup_steps=warmup, utd_ratio=args.utd, batch_size=256,
+                        frames_per_batch=1)  # fmt: skip
     loop_s = time.perf_counter() - t
     parts_per_env_step = args.utd * update_s + env_step_s + decode_s / h
     # the loop's wall per env step, the warm-up's updates (paid at its end) included in the UTD term

@@ -50,6 +50,7 @@ from postbc.losses.dppo import DPPOLoss
 from postbc.modules import DiffusionPolicy
 from postbc.modules.best_of_n import BestOfNActor
 from postbc.modules.dppo import DiffusionChainActor
+from postbc.train import FinetuneSchedule
 from postbc.train.finetune_best_of_n import finetune_best_of_n
 from postbc.train.finetune_dppo import finetune_dppo
 from postbc.transforms import ExecuteChunk
@@ -167,8 +168,9 @@ def bench_dppo(args) -> dict:
     critic_e2e = ValueOperator(MLP(in_features=obs_dim, out_features=1, num_cells=[256, 256]), in_keys=["observation"])
     collector = Collector(make_chunk_env(1), actor_e2e, frames_per_batch=args.frames, total_frames=-1,
                           auto_register_policy_transforms=False)  # fmt: skip
-    e2e = finetune_dppo(DPPOLoss(actor_e2e, critic_e2e), collector, total_steps=args.e2e_batches * args.frames * h,
-                        num_epochs=5, minibatch_size=256, gamma=GAMMA, progress=False)  # fmt: skip
+    schedule = FinetuneSchedule(total_steps=args.e2e_batches * args.frames * h, progress=False)
+    e2e = finetune_dppo(DPPOLoss(actor_e2e, critic_e2e), collector, schedule, num_epochs=5, minibatch_size=256,
+                        gamma=GAMMA)  # fmt: skip
     return {
         "setting": f"DDIM K=8 (eta=1), K'=4 finetuned, critic 256x2, minibatch {mb_size} chunks "
         f"({mb_size * 4} denoiser rows), 5 epochs of one minibatch per batch end to end",
@@ -231,8 +233,8 @@ def bench_best_of_n(args) -> dict:
     collector = Collector(make_chunk_env(1), actor_e2e, frames_per_batch=args.frames, total_frames=-1,
                           auto_register_policy_transforms=False)  # fmt: skip
     rb2 = TensorDictReplayBuffer(storage=LazyTensorStorage(10_000), batch_size=256)
-    e2e = finetune_best_of_n(actor_e2e, loss_e2e, collector, rb2, total_steps=args.e2e_batches * args.frames * h,
-                             utd_ratio=1.0, gamma=GAMMA, progress=False)  # fmt: skip
+    schedule = FinetuneSchedule(total_steps=args.e2e_batches * args.frames * h, progress=False)
+    e2e = finetune_best_of_n(actor_e2e, loss_e2e, collector, rb2, schedule, utd_ratio=1.0, gamma=GAMMA)
     return {
         "setting": f"N={args.num_samples} chunks per decision (one batched sample), IQL Q/V 256x2, batch 256, utd 1",
         "collection_env_steps_per_s": coll_rate,

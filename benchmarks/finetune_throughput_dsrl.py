@@ -49,6 +49,7 @@ import torch
 from postbc.envs import make_env
 from postbc.losses.dsrl import make_dsrl_na, make_dsrl_sac
 from postbc.modules.diffusion import DiffusionPolicy
+from postbc.train import FinetuneSchedule
 from postbc.train.finetune_dsrl import DSRLUpdater, finetune_dsrl, make_replay_buffer
 from postbc.transforms.execute_chunk import ExecuteChunk
 from postbc.transforms.noise_to_action import NoiseToAction
@@ -94,12 +95,11 @@ def profile_loop(env, actor, loss, steps: int, batch_size: int, top: int = 15):
         None,
         actor,
         loss,
-        total_steps=steps,
+        FinetuneSchedule(total_steps=steps, progress=False),
         warmup_steps=steps // 4,
         utd_ratio=1.25,
         batch_size=batch_size,
         frames_per_batch=4,
-        progress=False,
     )
     prof.disable()
     stats = pstats.Stats(prof)
@@ -179,7 +179,8 @@ def main() -> None:
         row = {}
         row["update_grad_steps_per_s"] = time_updates(loss, env, actor, args.updates, args.batch_size)
         collect = finetune_dsrl(
-            env, None, actor, loss, total_steps=args.steps // 2, utd_ratio=0.0, frames_per_batch=4, progress=False
+            env, None, actor, loss, FinetuneSchedule(total_steps=args.steps // 2, progress=False), utd_ratio=0.0,
+            frames_per_batch=4,
         )
         row["collect_env_steps_per_s"] = collect["env_steps_per_s"]
         row["collect_decisions_per_s"] = collect["decisions"] / collect["wall_time_s"]
@@ -190,12 +191,11 @@ def main() -> None:
             None,
             actor,
             loss,
-            total_steps=args.steps,
+            FinetuneSchedule(total_steps=args.steps, progress=False),
             warmup_steps=args.steps // 4,
             utd_ratio=1.25,
             batch_size=args.batch_size,
             frames_per_batch=4,
-            progress=False,
         )
         torch.manual_seed(0)
         actor, loss = build(kind, env, args.width)

@@ -41,7 +41,7 @@ from postbc.modules import WorldModelScore
 from postbc.modules.best_of_n import BestOfNActor
 from postbc.pipeline import stream_seed
 from postbc.toys import fork_study
-from postbc.train import finetune_filtered_bc
+from postbc.train import FinetuneSchedule, finetune_filtered_bc
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -72,11 +72,13 @@ def run_arm(arm: str, seed: int, episodes: int) -> dict:
     env = make_env(fork_study.ENV, seed=stream_seed("finetune_env", seed), configs=pool)
     torch.manual_seed(seed)
     t0 = time.perf_counter()
+    schedule = FinetuneSchedule(total_steps=BUDGET, eval_every=BUDGET // POINTS, eval_episodes=episodes,
+                                eval_seed=stream_seed("eval", seed), checkpoint_every=1, progress=False,
+                                checkpoint=RUNS / f"filtered_bc_{arm}_seed{seed}.pt")  # fmt: skip
     out = finetune_filtered_bc(
-        DiffusionLoss(policy), env, demos, total_steps=BUDGET, episodes_per_round=EPISODES_PER_ROUND,
+        DiffusionLoss(policy), env, demos, schedule, episodes_per_round=EPISODES_PER_ROUND,
         updates_per_round=UPDATES_PER_ROUND, lr=LR, action_steps=args.action_steps, rollout_policy=rollout, seed=seed,
-        eval_env=eval_env(seed, episodes), eval_every=BUDGET // POINTS, eval_episodes=episodes,
-        eval_seed=stream_seed("eval", seed), checkpoint=RUNS / f"filtered_bc_{arm}_seed{seed}.pt", progress=False,
+        eval_env=eval_env(seed, episodes),
     )  # fmt: skip
     es = stream_seed("eval", seed)
     torch.manual_seed(es)

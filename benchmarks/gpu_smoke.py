@@ -85,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     from postbc.modules import DiffusionPolicy
     from postbc.modules.dppo import DiffusionChainActor
     from postbc.posterior.ensemble import PosteriorEnsemble
-    from postbc.train import pretrain
+    from postbc.train import FinetuneSchedule, pretrain
     from postbc.train.finetune_dppo import finetune_dppo
     from postbc.train.finetune_dsrl import finetune_dsrl
     from postbc.transforms import ExecuteChunk
@@ -120,9 +120,9 @@ def main(argv: list[str] | None = None) -> int:
     for name, make in (("dsrl-sac", make_dsrl_sac), ("dsrl-na", make_dsrl_na)):
         env, eval_env = noise_env(args.seed), noise_env(args.seed + 1, range(100, 110))
         actor, *_, dsrl_loss = make(env, hidden=64, num_layers=2)
-        run = functools.partial(finetune_dsrl, env, eval_env, actor, dsrl_loss, total_steps=64, warmup_steps=32,
-                                frames_per_batch=16, batch_size=64, eval_episodes=2, progress=False,
-                                device=device)  # fmt: skip
+        schedule = FinetuneSchedule(total_steps=64, eval_episodes=2, eval_seed=12345, progress=False)
+        run = functools.partial(finetune_dsrl, env, eval_env, actor, dsrl_loss, schedule, warmup_steps=32,
+                                frames_per_batch=16, batch_size=64, device=device)  # fmt: skip
         out = _timed(name, device, run)
         _on(actor, device, name)
         print(f"           {out['updates']} updates, final success {out['final']['success_rate']:.2f}")
@@ -133,8 +133,9 @@ def main(argv: list[str] | None = None) -> int:
     collector = Collector(chunk_env, chain, frames_per_batch=64, total_frames=-1, auto_register_policy_transforms=False,
                           policy_device=device, env_device="cpu")  # fmt: skip
     out = _timed("dppo", device, lambda: finetune_dppo(
-        DPPOLoss(chain, critic), collector, total_steps=64 * horizon, num_epochs=1, minibatch_size=32, gamma=0.9,
-        eval_env=ContextualBandit(seed=args.seed + 1), eval_episodes=2, progress=False, device=device))  # fmt: skip
+        DPPOLoss(chain, critic), collector, FinetuneSchedule(total_steps=64 * horizon, eval_episodes=2, progress=False),
+        num_epochs=1, minibatch_size=32, gamma=0.9, eval_env=ContextualBandit(seed=args.seed + 1),
+        device=device))  # fmt: skip
     _on(chain.finetuned, device, "dppo")
     print(f"           {out['updates']} updates, final success {out['final']['success_rate']:.2f}")
     print("gpu_smoke: every stage ran on", device)

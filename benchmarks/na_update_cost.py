@@ -68,10 +68,11 @@ from torch import nn
 from torch.utils._python_dispatch import TorchDispatchMode
 from torchrl.modules import ProbabilisticActor, TanhNormal, ValueOperator
 
-from postbc.losses.dsrl import MLP, DSRLNALoss
+from postbc.losses.dsrl import DSRLNALoss
 from postbc.modules import backbones
 from postbc.modules.backbones import DenoisingMLP, Linear, Mish, Tanh
 from postbc.modules.diffusion import DiffusionPolicy
+from postbc.modules.mlp import MLP
 from postbc.train.finetune_dsrl import DSRLUpdater, make_replay_buffer
 from postbc.transforms.noise_to_action import decode_executed
 

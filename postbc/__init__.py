@@ -16,8 +16,8 @@ expert might have taken where it is sparse. Everything is a TorchRL / tensordict
 ``postbc.modules``          ``DiffusionPolicy``, ``FlowPolicy``, ``BeTPolicy``, ``TokenPolicy``,
                             ``RegressionPolicy``; ``BestOfNActor``, ``DiffusionChainActor``
 ``postbc.losses``           a TorchRL ``LossModule`` per family (PostBC = ``set_keys(action="action_target")``);
-                            DSRL / DPPO builders and losses
-``postbc.train``            ``pretrain``; ``run_finetuning`` with ``DSRLFinetuner``,
+                            DSRL / DPPO / Best-of-N builders and losses
+``postbc.train``            ``pretrain``; ``run_finetuning`` on a ``FinetuneSchedule`` with ``DSRLFinetuner``,
                             ``BestOfNFinetuner``, ``DPPOFinetuner`` (and ``finetune_*`` shortcuts)
 ``postbc.evaluate``         ``evaluate``: success rate with a Wilson interval, chunked execution
 ``postbc.envs``             Meta-World and toy envs with explicit configuration pools, scripted experts

@@ -20,6 +20,7 @@ from postbc.losses.dsrl import make_dsrl_sac
 from postbc.modules.diffusion import DiffusionPolicy
 from postbc.train.finetune_dsrl import finetune_dsrl
 from postbc.train.pretrain import pretrain
+from postbc.train.schedule import FinetuneSchedule
 from postbc.transforms import NoiseToAction, chunk_env
 from tests.toy_envs import LateDiscBandit
 
@@ -73,9 +74,9 @@ def test_dsrl_improves_a_weak_policy_whose_successes_end_inside_chunks(unit_box)
         eval_env = late_disc_env(policy, configs=EVAL_CONFIGS, seed=1, unit_box=unit_box)
         actor, _, loss = make_dsrl_sac(env, hidden=64, num_layers=2, gamma=0.99, alpha_init=0.01,
                                        bootstrap_truncated=False)  # the recipes: a cut ends the TD target
-        out = finetune_dsrl(env, eval_env, actor, loss, total_steps=2400, warmup_steps=400, utd_ratio=0.5,
-                            batch_size=128, frames_per_batch=16, lr=1e-3, eval_episodes=200, progress=False,
-                            seed=loop_seed)  # fmt: skip
+        schedule = FinetuneSchedule(total_steps=2400, eval_episodes=200, eval_seed=12345, progress=False)
+        out = finetune_dsrl(env, eval_env, actor, loss, schedule, warmup_steps=400, utd_ratio=0.5, batch_size=128,
+                            frames_per_batch=16, lr=1e-3, seed=loop_seed)  # fmt: skip
         pretrained = out["curve"][0]["success_rate"]
         assert pretrained <= 0.3, pretrained
         finals.append(out["final"]["success_rate"])

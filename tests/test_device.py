@@ -24,6 +24,7 @@ from postbc.devices import OnDevice, module_device, place
 from postbc.envs.bandit import ContextualBandit
 from postbc.evaluate import evaluate
 from postbc.losses import DiffusionLoss, FlowMatchingLoss, GaussianNLLLoss, RegressionLoss, TokenLoss
+from postbc.losses.best_of_n import best_of_n_loss
 from postbc.losses.dppo import DPPOLoss
 from postbc.losses.dsrl import make_dsrl_na, make_dsrl_sac
 from postbc.modules import (
@@ -36,11 +37,12 @@ from postbc.modules import (
 from postbc.modules.best_of_n import BestOfNActor, LossQEnsemble
 from postbc.modules.dppo import DiffusionChainActor
 from postbc.posterior.ensemble import PosteriorEnsemble
-from postbc.train.finetune_best_of_n import best_of_n_loss, finetune_best_of_n
+from postbc.train.finetune_best_of_n import finetune_best_of_n
 from postbc.train.finetune_dppo import finetune_dppo
 from postbc.train.finetune_dsrl import DSRLFinetuner, GaussianNoisePolicy, finetune_dsrl, make_replay_buffer
 from postbc.train.finetune_filtered_bc import FilteredBCFinetuner, finetune_filtered_bc
 from postbc.train.pretrain import pretrain
+from postbc.train.schedule import FinetuneSchedule
 from postbc.transforms import ExecuteChunk
 from postbc.transforms.noise_to_action import NoiseToAction, decode_executed
 
@@ -263,8 +265,8 @@ def _dsrl_run(device, na=False):
     else:
         actor, _, loss = make_dsrl_sac(env, hidden=16, num_layers=1)
     kwargs = {} if device is None else {"device": device}
-    out = finetune_dsrl(env, eval_env, actor, loss, total_steps=16, warmup_steps=8, batch_size=8, eval_every=8,
-                        eval_episodes=2, progress=False, **kwargs)  # fmt: skip
+    schedule = FinetuneSchedule(total_steps=16, eval_every=8, eval_episodes=2, eval_seed=12345, progress=False)
+    out = finetune_dsrl(env, eval_env, actor, loss, schedule, warmup_steps=8, batch_size=8, **kwargs)
     return loss, out
 
 
@@ -311,8 +313,9 @@ def _dppo_pieces(**collector_kwargs):
 
 def _dppo_run(device):
     loss, collector = _dppo_pieces(**({} if device is None else {"policy_device": device, "env_device": "cpu"}))
-    out = finetune_dppo(loss, collector, total_steps=32, gamma=0.9, minibatch_size=8, num_epochs=1,
-                        eval_env=ContextualBandit(seed=1), eval_episodes=2, eval_every=16, progress=False,
+    schedule = FinetuneSchedule(total_steps=32, eval_every=16, eval_episodes=2, progress=False)
+    out = finetune_dppo(loss, collector, schedule, gamma=0.9, minibatch_size=8, num_epochs=1,
+                        eval_env=ContextualBandit(seed=1),
                         **({} if device is None else {"device": device}))  # fmt: skip
     return loss, out
 
@@ -326,7 +329,7 @@ def test_finetune_dppo_with_device_cpu_is_the_run_without_it():
 def test_finetune_dppo_refuses_a_collector_on_another_device():
     loss, collector = _dppo_pieces()
     with pytest.raises(ValueError, match="policy_device='cpu'"):
-        finetune_dppo(loss, collector, total_steps=16, progress=False, device="cpu")
+        finetune_dppo(loss, collector, FinetuneSchedule(total_steps=16, progress=False), device="cpu")
     collector.shutdown()
 
 
@@ -344,8 +347,8 @@ def _best_of_n_run(device):
     collector.set_seed(0)
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100), batch_size=8,
                                 generator=torch.Generator().manual_seed(0))  # fmt: skip
-    out = finetune_best_of_n(actor, loss, collector, rb, total_steps=32, gamma=0.9, eval_every=16,
-                             eval_env=ContextualBandit(seed=1), eval_episodes=2, progress=False,
+    schedule = FinetuneSchedule(total_steps=32, eval_every=16, eval_episodes=2, progress=False)
+    out = finetune_best_of_n(actor, loss, collector, rb, schedule, gamma=0.9, eval_env=ContextualBandit(seed=1),
                              **({} if device is None else {"device": device}))  # fmt: skip
     return loss, out
 
@@ -359,9 +362,10 @@ def test_finetune_best_of_n_with_device_cpu_is_the_run_without_it():
 def _filtered_bc_run(device):
     torch.manual_seed(0)
     policy = DiffusionPolicy(2, 2, horizon=1, width=16, num_blocks=1, num_inference_steps=2)
-    out = finetune_filtered_bc(DiffusionLoss(policy), ContextualBandit(configs=range(1000, 2000)), total_steps=32,
+    schedule = FinetuneSchedule(total_steps=32, eval_episodes=4, progress=False)
+    out = finetune_filtered_bc(DiffusionLoss(policy), ContextualBandit(configs=range(1000, 2000)), schedule=schedule,
                                episodes_per_round=16, updates_per_round=3,
-                               eval_env=ContextualBandit(configs=range(5000, 5100)), eval_episodes=4, progress=False,
+                               eval_env=ContextualBandit(configs=range(5000, 5100)),
                                **({} if device is None else {"device": device}))  # fmt: skip
     return policy, out
 

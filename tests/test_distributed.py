@@ -129,6 +129,7 @@ def test_dsrl_collects_on_two_ray_collectors_that_play_the_weights_they_are_sent
 
     from postbc.losses.dsrl import make_dsrl_sac
     from postbc.modules.diffusion import DiffusionPolicy
+    from postbc.train import FinetuneSchedule
     from postbc.train.finetune_dsrl import DSRLFinetuner, finetune_dsrl
 
     torch.manual_seed(0)
@@ -175,4 +176,4 @@ def test_dsrl_collects_on_two_ray_collectors_that_play_the_weights_they_are_sent
     finally:
         finetuner.close()
     with pytest.raises(TypeError, match="picklable callable"):
-        finetune_dsrl(env_fn(), None, actor, loss, total_steps=8, collector_backend="ray", progress=False)
+        finetune_dsrl(env_fn(), None, actor, loss, FinetuneSchedule(total_steps=8), collector_backend="ray")

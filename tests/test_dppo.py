@@ -21,7 +21,7 @@ from postbc.losses import DiffusionLoss
 from postbc.losses.dppo import DPPOLoss, clip_epsilon_schedule
 from postbc.modules import DiffusionPolicy
 from postbc.modules.dppo import ChainDistribution, DiffusionChainActor
-from postbc.train import pretrain
+from postbc.train import FinetuneSchedule, pretrain
 from postbc.train.finetune_dppo import finetune_dppo
 from postbc.transforms.execute_chunk import ExecuteChunk
 
@@ -311,11 +311,9 @@ def _dppo_run(tmp_path, *, init_seed, total_steps, stop_after=None, checkpoint=T
         bandit_train_env(), actor, frames_per_batch=32, total_frames=-1, auto_register_policy_transforms=False
     )
     torch.manual_seed(1234)
-    out = finetune_dppo(
-        loss, collector, total_steps=total_steps, num_epochs=2, minibatch_size=16, gamma=0.9, progress=False,
-        log_every=32,
-        checkpoint=tmp_path / "dppo.pt" if checkpoint else None, stop_after=stop_after, logger=logger,
-    )  # fmt: skip
+    schedule = FinetuneSchedule(total_steps=total_steps, progress=False, log_every=32, stop_after=stop_after,
+                                checkpoint=tmp_path / "dppo.pt" if checkpoint else None, checkpoint_every=1)
+    out = finetune_dppo(loss, collector, schedule, num_epochs=2, minibatch_size=16, gamma=0.9, logger=logger)
     return out, actor
 
 
@@ -343,14 +341,15 @@ def test_critic_warmup_batches_train_the_critic_only():
     critic0 = {k: v.clone() for k, v in critic.state_dict().items()}
     collector = Collector(bandit_train_env(), actor, frames_per_batch=32, total_frames=-1,
                           auto_register_policy_transforms=False)  # fmt: skip
-    out = finetune_dppo(loss, collector, total_steps=64, critic_warmup_batches=2, num_epochs=2, minibatch_size=16,
-                        gamma=0.9, progress=False)  # fmt: skip
+    out = finetune_dppo(loss, collector, FinetuneSchedule(total_steps=64, progress=False), critic_warmup_batches=2,
+                        num_epochs=2, minibatch_size=16, gamma=0.9)  # fmt: skip
     assert out["updates"] == 8 and out["env_steps"] == 64  # warm-up batches count their env steps and updates
     assert all(torch.equal(actor0[k], v) for k, v in actor.state_dict().items())
     assert any(not torch.equal(critic0[k], v) for k, v in critic.state_dict().items())
     collector = Collector(bandit_train_env(), actor, frames_per_batch=32, total_frames=-1,
                           auto_register_policy_transforms=False)  # fmt: skip
-    finetune_dppo(loss, collector, total_steps=32, num_epochs=1, minibatch_size=16, gamma=0.9, progress=False)
+    finetune_dppo(loss, collector, FinetuneSchedule(total_steps=32, progress=False), num_epochs=1, minibatch_size=16,
+                  gamma=0.9)  # fmt: skip
     assert any(not torch.equal(actor0[k], v) for k, v in actor.state_dict().items())  # after it, the actor learns
 
 
@@ -370,8 +369,8 @@ def test_dppo_improves_a_weak_pretrained_policy():
         bandit_train_env(), actor, frames_per_batch=256, total_frames=-1, auto_register_policy_transforms=False
     )
     out = finetune_dppo(
-        loss, collector, total_steps=2048, num_epochs=5, minibatch_size=64, actor_lr=1e-3, critic_lr=1e-3, gamma=0.9,
-        eval_env=bandit_eval_env(), eval_every=2048, eval_episodes=200, progress=False,
+        loss, collector, FinetuneSchedule(total_steps=2048, eval_every=2048, eval_episodes=200, progress=False),
+        num_epochs=5, minibatch_size=64, actor_lr=1e-3, critic_lr=1e-3, gamma=0.9, eval_env=bandit_eval_env(),
     )  # fmt: skip
     curve = out["curve"]
     assert [p["env_steps"] for p in curve] == [0, 2048]

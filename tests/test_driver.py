@@ -10,6 +10,7 @@ from torchrl.envs.utils import RandomPolicy
 from postbc.envs.bandit import ContextualBandit
 from postbc.train.checkpoint import load_checkpoint, save_checkpoint
 from postbc.train.driver import Finetuner, run_finetuning
+from postbc.train.schedule import FinetuneSchedule
 
 
 class Recording(Finetuner):
@@ -48,9 +49,14 @@ class Recording(Finetuner):
         self.collected, self.trained, self.total = state["collected"], list(state["trained"]), state["total"].clone()
 
 
-def _run(finetuner, **kwargs):
-    kwargs = {"eval_env": ContextualBandit(seed=3), "eval_episodes": 5, "progress": False, **kwargs}
-    return run_finetuning(finetuner, **kwargs)
+_BANDIT = object()  # _run's default eval env: a fresh ContextualBandit(seed=3)
+
+
+def _run(finetuner, eval_env=_BANDIT, logger=None, **schedule):
+    """``run_finetuning`` on ``FinetuneSchedule(**schedule)`` (5 evaluation episodes, no bar, unless given)."""
+    schedule = FinetuneSchedule(**{"eval_episodes": 5, "progress": False, **schedule})
+    eval_env = ContextualBandit(seed=3) if eval_env is _BANDIT else eval_env
+    return run_finetuning(finetuner, schedule, eval_env=eval_env, logger=logger)
 
 
 def test_budget_counts_executed_steps_and_the_schedule_is_shared():

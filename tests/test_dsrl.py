@@ -29,6 +29,7 @@ from postbc.train.finetune_dsrl import (
     finetune_dsrl,
 )
 from postbc.train.pretrain import pretrain
+from postbc.train.schedule import FinetuneSchedule
 from postbc.transforms.execute_chunk import ExecuteChunk
 from postbc.transforms.noise_to_action import NoiseToAction
 
@@ -282,19 +283,11 @@ def test_finetune_loop_counts_steps_and_resumes(tmp_path):
     env, eval_env = make(None, 0), make(list(range(1000, 1010)), 1)
     actor, _, loss = make_dsrl_sac(env, hidden=16, num_layers=1)
     path = tmp_path / "loop.pt"
-    kwargs = dict(
-        total_steps=64,
-        warmup_steps=16,
-        utd_ratio=0.5,
-        batch_size=16,
-        frames_per_batch=4,
-        eval_every=32,
-        eval_episodes=2,
-        checkpoint=path,
-        progress=False,
-    )
+    schedule = FinetuneSchedule(total_steps=64, eval_every=32, eval_episodes=2, eval_seed=12345, checkpoint=path,
+                                progress=False)  # fmt: skip
+    kwargs = dict(warmup_steps=16, utd_ratio=0.5, batch_size=16, frames_per_batch=4)
     logger = CSVLogger("dsrl", log_dir=str(tmp_path))
-    first = finetune_dsrl(env, eval_env, actor, loss, stop_after=32, logger=logger, **kwargs)
+    first = finetune_dsrl(env, eval_env, actor, loss, schedule.replace(stop_after=32), logger=logger, **kwargs)
     assert (tmp_path / "dsrl" / "scalars" / "eval_success_rate.csv").exists() or any(
         "success_rate" in p.name for p in (tmp_path / "dsrl").rglob("*")
     )
@@ -305,7 +298,7 @@ def test_finetune_loop_counts_steps_and_resumes(tmp_path):
     assert [c["env_steps"] for c in first["curve"]][0] == 0
     torch.manual_seed(123)
     actor2, _, loss2 = make_dsrl_sac(env, hidden=16, num_layers=1)
-    second = finetune_dsrl(env, eval_env, actor2, loss2, **kwargs)
+    second = finetune_dsrl(env, eval_env, actor2, loss2, schedule, **kwargs)
     assert second["resumed_from"] == first["env_steps"] and not second["stopped"]
     assert second["env_steps"] >= 64 and second["updates"] == int(0.5 * second["env_steps"])  # every batch paid
     steps = [c["env_steps"] for c in second["curve"]]
@@ -326,17 +319,18 @@ def test_na_loop_mixes_demo_transitions_into_every_batch_and_resumes(tmp_path, m
     update = DSRLUpdater.update
     monkeypatch.setattr(DSRLUpdater, "update", lambda self, batch, **kw: seen.append(
         (batch["observation"] == 7.0).all(-1).float().mean().item()) or update(self, batch, **kw))  # fmt: skip
-    kwargs = dict(total_steps=48, warmup_steps=8, utd_ratio=0.5, batch_size=16, frames_per_batch=2, eval_every=24,
-                  eval_episodes=2, checkpoint=tmp_path / "na.pt", progress=False, demos=demos, demo_fraction=0.25)
-    first = finetune_dsrl(env, eval_env, actor, loss, stop_after=24, **kwargs)  # fmt: skip
+    schedule = FinetuneSchedule(total_steps=48, eval_every=24, eval_episodes=2, eval_seed=12345,
+                                checkpoint=tmp_path / "na.pt", progress=False)  # fmt: skip
+    kwargs = dict(warmup_steps=8, utd_ratio=0.5, batch_size=16, frames_per_batch=2, demos=demos, demo_fraction=0.25)
+    first = finetune_dsrl(env, eval_env, actor, loss, schedule.replace(stop_after=24), **kwargs)
     assert seen and all(f == 0.25 for f in seen), seen  # 4 of 16 rows from the demos in every batch
     saved = torch.load(tmp_path / "na.pt", weights_only=False)["finetuner"]["buffer"]["_storage"]
     assert int(saved["_len"]) == first["decisions"]  # the online part only; the demos are rebuilt
-    second = finetune_dsrl(env, eval_env, actor, loss, **kwargs)
+    second = finetune_dsrl(env, eval_env, actor, loss, schedule, **kwargs)
     assert second["resumed_from"] == first["env_steps"] and second["env_steps"] >= 48
     with pytest.raises(ValueError, match="demos need DSRLNALoss"):
-        finetune_dsrl(env, eval_env, *make_dsrl_sac(env, hidden=8, num_layers=1)[::2], total_steps=8, demos=demos,
-                      progress=False)  # fmt: skip
+        finetune_dsrl(env, eval_env, *make_dsrl_sac(env, hidden=8, num_layers=1)[::2], FinetuneSchedule(total_steps=8),
+                      demos=demos)  # fmt: skip
 
 
 # ------------------------------------------------------------------------------------ it learns
@@ -402,14 +396,12 @@ def test_dsrl_improves_a_weak_pretrained_policy(weak_policy, kind, budget, thres
         eval_env,
         actor,
         loss,
-        total_steps=budget,
+        FinetuneSchedule(total_steps=budget, eval_episodes=200, eval_seed=12345, progress=False),
         warmup_steps=200,
         utd_ratio=1.0,
         batch_size=128,
         frames_per_batch=16,
         lr=1e-3,
-        eval_episodes=200,
-        progress=False,
     )
     finetuned = out["final"]["success_rate"]
     print(f"DSRL-{kind}: pretrained {pretrained['success_rate']:.3f} -> finetuned {finetuned:.3f}")

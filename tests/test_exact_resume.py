@@ -11,10 +11,12 @@ from postbc.losses.dsrl import make_dsrl_na, make_dsrl_sac
 from postbc.modules.diffusion import DiffusionPolicy
 from postbc.train.checkpoint import load_checkpoint
 from postbc.train.finetune_dsrl import finetune_dsrl
+from postbc.train.schedule import FinetuneSchedule
 from tests.test_dsrl import noise_env
 
-KW = dict(total_steps=72, warmup_steps=12, utd_ratio=0.5, batch_size=8, frames_per_batch=1, eval_every=24,
-          eval_episodes=3, checkpoint_every=6, progress=False, seed=3)  # fmt: skip
+SCHEDULE = FinetuneSchedule(total_steps=72, eval_every=24, eval_episodes=3, eval_seed=12345, checkpoint_every=6,
+                            progress=False)  # fmt: skip
+KW = dict(warmup_steps=12, utd_ratio=0.5, batch_size=8, frames_per_batch=1, seed=3)
 
 
 def build(kind: str, seed: int):
@@ -32,7 +34,8 @@ def build(kind: str, seed: int):
 def run(kind, path, **kw):
     env, eval_env, actor, loss = build(kind, kw.pop("init_seed", 0))
     torch.manual_seed(kw.pop("global_seed", 0))
-    out = finetune_dsrl(env, eval_env, actor, loss, checkpoint=path, **{**KW, **kw})
+    schedule = SCHEDULE.replace(checkpoint=path, stop_after=kw.pop("stop_after", None))
+    out = finetune_dsrl(env, eval_env, actor, loss, schedule, **{**KW, **kw})
     return out, loss
 
 

@@ -11,7 +11,7 @@ from postbc import keys
 from postbc.envs.bandit import ContextualBandit
 from postbc.losses import DiffusionLoss, RegressionLoss
 from postbc.modules import DiffusionPolicy, RegressionPolicy
-from postbc.train import FilteredBCFinetuner, finetune_filtered_bc
+from postbc.train import FilteredBCFinetuner, FinetuneSchedule, finetune_filtered_bc
 from postbc.train.driver import ended_episodes
 from postbc.train.finetune_filtered_bc import successful_prefix
 from tests.test_dppo import BANDIT_RADIUS, bandit_eval_env, weak_bandit_policy
@@ -144,11 +144,12 @@ def test_filtered_bc_improves_a_weak_pretrained_policy(tmp_path):
     policy = weak_bandit_policy()
     torch.manual_seed(1)
     env = ContextualBandit(radius=BANDIT_RADIUS, max_steps=1, configs=range(1000, 2000), seed=1)
-    kwargs = dict(total_steps=2048, episodes_per_round=256, updates_per_round=200, lr=1e-3, eval_env=bandit_eval_env(),
-                  eval_every=1024, eval_episodes=200, checkpoint=tmp_path / "ckpt.pt", progress=False)  # fmt: skip
-    first = finetune_filtered_bc(DiffusionLoss(policy), env, stop_after=256, **kwargs)
+    schedule = FinetuneSchedule(total_steps=2048, eval_every=1024, eval_episodes=200, checkpoint=tmp_path / "ckpt.pt",
+                                checkpoint_every=1, progress=False)  # fmt: skip
+    kwargs = dict(episodes_per_round=256, updates_per_round=200, lr=1e-3, eval_env=bandit_eval_env())
+    first = finetune_filtered_bc(DiffusionLoss(policy), env, schedule=schedule.replace(stop_after=256), **kwargs)
     assert first["stopped"] and first["env_steps"] == 256
-    out = finetune_filtered_bc(DiffusionLoss(policy), env, **kwargs)
+    out = finetune_filtered_bc(DiffusionLoss(policy), env, schedule=schedule, **kwargs)
     assert out["resumed_from"] == 256 and out["env_steps"] == 2048
     curve = out["curve"]
     assert [p["env_steps"] for p in curve] == [0, 1024, 2048]

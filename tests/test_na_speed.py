@@ -24,6 +24,7 @@ from postbc.modules.backbones import DenoisingMLP, Linear, Mish, Tanh, linear, m
 from postbc.modules.diffusion import DiffusionPolicy
 from postbc.train.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from postbc.train.finetune_dsrl import DSRLFinetuner, finetune_dsrl
+from postbc.train.schedule import FinetuneSchedule
 from postbc.transforms.noise_to_action import decode_executed
 from tests.test_dsrl import noise_env
 
@@ -275,8 +276,9 @@ def test_demo_rows_get_the_same_pairs_in_every_build_and_the_loop_resumes(tmp_pa
     torch.testing.assert_close(offline[0]["distill_chunk"], decode_executed(
         loss.policy, offline[0]["observation"], offline[0]["distill_noise"], 2), rtol=0, atol=0)  # fmt: skip
     eval_env = noise_env(loss.policy, 2, configs=[5, 6], seed=1)
-    kwargs = dict(total_steps=48, warmup_steps=8, utd_ratio=0.5, batch_size=16, frames_per_batch=2, eval_every=24,
-                  eval_episodes=2, checkpoint=tmp_path / "na.pt", progress=False, demos=demos, demo_fraction=0.25)
-    first = finetune_dsrl(env, eval_env, actor, loss, stop_after=24, **kwargs)
-    second = finetune_dsrl(env, eval_env, actor, loss, **kwargs)
+    schedule = FinetuneSchedule(total_steps=48, eval_every=24, eval_episodes=2, eval_seed=12345,
+                                checkpoint=tmp_path / "na.pt", progress=False)  # fmt: skip
+    kwargs = dict(warmup_steps=8, utd_ratio=0.5, batch_size=16, frames_per_batch=2, demos=demos, demo_fraction=0.25)
+    first = finetune_dsrl(env, eval_env, actor, loss, schedule.replace(stop_after=24), **kwargs)
+    second = finetune_dsrl(env, eval_env, actor, loss, schedule, **kwargs)
     assert first["updates"] > 0 and second["resumed_from"] == first["env_steps"] and second["env_steps"] >= 48

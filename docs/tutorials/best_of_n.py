@@ -21,9 +21,10 @@ from torchrl.modules import MLP, ValueOperator
 from postbc.data import offline_to_online_buffer
 from postbc.envs.bandit import ContextualBandit
 from postbc.losses import DiffusionLoss
+from postbc.losses.best_of_n import make_best_of_n
 from postbc.modules import DiffusionPolicy
-from postbc.train import pretrain
-from postbc.train.finetune_best_of_n import finetune_best_of_n, make_best_of_n
+from postbc.train import FinetuneSchedule, pretrain
+from postbc.train.finetune_best_of_n import finetune_best_of_n
 from postbc.transforms import ExecuteChunk
 
 torch.manual_seed(0)
@@ -64,8 +65,9 @@ v = ValueOperator(MLP(in_features=2, out_features=1, num_cells=[64, 64]), in_key
 bon_actor, iql = make_best_of_n(policy, q, v, num_samples=16, action_steps=1)
 collector = Collector(train_env(), bon_actor, frames_per_batch=128, total_frames=-1,
                       auto_register_policy_transforms=False)  # fmt: skip
-bon = finetune_best_of_n(bon_actor, iql, collector, replay, total_steps=256, utd_ratio=0.5, lr=1e-3, gamma=0.9,
-                         eval_env=eval_env(), eval_episodes=50, progress=False)  # fmt: skip
+schedule = FinetuneSchedule(total_steps=256, eval_episodes=50, progress=False)
+bon = finetune_best_of_n(bon_actor, iql, collector, replay, schedule, utd_ratio=0.5, lr=1e-3, gamma=0.9,
+                         eval_env=eval_env())  # fmt: skip
 print("Best-of-16  ", " -> ".join(f"{p['success_rate']:.2f} @ {p['env_steps']}" for p in bon["curve"]))
 
 # 3. What a wrong integration would fail: the lift, finite losses, chunks inside the env's action spec.

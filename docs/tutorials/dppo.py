@@ -30,7 +30,7 @@ from postbc.losses import DiffusionLoss
 from postbc.losses.dppo import DPPOLoss
 from postbc.modules import DiffusionPolicy
 from postbc.modules.dppo import DiffusionChainActor
-from postbc.train import pretrain
+from postbc.train import FinetuneSchedule, pretrain
 from postbc.train.finetune_dppo import finetune_dppo
 from postbc.transforms import ExecuteChunk
 
@@ -63,9 +63,10 @@ pretrain(DiffusionLoss(policy), buffer, steps=800, lr=3e-3, ema=False, progress=
 actor = DiffusionChainActor(policy, finetune_steps=8)  # finetunes a copy; `policy` stays the pretrained one
 critic = ValueOperator(MLP(in_features=2, out_features=1, num_cells=[64, 64]), in_keys=["observation"])
 collector = Collector(train_env(), actor, frames_per_batch=256, total_frames=-1, auto_register_policy_transforms=False)
-dppo = finetune_dppo(DPPOLoss(actor, critic, clip_epsilon=(0.1, 0.2)), collector, total_steps=768,
+schedule = FinetuneSchedule(total_steps=768, eval_every=768, eval_episodes=50, progress=False)
+dppo = finetune_dppo(DPPOLoss(actor, critic, clip_epsilon=(0.1, 0.2)), collector, schedule,
                      num_epochs=8, minibatch_size=64, actor_lr=1e-3, critic_lr=1e-3, gamma=0.9,
-                     eval_env=eval_env(), eval_every=768, eval_episodes=50, progress=False)  # fmt: skip
+                     eval_env=eval_env())  # fmt: skip
 print("DPPO        ", " -> ".join(f"{p['success_rate']:.2f} @ {p['env_steps']}" for p in dppo["curve"]))
 
 # 3. What a wrong integration would fail: the lift, finite losses, chunks inside the env's action spec.

@@ -18,7 +18,7 @@ from postbc.envs.bandit import ContextualBandit
 from postbc.losses import DiffusionLoss
 from postbc.losses.dsrl import make_dsrl_sac
 from postbc.modules import DiffusionPolicy
-from postbc.train import finetune_dsrl, pretrain
+from postbc.train import FinetuneSchedule, finetune_dsrl, pretrain
 from postbc.transforms import ExecuteChunk, NoiseToAction
 
 torch.manual_seed(0)
@@ -43,8 +43,10 @@ check_env_specs(env)  # the noise env's specs match what it returns
 
 # 3. DSRL-SAC: TorchRL's SACLoss over the noise; gamma 0 because every episode is one decision.
 actor, qvalue, loss = make_dsrl_sac(env, hidden=64, num_layers=2, gamma=0.0, target_entropy=0.0, alpha_init=0.1)
-out = finetune_dsrl(env, eval_env, actor, loss, total_steps=250, warmup_steps=50, utd_ratio=0.5, batch_size=128,
-                    frames_per_batch=16, lr=1e-3, eval_every=250, eval_episodes=50, progress=False)  # fmt: skip
+# The schedule (budget, evaluation points, checkpoints) is one object that every finetuner takes.
+schedule = FinetuneSchedule(total_steps=250, eval_every=250, eval_episodes=50, eval_seed=12345, progress=False)
+out = finetune_dsrl(env, eval_env, actor, loss, schedule, warmup_steps=50, utd_ratio=0.5, batch_size=128,
+                    frames_per_batch=16, lr=1e-3)  # fmt: skip
 print("DSRL-SAC    ", " -> ".join(f"{p['success_rate']:.2f} @ {p['env_steps']}" for p in out["curve"]))
 assert out["curve"][-1]["success_rate"] > out["curve"][0]["success_rate"] + 0.2, out["curve"]
 losses = {k: v for k, v in out["curve"][-1].items() if k.startswith("loss_")}

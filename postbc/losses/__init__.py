@@ -5,6 +5,7 @@ whose transform is :class:`postbc.transforms.PosteriorNoise`.
 """
 
 from postbc.losses.base import ChunkBCLoss, edge_pad, masked_mean
+from postbc.losses.best_of_n import best_of_n_loss, make_best_of_n
 from postbc.losses.bet import BeTLoss, focal_loss
 from postbc.losses.diffusion import DiffusionLoss
 from postbc.losses.dppo import DPPOLoss, clip_epsilon_schedule, make_dppo
@@ -23,9 +24,11 @@ __all__ = [
     "GaussianNLLLoss",
     "RegressionLoss",
     "TokenLoss",
+    "best_of_n_loss",
     "clip_epsilon_schedule",
     "edge_pad",
     "focal_loss",
+    "make_best_of_n",
     "make_dppo",
     "make_dsrl_na",
     "make_dsrl_sac",

@@ -62,62 +62,15 @@ from torchrl.objectives.utils import _vmap_func, distance_loss
 
 from postbc import keys
 from postbc.modules.backbones import Linear, Mish, Tanh, linear
+from postbc.modules.mlp import MLP  # its home since the move; importable from here too
 from postbc.transforms.execute_chunk import ExecuteChunk
 from postbc.transforms.noise_to_action import NoiseToAction, check_noise_policy, decode_executed
+from postbc.transforms.utils import find_transform  # its home since the move; importable from here too
 
 AGGREGATES = ("min", "mean")
 
 
 # ------------------------------------------------------------------------------------ builders
-class MLP(nn.Module):
-    """``num_layers`` x (Linear -> LayerNorm -> Tanh) then a Linear head (DSRL's critic architecture).
-
-    Several inputs are concatenated on the last dim first (so a ``ValueOperator`` can pass ``(s, a)``).
-    The Tanh is :class:`~postbc.modules.backbones.Tanh` (``torch.tanh`` within 2.5e-7, ~4x faster on a
-    CPU) and the Linear :class:`~postbc.modules.backbones.Linear` (its matmul in oneDNN, ~2x MKL's rate
-    here); ``activation=nn.Tanh, linear=nn.Linear`` gives PyTorch's own modules (the same parameters).
-
-    >>> MLP(3, 1, hidden=8, num_layers=2)(torch.zeros(5, 1), torch.zeros(5, 2)).shape
-    torch.Size([5, 1])
-    """
-
-    def __init__(
-        self,
-        in_dim: int,
-        out_dim: int,
-        *,
-        hidden: int = 256,
-        num_layers: int = 3,
-        layer_norm: bool = True,
-        activation: type[nn.Module] = Tanh,
-        linear: type[nn.Linear] = Linear,
-    ):
-        super().__init__()
-        layers: list[nn.Module] = []
-        dim = in_dim
-        for _ in range(num_layers):
-            layers += [linear(dim, hidden), nn.LayerNorm(hidden) if layer_norm else nn.Identity(), activation()]
-            dim = hidden
-        layers.append(linear(dim, out_dim))
-        self.net = nn.Sequential(*layers)
-
-    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
-        x = inputs[0] if len(inputs) == 1 else torch.cat(inputs, -1)  # (*B, sum of input dims)
-        return self.net(x)
-
-
-def find_transform(env, cls):
-    """The first transform of type ``cls`` on a transformed env, or None.
-
-    >>> from postbc.envs.bandit import ContextualBandit
-    >>> find_transform(ContextualBandit(), NoiseToAction) is None
-    True
-    """
-    transform = getattr(env, "transform", None)
-    candidates = list(transform) if hasattr(transform, "__iter__") else [transform]
-    return next((t for t in candidates if isinstance(t, cls)), None)
-
-
 def find_noise_to_action(env) -> NoiseToAction:
     """The :class:`NoiseToAction` transform of a transformed env (a ValueError if there is none).
 

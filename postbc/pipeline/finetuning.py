@@ -113,6 +113,7 @@ def best_of_n_stage(cfg, policy, seed: int, ckpt: Path, logger, demos=None) -> d
     return finetune_best_of_n(
         actor, loss, collector, rb, total_steps=budget, eval_every=max(1, budget // int(cfg.eval.points)),
         utd_ratio=float(b.utd_ratio), base_rounds=int(b.base_rounds), prefit_updates=int(b.prefit_updates),
+        checkpoint_every=1,  # after every round's collection
         lr=float(cfg.optim.lr), tau=float(cfg.loss.tau_target), gamma=float(cfg.env.gamma),
         eval_env=env_for(cfg.eval.split, eval_seed, base=True), eval_episodes=int(cfg.eval.episodes),
         eval_seed=eval_seed, logger=logger, checkpoint=ckpt, resume=True, progress=bool(cfg.progress),
@@ -133,6 +134,7 @@ def filtered_bc_stage(cfg, policy, seed: int, ckpt: Path, logger, demos=None) ->
         episodes_per_round=int(b.episodes_per_round), updates_per_round=int(b.updates_per_round),
         batch_size=int(cfg.pretrain.batch_size), lr=float(b.lr), action_steps=int(cfg.policy.action_steps),
         exploration_std=float(b.exploration_std), seed=seed, eval_env=make_base_env(cfg, cfg.eval.split, eval_seed),
+        checkpoint_every=1,  # after every round's rollouts
         eval_every=max(1, budget // int(cfg.eval.points)), eval_episodes=int(cfg.eval.episodes), eval_seed=eval_seed,
         logger=logger, checkpoint=ckpt, resume=True, progress=bool(cfg.progress),
     )  # fmt: skip
@@ -207,7 +209,7 @@ def finetune_stage(cfg, policy, seed: int, ckpt: Path, logger, demos=None) -> di
         loss, collector, total_steps=budget,
         num_epochs=int(p.num_epochs), minibatch_size=int(p.minibatch_size),
         critic_warmup_batches=int(p.critic_warmup_batches), actor_lr=float(p.actor_lr),
-        critic_lr=float(p.critic_lr), gamma=float(cfg.env.gamma),
+        critic_lr=float(p.critic_lr), gamma=float(cfg.env.gamma), checkpoint_every=1,  # after every batch's collection
         eval_env=make_base_env(cfg, cfg.eval.split, eval_seed),
         eval_every=max(1, budget // int(cfg.eval.points)), eval_episodes=int(cfg.eval.episodes), eval_seed=eval_seed,
         logger=logger, checkpoint=ckpt, resume=True, progress=bool(cfg.progress),

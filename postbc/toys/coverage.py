@@ -28,10 +28,11 @@ from postbc.data import Normalizer, demo_buffer
 from postbc.envs.bandit import ContextualBandit
 from postbc.evaluate import evaluate
 from postbc.files import atomic_write_json
+from postbc.losses.best_of_n import make_best_of_n
 from postbc.losses.diffusion import DiffusionLoss
 from postbc.modules.diffusion import DiffusionPolicy
 from postbc.posterior import PosteriorEnsemble
-from postbc.train import finetune_best_of_n, make_best_of_n, pretrain
+from postbc.train import FinetuneSchedule, finetune_best_of_n, pretrain
 from postbc.transforms import ExecuteChunk
 from postbc.transforms.posterior_noise import IsotropicNoise, PosteriorNoise
 
@@ -106,11 +107,10 @@ def finetune_with_learned_critic(policy, args, seed: int) -> dict:
     )
     capacity = args.finetune_batch * args.finetune_rounds
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(capacity), batch_size=256)
-    out = finetune_best_of_n(
-        actor, loss, collector, buffer, total_steps=capacity, eval_every=args.finetune_batch, utd_ratio=2.0,
-        lr=1e-3, gamma=0.9, eval_env=eval_envs["sparse"], eval_episodes=args.eval_episodes, eval_seed=seed,
-        progress=False,
-    )  # fmt: skip
+    schedule = FinetuneSchedule(total_steps=capacity, eval_every=args.finetune_batch, eval_episodes=args.eval_episodes,
+                                eval_seed=seed, progress=False)  # fmt: skip
+    out = finetune_best_of_n(actor, loss, collector, buffer, schedule, utd_ratio=2.0, lr=1e-3, gamma=0.9,
+                             eval_env=eval_envs["sparse"])  # fmt: skip
     curve = [{"env_steps": p["env_steps"], "success": p["success_rate"]} for p in out["curve"]]
     steps = [p["env_steps"] for p in curve]
     area = sum((b - a) * (p + q) / 2 for a, b, p, q in zip(steps, steps[1:], *(2 * [[c["success"] for c in curve]])))

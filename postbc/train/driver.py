@@ -7,7 +7,8 @@ is. :func:`run_finetuning` owns what they share:
 
 * **the budget in base-env steps**, the sum of ``("next", "executed_steps")`` over the collected chunk
   transitions (never the collector's frame count, which counts decisions on a chunk env);
-* **one evaluation schedule**: the pretrained policy at env step 0 (every algorithm's
+* **one evaluation schedule** (a :class:`~postbc.train.FinetuneSchedule`, every finetuner's
+  ``schedule=``): the pretrained policy at env step 0 (every algorithm's
   :meth:`Finetuner.evaluation_policy` with ``pretrained=True``, sampled), then after the first batch
   that reaches each multiple of ``eval_every``, and at the end of the budget; every point runs
   :func:`postbc.evaluate.evaluate` on the same held-out env with the same seed;
@@ -46,8 +47,8 @@ Example (a Finetuner that only counts; real ones are in ``finetune_dsrl``, ``fin
     ...         return {"updates": 3, "loss": 1.0}
     ...     def evaluation_policy(self, pretrained):
     ...         return RandomPolicy(ContextualBandit().action_spec)
-    >>> out = run_finetuning(Counting(), total_steps=25, eval_env=ContextualBandit(), eval_every=10,
-    ...                      eval_episodes=2, progress=False)
+    >>> schedule = FinetuneSchedule(total_steps=25, eval_every=10, eval_episodes=2, progress=False)
+    >>> out = run_finetuning(Counting(), schedule, eval_env=ContextualBandit())
     >>> [p["env_steps"] for p in out["curve"]], out["env_steps"], out["updates"], out["iterations"]
     ([0, 10, 20, 30], 30, 9, 3)
 """
@@ -69,6 +70,7 @@ from tqdm.auto import tqdm
 from postbc import keys
 from postbc.evaluate import evaluate
 from postbc.train.checkpoint import check_same_run, load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from postbc.train.schedule import FinetuneSchedule, resolve_schedule
 
 log = logging.getLogger(__name__)
 
@@ -274,52 +276,36 @@ _OTHER_EXPLORATION = {
 
 def run_finetuning(
     finetuner: Finetuner,
+    schedule: FinetuneSchedule | None = None,
     *,
-    total_steps: int,
     eval_env=None,
-    eval_every: int | None = None,
-    eval_episodes: int = 20,
-    eval_seed: int = 0,
     logger=None,
-    log_every: int = 1000,
-    checkpoint: str | os.PathLike | None = None,
-    checkpoint_every: int | None = None,
-    resume: bool = True,
-    stop_after: int | None = None,
-    progress: bool = True,
-    other_actor_episodes: int = 0,
+    **schedule_keywords: Any,
 ) -> dict[str, Any]:
-    """Run ``finetuner`` for ``total_steps`` base-env steps (see the module docstring).
+    """Run ``finetuner`` on ``schedule`` (see the module docstring).
 
     Args:
         finetuner: the algorithm (:class:`Finetuner`).
-        total_steps: the budget in base-env steps (warm-up, base rounds and critic pre-fit data included).
-            The last batch may overshoot it by less than one batch.
-        eval_env: the held-out env every evaluation runs on (``None``: no evaluation).
-        eval_every: evaluate after the first batch reaching each multiple of this many env steps (and at 0
-            and at the end); ``None``: at 0 and at the end only.
-        eval_episodes, eval_seed: episodes per evaluation and the seed of the eval env and of the evaluation's
-            random draws (torch's generator, inside ``fork_rng``), the same at every point.
-        logger: a TorchRL logger (``log_scalar(name, value, step=env_steps)``).
-        log_every: env steps between two logs of the update statistics' window means.
-        checkpoint: path of the checkpoint; written (atomically) after the collection that reaches each
-            multiple of ``checkpoint_every`` env steps (default ``eval_every``; 1: after every collection),
-            at ``stop_after``, and at the end; each waits for the first batch after which no episode is in progress
+        schedule: the budget, evaluation points, checkpoints and progress (:class:`FinetuneSchedule`, whose
+            fields say how each is used). The checkpoint (``schedule.checkpoint``) is written atomically after the
+            collection that reaches each multiple of ``schedule.checkpoint_interval`` env steps, at ``stop_after``,
+            and at the end; each waits for the first batch after which no episode is in progress
             (:meth:`Finetuner.at_episode_boundary`), and with :attr:`Finetuner.restart_after_checkpoint` the
-            collection restarts after it as a resumed process's does, so that a resume (after ``kill -9``
-            too) continues the run bit for bit. With ``resume`` an existing one is continued; it records the
+            collection restarts after it as a resumed process's does, so that a resume (after ``kill -9`` too)
+            continues the run bit for bit. With ``resume`` an existing one is continued; it records the
             evaluation schedule (``eval_every``, ``eval_episodes``, ``eval_seed``, ``checkpoint_every``,
-            ``other_actor_episodes``) and :meth:`Finetuner.settings`, and a resume under other values raises
-            ``ValueError`` naming them. ``total_steps`` may grow (a run extended), never shrink.
-        stop_after: return once this many env steps are collected, checkpointing the batch that gets there (not
-            yet trained on); with :attr:`Finetuner.restart_after_checkpoint`, at the schedule's first checkpoint
-            from there on instead (a preempted job's last checkpoint is one of the schedule's). Ignored unless
-            below ``total_steps``.
-        progress: tqdm bar over env steps.
-        other_actor_episodes: at every point after the first, also evaluate the actor under the other
-            exploration type (sampled when ``eval_exploration`` is deterministic, and the reverse) on the
-            first this many of the same episodes (same ``eval_seed``); recorded under the point's
-            "other_actor" (0: not evaluated).
+            ``other_actor_episodes``, as intervals) and :meth:`Finetuner.settings`, and a resume under other values
+            raises ``ValueError`` naming them. ``total_steps`` may grow (a run extended), never shrink.
+            ``stop_after``: with :attr:`Finetuner.restart_after_checkpoint`, the run stops at the schedule's first
+            checkpoint from there on (a preempted job's last checkpoint is one of the schedule's); the others
+            checkpoint the batch that gets there (not yet trained on). ``other_actor_episodes``: the actor under
+            the other exploration type (sampled when ``eval_exploration`` is deterministic, and the reverse),
+            recorded under the point's "other_actor".
+        eval_env: the held-out env every evaluation runs on (``None``: no evaluation); the evaluation's random
+            draws come from torch's generator seeded with ``schedule.eval_seed`` inside ``fork_rng``.
+        logger: a TorchRL logger (``log_scalar(name, value, step=env_steps)``).
+        **schedule_keywords: deprecated: the schedule's fields as keywords (``total_steps=..., eval_every=...``),
+            the form before :class:`FinetuneSchedule`; they warn and build ``FinetuneSchedule(**schedule_keywords)``.
 
     Returns:
         dict with "curve" (evaluation points: "env_steps", "updates", "success_rate", "success_ci",
@@ -330,14 +316,11 @@ def run_finetuning(
         (the logged window means, with their "env_steps"), "wall_time_s" (this call), "total_wall_time_s"
         (across resumes), "env_steps_per_s", "updates_per_s", "resumed_from" (env steps or None), "stopped".
     """
-    if total_steps < 1:
-        raise ValueError(f"run_finetuning: total_steps must be >= 1, got {total_steps}")
-    if other_actor_episodes < 0:
-        raise ValueError(f"run_finetuning: other_actor_episodes must be >= 0, got {other_actor_episodes}")
-    for name, value in (("eval_every", eval_every), ("checkpoint_every", checkpoint_every), ("log_every", log_every)):
-        if value is not None and value < 1:
-            raise ValueError(f"run_finetuning: {name} must be >= 1 or None, got {value}")
-    checkpoint_every = checkpoint_every if checkpoint_every is not None else eval_every
+    schedule = resolve_schedule("run_finetuning", schedule, schedule_keywords)
+    total_steps, eval_every, eval_episodes = schedule.total_steps, schedule.eval_interval, schedule.eval_episodes
+    eval_seed, other_actor_episodes, log_every = schedule.eval_seed, schedule.other_actor_episodes, schedule.log_every
+    checkpoint, checkpoint_every, resume = schedule.checkpoint, schedule.checkpoint_interval, schedule.resume
+    stop_after, progress = schedule.stop_after, schedule.progress
 
     state: dict[str, Any] = {"env_steps": 0, "iterations": 0, "updates": 0, "curve": [], "history": [],
                              "wall_time_s": 0.0, "window": {}, "point_window": {}, "last_log": 0}  # fmt: skip

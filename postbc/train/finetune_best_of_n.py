@@ -53,86 +53,28 @@ Example:
     >>> env = TransformedEnv(ContextualBandit(), ExecuteChunk(1, gamma=0.9))
     >>> collector = Collector(env, actor, frames_per_batch=16, total_frames=-1, auto_register_policy_transforms=False)
     >>> rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100), batch_size=8)
-    >>> out = finetune_best_of_n(actor, loss, collector, rb, total_steps=32, gamma=0.9, prefit_updates=10,
-    ...                          eval_every=16, eval_env=ContextualBandit(seed=1), eval_episodes=4, progress=False)
+    >>> from postbc.train import FinetuneSchedule
+    >>> schedule = FinetuneSchedule(total_steps=32, eval_every=16, eval_episodes=4, progress=False)
+    >>> out = finetune_best_of_n(actor, loss, collector, rb, schedule, gamma=0.9, prefit_updates=10,
+    ...                          eval_env=ContextualBandit(seed=1))
     >>> out["env_steps"], out["updates"], [p["env_steps"] for p in out["curve"]]
     (32, 42, [0, 16, 32])
 """
 
 from __future__ import annotations
 
-import os
 from typing import Any
 
 import torch
-from tensordict.nn import TensorDictModule
-from tensordict.utils import NestedKey
-from torch import nn
 from torchrl.envs.utils import ExplorationType
-from torchrl.objectives import IQLLoss, SoftUpdate
+from torchrl.objectives import SoftUpdate
 from torchrl.objectives.utils import ValueEstimators
 
 from postbc import keys
-from postbc.modules.best_of_n import BestOfNActor, LossQEnsemble
+from postbc.losses.best_of_n import best_of_n_loss, make_best_of_n  # noqa: F401  (their home since the move)
+from postbc.modules.best_of_n import LossQEnsemble
 from postbc.train.driver import CollectorFinetuner, run_finetuning
-
-
-def make_best_of_n(
-    policy,
-    qvalue,
-    value,
-    num_samples: int,
-    *,
-    num_qvalue_nets: int = 2,
-    expectile: float = 0.7,
-    aggregate: str = "min",
-    action_steps: int | None = None,
-    critic_observation_key: NestedKey = keys.OBSERVATION,
-    bootstrap_truncated: bool = True,
-) -> tuple[BestOfNActor, IQLLoss]:
-    """The TorchRL pieces of Q-ranked Best-of-N: ``(actor, loss)`` for :func:`finetune_best_of_n`.
-
-    ``loss`` is TorchRL's ``IQLLoss`` over ``num_qvalue_nets`` heads built from the ``qvalue`` template
-    (``Q(critic observation, flat executed chunk)``) and ``value`` (``V(critic observation)``); ``actor``
-    ranks ``num_samples`` chunks of the frozen ``policy`` by ``aggregate`` over those very heads
-    (:class:`~postbc.modules.best_of_n.LossQEnsemble`). No policy parameter enters the loss: its
-    actor slot holds a parameter-free stand-in that declares the critic's observation key, because
-    ``IQLLoss.qvalue_loss`` keeps only its actor's in_keys (plus "next" and the action) of a batch, so
-    a critic reading another key than the policy would otherwise receive nothing.
-
-    Example:
-        >>> from torchrl.modules import MLP, ValueOperator
-        >>> from postbc.modules import DiffusionPolicy
-        >>> policy = DiffusionPolicy(2, 2, horizon=2, width=16, num_blocks=1, num_inference_steps=2)
-        >>> q = ValueOperator(MLP(in_features=4, out_features=1, num_cells=[16]), in_keys=["observation", "action"])
-        >>> v = ValueOperator(MLP(in_features=2, out_features=1, num_cells=[16]), in_keys=["observation"])
-        >>> actor, loss = make_best_of_n(policy, q, v, 8, action_steps=1)
-        >>> actor.num_samples, tuple(loss.qvalue_network_params.batch_size)
-        (8, (2,))
-        >>> sum(p.numel() for p in loss.actor_network_params.values(True, True))  # no policy weights in the loss
-        0
-    """
-    loss = best_of_n_loss(qvalue, value, num_qvalue_nets=num_qvalue_nets, expectile=expectile,
-                          critic_observation_key=critic_observation_key,
-                          bootstrap_truncated=bootstrap_truncated)  # fmt: skip
-    actor = BestOfNActor(policy, LossQEnsemble(loss, aggregate=aggregate), num_samples, action_steps=action_steps,
-                         critic_observation_key=critic_observation_key)  # fmt: skip
-    return actor, loss
-
-
-def best_of_n_loss(qvalue, value, *, num_qvalue_nets: int = 2, expectile: float = 0.7,
-                   critic_observation_key: NestedKey = keys.OBSERVATION,
-                   bootstrap_truncated: bool = True) -> IQLLoss:  # fmt: skip
-    """The critic half of :func:`make_best_of_n`: ``IQLLoss`` with a parameter-free stand-in actor.
-
-    ``bootstrap_truncated=False`` makes a time-limit cut end the TD target (the loss reads ``"done"`` as its
-    terminal flag), as :func:`~postbc.losses.dsrl.make_dsrl_sac` does; give the critic the time then.
-    """
-    stand_in = TensorDictModule(nn.Identity(), in_keys=[critic_observation_key], out_keys=["_iql_actor_unused"])
-    loss = IQLLoss(stand_in, qvalue, value, num_qvalue_nets=num_qvalue_nets, expectile=expectile)
-    if not bootstrap_truncated:
-        loss.set_keys(terminated=keys.DONE)
-    return loss
+from postbc.train.schedule import FinetuneSchedule, resolve_schedule
 
 
 def _check_critic(actor, loss) -> None:
@@ -253,9 +195,8 @@ def finetune_best_of_n(
     loss,
     collector,
     replay_buffer,
+    schedule: FinetuneSchedule | None = None,
     *,
-    total_steps: int,
-    eval_every: int | None = None,
     utd_ratio: float = 1.0,
     base_rounds: int = 1,
     prefit_updates: int = 0,
@@ -264,17 +205,10 @@ def finetune_best_of_n(
     max_grad_norm: float | None = None,
     gamma: float = 0.99,
     eval_env=None,
-    eval_episodes: int = 20,
-    eval_seed: int = 0,
     logger=None,
-    log_every: int = 1000,
-    checkpoint: str | os.PathLike | None = None,
-    checkpoint_every: int | None = 1,
-    resume: bool = True,
-    stop_after: int | None = None,
     shutdown_collector: bool = True,
-    progress: bool = True,
     device: torch.device | str | None = None,
+    **schedule_keywords: Any,
 ) -> dict[str, Any]:
     """Fit the Best-of-N critic in collect / fit / evaluate rounds (see the module docstring).
 
@@ -288,7 +222,9 @@ def finetune_best_of_n(
             per round (``total_frames=-1``).
         replay_buffer: a TensorDict replay buffer with a ``batch_size``, or an
             ``OfflineToOnlineReplayBuffer`` (demos offline); every round's data is added (online).
-        total_steps: the budget in base-env steps (the executed steps, base rounds included).
+        schedule: the budget, evaluation points, checkpoints, resume and progress
+            (:class:`~postbc.train.FinetuneSchedule`; the budget counts the base rounds' steps), run by
+            :func:`~postbc.train.driver.run_finetuning`.
         utd_ratio: critic gradient steps per collected chunk transition (update-to-data ratio).
         base_rounds: the first rounds collect with the base policy (N = 1).
         prefit_updates: extra critic updates after the last base round, before any Best-of-N decision.
@@ -296,11 +232,11 @@ def finetune_best_of_n(
             ``SoftUpdate(tau=...)``), gradient clipping (``None``: off).
         gamma: per-base-step discount (``gamma ** h`` per chunk); must match the ExecuteChunk env's.
         eval_env: unbatched env on held-out configurations without ExecuteChunk (``evaluate`` adds it).
-        eval_every, eval_episodes, eval_seed, logger, log_every, checkpoint, resume, stop_after, progress:
-            see :func:`~postbc.train.driver.run_finetuning`; ``checkpoint_every=1`` (the default here)
-            writes the checkpoint after every round's collection.
         shutdown_collector: call ``collector.shutdown()`` at the end (then restore torch's thread count,
             which closing a TorchRL batched env raises).
+        logger: a TorchRL logger (``log_scalar``, see :func:`~postbc.train.driver.run_finetuning`).
+        **schedule_keywords: deprecated: the schedule's fields as keywords (``total_steps=...``), the form
+            before :class:`~postbc.train.FinetuneSchedule`; they warn and build one.
         device: where the critics (``loss``) and the actor live and train (both moved there); the replay buffer's
             samples are moved there (its storage may stay on the CPU, or be ``LazyTensorStorage(..., device=device)``).
             The collector must run the actor there: build it with ``Collector(env, actor, ..., policy_device=device,
@@ -310,13 +246,10 @@ def finetune_best_of_n(
     Returns:
         :func:`~postbc.train.driver.run_finetuning`'s dict; its points also carry "num_samples".
     """
+    schedule = resolve_schedule("finetune_best_of_n", schedule, schedule_keywords)
     finetuner = BestOfNFinetuner(
         actor, loss, collector, replay_buffer, utd_ratio=utd_ratio, base_rounds=base_rounds,
         prefit_updates=prefit_updates, lr=lr, tau=tau, max_grad_norm=max_grad_norm, gamma=gamma,
         shutdown_collector=shutdown_collector, device=device,
     )  # fmt: skip
-    return run_finetuning(
-        finetuner, total_steps=total_steps, eval_env=eval_env, eval_every=eval_every, eval_episodes=eval_episodes,
-        eval_seed=eval_seed, logger=logger, log_every=log_every, checkpoint=checkpoint,
-        checkpoint_every=checkpoint_every, resume=resume, stop_after=stop_after, progress=progress,
-    )  # fmt: skip
+    return run_finetuning(finetuner, schedule, eval_env=eval_env, logger=logger)

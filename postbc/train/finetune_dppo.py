@@ -30,15 +30,16 @@ Example:
     ...                             finetune_steps=2)
     >>> critic = ValueOperator(MLP(in_features=2, out_features=1, num_cells=[16]), in_keys=["observation"])
     >>> collector = Collector(env, actor, frames_per_batch=16, total_frames=-1, auto_register_policy_transforms=False)
-    >>> out = finetune_dppo(DPPOLoss(actor, critic), collector, total_steps=32, gamma=0.9, minibatch_size=8,
-    ...                     eval_env=ContextualBandit(seed=1), eval_episodes=4, eval_every=16, progress=False)
+    >>> from postbc.train import FinetuneSchedule
+    >>> schedule = FinetuneSchedule(total_steps=32, eval_every=16, eval_episodes=4, progress=False)
+    >>> out = finetune_dppo(DPPOLoss(actor, critic), collector, schedule, gamma=0.9, minibatch_size=8,
+    ...                     eval_env=ContextualBandit(seed=1))
     >>> out["env_steps"], [p["env_steps"] for p in out["curve"]]
     (32, [0, 16, 32])
 """
 
 from __future__ import annotations
 
-import os
 from typing import Any
 
 import torch
@@ -46,6 +47,7 @@ from torchrl.objectives.utils import ValueEstimators
 
 from postbc import keys
 from postbc.train.driver import CollectorFinetuner, run_finetuning
+from postbc.train.schedule import FinetuneSchedule, resolve_schedule
 
 
 class DPPOFinetuner(CollectorFinetuner):
@@ -143,8 +145,8 @@ class DPPOFinetuner(CollectorFinetuner):
 def finetune_dppo(
     loss,
     collector,
+    schedule: FinetuneSchedule | None = None,
     *,
-    total_steps: int,
     num_epochs: int = 5,
     minibatch_size: int = 256,
     critic_warmup_batches: int = 0,
@@ -154,19 +156,11 @@ def finetune_dppo(
     gamma: float = 0.99,
     lmbda: float = 0.95,
     eval_env=None,
-    eval_every: int | None = 10_000,
-    eval_episodes: int = 20,
-    eval_seed: int = 0,
     eval_policy=None,
     logger=None,
-    log_every: int = 1000,
-    checkpoint: str | os.PathLike | None = None,
-    checkpoint_every: int | None = 1,
-    resume: bool = True,
-    stop_after: int | None = None,
     shutdown_collector: bool = True,
-    progress: bool = True,
     device: torch.device | str | None = None,
+    **schedule_keywords: Any,
 ) -> dict[str, Any]:
     """Finetune ``loss.actor_network`` (a DiffusionChainActor) with DPPO (or stock PPO) on ``collector``.
 
@@ -178,7 +172,8 @@ def finetune_dppo(
             critic's ``critic_lr``.
         collector: a TorchRL ``Collector`` over an ExecuteChunk env with the same actor as policy
             (``total_frames=-1``).
-        total_steps: the budget in base-env steps.
+        schedule: the budget, evaluation points, checkpoints, resume and progress
+            (:class:`~postbc.train.FinetuneSchedule`), run by :func:`~postbc.train.driver.run_finetuning`.
         num_epochs, minibatch_size: PPO passes over each batch and their minibatch size.
         critic_warmup_batches: the first batches train the critic only (``loss_critic``; the actor and
             its chain stay the pretrained policy), so the first policy update uses advantages from a
@@ -189,11 +184,11 @@ def finetune_dppo(
         eval_env: unbatched env on held-out configurations (no ExecuteChunk: ``evaluate`` adds it);
             ``None`` skips evaluation.
         eval_policy: policy evaluated after the first point (default ``actor.chunk_policy(deterministic=True)``).
-        eval_every, eval_episodes, eval_seed, logger, log_every, checkpoint, resume, stop_after, progress:
-            see :func:`~postbc.train.driver.run_finetuning`; ``checkpoint_every=1`` (the default here)
-            writes the checkpoint after every batch's collection.
         shutdown_collector: call ``collector.shutdown()`` at the end (the caller's torch thread count is
             restored afterwards: closing a TorchRL batched env raises it, which oversubscribes small machines).
+        logger: a TorchRL logger (``log_scalar``, see :func:`~postbc.train.driver.run_finetuning`).
+        **schedule_keywords: deprecated: the schedule's fields as keywords (``total_steps=...``), the form
+            before :class:`~postbc.train.FinetuneSchedule`; they warn and build one.
         device: where the actor, the critic and the updates live (``loss.to(device)``; every batch is moved
             there before GAE); the collector must run the actor there: build it with ``Collector(env, actor, ...,
             policy_device=device, env_device="cpu")`` after ``actor.to(device)`` (else ``ValueError``). ``None``:
@@ -202,14 +197,11 @@ def finetune_dppo(
     Returns:
         :func:`~postbc.train.driver.run_finetuning`'s dict.
     """
+    schedule = resolve_schedule("finetune_dppo", schedule, schedule_keywords)
     finetuner = DPPOFinetuner(
         loss, collector, num_epochs=num_epochs, minibatch_size=minibatch_size,
         critic_warmup_batches=critic_warmup_batches, actor_lr=actor_lr, critic_lr=critic_lr,
         max_grad_norm=max_grad_norm, gamma=gamma, lmbda=lmbda, eval_policy=eval_policy,
         shutdown_collector=shutdown_collector, device=device,
     )  # fmt: skip
-    return run_finetuning(
-        finetuner, total_steps=total_steps, eval_env=eval_env, eval_every=eval_every, eval_episodes=eval_episodes,
-        eval_seed=eval_seed, logger=logger, log_every=log_every, checkpoint=checkpoint,
-        checkpoint_every=checkpoint_every, resume=resume, stop_after=stop_after, progress=progress,
-    )  # fmt: skip
+    return run_finetuning(finetuner, schedule, eval_env=eval_env, logger=logger)

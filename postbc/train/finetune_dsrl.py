@@ -1,6 +1,6 @@
 """The DSRL finetuning loop: a TorchRL collector on the noise-action env, off-policy updates, evals.
 
-``finetune_dsrl(env, eval_env, actor, loss, total_steps=...)`` trains a noise actor on an env built
+``finetune_dsrl(env, eval_env, actor, loss, FinetuneSchedule(total_steps=...))`` trains a noise actor on an env built
 as ``base + ExecuteChunk(h) + NoiseToAction(policy)`` with either loss of :mod:`postbc.losses.dsrl`
 (stock ``SACLoss`` for DSRL-SAC, :class:`~postbc.losses.dsrl.DSRLNALoss` for DSRL-NA):
 
@@ -45,15 +45,15 @@ Example:
     >>> policy = DiffusionPolicy(2, 2, horizon=2, width=16, num_blocks=1)
     >>> env, eval_env = make(None, 0), make(range(100, 110), 1)
     >>> actor, qvalue, loss = make_dsrl_sac(env, hidden=16, num_layers=1)
-    >>> out = finetune_dsrl(env, eval_env, actor, loss, total_steps=16, warmup_steps=8, batch_size=8,
-    ...                     eval_every=8, eval_episodes=2, progress=False)
+    >>> from postbc.train import FinetuneSchedule
+    >>> schedule = FinetuneSchedule(total_steps=16, eval_every=8, eval_episodes=2, progress=False)
+    >>> out = finetune_dsrl(env, eval_env, actor, loss, schedule, warmup_steps=8, batch_size=8)
     >>> [c["env_steps"] for c in out["curve"]][0], out["env_steps"] >= 16, out["updates"] > 0
     (0, True, True)
 """
 
 from __future__ import annotations
 
-import os
 from typing import Any
 
 import torch
@@ -69,9 +69,11 @@ from torchrl.objectives import SoftUpdate
 from postbc import keys
 from postbc.data import offline_to_online_buffer
 from postbc.devices import as_device
-from postbc.losses.dsrl import DSRLNALoss, find_transform
+from postbc.losses.dsrl import DSRLNALoss
 from postbc.train.driver import Finetuner, env_steps_of, run_finetuning
+from postbc.train.schedule import FinetuneSchedule, resolve_schedule
 from postbc.transforms.noise_to_action import NoiseToAction
+from postbc.transforms.utils import find_transform
 
 
 class GaussianNoisePolicy(TensorDictModuleBase):
@@ -562,8 +564,8 @@ def finetune_dsrl(
     eval_env,
     actor,
     loss,
+    schedule: FinetuneSchedule | None = None,
     *,
-    total_steps: int,
     warmup_steps: int = 0,
     utd_ratio: float = 1.0,
     batch_size: int = 256,
@@ -573,26 +575,17 @@ def finetune_dsrl(
     alpha_lr: float | None = None,
     tau: float = 0.005,
     max_grad_norm: float | None = None,
-    eval_every: int | None = None,
-    eval_episodes: int = 10,
-    eval_seed: int = 12345,
     logger=None,
-    log_every: int = 1000,
-    checkpoint: str | os.PathLike | None = None,
-    checkpoint_every: int | None = None,
-    resume: bool = True,
-    stop_after: int | None = None,
-    progress: bool = True,
     seed: int = 0,
     demos=None,
     demo_fraction: float = 0.25,
     mc_prefit_updates: int = 0,
     collector_backend: str = "local",
     num_collectors: int = 1,
-    other_actor_episodes: int = 0,
     device: torch.device | str | None = None,
+    **schedule_keywords: Any,
 ) -> dict[str, Any]:
-    """DSRL finetuning of ``actor`` on ``env`` for ``total_steps`` base-env steps.
+    """DSRL finetuning of ``actor`` on ``env`` for ``schedule.total_steps`` base-env steps.
 
     Builds a :class:`DSRLFinetuner` and runs it with :func:`~postbc.train.driver.run_finetuning`.
 
@@ -604,16 +597,13 @@ def finetune_dsrl(
         actor: the noise actor (e.g. from :func:`~postbc.losses.dsrl.make_dsrl_sac`); its parameters are
             the ones ``loss`` trains.
         loss: ``SACLoss`` (DSRL-SAC) or :class:`~postbc.losses.dsrl.DSRLNALoss`.
-        total_steps: base-env steps of the run (sum of ``("next", "executed_steps")``).
+        schedule: the budget, evaluation points, checkpoints, resume and progress
+            (:class:`~postbc.train.FinetuneSchedule`), run by :func:`~postbc.train.driver.run_finetuning`.
         warmup_steps: env steps collected with :class:`GaussianNoisePolicy`, before any update.
         utd_ratio: gradient steps per env step (DSRL on Robomimic: 20 per 16 env steps = 1.25).
         batch_size, buffer_size: replay-buffer sample size and capacity (transitions = decisions).
         frames_per_batch: decisions per collector batch (per env for a batched env).
         lr, alpha_lr, tau, max_grad_norm: see :class:`DSRLUpdater` (``alpha_lr`` defaults to ``lr``).
-        eval_every, eval_episodes, eval_seed, logger, log_every: see :func:`~postbc.train.driver.run_finetuning`.
-        other_actor_episodes: episodes of the sampled actor (``w ~ pi_W(.|s)``) beside the deterministic one at
-            every point after the first (0: none); see the same.
-        checkpoint, checkpoint_every, resume, stop_after, progress: see the same.
         seed: seeds torch, the env (``set_seed``), the replay buffer's generator and, with DSRL-NA's
             ``distill_cache``, the generators of the distillation pairs (:data:`DISTILL_SEED`).
         demos: DSRL-NA only: demonstrations as chunk transitions in the env's layout (the keys the loss
@@ -628,6 +618,9 @@ def finetune_dsrl(
             (``num_collectors`` remote collectors through TorchRL's ``RayCollector``, the actor's weights
             sent after every batch of updates; ``env`` must then be a picklable callable). See
             :func:`postbc.distributed.make_collector`. ``frames_per_batch`` is per collector.
+        logger: a TorchRL logger (``log_scalar``, see :func:`~postbc.train.driver.run_finetuning`).
+        **schedule_keywords: deprecated: the schedule's fields as keywords (``total_steps=...``), the form
+            before :class:`~postbc.train.FinetuneSchedule`; they warn and build one.
         device: where the actor, the loss (critics, targets, temperature; DSRL-NA's frozen decoder ``loss.policy``)
             and the replay buffer live and train (they are moved there); the envs stay on the CPU and the
             collector moves the data to and from the actor (``Collector(policy_device=device)``), evaluations
@@ -638,6 +631,7 @@ def finetune_dsrl(
         :func:`~postbc.train.driver.run_finetuning`'s dict; its points also carry "decisions" and the
         window means of the loss outputs ("alpha", "entropy", "loss_qvalue", ...).
     """
+    schedule = resolve_schedule("finetune_dsrl", schedule, schedule_keywords)
     torch.manual_seed(seed)
     finetuner = DSRLFinetuner(
         env, actor, loss, warmup_steps=warmup_steps, utd_ratio=utd_ratio, batch_size=batch_size,
@@ -646,11 +640,6 @@ def finetune_dsrl(
         mc_prefit_updates=mc_prefit_updates, collector_backend=collector_backend, num_collectors=num_collectors,
         device=device,
     )  # fmt: skip
-    out = run_finetuning(
-        finetuner, total_steps=total_steps, eval_env=eval_env, eval_every=eval_every, eval_episodes=eval_episodes,
-        eval_seed=eval_seed, logger=logger, log_every=log_every, checkpoint=checkpoint,
-        checkpoint_every=checkpoint_every, resume=resume, stop_after=stop_after, progress=progress,
-        other_actor_episodes=other_actor_episodes,
-    )  # fmt: skip
+    out = run_finetuning(finetuner, schedule, eval_env=eval_env, logger=logger)
     out["decisions"] = finetuner.counters["decisions"]
     return out

@@ -28,16 +28,16 @@ Example (the contextual bandit: one-step episodes, a policy that succeeds one ti
     <torch._C.Generator object at ...>
     >>> policy = DiffusionPolicy(2, 2, horizon=1, width=16, num_blocks=1, num_inference_steps=2)
     >>> env = ContextualBandit(configs=range(1000, 2000))
-    >>> out = finetune_filtered_bc(DiffusionLoss(policy), env, total_steps=64, episodes_per_round=32,
-    ...                            updates_per_round=5, eval_env=ContextualBandit(configs=range(5000, 5100)),
-    ...                            eval_episodes=8, progress=False)
+    >>> from postbc.train import FinetuneSchedule
+    >>> schedule = FinetuneSchedule(total_steps=64, eval_episodes=8, progress=False)
+    >>> out = finetune_filtered_bc(DiffusionLoss(policy), env, schedule=schedule, episodes_per_round=32,
+    ...                            updates_per_round=5, eval_env=ContextualBandit(configs=range(5000, 5100)))
     >>> [p["env_steps"] for p in out["curve"]], out["iterations"]
     ([0, 64], 2)
 """
 
 from __future__ import annotations
 
-import os
 from typing import Any
 
 import torch
@@ -53,6 +53,7 @@ from postbc.devices import OnDevice, as_device
 from postbc.modules.chunk_queue import ChunkQueueActor
 from postbc.train.driver import Finetuner, run_finetuning
 from postbc.train.pretrain import pretrain
+from postbc.train.schedule import FinetuneSchedule, resolve_schedule
 
 STEP_KEYS = (keys.OBSERVATION, keys.ACTION, keys.EPISODE)  # what a kept episode contributes to the BC data
 
@@ -214,8 +215,8 @@ def finetune_filtered_bc(
     loss,
     env,
     demos: TensorDictBase | None = None,
+    schedule: FinetuneSchedule | None = None,
     *,
-    total_steps: int,
     episodes_per_round: int = 20,
     updates_per_round: int = 500,
     batch_size: int = 256,
@@ -226,37 +227,28 @@ def finetune_filtered_bc(
     max_episode_steps: int = 10_000,
     seed: int = 0,
     eval_env=None,
-    eval_every: int | None = 10_000,
-    eval_episodes: int = 20,
-    eval_seed: int = 0,
     logger=None,
-    log_every: int = 1000,
-    checkpoint: str | os.PathLike | None = None,
-    checkpoint_every: int | None = 1,
-    resume: bool = True,
-    stop_after: int | None = None,
-    progress: bool = True,
     device: torch.device | str | None = None,
+    **schedule_keywords: Any,
 ) -> dict[str, Any]:
-    """Finetune ``loss.policy`` by success-filtered BC for ``total_steps`` base-env steps.
+    """Finetune ``loss.policy`` by success-filtered BC for ``schedule.total_steps`` base-env steps.
 
-    Builds a :class:`FilteredBCFinetuner` (its arguments) and runs it with
-    :func:`~postbc.train.driver.run_finetuning` (the others; ``checkpoint_every=1``, the default here,
-    writes the checkpoint after every round's rollouts). Returns run_finetuning's dict.
+    Builds a :class:`FilteredBCFinetuner` (its arguments) and runs it on ``schedule`` (a
+    :class:`~postbc.train.FinetuneSchedule`) with :func:`~postbc.train.driver.run_finetuning`, with
+    ``eval_env`` and ``logger`` (the deprecated ``**schedule_keywords``: the schedule's fields as keywords, which
+    warn and build one). Returns run_finetuning's dict. ``checkpoint_every=1`` writes the checkpoint after every
+    round's rollouts.
 
     ``device``: where the policy (``loss``, moved there) rolls out and trains; the env stays on the CPU (the
     rollouts cross over at the policy, :class:`~postbc.devices.OnDevice`) and so do the demos and kept
     episodes (each update's batch is moved, :func:`~postbc.train.pretrain`'s ``device``). ``None``: where the
     loss already is.
     """
+    schedule = resolve_schedule("finetune_filtered_bc", schedule, schedule_keywords)
     finetuner = FilteredBCFinetuner(
         loss, env, demos, episodes_per_round=episodes_per_round, updates_per_round=updates_per_round,
         batch_size=batch_size, lr=lr, action_steps=action_steps, rollout_policy=rollout_policy,
         exploration_std=exploration_std,
         max_episode_steps=max_episode_steps, seed=seed, device=device,
     )  # fmt: skip
-    return run_finetuning(
-        finetuner, total_steps=total_steps, eval_env=eval_env, eval_every=eval_every, eval_episodes=eval_episodes,
-        eval_seed=eval_seed, logger=logger, log_every=log_every, checkpoint=checkpoint,
-        checkpoint_every=checkpoint_every, resume=resume, stop_after=stop_after, progress=progress,
-    )  # fmt: skip
+    return run_finetuning(finetuner, schedule, eval_env=eval_env, logger=logger)
