@@ -40,6 +40,7 @@ import os
 import warnings
 
 import hydra
+from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 from postbc.pipeline import run
@@ -48,7 +49,7 @@ from postbc.pipeline import run
 MOVED = {
     "schema": ("typed_config", "RecipeConfig", "MetaWorldConfig"),
     "config_checks": ("PRETRAIN_METHODS", "FINETUNE_METHODS", "FAMILIES", "EPISODE_LIMIT", "MW_EPISODE_LIMIT",
-                      "task_name", "as_list", "check_config", "_check_numbers", "obs_noise_std"),
+                      "task_name", "as_list", "check_config", "obs_noise_std"),
     "envs": ("make_base_env", "make_chunk_env", "action_spec", "NORMALIZED_OBSERVATION", "normalized_observation",
              "TIMED_OBSERVATION", "with_time_feature", "with_time_feature_rows", "append_finetune_tail",
              "append_reward_scale"),
@@ -79,7 +80,7 @@ def __getattr__(name: str):
 def main(cfg: DictConfig) -> None:
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
-    run(cfg)
+    run(cfg, hydra_output=HydraConfig.get().runtime.output_dir)  # a config that fails its checks leaves no folder
 
 
 if __name__ == "__main__":

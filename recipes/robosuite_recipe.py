@@ -14,6 +14,7 @@ import logging
 import os
 
 import hydra
+from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 from postbc.pipeline import run
@@ -23,7 +24,7 @@ from postbc.pipeline import run
 def main(cfg: DictConfig) -> None:
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
-    run(cfg)
+    run(cfg, hydra_output=HydraConfig.get().runtime.output_dir)  # a config that fails its checks leaves no folder
 
 
 if __name__ == "__main__":

@@ -407,6 +407,16 @@ def actions_outside_the_box(tmp: Path) -> None:
         Normalizer.fit(wide, action_low=-torch.ones(2), action_high=torch.ones(2))
 
 
+def a_failed_check_leaves_nothing(tmp: Path) -> None:
+    from postbc import pipeline
+    from tests.test_recipes import compose_cfg
+
+    try:
+        pipeline.run(compose_cfg([f"run_dir={tmp / 'run'}", f"cache_dir={tmp / 'cache'}", "env.gamma=1.5"]))
+    finally:
+        assert list(tmp.iterdir()) == [], "the failed run left files"
+
+
 @dataclass(frozen=True)
 class Case:
     id: str
@@ -543,6 +553,9 @@ CASES = [
          "cast to float32, with a warning naming the keys", "raw dtype mismatch in pretrain (Double and Float)"),
     Case("Normalizer.fit: demo actions 5x outside the action box", actions_outside_the_box, None,
          "kept, with a warning naming the key and the max |a|", "normalized silently"),
+    Case("recipe run: a config that fails its checks (env.gamma=1.5)", a_failed_check_leaves_nothing, ValueError,
+         r"env.gamma: need a value in \(0.0, 1.0\], got 1.5", "failed after the demos and pretraining, leaving a run "
+         "dir that blocked the corrected rerun (\"already holds a run\"); now nothing is created"),
     Case("demo_buffer: an empty demo set", lambda t: demo_buffer(demos(0), batch_size=4), ValueError,
          r"demo_buffer: the demos have no rows", "raw TorchRL size error at the first sample"),
     Case("IsotropicNoise: sigma NaN", lambda t: IsotropicNoise(float("nan")), ValueError,
@@ -581,7 +594,32 @@ CASES = [
           ("eval.split=demo", r"eval.split: 'demo' is not one of .*diagnostic_demo_split", "evaluated on the demos"),
           ("env.gamma=1.5", r"env.gamma: need a value in \(0.0, 1.0\], got 1.5", "failed after pretraining"),
           ("threads=0", r"threads: need a value in \[1, inf\), got 0", "error not naming the key"),
-          ("loss.tau_target=2", r"loss.tau_target: need a value in \(0.0, 1.0\], got 2", "error not naming the key"),
+          ("loss.tau_target=2", r"finetune.best_of_n.tau: need a value in \(0.0, 1.0\], got 2.0 \(set by the "
+           r"deprecated key loss.tau_target\)", "error not naming the key"),
+          ("finetune.best_of_n.tau=0", r"finetune.best_of_n.tau: need a value in \(0.0, 1.0\], got 0.0",
+           "new: loss.tau_target, renamed"),
+          ("finetune.dsrl.tau=1.5", r"finetune.dsrl.tau: need a value in \(0.0, 1.0\], got 1.5", "refused (the same)"),
+          ("finetune.best_of_n.lr=0", r"finetune.best_of_n.lr: need a finite number > 0, got 0.0",
+           "new: optim.lr, renamed (refused the same)"),
+          ("finetune.dsrl.lr=inf", r"finetune.dsrl.lr: need a finite number > 0, got inf",
+           "new: optim.lr, renamed (refused the same)"),
+          ("pretrain.lr=0", r"pretrain.lr: need a finite number > 0, got 0.0", "refused by pretrain() after the demos"),
+          ("posterior.lr=-1", r"posterior.lr: need a finite number > 0, got -1.0",
+           "refused by PosteriorEnsemble.fit after the demos"),
+          ("finetune.filtered_bc.lr=0", r"finetune.filtered_bc.lr: need a finite number > 0",
+           "failed after pretraining"),
+          ("replay_buffer.size=0", r"replay_buffer.size: need an integer >= 1, got 0", "failed after pretraining"),
+          ("finetune.dppo.num_epochs=0", r"finetune.dppo.num_epochs: need an integer >= 1, got 0",
+           "failed after pretraining"),
+          ("finetune.dsrl.warmup_steps=-1", r"finetune.dsrl.warmup_steps: need a value in \[0, inf\), got -1",
+           "refused (the same)"),
+          ("posterior.beta=1.5", r"posterior.beta: need a share in \[0, 1\], got 1.5", "refused (the same)"),
+          ("posterior.covariance=low", r"posterior.covariance: 'low' is not one of \('full', 'diag'\)",
+           "refused by PosteriorEnsemble after the demos"),
+          ("demos.format=csv", r"demos.format: 'csv' is not one of", "refused by read_demos"),
+          ("finetune.best_of_n.aggregate=max", r"finetune.best_of_n.aggregate: 'max' is not one of",
+           "failed after pretraining"),
+          ("device=tpu", r"device: 'tpu' is not one of auto, cpu, cuda, cuda:N, mps", "new key"),
           ("finetune.dsrl.utd_ratio=0", r"finetune.dsrl.utd_ratio: need a value in \(0.0, inf\)", "no update ran"),
       ]],
 ]  # fmt: skip

@@ -5,8 +5,8 @@ point over :func:`run`; studies and benchmarks import the stages from here. Ever
 checked config (:func:`check_config`) and plain built objects:
 
 ==================================  ====================================================================
-``postbc.pipeline.schema``          :class:`RecipeConfig` (every key with its type), :func:`typed_config`
-``postbc.pipeline.config_checks``   :func:`check_config` (switches and ranges), :func:`task_name`
+``postbc.pipeline.schema``          :class:`RecipeConfig` (every key: type, default, doc, checks), :func:`typed_config`
+``postbc.pipeline.config_checks``   :func:`check_config` (the entry check, deprecated keys), :func:`task_name`
 ``postbc.pipeline.envs``            :func:`make_base_env`, :func:`make_chunk_env`, the finetuning transforms
 ``postbc.pipeline.demos``           stage 1: :func:`demo_stage` (scripted expert or a file), :func:`fit_normalizer`
 ``postbc.pipeline.ensemble``        stage 2: :func:`ensemble_stage` (posterior ensemble, annotated demos)

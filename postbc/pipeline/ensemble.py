@@ -14,13 +14,15 @@ from tensordict import TensorDict
 from postbc import keys
 from postbc.files import atomic_save, atomic_write_json
 from postbc.pipeline.cache import StageCache
+from postbc.pipeline.config_checks import run_device
 from postbc.pipeline.demos import demo_inputs
 from postbc.posterior import FIT_FORMAT_VERSION, PosteriorEnsemble
 
 
 def ensemble_inputs(cfg, seed: int) -> dict:
-    p = cfg.posterior
-    return {"demos": demo_inputs(cfg, seed), "horizon": int(cfg.policy.horizon),
+    p, device = cfg.posterior, run_device(cfg)
+    on = {} if device is None else {"device": str(device)}  # the CPU's keys stay those of runs before the key
+    return {**on, "demos": demo_inputs(cfg, seed), "horizon": int(cfg.policy.horizon),
             "num_members": int(p.num_members), "hidden_sizes": list(p.hidden_sizes), "covariance": p.covariance,
             "bootstrap": p.bootstrap, "steps": int(p.steps), "batch_size": int(p.batch_size),
             "lr": float(p.lr), "stopping": p.stopping, "format": FIT_FORMAT_VERSION}  # fmt: skip
@@ -41,7 +43,8 @@ def ensemble_stage(cfg, seed: int, demos, normalizer, cache: StageCache):
             normalizer=normalizer,
         )
         ens.fit(demos, horizon=horizon, bootstrap=p.bootstrap, steps=int(p.steps), batch_size=int(p.batch_size),
-                lr=float(p.lr), seed=seed, progress=bool(cfg.progress), stopping=p.stopping)  # fmt: skip
+                lr=float(p.lr), seed=seed, progress=bool(cfg.progress), stopping=p.stopping,
+                device=run_device(cfg))  # fmt: skip
         return ens.annotate(demos, horizon), ens.fit_report
 
     def save(built, d: Path):

@@ -15,6 +15,7 @@ from postbc import keys
 from postbc.data import offline_to_online_buffer
 from postbc.losses.diffusion import DiffusionLoss
 from postbc.losses.flow import FlowMatchingLoss
+from postbc.pipeline.config_checks import run_device
 from postbc.pipeline.envs import (
     NORMALIZED_OBSERVATION,
     append_finetune_tail,
@@ -37,6 +38,17 @@ def critics(cfg, obs_dim: int, chunk_dim: int, width: int, observation_key=keys.
     return q, v
 
 
+def collector(env, actor, frames_per_batch: int, device=None) -> Collector:
+    """TorchRL's Collector of Best-of-N and DPPO; on a ``device`` the actor moves there first and the data crosses
+    at it (``policy_device=device, env_device="cpu"``); ``None``: the collector as built before devices."""
+    on = {}
+    if device is not None:
+        actor.to(device)
+        on = {"policy_device": device, "env_device": "cpu"}
+    return Collector(env, actor, frames_per_batch=int(frames_per_batch), total_frames=-1,
+                     auto_register_policy_transforms=False, **on)  # fmt: skip
+
+
 def sac_loop(cfg, env, eval_env, actor, loss, seed: int, ckpt: Path, logger, demos=None, env_fn=None) -> dict:
     """The off-policy loop shared by DSRL-SAC, DSRL-NA and SAC from scratch (``finetune.dsrl``'s settings).
 
@@ -55,13 +67,13 @@ def sac_loop(cfg, env, eval_env, actor, loss, seed: int, ckpt: Path, logger, dem
     return finetune_dsrl(
         env_fn if remote else env, eval_env, actor, loss, total_steps=budget, warmup_steps=int(d.warmup_steps),
         utd_ratio=float(d.utd_ratio), batch_size=int(cfg.replay_buffer.batch_size),
-        buffer_size=int(cfg.replay_buffer.size), frames_per_batch=int(d.frames_per_batch), lr=float(cfg.optim.lr),
+        buffer_size=int(cfg.replay_buffer.size), frames_per_batch=int(d.frames_per_batch), lr=float(d.lr),
         alpha_lr=float(d.alpha_lr), tau=float(d.tau), eval_every=every, eval_episodes=int(cfg.eval.episodes),
         eval_seed=stream_seed("eval", seed), logger=logger, checkpoint=ckpt, checkpoint_every=every, resume=True,
         progress=bool(cfg.progress), seed=seed, demos=demos, demo_fraction=float(d.na_demo_fraction),
         mc_prefit_updates=int(d.mc_prefit_updates) if isinstance(loss, DSRLNALoss) else 0,
         collector_backend=str(d.collector_backend), num_collectors=int(d.num_collectors),
-        other_actor_episodes=int(cfg.eval.other_actor_episodes),
+        other_actor_episodes=int(cfg.eval.other_actor_episodes), device=run_device(cfg),
     )  # fmt: skip
 
 
@@ -101,9 +113,8 @@ def best_of_n_stage(cfg, policy, seed: int, ckpt: Path, logger, demos=None) -> d
     actor, loss = make_best_of_n(policy, q, v, int(b.num_samples), num_qvalue_nets=int(b.num_qvalue_nets),
                                  expectile=float(b.expectile), aggregate=str(b.aggregate), action_steps=h,
                                  critic_observation_key=key, bootstrap_truncated=not timed)  # fmt: skip
-    collector = Collector(env_for("finetune", stream_seed("finetune_env", seed)), actor,
-                          frames_per_batch=int(f.frames_per_batch),
-                          total_frames=-1, auto_register_policy_transforms=False)  # fmt: skip
+    device = run_device(cfg)
+    rounds = collector(env_for("finetune", stream_seed("finetune_env", seed)), actor, f.frames_per_batch, device)
     size, batch = int(cfg.replay_buffer.size), int(cfg.replay_buffer.batch_size)
     if demos is not None and float(b.demo_fraction) > 0:
         rb = offline_to_online_buffer(demo_critic_transitions(cfg, demos, policy.normalizer), online_capacity=size,
@@ -111,12 +122,12 @@ def best_of_n_stage(cfg, policy, seed: int, ckpt: Path, logger, demos=None) -> d
     else:
         rb = TensorDictReplayBuffer(storage=LazyTensorStorage(size), batch_size=batch)
     return finetune_best_of_n(
-        actor, loss, collector, rb, total_steps=budget, eval_every=max(1, budget // int(cfg.eval.points)),
+        actor, loss, rounds, rb, total_steps=budget, eval_every=max(1, budget // int(cfg.eval.points)),
         utd_ratio=float(b.utd_ratio), base_rounds=int(b.base_rounds), prefit_updates=int(b.prefit_updates),
         checkpoint_every=1,  # after every round's collection
-        lr=float(cfg.optim.lr), tau=float(cfg.loss.tau_target), gamma=float(cfg.env.gamma),
+        lr=float(b.lr), tau=float(b.tau), gamma=float(cfg.env.gamma),
         eval_env=env_for(cfg.eval.split, eval_seed, base=True), eval_episodes=int(cfg.eval.episodes),
-        eval_seed=eval_seed, logger=logger, checkpoint=ckpt, resume=True, progress=bool(cfg.progress),
+        eval_seed=eval_seed, logger=logger, checkpoint=ckpt, resume=True, progress=bool(cfg.progress), device=device,
     )  # fmt: skip
 
 
@@ -136,7 +147,7 @@ def filtered_bc_stage(cfg, policy, seed: int, ckpt: Path, logger, demos=None) ->
         exploration_std=float(b.exploration_std), seed=seed, eval_env=make_base_env(cfg, cfg.eval.split, eval_seed),
         checkpoint_every=1,  # after every round's rollouts
         eval_every=max(1, budget // int(cfg.eval.points)), eval_episodes=int(cfg.eval.episodes), eval_seed=eval_seed,
-        logger=logger, checkpoint=ckpt, resume=True, progress=bool(cfg.progress),
+        logger=logger, checkpoint=ckpt, resume=True, progress=bool(cfg.progress), device=run_device(cfg),
     )  # fmt: skip
 
 
@@ -203,14 +214,13 @@ def finetune_stage(cfg, policy, seed: int, ckpt: Path, logger, demos=None) -> di
                                critic_width=int(p.critic_width))  # fmt: skip
     env = make_chunk_env(cfg, "finetune", stream_seed("finetune_env", seed))
     append_reward_scale(env, float(p.reward_scale))
-    collector = Collector(env, actor, frames_per_batch=int(f.frames_per_batch), total_frames=-1,
-                          auto_register_policy_transforms=False)  # fmt: skip
+    device = run_device(cfg)
     return finetune_dppo(
-        loss, collector, total_steps=budget,
+        loss, collector(env, actor, f.frames_per_batch, device), total_steps=budget,
         num_epochs=int(p.num_epochs), minibatch_size=int(p.minibatch_size),
         critic_warmup_batches=int(p.critic_warmup_batches), actor_lr=float(p.actor_lr),
         critic_lr=float(p.critic_lr), gamma=float(cfg.env.gamma), checkpoint_every=1,  # after every batch's collection
         eval_env=make_base_env(cfg, cfg.eval.split, eval_seed),
         eval_every=max(1, budget // int(cfg.eval.points)), eval_episodes=int(cfg.eval.episodes), eval_seed=eval_seed,
-        logger=logger, checkpoint=ckpt, resume=True, progress=bool(cfg.progress),
+        logger=logger, checkpoint=ckpt, resume=True, progress=bool(cfg.progress), device=device,
     )  # fmt: skip

@@ -21,7 +21,7 @@ from postbc.losses.flow import FlowMatchingLoss
 from postbc.modules.diffusion import DiffusionPolicy
 from postbc.modules.flow import FlowPolicy
 from postbc.pipeline.cache import StageCache
-from postbc.pipeline.config_checks import obs_noise_std
+from postbc.pipeline.config_checks import obs_noise_std, run_device
 from postbc.pipeline.demos import demo_inputs
 from postbc.pipeline.ensemble import ensemble_inputs, ensemble_stage
 from postbc.pipeline.seeds import stream_seed
@@ -58,16 +58,22 @@ def pretrain_inputs(cfg, method: str, seed: int) -> dict:
     std = obs_noise_std(cfg)
     if std is not None:  # only when set, so the caches of runs without it stay valid
         inputs["obs_noise_std"] = list(std) if isinstance(std, tuple) else std
+    device = run_device(cfg)
+    if device is not None:  # another device rounds differently; the CPU's keys stay those of runs before the key
+        inputs["device"] = str(device)
     return inputs
 
 
 
 def pretrain_stage(cfg, method: str, seed: int, demos, normalizer, cache: StageCache, annotated=None):
-    """Pretrain one method on the seed's demos; the only difference between methods is the buffer transform."""
+    """Pretrain one method on the seed's demos; the only difference between methods is the buffer transform.
+
+    Trains on ``device`` (:func:`~postbc.pipeline.config_checks.run_device`); the policy returned is on the CPU.
+    """
     obs_dim, act_dim = demos[keys.OBSERVATION].shape[-1], demos[keys.ACTION].shape[-1]
     torch.manual_seed(seed)
     policy = make_policy(cfg, obs_dim, act_dim, normalizer)
-    inputs = pretrain_inputs(cfg, method, seed)
+    inputs, device = pretrain_inputs(cfg, method, seed), run_device(cfg)
 
     def build():
         data, transform = demos, None
@@ -89,14 +95,20 @@ def pretrain_stage(cfg, method: str, seed: int, demos, normalizer, cache: StageC
             loss.set_keys(action=keys.ACTION_TARGET)
         stats = pretrain(loss, buffer, steps=int(cfg.pretrain.steps), lr=float(cfg.pretrain.lr),
                          checkpoint=cache.dir("pretrain", inputs) / "pretrain_ckpt.pt",
-                         checkpoint_every=int(cfg.pretrain.checkpoint_every), progress=bool(cfg.progress))  # fmt: skip
-        return {"policy": policy.state_dict(), "stats": stats}
+                         checkpoint_every=int(cfg.pretrain.checkpoint_every), progress=bool(cfg.progress),
+                         device=device)  # fmt: skip
+        weights = policy.state_dict()
+        if device is not None:
+            weights = {k: v.cpu() for k, v in weights.items()}
+        return {"policy": weights, "stats": stats}
 
     def save(obj, d: Path):
         atomic_save(obj, d / "policy.pt")
         (d / "pretrain_ckpt.pt").unlink(missing_ok=True)  # the final weights are in policy.pt
 
     obj, _ = cache.get("pretrain", inputs, build, save, lambda d: torch.load(d / "policy.pt", weights_only=True))
+    if device is not None:
+        policy.cpu()
     policy.load_state_dict(obj["policy"])
     policy.eval()
     return policy

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import os
 import subprocess
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 from postbc.files import atomic_write_json, atomic_write_text
@@ -34,11 +34,15 @@ def git_commit(repo: str | os.PathLike | None = None) -> str:
         return "unknown"
 
 
-RESUME_IGNORED = ("resume", "resume_force", "progress", "threads")  # settings a resume may change
+RESUME_IGNORED = ("resume", "resume_force", "progress", "threads", "device")  # settings a resume may change
 
 
-def config_diff(old_yaml: str, new_yaml: str, ignore: Sequence[str] = RESUME_IGNORED) -> list[str]:
+def config_diff(
+    old_yaml: str, new_yaml: str, ignore: Sequence[str] = RESUME_IGNORED, upgrade: Callable | None = None
+) -> list[str]:
     r"""``"key: old -> new"`` for every dotted key whose value differs between two resolved configs.
+
+    ``upgrade`` maps the old config's ``{dotted key: value}`` to today's keys first (renamed keys, new defaults).
 
     >>> config_diff("a: 1\nb: {c: 2}\nprogress: true", "a: 1\nb: {c: 3}\nprogress: false")
     ['b.c: 2 -> 3']
@@ -54,6 +58,8 @@ def config_diff(old_yaml: str, new_yaml: str, ignore: Sequence[str] = RESUME_IGN
         return {prefix[:-1]: tree}
 
     old, new = flat(yaml.safe_load(old_yaml) or {}), flat(yaml.safe_load(new_yaml) or {})
+    if upgrade is not None:
+        old = upgrade(old)
     missing = object()
     return [f"{k}: {old.get(k, '<absent>')} -> {new.get(k, '<absent>')}" for k in sorted(set(old) | set(new))
             if k not in ignore and old.get(k, missing) != new.get(k, missing)]  # fmt: skip
@@ -67,6 +73,7 @@ def make_run_dir(
     resume: bool,
     extra: Mapping | None = None,
     force: bool = False,
+    upgrade: Callable | None = None,
 ) -> Path:
     """Create (or, with ``resume``, reuse) ``root`` and record ``config.yaml``, ``commit.txt``, ``seeds.json``.
 
@@ -79,7 +86,7 @@ def make_run_dir(
     if not resume and (root / "config.yaml").exists():
         raise FileExistsError(f"{root} already holds a run; pass resume=true or choose another run_dir")
     if resume and (root / "config.yaml").exists() and not force:
-        diff = config_diff((root / "config.yaml").read_text(), config_yaml)
+        diff = config_diff((root / "config.yaml").read_text(), config_yaml, upgrade=upgrade)
         if diff:
             raise ValueError(f"{root}: resume=true, but the config differs from the run's config.yaml:\n  "
                              + "\n  ".join(diff) + "\npass resume_force=true to continue anyway")  # fmt: skip

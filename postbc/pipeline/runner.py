@@ -41,6 +41,7 @@ from postbc.pipeline.evaluation import make_logger
 from postbc.pipeline.finetuning import finetune_stage
 from postbc.pipeline.pretraining import pretrain_stage
 from postbc.pipeline.run_dir import make_run_dir
+from postbc.pipeline.schema import upgrade
 from postbc.plots import markdown_table, plot_curves
 
 log = logging.getLogger("postbc.pipeline")
@@ -84,14 +85,24 @@ def summarize(results: dict[str, Any]) -> tuple[str, list[dict]]:
     return markdown_table(rows, ["method", "seeds", "pretrained", "final", "AUC IQM [95% CI]"]), rows
 
 
-def run(cfg: DictConfig) -> dict[str, Any]:
-    """The whole recipe for an already composed config; returns (and writes) ``results.json``."""
-    cfg = check_config(cfg)
+def run(cfg: DictConfig, *, hydra_output: str | None = None) -> dict[str, Any]:
+    """The whole recipe for an already composed config; returns (and writes) ``results.json``.
+
+    The whole config is checked first (:func:`~postbc.pipeline.config_checks.check_config`): a config that
+    fails leaves nothing on disk (no run dir, no cache entry). ``hydra_output``: the folder a Hydra entry point
+    made for this run; removed on such a failure when it is inside a ``run_dir`` that holds nothing else.
+    """
+    try:
+        cfg = check_config(cfg)
+    except ValueError:
+        if hydra_output is not None:
+            _remove_new_run_dir(Path(str(cfg.run_dir)), Path(hydra_output))
+        raise
     torch.set_num_threads(int(cfg.threads))
     methods, seeds = as_list(cfg.pretrain.method), [int(s) for s in as_list(cfg.seeds)]
     run_dir = make_run_dir(cfg.run_dir, config_yaml=OmegaConf.to_yaml(cfg, resolve=True), seeds=seeds,
                            resume=bool(cfg.resume), extra={"methods": methods},
-                           force=bool(cfg.resume_force))  # fmt: skip
+                           force=bool(cfg.resume_force), upgrade=upgrade)  # fmt: skip
     cache = StageCache(cfg.cache_dir)
     results_path = run_dir / "results.json"
     results = {
@@ -123,3 +134,15 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     print(table)
     print(f"results: {results_path}; curves: {run_dir / 'curves.png'}")
     return results
+
+
+def _remove_new_run_dir(run_dir: Path, hydra_output: Path) -> None:
+    """Remove ``hydra_output`` and the ``run_dir`` it made, if ``run_dir`` holds nothing but it (no run yet)."""
+    import shutil
+
+    run_dir, hydra_output = run_dir.resolve(), hydra_output.resolve()
+    if run_dir not in hydra_output.parents or not run_dir.is_dir():
+        return
+    if [p.name for p in run_dir.iterdir()] != [hydra_output.relative_to(run_dir).parts[0]]:
+        return  # something else is there (an earlier run): leave it all
+    shutil.rmtree(run_dir, ignore_errors=True)
