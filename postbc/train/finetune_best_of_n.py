@@ -228,8 +228,9 @@ def finetune_best_of_n(
         utd_ratio: critic gradient steps per collected chunk transition (update-to-data ratio).
         base_rounds: the first rounds collect with the base policy (N = 1).
         prefit_updates: extra critic updates after the last base round, before any Best-of-N decision.
-        lr, tau, max_grad_norm: Adam learning rate of Q and V, Polyak rate of the target Q (TorchRL's
-            ``SoftUpdate(tau=...)``), gradient clipping (``None``: off).
+        lr: the Adam learning rate of Q and V.
+        tau: the Polyak rate of the target Q (TorchRL's ``SoftUpdate(tau=...)``).
+        max_grad_norm: gradient clipping (``None``: off).
         gamma: per-base-step discount (``gamma ** h`` per chunk); must match the ExecuteChunk env's.
         eval_env: unbatched env on held-out configurations without ExecuteChunk (``evaluate`` adds it).
         shutdown_collector: call ``collector.shutdown()`` at the end (then restore torch's thread count,

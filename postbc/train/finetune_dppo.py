@@ -174,13 +174,17 @@ def finetune_dppo(
             (``total_frames=-1``).
         schedule: the budget, evaluation points, checkpoints, resume and progress
             (:class:`~postbc.train.FinetuneSchedule`), run by :func:`~postbc.train.driver.run_finetuning`.
-        num_epochs, minibatch_size: PPO passes over each batch and their minibatch size.
+        num_epochs: PPO passes over each batch.
+        minibatch_size: the minibatch size of those passes.
         critic_warmup_batches: the first batches train the critic only (``loss_critic``; the actor and
             its chain stay the pretrained policy), so the first policy update uses advantages from a
             critic fit to the policy's returns (DPPO's ``n_critic_warmup_itr``). Their env steps count.
-        actor_lr, critic_lr, max_grad_norm: Adam learning rates and gradient clipping (``None``: off).
-        gamma, lmbda: GAE discount per base step (``gamma ** h`` per chunk) and lambda per decision;
-            ``gamma`` must match the ExecuteChunk env's in-chunk discount.
+        actor_lr: the actor's Adam learning rate.
+        critic_lr: the critic's Adam learning rate.
+        max_grad_norm: gradient clipping (``None``: off).
+        gamma: GAE's discount per base step (``gamma ** h`` per chunk); it must match the ExecuteChunk
+            env's in-chunk discount.
+        lmbda: GAE's lambda per decision.
         eval_env: unbatched env on held-out configurations (no ExecuteChunk: ``evaluate`` adds it);
             ``None`` skips evaluation.
         eval_policy: policy evaluated after the first point (default ``actor.chunk_policy(deterministic=True)``).

@@ -156,7 +156,9 @@ class DSRLUpdater:
 
     Args:
         loss: ``SACLoss`` or :class:`~postbc.losses.dsrl.DSRLNALoss`.
-        lr, actor_lr, alpha_lr: Adam learning rates (the last two default to ``lr``).
+        lr: the critics' Adam learning rate.
+        actor_lr: the actor's Adam learning rate (default ``lr``).
+        alpha_lr: the temperature's Adam learning rate (default ``lr``).
         tau: Polyak rate of the target critics (``SoftUpdate(loss, tau=tau)``).
         max_grad_norm: max gradient norm per group (None: no clipping).
 
@@ -601,9 +603,13 @@ def finetune_dsrl(
             (:class:`~postbc.train.FinetuneSchedule`), run by :func:`~postbc.train.driver.run_finetuning`.
         warmup_steps: env steps collected with :class:`GaussianNoisePolicy`, before any update.
         utd_ratio: gradient steps per env step (DSRL on Robomimic: 20 per 16 env steps = 1.25).
-        batch_size, buffer_size: replay-buffer sample size and capacity (transitions = decisions).
+        batch_size: the replay buffer's sample size (transitions = decisions).
+        buffer_size: the replay buffer's capacity.
         frames_per_batch: decisions per collector batch (per env for a batched env).
-        lr, alpha_lr, tau, max_grad_norm: see :class:`DSRLUpdater` (``alpha_lr`` defaults to ``lr``).
+        lr: see :class:`DSRLUpdater`.
+        alpha_lr: see :class:`DSRLUpdater` (default ``lr``).
+        tau: see :class:`DSRLUpdater`.
+        max_grad_norm: see :class:`DSRLUpdater`.
         seed: seeds torch, the env (``set_seed``), the replay buffer's generator and, with DSRL-NA's
             ``distill_cache``, the generators of the distillation pairs (:data:`DISTILL_SEED`).
         demos: DSRL-NA only: demonstrations as chunk transitions in the env's layout (the keys the loss
@@ -614,10 +620,10 @@ def finetune_dsrl(
         mc_prefit_updates: DSRL-NA only: when the warm-up ends, this many regressions of ``Q^A`` on the
             Monte Carlo returns of the warm-up's complete episodes, then a hard copy into the target
             critics, before the warm-up's own TD updates (0: none). See :meth:`DSRLFinetuner._mc_prefit`.
-        collector_backend, num_collectors: "local" (one TorchRL ``Collector`` in this process) or "ray"
-            (``num_collectors`` remote collectors through TorchRL's ``RayCollector``, the actor's weights
-            sent after every batch of updates; ``env`` must then be a picklable callable). See
-            :func:`postbc.distributed.make_collector`. ``frames_per_batch`` is per collector.
+        collector_backend: "local" (one TorchRL ``Collector`` in this process) or "ray" (remote collectors
+            through TorchRL's ``RayCollector``, the actor's weights sent after every batch of updates;
+            ``env`` must then be a picklable callable). See :func:`postbc.distributed.make_collector`.
+        num_collectors: the number of remote collectors with "ray"; ``frames_per_batch`` is per collector.
         logger: a TorchRL logger (``log_scalar``, see :func:`~postbc.train.driver.run_finetuning`).
         **schedule_keywords: deprecated: the schedule's fields as keywords (``total_steps=...``), the form
             before :class:`~postbc.train.FinetuneSchedule`; they warn and build one.

@@ -87,7 +87,8 @@ class FilteredBCFinetuner(Finetuner):
             ``None`` to learn from the kept episodes alone.
         episodes_per_round: rollouts per round (the round's env steps count toward the budget).
         updates_per_round: BC updates after a round that kept at least one new episode.
-        batch_size, lr: the BC updates' minibatch and AdamW peak learning rate (warm-up + cosine per round, EMA).
+        batch_size: the BC updates' minibatch.
+        lr: the BC updates' AdamW peak learning rate (warm-up + cosine per round, EMA).
         action_steps: actions executed per chunk (default: the whole chunk ``H``).
         rollout_policy: the chunk policy the rounds roll out, writing ``"action"`` ``[*B, H, A]`` (default: the
             finetuned policy itself); e.g. a deployment wrapper around the same policy
