@@ -229,3 +229,35 @@ def test_the_robosuite_lift_preset_composes_and_changes_only_its_own_keys():
     assert changed == {"run_dir", "cache_dir", "env.task", "env.max_episode_steps", "finetune.dsrl.utd_ratio",
                        "finetune.dsrl.alpha_init", "eval.other_actor_episodes"}
     assert lift.env.task == "robosuite/lift" and lift.finetune.dsrl.distill_cache is False
+
+
+@pytest.mark.learning
+def test_the_device_path_runs_end_to_end(tmp_path: Path, monkeypatch):
+    """The wiring of a non-CPU ``device`` (what ``auto`` gives on a GPU), run with the CPU given explicitly.
+
+    Every stage gets ``device=cpu`` instead of ``None``: pretraining and the ensemble fit on their own cache keys
+    (and CPU copies of the normalizer for the buffer's transforms), Best-of-N's collector with
+    ``policy_device`` / ``env_device``; the run completes with the same pretrained policies' success.
+    """
+    import json
+
+    import torch
+
+    from postbc import pipeline
+    from postbc.pipeline import ensemble, finetuning, pretraining
+    from tests.test_recipes import TINY, compose_cfg
+
+    base = [*TINY, "pretrain.method=[sigma_bc,postbc]", "finetune.method=best_of_n", "finetune.env_steps=32",
+            "eval.points=1", "logger.backend=none", f"cache_dir={tmp_path / 'cache'}"]  # fmt: skip
+    plain = pipeline.run(compose_cfg([*base, f"run_dir={tmp_path / 'plain'}"]))
+    for module in (ensemble, finetuning, pretraining):
+        monkeypatch.setattr(module, "run_device", lambda cfg: torch.device("cpu"))
+    built = []
+    real = finetuning.Collector
+    monkeypatch.setattr(finetuning, "Collector", lambda *a, **kw: built.append(kw) or real(*a, **kw))
+    placed = pipeline.run(compose_cfg([*base, f"run_dir={tmp_path / 'placed'}"]))
+    assert built and all(kw["policy_device"] == torch.device("cpu") and kw["env_device"] == "cpu" for kw in built)
+    keys = [json.loads(p.read_text()) for p in (tmp_path / "cache").glob("*/*/inputs.json")]
+    assert sorted(str(k.get("device")) for k in keys if "method" in k) == ["None", "None", "cpu", "cpu"]
+    for method in ("sigma_bc", "postbc"):
+        assert placed["runs"][method]["0"]["pretrained_success"] == plain["runs"][method]["0"]["pretrained_success"]

@@ -4,6 +4,7 @@ every demo row annotated with its noise factor (PostBC's pretraining data), cach
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 from pathlib import Path
@@ -34,17 +35,18 @@ def ensemble_stage(cfg, seed: int, demos, normalizer, cache: StageCache):
     obs_dim, act_dim = demos[keys.OBSERVATION].shape[-1], demos[keys.ACTION].shape[-1]
 
     def build():
+        device = run_device(cfg)  # on another device the ensemble moves its own copy of the shared normalizer
         ens = PosteriorEnsemble(
             obs_dim,
             horizon * act_dim,
             num_members=int(p.num_members),
             hidden_sizes=tuple(p.hidden_sizes),
             covariance=p.covariance,
-            normalizer=normalizer,
+            normalizer=normalizer if device is None else copy.deepcopy(normalizer),
         )
         ens.fit(demos, horizon=horizon, bootstrap=p.bootstrap, steps=int(p.steps), batch_size=int(p.batch_size),
                 lr=float(p.lr), seed=seed, progress=bool(cfg.progress), stopping=p.stopping,
-                device=run_device(cfg))  # fmt: skip
+                device=device)  # fmt: skip
         return ens.annotate(demos, horizon), ens.fit_report
 
     def save(built, d: Path):

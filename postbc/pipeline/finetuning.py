@@ -4,6 +4,7 @@ schedule; the loops checkpoint into the run directory and resume from it.
 
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 
 import torch
@@ -114,10 +115,11 @@ def best_of_n_stage(cfg, policy, seed: int, ckpt: Path, logger, demos=None) -> d
                                  expectile=float(b.expectile), aggregate=str(b.aggregate), action_steps=h,
                                  critic_observation_key=key, bootstrap_truncated=not timed)  # fmt: skip
     device = run_device(cfg)
+    normalizer = policy.normalizer if device is None else copy.deepcopy(policy.normalizer)  # the demos' (CPU) copy
     rounds = collector(env_for("finetune", stream_seed("finetune_env", seed)), actor, f.frames_per_batch, device)
     size, batch = int(cfg.replay_buffer.size), int(cfg.replay_buffer.batch_size)
     if demos is not None and float(b.demo_fraction) > 0:
-        rb = offline_to_online_buffer(demo_critic_transitions(cfg, demos, policy.normalizer), online_capacity=size,
+        rb = offline_to_online_buffer(demo_critic_transitions(cfg, demos, normalizer), online_capacity=size,
                                       batch_size=batch, offline_fraction=float(b.demo_fraction))  # fmt: skip
     else:
         rb = TensorDictReplayBuffer(storage=LazyTensorStorage(size), batch_size=batch)

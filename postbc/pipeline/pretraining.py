@@ -7,6 +7,7 @@ and the optimizer: the only difference between methods is the replay buffer's tr
 
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 
 import torch
@@ -77,11 +78,14 @@ def pretrain_stage(cfg, method: str, seed: int, demos, normalizer, cache: StageC
 
     def build():
         data, transform = demos, None
+        # the buffer's transforms run on the CPU's samples: on another device they keep a CPU copy of the normalizer
+        # (the policy's moves with it)
+        norm = normalizer if device is None else copy.deepcopy(normalizer).cpu()
         if method == "sigma_bc":
-            transform = IsotropicNoise(float(cfg.pretrain.sigma), normalizer=normalizer, seed=seed)
+            transform = IsotropicNoise(float(cfg.pretrain.sigma), normalizer=norm, seed=seed)
         elif method == "postbc":
             data = annotated if annotated is not None else ensemble_stage(cfg, seed, demos, normalizer, cache)
-            transform = PosteriorNoise(float(cfg.posterior.alpha), normalizer=normalizer, seed=seed,
+            transform = PosteriorNoise(float(cfg.posterior.alpha), normalizer=norm, seed=seed,
                                        beta=float(cfg.posterior.beta))  # fmt: skip
         noised_targets = transform is not None
         smoothing_std = obs_noise_std(cfg)
