@@ -29,7 +29,7 @@ from postbc.pipeline.envs import (
 from postbc.pipeline.evaluation import eval_point
 from postbc.pipeline.finetune_data import best_of_n_critic_key, demo_critic_transitions, demo_noise_env_transitions
 from postbc.pipeline.seeds import stream_seed
-from postbc.train import finetune_best_of_n, finetune_filtered_bc, make_best_of_n
+from postbc.train import FinetuneSchedule, finetune_best_of_n, finetune_filtered_bc, make_best_of_n
 
 
 def critics(cfg, obs_dim: int, chunk_dim: int, width: int, observation_key=keys.OBSERVATION):
@@ -50,6 +50,14 @@ def collector(env, actor, frames_per_batch: int, device=None) -> Collector:
                      auto_register_policy_transforms=False, **on)  # fmt: skip
 
 
+def finetune_schedule(cfg, seed: int, ckpt: Path, **changes) -> FinetuneSchedule:
+    """The recipe's schedule: ``finetune.env_steps`` env steps, ``eval.points`` evaluation points of ``eval.episodes``
+    episodes on the evaluation stream's seed, the run's checkpoint (resumed); ``changes`` on top."""
+    return FinetuneSchedule(total_steps=int(cfg.finetune.env_steps), eval_points=int(cfg.eval.points),
+                            eval_episodes=int(cfg.eval.episodes), eval_seed=stream_seed("eval", seed),
+                            checkpoint=ckpt, resume=True, progress=bool(cfg.progress), **changes)  # fmt: skip
+
+
 def sac_loop(cfg, env, eval_env, actor, loss, seed: int, ckpt: Path, logger, demos=None, env_fn=None) -> dict:
     """The off-policy loop shared by DSRL-SAC, DSRL-NA and SAC from scratch (``finetune.dsrl``'s settings).
 
@@ -60,21 +68,19 @@ def sac_loop(cfg, env, eval_env, actor, loss, seed: int, ckpt: Path, logger, dem
     from postbc.losses.dsrl import DSRLNALoss
     from postbc.train.finetune_dsrl import finetune_dsrl
 
-    f, d = cfg.finetune, cfg.finetune.dsrl
-    budget, every = int(f.env_steps), max(1, int(f.env_steps) // int(cfg.eval.points))
+    d = cfg.finetune.dsrl
     remote = d.collector_backend == "ray"
     if remote and env_fn is None:
         raise ValueError("finetune.dsrl.collector_backend=ray is supported by DSRL-SAC and DSRL-NA, not by this method")
+    schedule = finetune_schedule(cfg, seed, ckpt, other_actor_episodes=int(cfg.eval.other_actor_episodes))
     return finetune_dsrl(
-        env_fn if remote else env, eval_env, actor, loss, total_steps=budget, warmup_steps=int(d.warmup_steps),
+        env_fn if remote else env, eval_env, actor, loss, schedule=schedule, warmup_steps=int(d.warmup_steps),
         utd_ratio=float(d.utd_ratio), batch_size=int(cfg.replay_buffer.batch_size),
         buffer_size=int(cfg.replay_buffer.size), frames_per_batch=int(d.frames_per_batch), lr=float(d.lr),
-        alpha_lr=float(d.alpha_lr), tau=float(d.tau), eval_every=every, eval_episodes=int(cfg.eval.episodes),
-        eval_seed=stream_seed("eval", seed), logger=logger, checkpoint=ckpt, checkpoint_every=every, resume=True,
-        progress=bool(cfg.progress), seed=seed, demos=demos, demo_fraction=float(d.na_demo_fraction),
+        alpha_lr=float(d.alpha_lr), tau=float(d.tau), logger=logger, seed=seed, demos=demos,
+        demo_fraction=float(d.na_demo_fraction),
         mc_prefit_updates=int(d.mc_prefit_updates) if isinstance(loss, DSRLNALoss) else 0,
-        collector_backend=str(d.collector_backend), num_collectors=int(d.num_collectors),
-        other_actor_episodes=int(cfg.eval.other_actor_episodes), device=run_device(cfg),
+        collector_backend=str(d.collector_backend), num_collectors=int(d.num_collectors), device=run_device(cfg),
     )  # fmt: skip
 
 
@@ -102,7 +108,7 @@ def best_of_n_stage(cfg, policy, seed: int, ckpt: Path, logger, demos=None) -> d
     Best-of-N decision, and ranks the N candidates by the minimum over its heads (``LossQEnsemble``).
     """
     f, b, h = cfg.finetune, cfg.finetune.best_of_n, int(cfg.policy.action_steps)
-    budget, eval_seed = int(f.env_steps), stream_seed("eval", seed)
+    eval_seed = stream_seed("eval", seed)
     key, timed = best_of_n_critic_key(cfg), b.time_limit == "terminal"
 
     def env_for(split, s, base: bool = False):
@@ -124,12 +130,10 @@ def best_of_n_stage(cfg, policy, seed: int, ckpt: Path, logger, demos=None) -> d
     else:
         rb = TensorDictReplayBuffer(storage=LazyTensorStorage(size), batch_size=batch)
     return finetune_best_of_n(
-        actor, loss, rounds, rb, total_steps=budget, eval_every=max(1, budget // int(cfg.eval.points)),
+        actor, loss, rounds, rb, schedule=finetune_schedule(cfg, seed, ckpt, checkpoint_every=1),  # each round
         utd_ratio=float(b.utd_ratio), base_rounds=int(b.base_rounds), prefit_updates=int(b.prefit_updates),
-        checkpoint_every=1,  # after every round's collection
         lr=float(b.lr), tau=float(b.tau), gamma=float(cfg.env.gamma),
-        eval_env=env_for(cfg.eval.split, eval_seed, base=True), eval_episodes=int(cfg.eval.episodes),
-        eval_seed=eval_seed, logger=logger, checkpoint=ckpt, resume=True, progress=bool(cfg.progress), device=device,
+        eval_env=env_for(cfg.eval.split, eval_seed, base=True), logger=logger, device=device,
     )  # fmt: skip
 
 
@@ -139,17 +143,16 @@ def filtered_bc_stage(cfg, policy, seed: int, ckpt: Path, logger, demos=None) ->
     The policy continues with its family's plain BC loss (clean targets, whatever its pretraining
     method), on the demos (if given) and every episode it has solved so far.
     """
-    f, b = cfg.finetune, cfg.finetune.filtered_bc
-    budget, eval_seed = int(f.env_steps), stream_seed("eval", seed)
+    b = cfg.finetune.filtered_bc
+    eval_seed = stream_seed("eval", seed)
     loss = DiffusionLoss(policy) if cfg.policy.family == "diffusion" else FlowMatchingLoss(policy)
     return finetune_filtered_bc(
-        loss, make_base_env(cfg, "finetune", stream_seed("finetune_env", seed)), demos, total_steps=budget,
+        loss, make_base_env(cfg, "finetune", stream_seed("finetune_env", seed)), demos,
+        schedule=finetune_schedule(cfg, seed, ckpt, checkpoint_every=1),  # after every round's rollouts
         episodes_per_round=int(b.episodes_per_round), updates_per_round=int(b.updates_per_round),
         batch_size=int(cfg.pretrain.batch_size), lr=float(b.lr), action_steps=int(cfg.policy.action_steps),
         exploration_std=float(b.exploration_std), seed=seed, eval_env=make_base_env(cfg, cfg.eval.split, eval_seed),
-        checkpoint_every=1,  # after every round's rollouts
-        eval_every=max(1, budget // int(cfg.eval.points)), eval_episodes=int(cfg.eval.episodes), eval_seed=eval_seed,
-        logger=logger, checkpoint=ckpt, resume=True, progress=bool(cfg.progress), device=run_device(cfg),
+        logger=logger, device=run_device(cfg),
     )  # fmt: skip
 
 
@@ -218,11 +221,10 @@ def finetune_stage(cfg, policy, seed: int, ckpt: Path, logger, demos=None) -> di
     append_reward_scale(env, float(p.reward_scale))
     device = run_device(cfg)
     return finetune_dppo(
-        loss, collector(env, actor, f.frames_per_batch, device), total_steps=budget,
+        loss, collector(env, actor, f.frames_per_batch, device),
+        schedule=finetune_schedule(cfg, seed, ckpt, checkpoint_every=1),  # after every batch's collection
         num_epochs=int(p.num_epochs), minibatch_size=int(p.minibatch_size),
         critic_warmup_batches=int(p.critic_warmup_batches), actor_lr=float(p.actor_lr),
-        critic_lr=float(p.critic_lr), gamma=float(cfg.env.gamma), checkpoint_every=1,  # after every batch's collection
-        eval_env=make_base_env(cfg, cfg.eval.split, eval_seed),
-        eval_every=max(1, budget // int(cfg.eval.points)), eval_episodes=int(cfg.eval.episodes), eval_seed=eval_seed,
-        logger=logger, checkpoint=ckpt, resume=True, progress=bool(cfg.progress), device=device,
+        critic_lr=float(p.critic_lr), gamma=float(cfg.env.gamma),
+        eval_env=make_base_env(cfg, cfg.eval.split, eval_seed), logger=logger, device=device,
     )  # fmt: skip
