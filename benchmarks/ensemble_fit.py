@@ -34,7 +34,7 @@ import time
 import torch
 from torch import nn
 
-from postbc.posterior.ensemble import StackedMLP
+from postbc.posterior.stacked import StackedMLP
 
 OBS, ACT, BATCH, N_DATA = 39, 16, 256, 50_000
 

@@ -29,21 +29,23 @@ fixed count. :attr:`PosteriorEnsemble.fit_report` (a :class:`FitReport`) and
 :meth:`PosteriorEnsemble.annotate` computes, once per demo row, everything
 :class:`~postbc.transforms.posterior_noise.PosteriorNoise` needs, so sampling needs neither an
 ensemble pass nor a factorization.
+
+This module holds the ensemble itself; its stacked network and PSD factor are in
+:mod:`postbc.posterior.stacked`, the per-member stopping rule in :mod:`postbc.posterior.stopping` and the
+fit report and calibration numbers in :mod:`postbc.posterior.calibration` (their public names import from
+here too).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
-import warnings
 from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
-from torch import nn
 from tqdm.auto import tqdm
 
 from postbc import keys
@@ -51,274 +53,23 @@ from postbc.data.buffers import chunk_demos, episode_ids
 from postbc.data.chunks import flatten_chunk, flatten_pad_mask, unflatten_chunk
 from postbc.data.demos import check_finite
 from postbc.data.normalizer import Normalizer
+from postbc.posterior.calibration import (
+    CALIBRATION_BAND,
+    FIT_FORMAT_VERSION,
+    FitReport,
+    noise_scale_report,
+    spread_ratio,
+    spread_sums,
+    warn_outside,
+)
+from postbc.posterior.stacked import StackedMLP, psd_factor
+from postbc.posterior.stopping import EarlyStopping, out_of_bag
 
 logger = logging.getLogger(__name__)
 
 COVARIANCES = ("full", "diag")
 BOOTSTRAPS = ("trajectory", "transition", "noise")
 STOPPINGS = ("oob", "steps")
-CALIBRATION_BAND = (0.7, 1.4)
-"""Out-of-bag (or held-out) error / predicted std outside this band makes ``fit`` and ``calibration`` warn."""
-
-FIT_FORMAT_VERSION = 2
-"""Version of what :meth:`PosteriorEnsemble.fit` computes from its arguments: put it in a stage-cache key so
-that a fit cached by an older version is not reused. 1: a fixed step count; 2: per-member out-of-bag early
-stopping by default (``stopping="oob"``), :attr:`PosteriorEnsemble.fit_report`."""
-
-
-@dataclasses.dataclass
-class FitReport:
-    """What one :meth:`PosteriorEnsemble.fit` did, and how calibrated its spread looks on out-of-bag rows.
-
-    Attributes:
-        stopping, bootstrap: the fit's rules.
-        max_steps: the step cap (``fit``'s ``steps``).
-        steps_run: Adam steps the stacked loop ran (every member trains until the last one has stopped).
-        stop_steps: ``[K]`` the step whose parameters each member kept (0 outside a ``members=`` share).
-        oob_loss: ``[K]`` each member's out-of-bag loss at that step (``nan``: no out-of-bag rows, or
-            ``stopping="steps"``).
-        no_oob_members: members whose resample holds every row (they took the median stopping step).
-        oob_ratio: out-of-bag error / predicted std (:meth:`PosteriorEnsemble.fit`); ``nan`` if no row has
-            two out-of-bag members.
-        oob_rows: rows with at least two out-of-bag members, over which ``oob_ratio`` is measured.
-        demo_std_median: median over the demo rows of ``sqrt(mean_d Cov_dd(s))`` (normalized units, valid
-            entries): the scale of the PostBC noise at ``alpha = 1``.
-        scatter: the demonstrator std removed from the out-of-bag error (``None``: none).
-        format_version: :data:`FIT_FORMAT_VERSION`.
-    """
-
-    stopping: str
-    bootstrap: str
-    max_steps: int
-    steps_run: int
-    stop_steps: list[int]
-    oob_loss: list[float]
-    no_oob_members: list[int]
-    oob_ratio: float
-    oob_rows: int
-    demo_std_median: float
-    scatter: float | None = None
-    format_version: int = FIT_FORMAT_VERSION
-
-    def as_dict(self) -> dict:
-        """A plain (JSON-ready) dict of the fields."""
-        return dataclasses.asdict(self)
-
-
-def noise_scale_report(
-    alpha: float, posterior_std: float, *, scatter: float | None = None, policy_std: float | None = None
-) -> dict[str, float]:
-    """How big the PostBC target noise is next to the demonstrator's own scatter and the policy's spread.
-
-    All in the same (normalized action) units: ``posterior_std`` a typical ``sqrt(Cov)`` (e.g.
-    :attr:`FitReport.demo_std_median`), ``scatter`` the std of the expert's actions around its mean (if
-    known), ``policy_std`` the spread of the trained PostBC / BC policy's actions at a state. Returns
-    "noise_std" (``alpha * posterior_std``) and, where the inputs allow, "noise_over_scatter",
-    "policy_over_scatter" and "noise_over_policy".
-
-    >>> out = noise_scale_report(0.5, 0.2, scatter=0.1, policy_std=0.05)
-    >>> {k: round(v, 3) for k, v in out.items()}
-    {'noise_std': 0.1, 'noise_over_scatter': 1.0, 'policy_over_scatter': 0.5, 'noise_over_policy': 2.0}
-    """
-    noise = float(alpha) * float(posterior_std)
-    out = {"noise_std": noise}
-    if scatter is not None:
-        out["noise_over_scatter"] = noise / float(scatter) if scatter > 0 else math.inf
-    if scatter is not None and policy_std is not None:
-        out["policy_over_scatter"] = float(policy_std) / float(scatter) if scatter > 0 else math.inf
-    if policy_std is not None:
-        out["noise_over_policy"] = noise / float(policy_std) if policy_std > 0 else math.inf
-    return out
-
-
-def _warn_outside(ratio: float, band: tuple[float, float], what: str) -> None:
-    lo, hi = band
-    if math.isfinite(ratio) and not lo <= ratio <= hi:
-        side = "over-confident: Cov too small" if ratio > hi else "over-dispersed: Cov too large"
-        warnings.warn(
-            f"PosteriorEnsemble: {what} error / predicted std = {ratio:.2f} is outside [{lo}, {hi}] ({side})",
-            stacklevel=4,  # the caller of fit / calibration (under their grad-mode decorators)
-        )
-
-
-def psd_factor(cov: torch.Tensor, rel_jitter: float = 1e-6) -> torch.Tensor:
-    """A square root ``L`` with ``L L^T = Cov`` for a batch of PSD matrices ``[*B, D, D]``.
-
-    Cholesky of ``Cov + eps I`` with ``eps = rel_jitter * trace(Cov) / D`` (+1e-12 so an all-zero
-    covariance still factors); rows where it fails fall back to the symmetric square root from
-    ``eigh`` (``V diag(sqrt(max(lambda, 0)))``, not triangular, but ``L L^T = Cov`` all the same).
-
-    >>> cov = torch.tensor([[[4.0, 2.0], [2.0, 2.0]], [[1.0, 1.0], [1.0, 1.0]]])  # 2nd is singular
-    >>> L = psd_factor(cov)
-    >>> torch.allclose(L @ L.mT, cov, atol=1e-4)
-    True
-    """
-    if cov.ndim < 2 or cov.shape[-1] != cov.shape[-2]:
-        raise ValueError(f"psd_factor needs square matrices [..., D, D], got shape {tuple(cov.shape)}")
-    dim = cov.shape[-1]
-    trace = cov.diagonal(dim1=-2, dim2=-1).sum(-1)  # (*B,)
-    eps = rel_jitter * trace.clamp_min(0) / dim + 1e-12
-    eye = torch.eye(dim, dtype=cov.dtype, device=cov.device)
-    chol, info = torch.linalg.cholesky_ex(cov + eps[..., None, None] * eye)
-    bad = info != 0
-    if bad.any():
-        evals, evecs = torch.linalg.eigh(cov[bad])  # (n_bad, D), (n_bad, D, D)
-        chol = chol.clone()
-        chol[bad] = evecs * evals.clamp_min(0).sqrt().unsqueeze(-2)  # (n_bad, D, D)
-    return chol
-
-
-class StackedMLP(nn.Module):
-    """K independent MLPs as one computation: layer i holds ``weight_i [K, in, out]``, ``bias_i [K, 1, out]``.
-
-    ``forward(x)`` takes ``x [M, in]`` (shared by all members) or ``[K, M, in]`` (one batch per member)
-    and returns ``[K, M, out]``. Each member is initialised like ``nn.Linear`` (uniform in
-    ``+-1/sqrt(fan_in)``), independently. ``group_floats`` bounds one layer's activations per batched
-    call (see :meth:`group_size`; ``None``: always all K at once).
-
-    >>> net = StackedMLP(3, 2, num_members=4, hidden_sizes=(8,))
-    >>> net(torch.zeros(5, 3)).shape
-    torch.Size([4, 5, 2])
-    """
-
-    def __init__(
-        self,
-        in_dim: int,
-        out_dim: int,
-        *,
-        num_members: int,
-        hidden_sizes: Sequence[int],
-        activation=nn.ReLU,
-        group_floats: int | None = 2**17,
-    ) -> None:
-        super().__init__()
-        self.num_members = int(num_members)
-        self.group_floats = group_floats
-        sizes = [int(in_dim), *[int(h) for h in hidden_sizes], int(out_dim)]
-        self.weights = nn.ParameterList(
-            nn.Parameter(torch.empty(num_members, i, o)) for i, o in zip(sizes[:-1], sizes[1:])
-        )
-        self.biases = nn.ParameterList(nn.Parameter(torch.empty(num_members, 1, o)) for o in sizes[1:])
-        self.activation = activation()
-        self.reset_parameters()
-
-    @torch.no_grad()
-    def reset_parameters(self, generator: torch.Generator | None = None) -> None:
-        for w, b in zip(self.weights, self.biases):
-            bound = 1.0 / math.sqrt(w.shape[1])
-            w.copy_(torch.rand(w.shape, generator=generator) * 2 * bound - bound)
-            b.copy_(torch.rand(b.shape, generator=generator) * 2 * bound - bound)
-
-    def group_size(self, batch: int, members: int | None = None) -> int:
-        """Members per batched call: all K unless one layer's activations ``[K, M, width]`` outgrow the cache.
-
-        At large width x K the element-wise work (ReLU and its backward, bias gradients) of one huge
-        ``[K, M, width]`` tensor runs from main memory; groups of ``G`` members with ``G * M * width <=
-        group_floats`` keep it in cache (measured ~1.15x over a single call at K=100, width 64 and 512).
-        """
-        members = self.num_members if members is None else int(members)
-        if self.group_floats is None:
-            return members
-        width = max(w.shape[-1] for w in self.weights)
-        return max(1, min(members, self.group_floats // max(1, batch * width)))
-
-    def _mlp(self, x: torch.Tensor, weights, biases) -> torch.Tensor:
-        last = len(weights) - 1
-        for i, (w, b) in enumerate(zip(weights, biases)):
-            if x.ndim == 2:
-                x = torch.matmul(x, w) + b  # (M, in) @ (G, in, out) -> (G, M, out)
-            else:
-                x = torch.baddbmm(b, x, w)  # (G, M, in) @ (G, in, out) + (G, 1, out) -> (G, M, out)
-            if i < last:
-                x = self.activation(x)
-        return x
-
-    def forward(self, x: torch.Tensor, members: slice | None = None) -> torch.Tensor:
-        """``[K, M, out]`` for ``x`` ``[M, in]`` or ``[K, M, in]``; with ``members``, only those members (``x`` too)."""
-        weights, biases = list(self.weights), list(self.biases)
-        if members is not None:
-            weights, biases = [w[members] for w in weights], [b[members] for b in biases]  # (K', ...) each
-        count = weights[0].shape[0]
-        group = self.group_size(x.shape[-2], count)
-        if group >= count:
-            return self._mlp(x, weights, biases)
-        # split (not slice) so that autograd gathers each parameter's gradient with one cat
-        ws = [w.split(group) for w in weights]
-        bs = [b.split(group) for b in biases]
-        xs = x.split(group) if x.ndim == 3 else [x] * len(ws[0])
-        outs = [self._mlp(xg, [w[g] for w in ws], [b[g] for b in bs]) for g, xg in enumerate(xs)]
-        return torch.cat(outs)  # (K, M, out)
-
-
-class _EarlyStopping:
-    """Per-member best-checkpoint bookkeeping of one stacked fit with ``stopping="oob"`` (see ``fit``).
-
-    Holds, for the members of ``share``: their out-of-bag evaluation rows, the lowest loss so far, its
-    step, the evaluations since, whether each is still tracked, and a copy of the parameters at that
-    lowest loss (updated by ``torch.where`` over the stacked tensors); for members without out-of-bag
-    rows, snapshots from the running median of the others' stopping steps on.
-    """
-
-    def __init__(self, ens, oob: torch.Tensor, share: slice, eval_rows: int, seed: int, patience: int,
-                 min_delta: float, device):  # fmt: skip
-        rows, mask = ens._eval_rows(oob, eval_rows, seed)
-        self.rows, self.mask = rows.to(device), mask.to(device)  # (K, L)
-        self.share, self.patience, self.min_delta = share, int(patience), float(min_delta)
-        self.members = torch.arange(share.start, share.stop, device=device)  # (K',) global indices
-        self.has_oob = self.mask[share].any(1)  # (K',)
-        self.active = self.has_oob.clone()
-        count = self.members.numel()
-        self.best_loss = torch.full((count,), math.inf, device=device)
-        self.best_step = torch.zeros(count, dtype=torch.long, device=device)
-        self.since = torch.zeros(count, dtype=torch.long, device=device)
-        self.params = list(ens.net.parameters())
-        self.best = [p.detach()[share].clone() for p in self.params]  # (K', ...) each
-        self.orphans = torch.nonzero(~self.has_oob).flatten()  # share-local indices
-        self.tracking = bool(self.has_oob.any())
-        self.snapshots: dict[int, list[torch.Tensor]] = {}
-
-    @torch.no_grad()
-    def update(self, val: torch.Tensor, step: int) -> bool:
-        """Take the evaluation ``val [K']`` at ``step``; True when every tracked member has stopped."""
-        if not self.tracking:
-            return False
-        improved = self.active & (val < self.best_loss * (1 - self.min_delta))  # (K',)
-        self.best_loss = torch.where(improved, val, self.best_loss)
-        self.best_step = torch.where(improved, step, self.best_step)
-        self.since = torch.where(improved, 0, self.since + 1)
-        self.active &= self.since < self.patience
-        for p, best in zip(self.params, self.best):
-            best.copy_(torch.where(improved.view(-1, *[1] * (best.ndim - 1)), p[self.share], best))
-        if self.orphans.numel():
-            self.snapshots[step] = [p[self.share][self.orphans].clone() for p in self.params]
-            floor = int(self.best_step[self.has_oob].median())  # each best step only moves on: so does this
-            for old in [s for s in self.snapshots if s < floor]:
-                del self.snapshots[old]
-        return not bool(self.active.any())
-
-    @torch.no_grad()
-    def restore(self, stop_steps: torch.Tensor, oob_loss: torch.Tensor, steps_run: int) -> None:
-        """Put every member's chosen parameters back and write its stopping step and loss (``[K]``, CPU)."""
-        keep = self.has_oob
-        idx = self.members[keep]
-        for p, best in zip(self.params, self.best):
-            p.index_copy_(0, idx, best[keep])
-        stop_steps[idx.cpu()] = self.best_step[keep].cpu()
-        oob_loss[idx.cpu()] = self.best_loss[keep].cpu()
-        if not self.orphans.numel():
-            return
-        orphans = self.members[self.orphans]
-        if not self.tracking:
-            warnings.warn(
-                "PosteriorEnsemble.fit(stopping='oob'): no member has out-of-bag rows (bootstrap='noise', or "
-                f"every resample holds every episode); every member ran all {steps_run} steps",
-                stacklevel=5,  # the caller of fit
-            )
-            return
-        median = int(self.best_step[keep].median())
-        for p, snap in zip(self.params, self.snapshots[median]):
-            p.index_copy_(0, orphans, snap)
-        stop_steps[orphans.cpu()] = median
 
 
 class PosteriorEnsemble(TensorDictModuleBase):
@@ -567,35 +318,6 @@ class PosteriorEnsemble(TensorDictModuleBase):
             rows[m, : len(r)] = r
         return rows, lengths
 
-    @staticmethod
-    def _out_of_bag(rows: torch.Tensor, lengths: torch.Tensor, n: int) -> torch.Tensor:
-        """``[K, N]`` True where row ``i`` is not in member ``l``'s resample (its free validation data)."""
-        k = rows.shape[0]
-        drawn = torch.arange(rows.shape[1]).unsqueeze(0) < lengths.unsqueeze(1)  # (K, L)
-        in_bag = torch.zeros(k, n, dtype=torch.bool)
-        in_bag[torch.arange(k).unsqueeze(1).expand_as(rows)[drawn], rows[drawn]] = True
-        return ~in_bag
-
-    @staticmethod
-    def _eval_rows(oob: torch.Tensor, cap: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """Each member's out-of-bag rows, at most ``cap`` (a fixed random subset), padded ``[K, L]``, and a mask.
-
-        The subset is drawn from its own generator so the training draws are those of ``stopping="steps"``.
-        """
-        gen = torch.Generator().manual_seed(int(seed) + 0x5EED)
-        per_member = []
-        for m in range(oob.shape[0]):
-            r = torch.nonzero(oob[m]).flatten()
-            if r.numel() > cap:
-                r = r[torch.randperm(r.numel(), generator=gen)[:cap]].sort().values
-            per_member.append(r)
-        width = max(1, max(r.numel() for r in per_member))
-        rows = torch.zeros(oob.shape[0], width, dtype=torch.long)
-        mask = torch.zeros(oob.shape[0], width, dtype=torch.bool)
-        for m, r in enumerate(per_member):
-            rows[m, : r.numel()], mask[m, : r.numel()] = r, True
-        return rows, mask
-
     def _member_errors(self, out: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """Per-entry loss ``[K', M, D]``: squared error, or the Gaussian NLL with ``gaussian=True``."""
         if self.gaussian:
@@ -617,46 +339,6 @@ class PosteriorEnsemble(TensorDictModuleBase):
             total += (self._member_errors(out, target[idx]) * weight).sum((1, 2))
             count += weight.sum((1, 2))
         return total / count.clamp_min(1.0)
-
-    @torch.no_grad()
-    def _spread_sums(self, obs, target, valid, oob, share, sharded: bool, chunk: int = 2048) -> dict:
-        """Sums behind the calibration numbers over the rows of ``obs``, for the members in ``share``.
-
-        Per row ``i``, ``O_i`` are the members with ``oob[l, i]`` True (``n_i = |O_i| >= 2`` counted):
-        squared error of the ``O_i`` mean against the target, and the predictive variance of one more draw,
-        ``var_{O_i} (1 + 1/n_i)`` (unbiased), summed over valid entries. Also each row's std over all the
-        share's members, ``sqrt(mean_d Cov_dd(s))`` over its valid entries.
-        """
-        err2 = var = entries = 0.0
-        rows_used, stds = 0, []
-        d = self.action_dim
-        for start in range(0, obs.shape[0], chunk):
-            sl = slice(start, start + chunk)
-            preds = self.net(obs[sl], members=share if sharded else None)[..., :d]  # (K', c, D)
-            v = valid[sl]  # (c, D)
-            if preds.shape[0] >= 2:
-                spread = preds.var(0)  # (c, D) unbiased over the members
-                stds.append(((spread * v).sum(-1) / v.sum(-1).clamp_min(1.0)).sqrt())  # (c,)
-            o = oob[share, sl].to(preds.dtype)  # (K', c)
-            n_o = o.sum(0)  # (c,)
-            used = (n_o >= 2).to(preds.dtype)  # (c,)
-            mean_o = (preds * o.unsqueeze(-1)).sum(0) / n_o.clamp_min(1.0).unsqueeze(-1)  # (c, D)
-            var_o = ((preds - mean_o).square() * o.unsqueeze(-1)).sum(0) / (n_o - 1).clamp_min(1.0).unsqueeze(-1)
-            w = v * used.unsqueeze(-1)  # (c, D)
-            err2 += float(((target[sl] - mean_o).square() * w).sum())
-            var += float((var_o * (1 + 1 / n_o.clamp_min(1.0)).unsqueeze(-1) * w).sum())
-            entries += float(w.sum())
-            rows_used += int(used.sum())
-        std = torch.cat(stds) if stds else torch.full((1,), float("nan"))
-        return {"err2": err2, "var": var, "entries": entries, "rows": rows_used, "std": std}
-
-    @staticmethod
-    def _ratio(sums: dict, scatter: float | None) -> float:
-        """``sqrt((sum err^2 - scatter^2 * entries) / sum var)``, clipped at 0; ``nan`` without counted rows."""
-        if sums["var"] <= 0 or sums["entries"] == 0:
-            return float("nan")
-        err2 = sums["err2"] - (float(scatter) ** 2 * sums["entries"] if scatter else 0.0)
-        return math.sqrt(max(err2, 0.0) / sums["var"])
 
     @torch.enable_grad()
     def fit(
@@ -772,13 +454,13 @@ class PosteriorEnsemble(TensorDictModuleBase):
         member_noise = None
         if bootstrap == "noise":
             member_noise = (torch.randn(k, n, self.action_dim, generator=gen) * noise_std).to(device)  # (K, N, D)
-        oob = self._out_of_bag(rows, lengths, n)  # (K, N) on the CPU
+        oob = out_of_bag(rows, lengths, n)  # (K, N) on the CPU
         obs, target, valid = obs.to(device), target.to(device), valid.to(device)
         rows, lengths = rows.to(device), lengths.to(device)
         member = torch.arange(lo, hi, device=device).unsqueeze(1)  # (K', 1) the members fitted here
         optim = torch.optim.Adam(self.net.parameters(), lr=lr, fused=True)  # one fused kernel for all K
         early = stopping == "oob"
-        track = _EarlyStopping(self, oob, share, eval_rows, seed, patience, min_delta, device) if early else None
+        track = EarlyStopping(self, oob, share, eval_rows, seed, patience, min_delta, device) if early else None
         steps_run = steps
         self.train()
         bar = tqdm(range(steps), desc="ensemble fit", disable=not progress, leave=False)
@@ -828,12 +510,12 @@ class PosteriorEnsemble(TensorDictModuleBase):
             self.fit_report.oob_ratio, self.fit_report.demo_std_median,
         )  # fmt: skip
         if band is not None:
-            _warn_outside(self.fit_report.oob_ratio, band, "out-of-bag")
+            warn_outside(self.fit_report.oob_ratio, band, "out-of-bag")
         return self
 
     def _report(self, obs, target, valid, oob, share, sharded, *, stopping, bootstrap, steps, steps_run, stop_steps,
                 oob_loss, scatter) -> FitReport:  # fmt: skip
-        sums = self._spread_sums(obs, target, valid, oob, share, sharded)
+        sums = spread_sums(self.net, self.action_dim, obs, target, valid, oob, share, sharded)
         no_oob = (~oob[share].any(1)).nonzero().flatten() + share.start
         return FitReport(
             stopping=stopping,
@@ -843,7 +525,7 @@ class PosteriorEnsemble(TensorDictModuleBase):
             stop_steps=stop_steps.tolist(),
             oob_loss=oob_loss.tolist(),
             no_oob_members=no_oob.tolist(),
-            oob_ratio=self._ratio(sums, scatter),
+            oob_ratio=spread_ratio(sums, scatter),
             oob_rows=int(sums["rows"]),
             demo_std_median=float(sums["std"].median()),
             scatter=None if scatter is None else float(scatter),
@@ -879,10 +561,10 @@ class PosteriorEnsemble(TensorDictModuleBase):
         device = self.net.weights[0].device
         obs, target, valid = obs.to(device), target.to(device), valid.to(device)
         held_out = torch.ones(self.num_members, obs.shape[0], dtype=torch.bool, device=device)
-        sums = self._spread_sums(obs, target, valid, held_out, slice(0, self.num_members), False)
-        out = {"ratio": self._ratio(sums, scatter), "median_std": float(sums["std"].median()), "rows": sums["rows"]}
+        sums = spread_sums(self.net, self.action_dim, obs, target, valid, held_out, slice(0, self.num_members), False)
+        out = {"ratio": spread_ratio(sums, scatter), "median_std": float(sums["std"].median()), "rows": sums["rows"]}
         if band is not None:
-            _warn_outside(out["ratio"], band, "held-out")
+            warn_outside(out["ratio"], band, "held-out")
         return out
 
     def extra_repr(self) -> str:
@@ -890,3 +572,17 @@ class PosteriorEnsemble(TensorDictModuleBase):
             f"obs_dim={self.obs_dim}, action_dim={self.action_dim}, num_members={self.num_members}, "
             f"hidden_sizes={self.hidden_sizes}, covariance={self.covariance!r}, gaussian={self.gaussian}"
         )
+
+
+__all__ = [
+    "BOOTSTRAPS",
+    "CALIBRATION_BAND",
+    "COVARIANCES",
+    "FIT_FORMAT_VERSION",
+    "STOPPINGS",
+    "FitReport",
+    "PosteriorEnsemble",
+    "StackedMLP",
+    "noise_scale_report",
+    "psd_factor",
+]

@@ -32,7 +32,7 @@ from torchrl.envs.common import EnvBase
 from postbc import keys
 from postbc.data.chunks import flatten_chunk, unflatten_chunk
 from postbc.data.normalizer import Normalizer
-from postbc.posterior.ensemble import psd_factor
+from postbc.posterior.stacked import psd_factor
 
 _ENV_ERR = (
     "{name} is a replay-buffer transform (it noises training targets at sample time) and cannot be "
@@ -251,7 +251,7 @@ class PosteriorNoise(_TargetNoise):
        exact, no jitter (written by :meth:`PosteriorEnsemble.annotate` when ``K <= D``);
     2. "action_chol": ``[*B, D, D]`` (full, ``L w``) or ``[*B, D]`` (diag std, ``std * w``);
     3. ``cov_key`` ("action_cov"): ``[*B, D, D]`` (factored on the fly by
-       :func:`~postbc.posterior.psd_factor`) or ``[*B, D]`` (diag variances);
+       :func:`~postbc.posterior.stacked.psd_factor`) or ``[*B, D]`` (diag variances);
     4. else, if ``ensemble=`` is given, the ensemble's deviations (full) or variances (diag) at the
        sample's observation (its last frame if the sample holds an observation history), under
        ``torch.no_grad``.

@@ -62,40 +62,40 @@ more than one dimension, codebase versions other than v2.1 and v3.0 (v1.x, v2.0)
 (the writer records one ``task`` string for every frame; the reader ignores tasks), the per-feature
 quantiles (``q01``..``q99``) newer LeRobot writes into its stats, splitting v3.0 data into several
 files by size (the writer puts all frames in ``data/chunk-000/file-000.parquet``), and the Hub.
+
+This module reads; :mod:`postbc.data.formats.lerobot_write` writes and :mod:`postbc.data.formats.lerobot_layout`
+holds the layout and metadata helpers both use (:func:`write_lerobot` and the layout constants import from
+here too).
 """
 
 from __future__ import annotations
 
-import json
-import math
 import os
-import shutil
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDict
 
-from postbc.data.demos import DemoFileError, check_destination
-from postbc.data.formats._episodes import demos_to_episodes, episodes_to_demos
-from postbc.files import kept_mode, remove_stale_temporaries, replace_folder, temp_prefix
-
-VERSIONS = ("v2.1", "v3.0")
-INFO_PATH = "meta/info.json"
-CHUNKS_SIZE = 1000
-DATA_PATHS = {
-    "v2.1": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
-    "v3.0": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
-}
-_EPISODES_V21 = "meta/episodes.jsonl"
-_EPISODES_V30 = "meta/episodes"
-_BOOKKEEPING = ("timestamp", "frame_index", "episode_index", "index", "task_index")  # LeRobot's DEFAULT_FEATURES
-_VISUAL = ("video", "image")
-_NUMERIC = {"bool", "float16", "float32", "float64"} | {f"{s}int{b}" for s in ("", "u") for b in (8, 16, 32, 64)}
-_DEFAULTS = {"reward_key": "next.reward", "success_key": "next.success", "done_key": "next.done"}
-_TERMINATED, _TRUNCATED = "next.terminated", "next.truncated"
+from postbc.data.demos import DemoFileError
+from postbc.data.formats._episodes import episodes_to_demos
+from postbc.data.formats.lerobot_layout import (
+    _DEFAULTS,
+    _TERMINATED,
+    _TRUNCATED,
+    CHUNKS_SIZE,
+    DATA_PATHS,
+    INFO_PATH,
+    VERSIONS,
+    _episode_metadata,
+    _is_vector,
+    _optional_feature,
+    _read_columns,
+    _read_info,
+    _vector_feature,
+)
+from postbc.data.formats.lerobot_write import write_lerobot
 
 
 def read_lerobot(
@@ -211,377 +211,6 @@ def read_lerobot(
     return episodes_to_demos(out, source=str(root))
 
 
-def write_lerobot(
-    demos: TensorDictBase,
-    root: str | os.PathLike,
-    *,
-    fps: int = 10,
-    codebase_version: str = "v2.1",
-    robot_type: str | None = None,
-    task: str = "",
-    overwrite: bool = False,
-    observation_key_name: str = "observation.state",
-) -> Path:
-    """Write flat postbc demos as a LeRobot dataset directory (v2.1 or v3.0 layout), atomically.
-
-    One frame per transition, with the columns ``<observation_key_name>`` and ``action``
-    (``fixed_size_list<float32>``), ``next.<observation_key_name>``, ``next.reward`` (float32),
-    ``next.done``, ``next.terminated``, ``next.truncated`` and, if the demos have it, ``next.success``
-    (bool), and LeRobot's ``timestamp`` (``frame_index / fps``, float32), ``frame_index``,
-    ``episode_index``, ``index``, ``task_index`` (int64). The metadata is the version's: ``info.json``,
-    the episodes (``episodes.jsonl`` / ``meta/episodes/`` parquet), the task (``tasks.jsonl`` /
-    ``tasks.parquet``) and min/max/mean/std/count stats (per episode in ``episodes_stats.jsonl``; per
-    episode in the episodes parquet and over the dataset in ``stats.json`` for v3.0). The directory is
-    assembled next to ``root`` and renamed into place. See the module docstring for the round trip.
-
-    Args:
-        demos: a flat demo TensorDict ``[N]`` (``observation`` ``[N, D]``, ``action`` ``[N, A]``,
-            ``("next", "observation")``, ``episode``; rows of an episode contiguous and in time order).
-        root: the dataset directory to create.
-        fps: frames per second recorded in ``info.json`` and used for ``timestamp``.
-        codebase_version: ``"v2.1"`` or ``"v3.0"``.
-        robot_type: recorded in ``info.json``.
-        task: the task description of every frame (LeRobot's ``tasks`` table has this one task).
-        overwrite: replace an existing LeRobot dataset at ``root`` (an empty directory is always filled).
-        observation_key_name: the feature name of the observation column.
-
-    Returns:
-        ``root`` as a :class:`~pathlib.Path`.
-
-    Raises:
-        ValueError: an unknown ``codebase_version``, a non-positive ``fps``, a bad
-            ``observation_key_name``, or demos that are not flat, lack a key or have an observation or
-            action that is not ``[N, width]``.
-        DestinationExistsError: (a ``FileExistsError``) ``root`` exists (and is not an empty folder) without
-            ``overwrite``, or is not a LeRobot dataset (no ``meta/info.json`` with a ``codebase_version``).
-
-    Example:
-        >>> import tempfile
-        >>> from postbc.data.formats._episodes import episodes_to_demos
-        >>> ep = {"observation": np.zeros((3, 2)), "next_observation": np.ones((3, 2)), "action": np.zeros((3, 1))}
-        >>> root = write_lerobot(episodes_to_demos([ep, ep]), f"{tempfile.mkdtemp()}/pick", task="pick the cube")
-        >>> sorted(str(p.relative_to(root)) for p in root.rglob("*.*"))  # doctest: +NORMALIZE_WHITESPACE
-        ['data/chunk-000/episode_000000.parquet', 'data/chunk-000/episode_000001.parquet',
-         'meta/episodes.jsonl', 'meta/episodes_stats.jsonl', 'meta/info.json', 'meta/tasks.jsonl']
-        >>> info = json.loads((root / "meta/info.json").read_text())
-        >>> info["codebase_version"], info["total_frames"], info["features"]["observation.state"]["shape"]
-        ('v2.1', 6, [2])
-    """
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    root = Path(root)
-    if codebase_version not in VERSIONS:
-        raise ValueError(
-            f"write_lerobot: codebase_version {codebase_version!r} is not supported; use one of {VERSIONS}"
-        )
-    if isinstance(fps, bool) or not isinstance(fps, int) or fps <= 0:
-        raise ValueError(f"write_lerobot: fps must be a positive int (LeRobot's info.json), got {fps!r}")
-    obs_key, next_key = observation_key_name, f"next.{observation_key_name}"
-    reserved = {*_BOOKKEEPING, "action", "next.reward", "next.done", "next.success", _TERMINATED, _TRUNCATED}
-    if not isinstance(obs_key, str) or not obs_key or "/" in obs_key or obs_key in reserved:
-        raise ValueError(
-            f"write_lerobot: observation_key_name {obs_key!r} must be a non-empty feature name without '/' "
-            f"other than {sorted(reserved)}"
-        )
-    if not isinstance(task, str):
-        raise ValueError(f"write_lerobot: task must be a string, got {type(task).__name__}")
-    episodes = demos_to_episodes(demos)
-    for key in ("observation", "next_observation", "action"):
-        if episodes[0][key].ndim != 2:
-            raise ValueError(
-                f"write_lerobot: demos {key!r} has shape {tuple(episodes[0][key].shape)} per episode; "
-                "LeRobot's low-dimensional features are [N, width] vectors"
-            )
-    _check_destination(root, overwrite)
-
-    lengths = [len(e["observation"]) for e in episodes]
-    has_success = "success" in episodes[0]
-    frame_index = [np.arange(t, dtype=np.int64) for t in lengths]
-    offsets = np.cumsum([0, *lengths])
-    per_episode: list[dict[str, np.ndarray]] = []
-    for i, (e, frames) in enumerate(zip(episodes, frame_index)):
-        cols = {
-            obs_key: e["observation"].astype(np.float32),
-            "action": e["action"].astype(np.float32),
-            next_key: e["next_observation"].astype(np.float32),
-            "next.reward": e["reward"].astype(np.float32),
-            "next.done": e["terminated"] | e["truncated"],
-            _TERMINATED: e["terminated"].astype(bool),
-            _TRUNCATED: e["truncated"].astype(bool),
-        }
-        if has_success:
-            cols["next.success"] = e["success"].astype(bool)
-        cols.update(
-            timestamp=(frames / fps).astype(np.float32),
-            frame_index=frames,
-            episode_index=np.full(len(frames), i, dtype=np.int64),
-            index=np.arange(offsets[i], offsets[i + 1], dtype=np.int64),
-            task_index=np.zeros(len(frames), dtype=np.int64),
-        )
-        per_episode.append(cols)
-    features = {name: _feature_of(name, value) for name, value in per_episode[0].items()}
-
-    def table(cols: Mapping[str, np.ndarray]):
-        arrays = []
-        for value in cols.values():
-            flat = pa.array(value.reshape(-1))
-            arrays.append(pa.FixedSizeListArray.from_arrays(flat, value.shape[1]) if value.ndim == 2 else flat)
-        return pa.Table.from_arrays(arrays, names=list(cols))
-
-    num_episodes, num_frames = len(episodes), int(offsets[-1])
-    info: dict[str, Any] = {
-        "codebase_version": codebase_version,
-        "robot_type": robot_type,
-        "total_episodes": num_episodes,
-        "total_frames": num_frames,
-        "total_tasks": 1,
-    }
-    if codebase_version == "v2.1":
-        info.update(total_videos=0, total_chunks=math.ceil(num_episodes / CHUNKS_SIZE), chunks_size=CHUNKS_SIZE)
-    else:
-        info.update(chunks_size=CHUNKS_SIZE, data_files_size_in_mb=100, video_files_size_in_mb=200)
-    info.update(
-        fps=fps,
-        splits={"train": f"0:{num_episodes}"},
-        data_path=DATA_PATHS[codebase_version],
-        video_path=None,
-        features=features,
-    )
-    stats = [{name: _stats(value) for name, value in cols.items()} for cols in per_episode]
-
-    remove_stale_temporaries(root.parent)
-    root.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=temp_prefix(root.name), dir=root.parent))
-    try:
-        os.chmod(staging, kept_mode(root, folder=True))  # mkdtemp's 0o700 is not the folder's mode
-        meta = staging / "meta"
-        meta.mkdir()
-        if codebase_version == "v2.1":
-            for i, cols in enumerate(per_episode):
-                path = staging / DATA_PATHS["v2.1"].format(episode_chunk=i // CHUNKS_SIZE, episode_index=i)
-                path.parent.mkdir(parents=True, exist_ok=True)
-                pq.write_table(table(cols), path, compression="snappy")
-            _write_jsonl(
-                meta / "episodes.jsonl",
-                [{"episode_index": i, "tasks": [task], "length": t} for i, t in enumerate(lengths)],
-            )
-            _write_jsonl(meta / "episodes_stats.jsonl", [{"episode_index": i, "stats": s} for i, s in enumerate(stats)])
-            _write_jsonl(meta / "tasks.jsonl", [{"task_index": 0, "task": task}])
-        else:
-            path = staging / DATA_PATHS["v3.0"].format(chunk_index=0, file_index=0)
-            path.parent.mkdir(parents=True)
-            whole = {name: np.concatenate([cols[name] for cols in per_episode]) for name in features}
-            pq.write_table(table(whole), path, compression="snappy")
-            rows: dict[str, list] = {
-                "episode_index": list(range(num_episodes)),
-                "tasks": [[task]] * num_episodes,
-                "length": lengths,
-                "data/chunk_index": [0] * num_episodes,
-                "data/file_index": [0] * num_episodes,
-                "dataset_from_index": offsets[:-1].tolist(),
-                "dataset_to_index": offsets[1:].tolist(),
-                "meta/episodes/chunk_index": [0] * num_episodes,
-                "meta/episodes/file_index": [0] * num_episodes,
-            }
-            for name in features:
-                for stat in ("min", "max", "mean", "std", "count"):
-                    rows[f"stats/{name}/{stat}"] = [s[name][stat] for s in stats]
-            path = staging / _EPISODES_V30 / "chunk-000" / "file-000.parquet"
-            path.parent.mkdir(parents=True)
-            pq.write_table(pa.Table.from_pydict(rows), path, compression="snappy")
-            pq.write_table(_tasks_table([task]), meta / "tasks.parquet")
-            _write_json(meta / "stats.json", {name: _stats(value) for name, value in whole.items()})
-        _write_json(meta / "info.json", info)
-        replace_folder(staging, root)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
-    return root
-
-
-# --- reading -------------------------------------------------------------------------------------
-
-
-def _read_info(root: Path) -> dict[str, Any]:
-    info_file = root / INFO_PATH
-    if not root.is_dir():
-        raise DemoFileError(f"{root}: no such LeRobot dataset directory")
-    if not info_file.is_file():
-        raise DemoFileError(f"{info_file}: missing; {root} is not a LeRobot dataset (no meta/info.json)")
-    try:
-        info = json.loads(info_file.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise DemoFileError(f"{info_file}: not readable JSON ({err})") from err
-    if not isinstance(info, dict):
-        raise DemoFileError(f"{info_file}: expected a JSON object, got {type(info).__name__}")
-    version = info.get("codebase_version")
-    if version not in VERSIONS:
-        raise DemoFileError(
-            f"{info_file}: codebase_version {version!r} is not supported (read_lerobot reads {', '.join(VERSIONS)})"
-        )
-    features = info.get("features")
-    if not isinstance(features, dict) or not all(isinstance(f, dict) for f in features.values()):
-        raise DemoFileError(f"{info_file}: 'features' must map each feature name to its dtype and shape")
-    for key in ("total_episodes", "total_frames"):
-        if isinstance(info.get(key), bool) or not isinstance(info.get(key), int):
-            raise DemoFileError(f"{info_file}: {key!r} is {info.get(key)!r}, expected an integer count")
-    info.setdefault("data_path", DATA_PATHS[version])
-    info.setdefault("chunks_size", CHUNKS_SIZE)
-    if not isinstance(info["data_path"], str):
-        raise DemoFileError(f"{info_file}: 'data_path' is {info['data_path']!r}, expected a path template")
-    if isinstance(info["chunks_size"], bool) or not isinstance(info["chunks_size"], int) or info["chunks_size"] < 1:
-        raise DemoFileError(f"{info_file}: 'chunks_size' is {info['chunks_size']!r}, expected a positive integer")
-    return info
-
-
-def _low_dim(features: Mapping[str, Mapping[str, Any]]) -> list[str]:
-    return sorted(k for k, f in features.items() if k not in _BOOKKEEPING and _is_vector(f))
-
-
-def _is_vector(feature: Mapping[str, Any] | None, width: int | None = None) -> bool:
-    if not isinstance(feature, Mapping) or feature.get("dtype") not in _NUMERIC:
-        return False
-    shape = feature.get("shape")
-    if not isinstance(shape, (list, tuple)) or len(shape) != 1 or not isinstance(shape[0], int) or shape[0] < 1:
-        return False
-    return width is None or shape[0] == width
-
-
-def _vector_feature(features: Mapping[str, Any], key: str, info_file: Path, role: str) -> int:
-    """The width of the low-dimensional feature ``key``, or a DemoFileError saying why it cannot be read."""
-    if key not in features:
-        raise DemoFileError(f"{info_file}: no feature {key!r} ({role}); low-dimensional features: {_low_dim(features)}")
-    feature = features[key]
-    dtype = feature.get("dtype")
-    if dtype in _VISUAL:
-        raise DemoFileError(
-            f"{info_file}: feature {key!r} ({role}) is a {dtype} feature; only low-dimensional features "
-            f"(numeric vectors) are supported: {_low_dim(features)}"
-        )
-    if not _is_vector(feature):
-        raise DemoFileError(
-            f"{info_file}: feature {key!r} ({role}) has dtype {dtype!r} and shape {feature.get('shape')!r}; "
-            f"only numeric features of one dimension are supported: {_low_dim(features)}"
-        )
-    return int(feature["shape"][0])
-
-
-def _optional_feature(features: Mapping[str, Any], key: str | None, default: str, info_file: Path, name: str):
-    """``key`` if the dataset has it (a scalar), ``None`` if it is None or the default and absent."""
-    if key is None or (key == default and key not in features):
-        return None
-    if _vector_feature(features, key, info_file, name) != 1:
-        raise DemoFileError(f"{info_file}: feature {key!r} ({name}) has shape {features[key]['shape']}, expected [1]")
-    return key
-
-
-def _open_parquet(path: Path, what: str):
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    if not path.is_file():
-        raise DemoFileError(f"{path}: missing ({what})")
-    try:
-        return pq.ParquetFile(path)
-    except (pa.ArrowException, OSError) as err:
-        raise DemoFileError(f"{path}: unreadable parquet file, truncated or corrupted? ({what}: {err})") from err
-
-
-def _read_columns(path: Path, columns: Sequence[str], what: str, optional: Sequence[str] = ()) -> dict[str, Any]:
-    """The named columns of a parquet file (and those of ``optional`` it has), each as one pyarrow array."""
-    import pyarrow as pa
-
-    parquet = _open_parquet(path, what)
-    names = parquet.schema_arrow.names
-    missing = [c for c in columns if c not in names]
-    if missing:
-        raise DemoFileError(f"{path}: no column {missing[0]!r} ({what}); columns: {names}")
-    columns = [*columns, *(c for c in optional if c in names)]
-    try:
-        table = parquet.read(columns=list(columns))
-    except (pa.ArrowException, OSError) as err:
-        raise DemoFileError(f"{path}: unreadable parquet file, truncated or corrupted? ({what}: {err})") from err
-    return {c: table.column(c).combine_chunks() for c in columns}
-
-
-def _episode_metadata(root: Path, info: Mapping[str, Any]) -> tuple[list[dict[str, Any]], Path]:
-    """One dict per episode (episode_index, length, data file), sorted by episode_index, and its source."""
-    info_file = root / INFO_PATH
-    template = info["data_path"]
-    rows: list[dict[str, Any]] = []
-    if info["codebase_version"] == "v2.1":
-        source = root / _EPISODES_V21
-        if not source.is_file():
-            raise DemoFileError(f"{source}: missing (the episode metadata of a v2.1 dataset)")
-        try:
-            lines = source.read_text().splitlines()
-        except (OSError, UnicodeDecodeError) as err:
-            raise DemoFileError(f"{source}: unreadable ({err})") from err
-        for number, line in enumerate(lines, 1):
-            if not line.strip():
-                continue
-            try:
-                row = json.loads(line)
-            except json.JSONDecodeError as err:
-                raise DemoFileError(f"{source}, line {number}: not valid JSON ({err})") from err
-            rows.append(_episode_row(row, ("episode_index", "length"), f"{source}, line {number}"))
-        for row in rows:
-            chunk, index = row["episode_index"] // info["chunks_size"], row["episode_index"]
-            row["file"] = _data_file(root, template, info_file, episode_chunk=chunk, episode_index=index)
-    else:
-        source = root / _EPISODES_V30
-        files = sorted(source.glob("*/*.parquet"))
-        if not files:
-            raise DemoFileError(f"{source}: no episode metadata (expected chunk-XXX/file-XXX.parquet files)")
-        need = ("episode_index", "length", "data/chunk_index", "data/file_index")
-        bounds = ("dataset_from_index", "dataset_to_index")
-        for file in files:
-            table = _read_columns(file, need, "episode metadata", optional=bounds)
-            values = {c: table[c].to_pylist() for c in table}
-            for i in range(len(values["episode_index"])):
-                row = _episode_row({c: v[i] for c, v in values.items()}, tuple(values), f"{file}, row {i}")
-                span = [row.get(c) for c in bounds]
-                if None not in span and span[1] - span[0] != row["length"]:
-                    raise DemoFileError(
-                        f"{file}, row {i}: episode {row['episode_index']} has length {row['length']} but "
-                        f"dataset_from_index..dataset_to_index is {span[0]}..{span[1]}"
-                    )
-                row["file"] = _data_file(
-                    root, template, info_file, chunk_index=row["data/chunk_index"], file_index=row["data/file_index"]
-                )
-                rows.append(row)
-        source = source / "*" / "*.parquet"
-    rows.sort(key=lambda r: r["episode_index"])
-    for before, after in zip(rows[:-1], rows[1:]):
-        if before["episode_index"] == after["episode_index"]:
-            raise DemoFileError(f"{source}: episode_index {after['episode_index']} is listed more than once")
-    return rows, source
-
-
-def _episode_row(row: Any, need: Sequence[str], where: str) -> dict[str, Any]:
-    if not isinstance(row, dict):
-        raise DemoFileError(f"{where}: expected a JSON object per episode, got {type(row).__name__}")
-    for key in need:
-        value, least = row.get(key), 1 if key == "length" else 0
-        if isinstance(value, bool) or not isinstance(value, int) or value < least:
-            raise DemoFileError(f"{where}: {key!r} is {value!r}, expected an integer >= {least}")
-    return {k: row[k] for k in need}
-
-
-def _data_file(root: Path, template: str, info_file: Path, **fields: int) -> Path:
-    """The data file ``template`` names, which must lie inside ``root`` (checked on the path as written, so a
-    dataset whose files are symbolic links elsewhere, as in a Hugging Face cache, still reads)."""
-    try:
-        relative = template.format(**fields)
-    except (KeyError, IndexError, ValueError) as err:
-        raise DemoFileError(f"{info_file}: data_path {template!r} cannot be filled with {fields} ({err!r})") from err
-    if os.path.isabs(relative) or os.path.normpath(relative).split(os.sep)[0] == os.pardir:
-        raise DemoFileError(f"{info_file}: data_path {template!r} leads to {relative!r}, outside the dataset folder "
-                            f"{root}; refusing to read it")  # fmt: skip
-    return root / relative
-
-
 def _read_frames(
     episodes: Sequence[Mapping[str, Any]], wanted: Sequence[str], widths: Mapping[str, int], source: Path
 ) -> dict[int, dict[str, np.ndarray]]:
@@ -652,73 +281,4 @@ def _shift(values: np.ndarray) -> np.ndarray:
     return np.concatenate([values[1:], values[-1:]], axis=0)
 
 
-# --- writing -------------------------------------------------------------------------------------
-
-
-def _feature_of(name: str, value: np.ndarray) -> dict[str, Any]:
-    dtype = "bool" if value.dtype == np.bool_ else str(value.dtype)
-    if value.ndim == 2:
-        width = value.shape[1]
-        return {"dtype": dtype, "shape": [width], "names": [f"{name.rsplit('.', 1)[-1]}_{i}" for i in range(width)]}
-    return {"dtype": dtype, "shape": [1], "names": None}
-
-
-def _stats(value: np.ndarray) -> dict[str, list]:
-    """LeRobot's per-feature stats over frames: min/max/mean/std per dimension and the frame count."""
-    x = value.astype(np.float64).reshape(len(value), -1)
-    return {
-        "min": x.min(0).tolist(),
-        "max": x.max(0).tolist(),
-        "mean": x.mean(0).tolist(),
-        "std": x.std(0).tolist(),
-        "count": [len(value)],
-    }
-
-
-def _tasks_table(tasks: Sequence[str]):
-    """``meta/tasks.parquet`` as LeRobot v3.0 writes it with pandas: ``task_index`` indexed by ``task``."""
-    import pyarrow as pa
-
-    pandas_meta = {
-        "index_columns": ["task"],
-        "column_indexes": [
-            {"name": None, "field_name": None, "pandas_type": "unicode", "numpy_type": "object",
-             "metadata": {"encoding": "UTF-8"}}
-        ],
-        "columns": [
-            {"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64",
-             "metadata": None},
-            {"name": "task", "field_name": "task", "pandas_type": "unicode", "numpy_type": "object", "metadata": None},
-        ],
-        "attributes": {},
-        "creator": {"library": "pyarrow", "version": pa.__version__},
-        "pandas_version": "2.2.3",
-    }  # fmt: skip
-    table = pa.table({"task_index": pa.array(range(len(tasks)), pa.int64()), "task": pa.array(tasks, pa.string())})
-    return table.replace_schema_metadata({b"pandas": json.dumps(pandas_meta).encode()})
-
-
-def _write_json(path: Path, data: Any) -> None:
-    with open(path, "w") as f:
-        json.dump(data, f, indent=4, ensure_ascii=False)
-
-
-def _write_jsonl(path: Path, rows: Sequence[Any]) -> None:
-    with open(path, "w") as f:
-        f.writelines(json.dumps(row, ensure_ascii=False) + "\n" for row in rows)
-
-
-def _check_destination(root: Path, overwrite: bool) -> None:
-    check_destination(root, overwrite, _not_a_lerobot_dataset, "a LeRobot dataset")
-
-
-def _not_a_lerobot_dataset(root: Path) -> str | None:
-    """Why ``root`` is not a LeRobot dataset (a folder whose ``meta/info.json`` records a ``codebase_version``)."""
-    info = root / INFO_PATH
-    if not info.is_file():
-        return f"no {INFO_PATH}"
-    try:
-        version = json.loads(info.read_text()).get("codebase_version")
-    except (json.JSONDecodeError, UnicodeDecodeError, AttributeError) as err:
-        return f"{INFO_PATH} is not a JSON object ({type(err).__name__})"
-    return None if isinstance(version, str) else f"{INFO_PATH} records no codebase_version"
+__all__ = ["CHUNKS_SIZE", "DATA_PATHS", "INFO_PATH", "VERSIONS", "read_lerobot", "write_lerobot"]
