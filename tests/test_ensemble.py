@@ -11,8 +11,9 @@ from torch import nn
 
 from postbc import keys
 from postbc.data.normalizer import Normalizer
-from postbc.posterior import PosteriorEnsemble, StackedMLP, psd_factor
+from postbc.posterior import PosteriorEnsemble
 from postbc.posterior import ensemble as ensemble_mod
+from postbc.posterior.stacked import StackedMLP, psd_factor
 
 # --------------------------------------------------------------------------- synthetic 1-D data
 

@@ -9,7 +9,8 @@ from torchrl.record.loggers import CSVLogger
 from postbc import keys
 from postbc.losses import DiffusionLoss
 from postbc.modules import DiffusionPolicy
-from postbc.train import ema_decay, load_checkpoint, pretrain, save_checkpoint, warmup_cosine
+from postbc.train import load_checkpoint, pretrain, save_checkpoint
+from postbc.train.pretrain import ema_decay, warmup_cosine
 from postbc.transforms import IsotropicNoise
 from tests.contract import box_normalizer
 

@@ -14,7 +14,8 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import GymEnv, InitTracker, SerialEnv, StepCounter, TransformedEnv
 from torchrl.modules.tensordict_module.actors import MultiStepActorWrapper
 
-from postbc.data import Normalizer, chunk_demos, episode_ids
+from postbc.data import Normalizer, chunk_demos
+from postbc.data.buffers import episode_ids
 from postbc.losses import DiffusionLoss
 from postbc.modules import ChunkQueueActor, DiffusionPolicy
 from postbc.posterior import PosteriorEnsemble

@@ -1,18 +1,15 @@
 """Demonstrations: collect from a policy, save/load memory-mapped, chunked replay buffers, normalization."""
 
+from postbc._moved import moved_names
 from postbc.data.buffers import (
     DemoMixReplayBuffer,
     chunk_demos,
     chunk_transitions,
     demo_buffer,
-    episode_ends,
-    episode_ids,
     offline_to_online_buffer,
 )
-from postbc.data.chunks import flatten_chunk, flatten_pad_mask, unflatten_chunk
 from postbc.data.demos import (
     DemoFileError,
-    check_finite,
     collect_demos,
     demo_summary,
     episode_successes,
@@ -27,21 +24,28 @@ __all__ = [
     "DemoFileError",
     "DemoMixReplayBuffer",
     "Normalizer",
-    "check_finite",
     "chunk_demos",
     "chunk_transitions",
     "collect_demos",
     "demo_buffer",
     "demo_summary",
-    "episode_ends",
-    "episode_ids",
     "episode_successes",
-    "flatten_chunk",
-    "flatten_pad_mask",
     "load_demos",
     "offline_to_online_buffer",
     "read_header",
     "save_demos",
     "select_episodes",
-    "unflatten_chunk",
 ]
+
+# helpers this package exported before; still importable from here, with a DeprecationWarning
+__getattr__ = moved_names(
+    __name__,
+    {
+        "check_finite": "postbc.data.demos",
+        "episode_ends": "postbc.data.buffers",
+        "episode_ids": "postbc.data.buffers",
+        "flatten_chunk": "postbc.data.chunks",
+        "flatten_pad_mask": "postbc.data.chunks",
+        "unflatten_chunk": "postbc.data.chunks",
+    },
+)

@@ -10,8 +10,12 @@
 - A grid cell to try it with: :func:`postbc.examples.bandit_run`, a complete PostBC run of a few seconds.
 """
 
+from postbc._moved import moved_names
 from postbc.distributed.collectors import make_collector
-from postbc.distributed.ddp import fit_ensemble_sharded, init_from_env, member_range
+from postbc.distributed.ddp import fit_ensemble_sharded, init_from_env
 from postbc.distributed.study import Run, run_study
 
-__all__ = ["Run", "fit_ensemble_sharded", "init_from_env", "make_collector", "member_range", "run_study"]
+__all__ = ["Run", "fit_ensemble_sharded", "init_from_env", "make_collector", "run_study"]
+
+# helpers this package exported before; still importable from here, with a DeprecationWarning
+__getattr__ = moved_names(__name__, {"member_range": "postbc.distributed.ddp"})

@@ -4,9 +4,10 @@ PostBC is a key remap on any pretraining loss: ``loss.set_keys(action="action_ta
 whose transform is :class:`postbc.transforms.PosteriorNoise`.
 """
 
-from postbc.losses.base import ChunkBCLoss, edge_pad, masked_mean
+from postbc._moved import moved_names
+from postbc.losses.base import ChunkBCLoss
 from postbc.losses.best_of_n import best_of_n_loss, make_best_of_n
-from postbc.losses.bet import BeTLoss, focal_loss
+from postbc.losses.bet import BeTLoss
 from postbc.losses.diffusion import DiffusionLoss
 from postbc.losses.dppo import DPPOLoss, clip_epsilon_schedule, make_dppo
 from postbc.losses.dsrl import DSRLNALoss, make_chunk_sac, make_dsrl_na, make_dsrl_sac, make_noise_actor
@@ -26,13 +27,20 @@ __all__ = [
     "TokenLoss",
     "best_of_n_loss",
     "clip_epsilon_schedule",
-    "edge_pad",
-    "focal_loss",
     "make_best_of_n",
     "make_dppo",
     "make_dsrl_na",
     "make_dsrl_sac",
     "make_chunk_sac",
     "make_noise_actor",
-    "masked_mean",
 ]
+
+# helpers this package exported before; still importable from here, with a DeprecationWarning
+__getattr__ = moved_names(
+    __name__,
+    {
+        "edge_pad": "postbc.losses.base",
+        "masked_mean": "postbc.losses.base",
+        "focal_loss": "postbc.losses.bet",
+    },
+)

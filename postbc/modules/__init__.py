@@ -7,17 +7,18 @@ for the families with ``supports_noise``) and writes an "action" chunk ``[*B, H,
 (one action ``[*B, A]`` per step) for ``env.rollout`` and TorchRL collectors.
 """
 
-from postbc.modules.backbones import DenoisingMLP, ResidualMLP, SinusoidalTimeEmbedding
+from postbc._moved import moved_names
+from postbc.modules.backbones import DenoisingMLP, ResidualMLP
 from postbc.modules.base import GBCPolicy
 from postbc.modules.best_of_n import BestOfNActor, RankedNoiseActor
 from postbc.modules.bet import BeTPolicy
 from postbc.modules.chunk_queue import ChunkQueueActor, FirstActionActor, as_actor
 from postbc.modules.diffusion import DiffusionPolicy
-from postbc.modules.dppo import ChainDistribution, ChunkPolicy, DiffusionChainActor
+from postbc.modules.dppo import ChunkPolicy, DiffusionChainActor
 from postbc.modules.flow import FlowPolicy
-from postbc.modules.kmeans import kmeans
+from postbc.modules.kmeans import kmeans  # noqa: F401  (not exported: postbc.modules.kmeans stays the function)
 from postbc.modules.regression import GaussianRegressionPolicy, RegressionPolicy
-from postbc.modules.schedules import DiffusionSchedule, squaredcos_cap_v2_betas
+from postbc.modules.schedules import DiffusionSchedule
 from postbc.modules.sgac import SelfGuidedChunkActor
 from postbc.modules.temporal_ensemble import TemporalEnsembleActor
 from postbc.modules.tokens import TokenPolicy
@@ -46,7 +47,6 @@ __all__ = [
     "BestOfNActor",
     "CausalTransformer",
     "ChunkQueueActor",
-    "ChainDistribution",
     "ChunkWorldModel",
     "ChunkPolicy",
     "DenoisingMLP",
@@ -61,7 +61,6 @@ __all__ = [
     "RegressionPolicy",
     "ResidualMLP",
     "SelfGuidedChunkActor",
-    "SinusoidalTimeEmbedding",
     "TemporalEnsembleActor",
     "TokenPolicy",
     "WorldModelOptActor",
@@ -69,6 +68,14 @@ __all__ = [
     "as_actor",
     "exploration_transitions",
     "fit_world_model",
-    "kmeans",
-    "squaredcos_cap_v2_betas",
 ]
+
+# helpers this package exported before; still importable from here, with a DeprecationWarning
+__getattr__ = moved_names(
+    __name__,
+    {
+        "ChainDistribution": "postbc.modules.dppo",
+        "SinusoidalTimeEmbedding": "postbc.modules.backbones",
+        "squaredcos_cap_v2_betas": "postbc.modules.schedules",
+    },
+)

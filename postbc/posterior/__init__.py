@@ -1,14 +1,8 @@
 """Posterior estimation: the stacked bootstrap ensemble (continuous) and exact tabular PostBC."""
 
-from postbc.posterior.ensemble import (
-    CALIBRATION_BAND,
-    FIT_FORMAT_VERSION,
-    FitReport,
-    PosteriorEnsemble,
-    StackedMLP,
-    noise_scale_report,
-    psd_factor,
-)
+from postbc._moved import moved_names
+from postbc.posterior.calibration import CALIBRATION_BAND, FIT_FORMAT_VERSION, FitReport, noise_scale_report
+from postbc.posterior.ensemble import PosteriorEnsemble
 from postbc.posterior.tabular import (
     bc_policy,
     coverage_bound,
@@ -23,13 +17,20 @@ __all__ = [
     "FIT_FORMAT_VERSION",
     "FitReport",
     "PosteriorEnsemble",
-    "StackedMLP",
     "bc_policy",
     "coverage_bound",
     "noise_scale_report",
     "posterior_policy",
     "postbc_policy",
-    "psd_factor",
     "theory_alpha",
     "theory_prior_strength",
 ]
+
+# helpers this package exported before; still importable from here, with a DeprecationWarning
+__getattr__ = moved_names(
+    __name__,
+    {
+        "StackedMLP": "postbc.posterior.stacked",
+        "psd_factor": "postbc.posterior.stacked",
+    },
+)
