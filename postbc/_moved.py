@@ -1,9 +1,10 @@
-"""Names a package no longer exports, still reachable from it with a ``DeprecationWarning``.
+"""Names a module no longer holds or exports, still reachable from it with a ``DeprecationWarning``.
 
-A package whose ``__all__`` keeps only its user-facing API lists the helpers it used to export in a
-``{name: defining module}`` map and sets ``__getattr__ = moved_names(__name__, that map)``: the old access
-(``postbc.losses.edge_pad``, ``from postbc.losses import edge_pad``) then warns, naming the module to import
-it from, and returns the same object.
+A package whose ``__all__`` keeps only its user-facing API, or a module whose code moved elsewhere (the
+recipes' stages into :mod:`postbc.pipeline`), lists the names in a ``{name: module that holds it now}`` map and
+sets ``__getattr__ = moved_names(__name__, that map)``: the old access (``postbc.losses.edge_pad``,
+``from postbc.losses import edge_pad``, ``recipes.metaworld_recipe.demo_stage``) then warns, naming the module to
+import it from, and returns the same object.
 
 >>> import warnings
 >>> getattr_ = moved_names("postbc.example", {"dumps": "json"})
@@ -13,7 +14,7 @@ it from, and returns the same object.
 ...     getattr_("dumps") is json.dumps
 True
 >>> str(caught[0].message)
-'postbc.example.dumps is no longer exported by postbc.example; import it from json (from json import dumps)'
+'postbc.example.dumps moved: import it from json (from json import dumps)'
 """
 
 from __future__ import annotations
@@ -32,8 +33,7 @@ def moved_names(package: str, moved: Mapping[str, str]) -> Callable[[str], objec
         if module is None:
             raise AttributeError(f"module {package!r} has no attribute {name!r}")
         warnings.warn(
-            f"{package}.{name} is no longer exported by {package}; import it from {module} "
-            f"(from {module} import {name})",
+            f"{package}.{name} moved: import it from {module} (from {module} import {name})",
             DeprecationWarning,
             stacklevel=2,
         )

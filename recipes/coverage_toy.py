@@ -32,13 +32,12 @@ finetuning) and :mod:`postbc.toys.coverage_report` (summary, table, plot).
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import multiprocessing as mp
 import time
-import warnings
 from pathlib import Path
 
+from postbc._moved import moved_names
 from postbc.files import atomic_write_json
 from postbc.toys.coverage import run_seed_to_file
 from postbc.toys.coverage_report import format_summary, plot, summarize
@@ -47,14 +46,7 @@ MOVED = {"postbc.toys.coverage": ("METHODS", "HALVES", "FINETUNE_IDS", "EVAL_IDS
                                   "evaluate_coverage", "half_config_ids", "finetune_with_learned_critic", "run_seed"),
          "postbc.toys.coverage_report": ("bootstrap_ci", "summarize", "format_summary", "plot")}  # fmt: skip
 
-
-def __getattr__(name: str):
-    """A name that moved to :mod:`postbc.toys`, with a ``DeprecationWarning`` naming its new home."""
-    home = next((module for module, names in MOVED.items() if name in names), None)
-    if home is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    warnings.warn(f"recipes.coverage_toy.{name} moved: import it from {home}", DeprecationWarning, stacklevel=2)
-    return getattr(importlib.import_module(home), name)
+__getattr__ = moved_names(__name__, {name: module for module, names in MOVED.items() for name in names})
 
 
 def parse_args(argv=None):

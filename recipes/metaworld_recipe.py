@@ -34,15 +34,14 @@ resolve, to their homes in :mod:`postbc.pipeline`, with a ``DeprecationWarning``
 
 from __future__ import annotations
 
-import importlib
 import logging
 import os
-import warnings
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
+from postbc._moved import moved_names
 from postbc.pipeline import run
 
 # the names this module defined before the move -> the postbc.pipeline module that holds them now
@@ -64,23 +63,20 @@ MOVED = {
                    "finetune_stage", "finetune_best_of_n", "finetune_filtered_bc", "make_best_of_n"),
     "runner": ("run_one", "summarize"),
 }  # fmt: skip
-HOME = {name: f"postbc.pipeline.{module}" for module, names in MOVED.items() for name in names}
+__getattr__ = moved_names(__name__, {name: f"postbc.pipeline.{module}" for module, names in MOVED.items()
+                                     for name in names})  # fmt: skip
 
 
-def __getattr__(name: str):
-    """A name that moved to :mod:`postbc.pipeline`, with a ``DeprecationWarning`` naming its new home."""
-    if name not in HOME:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    warnings.warn(f"recipes.metaworld_recipe.{name} moved: import it from {HOME[name]}", DeprecationWarning,
-                  stacklevel=2)  # fmt: skip
-    return getattr(importlib.import_module(HOME[name]), name)
+def run_recipe(cfg: DictConfig) -> None:
+    """What every recipe entry point runs on the config Hydra composed (``recipes.robosuite_recipe`` too)."""
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
+    run(cfg, hydra_output=HydraConfig.get().runtime.output_dir)  # a config that fails its checks leaves no folder
 
 
 @hydra.main(config_path="configs", config_name="metaworld", version_base=None)
 def main(cfg: DictConfig) -> None:
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
-    os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
-    run(cfg, hydra_output=HydraConfig.get().runtime.output_dir)  # a config that fails its checks leaves no folder
+    run_recipe(cfg)
 
 
 if __name__ == "__main__":

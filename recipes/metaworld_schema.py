@@ -5,14 +5,8 @@ This module forwards its old names there, with a ``DeprecationWarning``.
 
 from __future__ import annotations
 
-import warnings
-
+from postbc._moved import moved_names
 from postbc.pipeline import schema as _schema
 
-
-def __getattr__(name: str):
-    if name.startswith("__") or not hasattr(_schema, name):
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    warnings.warn(f"recipes.metaworld_schema.{name} moved: import it from postbc.pipeline.schema", DeprecationWarning,
-                  stacklevel=2)  # fmt: skip
-    return getattr(_schema, name)
+__getattr__ = moved_names(__name__, dict.fromkeys((n for n in vars(_schema) if not n.startswith("_")),
+                                                  "postbc.pipeline.schema"))  # fmt: skip

@@ -10,21 +10,15 @@ are in ``recipes/configs/robosuite_lift.yaml``, every other one in ``recipes/con
 
 from __future__ import annotations
 
-import logging
-import os
-
 import hydra
-from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from postbc.pipeline import run
+from recipes.metaworld_recipe import run_recipe
 
 
 @hydra.main(config_path="configs", config_name="robosuite_lift", version_base=None)
 def main(cfg: DictConfig) -> None:
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
-    os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
-    run(cfg, hydra_output=HydraConfig.get().runtime.output_dir)  # a config that fails its checks leaves no folder
+    run_recipe(cfg)
 
 
 if __name__ == "__main__":

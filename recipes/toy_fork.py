@@ -45,11 +45,10 @@ BeT likewise: 0.82 [0.73, 0.88] (collision 0.15, timeout 0.03, left share 0.51) 
 
 from __future__ import annotations
 
-import importlib
 import shutil
-import warnings
 from pathlib import Path
 
+from postbc._moved import moved_names
 from postbc.toys.fork_report import format_table
 from postbc.toys.fork_study import parse_args, run
 
@@ -58,14 +57,7 @@ MOVED = {"postbc.toys.fork_study": ("ENV", "FAMILIES", "make_demos", "fork_obser
                                     "episode_summary", "closed_loop", "fork_test", "run_family", "run_expert"),
          "postbc.toys.fork_report": ("summary_rows", "plot_trajectories", "plot_histogram")}  # fmt: skip
 
-
-def __getattr__(name: str):
-    """A name that moved to :mod:`postbc.toys`, with a ``DeprecationWarning`` naming its new home."""
-    home = next((module for module, names in MOVED.items() if name in names), None)
-    if home is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    warnings.warn(f"recipes.toy_fork.{name} moved: import it from {home}", DeprecationWarning, stacklevel=2)
-    return getattr(importlib.import_module(home), name)
+__getattr__ = moved_names(__name__, {name: module for module, names in MOVED.items() for name in names})
 
 
 def main(argv=None) -> dict:
