@@ -199,9 +199,8 @@ class BestOfNConfig:
 
     def __post_init__(self):
         switches(self)
-        at_least(self, 1, "width")
-        for name, low in (("num_samples", 1), ("num_qvalue_nets", 1), ("base_rounds", 0), ("prefit_updates", 0)):
-            inside(self, name, low)
+        at_least(self, 1, "width", "num_samples", "num_qvalue_nets")
+        at_least(self, 0, "base_rounds", "prefit_updates")
         inside(self, "expectile", 0.0, 1.0, low_ok=False)
         inside(self, "utd_ratio", 0.0, low_ok=False)
         inside(self, "demo_fraction", 0.0, 1.0)
@@ -258,10 +257,8 @@ class DSRLConfig:
 
     def __post_init__(self):
         switches(self)
-        at_least(self, 1, "frames_per_batch")
-        at_least(self, 0, "mc_prefit_updates")
-        for name, low in (("hidden", 1), ("num_layers", 1), ("warmup_steps", 0)):
-            inside(self, name, low)
+        at_least(self, 1, "frames_per_batch", "hidden", "num_layers")
+        at_least(self, 0, "mc_prefit_updates", "warmup_steps")
         for name in ("utd_ratio", "alpha_init", "alpha_lr", "noise_bound", "reward_scale"):
             inside(self, name, 0.0, low_ok=False)
         inside(self, "tau", 0.0, 1.0, low_ok=False, high_ok=True)
@@ -435,7 +432,7 @@ class RecipeConfig:
         for s in self.seeds:
             if s < 0:
                 raise ValueError(f"seeds: every seed must be an integer >= 0, got {s!r}")
-        inside(self, "threads", 1)
+        at_least(self, 1, "threads")
         if not DEVICE.fullmatch(self.device):
             raise ValueError(f"device: {self.device!r} is not one of auto, cpu, cuda, cuda:N, mps")
         methods = self.pretrain.method if isinstance(self.pretrain.method, list) else [self.pretrain.method]
