@@ -107,6 +107,7 @@ def test_every_finetuner_takes_the_schedule_and_the_old_keywords_give_the_same_c
         old = run(total_steps=32, eval_every=16, eval_episodes=4, eval_seed=5, progress=False)
     assert [p["env_steps"] for p in new["curve"]][0] == 0 and len(new["curve"]) >= 3  # 0, the 16-step points, end
     assert new["env_steps"] >= 32 and new["updates"] > 0
+    assert all(len(p["successes"]) == 4 for p in new["curve"])  # the schedule's eval_episodes, not a default
     assert _curve(new) == _curve(old)
     assert new["updates"] == old["updates"] and new["iterations"] == old["iterations"]
 
