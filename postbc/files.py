@@ -30,6 +30,7 @@ import os
 import re
 import shutil
 import stat
+import tempfile
 import uuid
 from collections.abc import Callable
 from pathlib import Path
@@ -147,13 +148,7 @@ def atomic_write(path: str | os.PathLike, write: Callable[[IO], object], *, bina
     mode = kept_mode(path)
     tmp = None
     try:
-        while tmp is None:
-            candidate = path.parent / f"{temp_prefix(path.name)}{uuid.uuid4().hex[:8]}.tmp"
-            try:
-                fd = os.open(candidate, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)  # private until written
-                tmp = candidate
-            except FileExistsError:
-                continue
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=temp_prefix(path.name), suffix=".tmp")  # 0600 until written
         with os.fdopen(fd, "wb" if binary else "w") as f:
             os.fchmod(f.fileno(), mode)
             write(f)
