@@ -261,7 +261,8 @@ def torch_entries() -> list[Entry]:
 
 # ------------------------------------------------------------------------------------ writing
 def write_inventory(path: Path, project: str, version: str, entries: list[Entry]) -> int:
-    """Sphinx's inventory format, version 2: a plain header, then zlib-compressed lines."""
+    """Sphinx's inventory format, version 2: a plain header, then zlib-compressed lines (written here: Sphinx's own
+    writer, ``sphinx.util.inventory.InventoryFile.dump``, needs a build environment and its domains)."""
     seen, lines = set(), []
     for name, role, uri in sorted(entries):
         if (name, role) in seen or " " in name:
