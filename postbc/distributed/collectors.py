@@ -49,7 +49,7 @@ def make_collector(
     frames_per_batch: int,
     backend: str = "local",
     num_collectors: int = 1,
-    seed: int = 0,
+    seed: int | None = 0,
     exploration_type: ExplorationType = ExplorationType.RANDOM,
     ray_init_config: dict[str, Any] | None = None,
     memory: int = 1024**3,
@@ -64,7 +64,7 @@ def make_collector(
         backend: "local" (``Collector`` in this process) or "ray" (``RayCollector``).
         num_collectors: Ray only: remote collectors, one env and one CPU each; ``frames_per_batch`` must divide.
         seed: envs get ``set_seed(seed)`` (Ray: TorchRL offsets it per collector); Ray workers' torch RNGs
-            ``seed + 1000 * i``.
+            ``seed + 1000 * i``; ``None`` (local only): the env is left as it was seeded.
         exploration_type: the collectors' exploration mode.
         ray_init_config: ``ray.init`` keywords when this call starts Ray (default: a local Ray with
             ``num_collectors`` CPUs, no dashboard); an initialized Ray is used as it is.
@@ -85,11 +85,15 @@ def make_collector(
             env_device = env_fn.device if isinstance(env_fn, EnvBase) and env_fn.device is not None else "cpu"
             kwargs.update(policy_device=policy_device, env_device=env_device, storing_device=policy_device)
         if isinstance(env_fn, EnvBase):  # seeded before the collector's first reset: its first episode is seeded too
-            env_fn.set_seed(int(seed))
+            if seed is not None:
+                env_fn.set_seed(int(seed))
             return Collector(env_fn, policy, frames_per_batch=int(frames_per_batch), total_frames=-1, **kwargs)
         collector = Collector(env_fn, policy, frames_per_batch=int(frames_per_batch), total_frames=-1, **kwargs)
-        collector.set_seed(int(seed))
+        if seed is not None:
+            collector.set_seed(int(seed))
         return collector
+    if seed is None:
+        raise ValueError("make_collector(backend='ray'): give a seed (TorchRL offsets it per remote collector)")
     if not callable(env_fn) or hasattr(env_fn, "rollout"):
         raise TypeError("make_collector(backend='ray'): give env_fn as a picklable callable that builds the env")
     if frames_per_batch % num_collectors:

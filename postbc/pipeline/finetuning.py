@@ -14,6 +14,7 @@ from torchrl.modules import MLP, ValueOperator
 
 from postbc import keys
 from postbc.data import offline_to_online_buffer
+from postbc.distributed.collectors import make_collector
 from postbc.losses.diffusion import DiffusionLoss
 from postbc.losses.flow import FlowMatchingLoss
 from postbc.pipeline.config_checks import run_device
@@ -40,14 +41,11 @@ def critics(cfg, obs_dim: int, chunk_dim: int, width: int, observation_key=keys.
 
 
 def collector(env, actor, frames_per_batch: int, device=None) -> Collector:
-    """TorchRL's Collector of Best-of-N and DPPO; on a ``device`` the actor moves there first and the data crosses
-    at it (``policy_device=device, env_device="cpu"``); ``None``: the collector as built before devices."""
-    on = {}
+    """TorchRL's Collector of Best-of-N and DPPO (:func:`~postbc.distributed.make_collector`, the env left as it
+    was seeded); on a ``device`` the actor moves there first and the data crosses at it."""
     if device is not None:
         actor.to(device)
-        on = {"policy_device": device, "env_device": "cpu"}
-    return Collector(env, actor, frames_per_batch=int(frames_per_batch), total_frames=-1,
-                     auto_register_policy_transforms=False, **on)  # fmt: skip
+    return make_collector(env, actor, frames_per_batch=frames_per_batch, seed=None, policy_device=device)
 
 
 def finetune_schedule(cfg, seed: int, ckpt: Path, **changes) -> FinetuneSchedule:
