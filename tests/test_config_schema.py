@@ -244,6 +244,7 @@ def test_the_device_path_runs_end_to_end(tmp_path: Path, monkeypatch):
     import torch
 
     from postbc import pipeline
+    from postbc.distributed import collectors
     from postbc.pipeline import ensemble, finetuning, pretraining
     from tests.test_recipes import TINY, compose_cfg
 
@@ -253,8 +254,8 @@ def test_the_device_path_runs_end_to_end(tmp_path: Path, monkeypatch):
     for module in (ensemble, finetuning, pretraining):
         monkeypatch.setattr(module, "run_device", lambda cfg: torch.device("cpu"))
     built = []
-    real = finetuning.Collector
-    monkeypatch.setattr(finetuning, "Collector", lambda *a, **kw: built.append(kw) or real(*a, **kw))
+    real = collectors.Collector  # Best-of-N's collector is built by postbc.distributed.make_collector
+    monkeypatch.setattr(collectors, "Collector", lambda *a, **kw: built.append(kw) or real(*a, **kw))
     placed = pipeline.run(compose_cfg([*base, f"run_dir={tmp_path / 'placed'}"]))
     assert built and all(kw["policy_device"] == torch.device("cpu") and kw["env_device"] == "cpu" for kw in built)
     keys = [json.loads(p.read_text()) for p in (tmp_path / "cache").glob("*/*/inputs.json")]
