@@ -11,7 +11,9 @@ claim is held; for finetuning a checkpoint it wrote. When the next target lies b
 a PostBC finetuning kill), the run is resumed to completion and checked, and a fresh run directory
 with a fresh stage cache takes over. Each kill is logged with its target, delay and the stage found
 on disk at the kill. Every run must complete with ``results.json`` valid (a curve per method), no
-temporary file of a dead writer left, every stage directory with its ``DONE`` marker. Results:
+temporary file of a dead writer left, every stage directory with its ``DONE`` marker, and end bit-exact where
+the unkilled run ended: the same curves, the same tensors in every finetuning checkpoint and in every cached stage
+output (SHA-256 over each tensor's name, dtype, shape and bytes; :func:`tools.stage_hashes.tensor_hash`). Results:
 ``benchmarks/results/kill_resume_stress.json``.
 
 Run (``make stress``; not part of ``make test``)::
@@ -33,8 +35,11 @@ import tempfile
 import time
 from pathlib import Path
 
+import torch
+
 from postbc.files import atomic_write_json
 from tests.test_recipes import TINY  # the test suite's tiny config
+from tools.stage_hashes import stage_files, tensor_hash
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -140,6 +145,26 @@ def check_complete(run_dir: Path) -> dict[str, int]:
     return curves
 
 
+def fingerprint(run_dir: Path) -> dict:
+    """What a finished run built: its curves, a hash of every finetuning checkpoint's tensors and of every cached
+    stage output's (wall times, losses and other plain values left out)."""
+    results = json.loads((run_dir / "results.json").read_text())
+    checkpoints = {p.name: tensor_hash(torch.load(p, weights_only=True))  # as stored: plain dicts of tensors
+                   for p in sorted((run_dir / "checkpoints").glob("*.pt"))}  # fmt: skip
+    return {
+        "curves": {m: r["0"]["curve"] for m, r in sorted(results["runs"].items())},
+        "checkpoints": checkpoints,
+        "stages": stage_files(Path(f"{run_dir}_cache")),
+    }
+
+
+def differences(run: dict, reference: dict) -> list[str]:
+    """The entries of a run's :func:`fingerprint` that differ from the unkilled run's."""
+    return [f"{part}/{name}" for part in ("curves", "checkpoints", "stages")
+            for name in sorted(set(run[part]) | set(reference[part]))
+            if run[part].get(name) != reference[part].get(name)]  # fmt: skip
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--kills", type=int, default=20)
@@ -161,9 +186,18 @@ def main(argv=None) -> None:
             done = subprocess.run(command(run_dir, resume), cwd=ROOT, env=env, capture_output=True, text=True)
             if done.returncode != 0:
                 raise SystemExit(f"{run_dir}: the resume to completion failed:\n{done.stderr[-3000:]}")
-            completed.append({"run": run_dir.name, "curve_points": check_complete(run_dir)})
+            record(run_dir)
+
+        def record(run_dir: Path) -> None:
+            points = check_complete(run_dir)
+            diff = differences(fingerprint(run_dir), reference)
+            completed.append({"run": run_dir.name, "curve_points": points, "differs_from_unkilled": diff})
+            print(f"{run_dir.name} completed: {'bit-exact with the unkilled run' if not diff else diff}", flush=True)
 
         total_s, durations = time_stages(command(tmp / "timing", False), env, tmp / "timing")
+        reference = fingerprint(tmp / "timing")
+        if not any(p["success_rate"] for c in reference["curves"].values() for p in c):
+            raise SystemExit(f"the unkilled run's curves are all zeros, nothing to compare: {reference['curves']}")
         print(f"an unkilled run takes {total_s:.1f} s; inside each stage: "
               + ", ".join(f"{s} {d:.1f} s" for s, d in durations.items()), flush=True)  # fmt: skip
         runs, run_dir, resume = 0, tmp / "run0", False
@@ -200,7 +234,7 @@ def main(argv=None) -> None:
                 continue
             if proc.returncode != 0:
                 raise SystemExit(f"run {runs} exited {proc.returncode}: {command(run_dir, resume)}")
-            completed.append({"run": run_dir.name, "curve_points": check_complete(run_dir)})  # ended before its kill
+            record(run_dir)  # ended before its kill
             runs += 1
             run_dir, resume = tmp / f"run{runs}", False
         finish(run_dir, resume)
@@ -213,7 +247,9 @@ def main(argv=None) -> None:
                "completed_runs": completed, "stray_temporaries": stray, "stage_dirs_without_done": unfinished,
                "seed": args.seed, "unkilled_run_s": round(total_s, 1),
                "stage_seconds": {s: round(d, 2) for s, d in durations.items()},
-               "passed": not stray and not unfinished, "finished": time.ctime()}  # fmt: skip
+               "unkilled_curves": reference["curves"],
+               "passed": not stray and not unfinished and not any(c["differs_from_unkilled"] for c in completed),
+               "finished": time.ctime()}  # fmt: skip
     print(json.dumps({k: v for k, v in out.items() if k not in ("kills", "completed_runs")}, indent=1))
     atomic_write_json(OUT, out)
     if not out["passed"]:
