@@ -56,12 +56,15 @@ def temp_prefix(name: str) -> str:
 
 def disk_full(err: BaseException) -> OSError | None:
     """The ENOSPC (or EDQUOT) ``OSError`` behind ``err`` (itself, or its cause or context, as torch's zip writer
-    wraps it in "unexpected pos"), or None."""
+    wraps it in "unexpected pos"), or None. HDF5 (through h5py) reports a full disk as a ``ValueError`` or
+    ``RuntimeError`` whose message carries ``errno = 28``; that counts too (an ``OSError`` ENOSPC is returned)."""
     seen = set()
     while err is not None and id(err) not in seen:
         seen.add(id(err))
         if isinstance(err, OSError) and err.errno in (errno.ENOSPC, errno.EDQUOT):
             return err
+        if f"errno = {errno.ENOSPC}," in str(err):  # HDF5's "file write failed: ..., errno = 28, ..."
+            return OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
         err = err.__cause__ or err.__context__
     return None
 

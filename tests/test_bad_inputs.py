@@ -259,6 +259,39 @@ def checkpoint_on_a_full_disk(tmp: Path) -> None:
             assert torch.equal(load_checkpoint(tmp / "ckpt.pt")["w"], torch.ones(3)), "the previous checkpoint changed"
 
 
+HDF5_DISK_FULL = ("Unable to synchronously create dataset (file write failed: time = Fri Dec 25 02:20:10 2026\n, "
+                  "filename = 'main_data.hdf5', file descriptor = 3, errno = 28, error message = 'No space left on "
+                  "device', buf = 0x555d9c6365b0, total write size = 1672, bytes this sub-write = 1672, "
+                  "offset = 65536)")
+# h5py's own words on a real 1 MiB disk (test_the_dataset_writers_on_a_real_full_disk_name_enospc runs it there)
+
+
+def minari_on_a_full_disk(tmp: Path) -> None:
+    import minari
+
+    def full(dataset_id, *args, **kwargs):
+        raise ValueError(HDF5_DISK_FULL)
+
+    with mock.patch.object(minari, "create_dataset_from_buffers", full):
+        try:
+            write_minari(format_demos(), "mine-v0", root=tmp)
+        finally:
+            assert sorted(p.name for p in tmp.iterdir()) == [], "the staging folder was left behind"
+
+
+def lerobot_on_a_full_disk(tmp: Path) -> None:
+    import pyarrow.parquet as pq
+
+    def full(*args, **kwargs):  # pyarrow's own words on a real full disk
+        raise OSError(errno.ENOSPC, "Error writing bytes to file. Detail: [errno 28] No space left on device")
+
+    with mock.patch.object(pq, "write_table", full):
+        try:
+            write_lerobot(format_demos(), tmp / "lerobot")
+        finally:
+            assert sorted(p.name for p in tmp.iterdir()) == [], "the staging folder was left behind"
+
+
 def run_file_on_a_full_disk(tmp: Path) -> None:
     from postbc.files import atomic_write_json
 
@@ -521,6 +554,12 @@ CASES = [
          "torch's zip writer"),
     Case("atomic_write_json (a run file): a full disk", run_file_on_a_full_disk, OSError,
          r"ENOSPC: .*run/result\.json", "OSError [Errno 28] naming no file"),
+    Case("write_minari: a full disk (HDF5's errno 28)", minari_on_a_full_disk, OSError,
+         r"ENOSPC: no space left on the device while writing Minari dataset 'mine-v0' \(.*/mine-v0\)",
+         "h5py's ValueError 'Unable to synchronously create dataset (... errno = 28 ...)'"),
+    Case("write_lerobot: a full disk (ENOSPC from pyarrow)", lerobot_on_a_full_disk, OSError,
+         r"ENOSPC: no space left on the device while writing the LeRobot dataset \(2 episodes\) \(.*/lerobot\)",
+         "pyarrow's OSError 'Error writing bytes to file' naming neither ENOSPC nor the dataset"),
     Case("read_robomimic: a mask listing a demo twice", robomimic_mask_listing_a_demo_twice, DemoFileError,
          r"d\.hdf5: 'mask/train' lists 'demo_0' more than once", "read the demo twice, silently"),
     Case("write_robomimic: a filter key naming an episode twice",
@@ -562,6 +601,9 @@ CASES = [
          r"IsotropicNoise: sigma must be a finite number >= 0, got nan", "refused (the same)"),
     Case("PosteriorNoise: alpha inf", lambda t: PosteriorNoise(float("inf")), ValueError,
          r"PosteriorNoise: alpha must be a finite number >= 0, got inf", "refused (the same)"),
+    Case("PosteriorEnsemble.fit: an empty demo set",
+         lambda t: PosteriorEnsemble(3, 2, num_members=2).fit(demos(0), steps=2, progress=False), ValueError,
+         r"PosteriorEnsemble.fit: the demos have no rows \(batch size \(0,\)\)", "raw RuntimeError from random_"),
     Case("PosteriorEnsemble.fit: lr inf",
          lambda t: PosteriorEnsemble(3, 2, num_members=2).fit(demos(), steps=2, lr=float("inf"), progress=False),
          ValueError, r"PosteriorEnsemble.fit: lr must be a finite number > 0, got inf",
@@ -766,6 +808,27 @@ def test_a_checkpoint_or_run_file_on_a_real_full_disk_names_enospc_and_keeps_the
     assert sorted(p.name for p in full_disk.iterdir()) == ["ckpt.pt", "result.json"], "a temporary was left behind"
     assert torch.equal(load_checkpoint(full_disk / "ckpt.pt")["w"], torch.ones(3))
     assert json.loads((full_disk / "result.json").read_text()) == {"success": 0.5}
+
+
+def test_the_dataset_writers_on_a_real_full_disk_name_enospc_and_remove_their_staging(full_disk: Path):
+    n = 60_000  # 11 MB of rows for a 1 MiB disk
+    obs = torch.randn(n, 39)
+    nxt = obs.clone()
+    nxt[:-1] = obs[1:]  # within each 100-row episode, the next observation is the following one
+    ends = (torch.arange(n) % 100 == 99).unsqueeze(-1)
+    rows = TensorDict(observation=obs, action=torch.rand(n, 4), episode=torch.arange(n) // 100,
+                      next=TensorDict(observation=nxt, reward=torch.zeros(n, 1), done=ends, truncated=ends,
+                                      terminated=torch.zeros_like(ends), batch_size=[n]),
+                      batch_size=[n])  # fmt: skip
+    # write_minari refuses before HDF5 starts (after a failed HDF5 write minari leaves handles that crash the exit)
+    with pytest.raises(OSError, match=rf"ENOSPC: .*Minari dataset 'ns/x-v0' \(~19\.1 MiB of arrays, 1\.0 MiB free\) "
+                                      rf"\({full_disk}/m/ns/x-v0\)") as raised:
+        write_minari(rows, "ns/x-v0", root=full_disk / "m")
+    assert raised.value.errno == errno.ENOSPC
+    assert [p.name for p in (full_disk / "m" / "ns").iterdir()] == ["namespace_metadata.json"], "staging left"
+    with pytest.raises(OSError, match=rf"ENOSPC: .*LeRobot dataset \(600 episodes\) \({full_disk}/l\)"):
+        write_lerobot(rows, full_disk / "l")
+    assert sorted(p.name for p in full_disk.iterdir()) == ["m"], "the LeRobot staging folder was left behind"
 
 
 PAGE = Path(__file__).resolve().parent.parent / "docs" / "reliability.md"

@@ -437,6 +437,8 @@ class PosteriorEnsemble(TensorDictModuleBase):
                 f"PosteriorEnsemble.fit: eval_every, patience and eval_rows must be >= 1 and 0 <= min_delta < 1, "
                 f"got {eval_every}, {patience}, {eval_rows}, {min_delta}"
             )
+        if demos.batch_size.numel() == 0:  # (TensorDict.numel() of an empty batch is 1)
+            raise ValueError(f"PosteriorEnsemble.fit: the demos have no rows (batch size {tuple(demos.batch_size)})")
         check_finite(demos.select(keys.OBSERVATION, keys.ACTION, strict=False), "PosteriorEnsemble.fit")
         if device is not None:
             self.to(device)

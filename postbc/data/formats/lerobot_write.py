@@ -30,7 +30,7 @@ from postbc.data.formats.lerobot_layout import (
     VERSIONS,
     _not_a_lerobot_dataset,
 )
-from postbc.files import kept_mode, remove_stale_temporaries, replace_folder, temp_prefix
+from postbc.files import disk_full, disk_full_error, kept_mode, remove_stale_temporaries, replace_folder, temp_prefix
 
 
 def write_lerobot(
@@ -76,6 +76,8 @@ def write_lerobot(
             action that is not ``[N, width]``.
         DestinationExistsError: (a ``FileExistsError``) ``root`` exists (and is not an empty folder) without
             ``overwrite``, or is not a LeRobot dataset (no ``meta/info.json`` with a ``codebase_version``).
+        OSError: (errno ENOSPC) the disk filled up; the message names ENOSPC and ``root``, the staging folder
+            is removed and an existing dataset at ``root`` is kept.
 
     Example:
         >>> import tempfile
@@ -216,8 +218,11 @@ def write_lerobot(
             _write_json(meta / "stats.json", {name: _stats(value) for name, value in whole.items()})
         _write_json(meta / "info.json", info)
         replace_folder(staging, root)
-    except BaseException:
+    except BaseException as err:
         shutil.rmtree(staging, ignore_errors=True)
+        full = disk_full(err)
+        if full is not None:  # pyarrow's "Error writing bytes to file" names neither ENOSPC nor the dataset
+            raise disk_full_error(full, root, f"the LeRobot dataset ({len(lengths)} episodes)") from err
         raise
     return root
 

@@ -37,6 +37,7 @@ Example:
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import shutil
@@ -52,7 +53,7 @@ from tensordict import TensorDict, TensorDictBase
 
 from postbc.data.demos import DemoFileError, check_destination, check_finite
 from postbc.data.formats._episodes import demos_to_episodes, episodes_to_demos
-from postbc.files import remove_stale_temporaries, replace_folder, temp_prefix
+from postbc.files import disk_full, disk_full_error, remove_stale_temporaries, replace_folder, temp_prefix
 
 __all__ = ["read_minari", "write_minari"]
 
@@ -380,6 +381,17 @@ def _is_minari_dataset(folder: Path) -> bool:
     return (folder / "data" / "metadata.json").is_file()
 
 
+def _check_room(episodes: list[dict[str, np.ndarray]], final: Path, dataset_id: str) -> None:
+    """Refuse (ENOSPC) a write that cannot fit, before HDF5 starts: after HDF5 fails a write for want of space,
+    minari's storage leaves its dataset handles open and the interpreter can crash at exit closing them."""
+    needed = sum(v.nbytes for ep in episodes for v in ep.values() if isinstance(v, np.ndarray))
+    free = shutil.disk_usage(final.parent).free
+    if needed > free:
+        full = OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        what = f"Minari dataset {dataset_id!r} (~{needed / 2**20:.1f} MiB of arrays, {free / 2**20:.1f} MiB free)"
+        raise disk_full_error(full, final, what)
+
+
 def write_minari(
     demos: TensorDictBase,
     dataset_id: str,
@@ -427,6 +439,8 @@ def write_minari(
             ``overwrite`` is False, or what is there is not a Minari dataset.
         ValueError: a malformed id, an unknown metadata key, demos that are not a flat demo set (or hold NaN/inf),
             next observations that are not the following observations, a space of the wrong width or dtype.
+        OSError: (errno ENOSPC) the disk filled up; the message names ENOSPC and the dataset's folder, the
+            staging folder is removed and an existing dataset of that id is kept.
 
     Example:
         >>> import tempfile, gymnasium as gym
@@ -499,6 +513,7 @@ def write_minari(
                     create_namespace(namespace)
         final.parent.mkdir(parents=True, exist_ok=True)
         remove_stale_temporaries(final.parent)
+        _check_room(episodes, final, dataset_id)
         staging = Path(tempfile.mkdtemp(prefix=temp_prefix(final.name), dir=final.parent))
         try:
             with _datasets_path(staging), warnings.catch_warnings():
@@ -509,6 +524,11 @@ def write_minari(
                     dataset_id, buffers, env=env, observation_space=obs_space, action_space=act_space, **metadata
                 )
             replace_folder(staging / dataset_id, final)
+        except Exception as err:
+            full = disk_full(err)
+            if full is not None:  # h5py's ValueError "Unable to synchronously create dataset (... errno = 28 ...)"
+                raise disk_full_error(full, final, f"Minari dataset {dataset_id!r}") from err
+            raise
         finally:
             shutil.rmtree(staging, ignore_errors=True)
     finally:
