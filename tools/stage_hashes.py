@@ -53,7 +53,7 @@ def tensor_hash(obj, h=None, prefix: str = "") -> str:
     elif isinstance(obj, torch.Tensor):
         t = obj.detach().cpu().contiguous()
         h.update(f"{prefix}:{t.dtype}:{tuple(t.shape)}".encode())
-        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")  # (numel,) bytes of 0-dim too
     # other leaves (loss values, wall times, steps per second) are not weights: left out
     return h.hexdigest() if top else ""
 
