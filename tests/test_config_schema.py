@@ -8,6 +8,8 @@ list only what they change.
 from __future__ import annotations
 
 import re
+import subprocess
+import sys
 import warnings
 from pathlib import Path
 
@@ -16,7 +18,8 @@ from omegaconf import OmegaConf
 
 from postbc.pipeline import check_config, schema
 
-CONFIGS = Path(__file__).resolve().parent.parent / "recipes" / "configs"
+ROOT = Path(__file__).resolve().parent.parent
+CONFIGS = ROOT / "recipes" / "configs"
 YAML = CONFIGS / "metaworld.yaml"
 
 
@@ -201,10 +204,7 @@ def test_device_auto_is_the_cpu_here_and_keeps_the_stage_cache_keys(monkeypatch)
 @pytest.mark.learning
 def test_a_failed_check_on_the_command_line_leaves_no_run_dir_and_the_corrected_rerun_works(tmp_path: Path):
     """Hydra makes its output folder (inside run_dir) before the recipe runs: a config refused removes it too."""
-    import subprocess
-    import sys
-
-    from tests.test_recipes import ROOT, TINY
+    from tests.test_recipes import TINY
 
     run_dir, cache = tmp_path / "run", tmp_path / "cache"
     args = [sys.executable, "-m", "recipes.metaworld_recipe", *TINY, f"run_dir={run_dir}", f"cache_dir={cache}",
@@ -217,18 +217,42 @@ def test_a_failed_check_on_the_command_line_leaves_no_run_dir_and_the_corrected_
     assert (run_dir / "results.json").exists() and (cache / "pretrain").is_dir()
 
 
-def test_the_robosuite_lift_preset_composes_and_changes_only_its_own_keys():
-    """The preset is the recipe's config plus its stated settings: typed and checked like it, nothing else moved."""
+PRESETS = sorted(p for p in CONFIGS.glob("*.yaml") if p.name != "metaworld.yaml")
+
+
+@pytest.mark.parametrize("path", PRESETS, ids=lambda p: p.stem)
+def test_every_preset_composes_and_changes_only_its_own_keys(path: Path):
+    """A preset is the recipe's config plus its stated settings: typed and checked like it, nothing else moved."""
     from hydra import compose, initialize_config_dir
 
     with initialize_config_dir(config_dir=str(CONFIGS), version_base=None):
         base = flat(OmegaConf.to_container(compose(config_name="metaworld"), resolve=False))
+        cfg = compose(config_name=path.stem)
+    check_config(cfg)
+    changed = {k for k, v in flat(OmegaConf.to_container(cfg, resolve=False)).items() if base.get(k) != v}
+    assert changed == set(preset(path)), "a preset changes exactly the keys it lists (each to a new value)"
+
+
+def test_the_robosuite_lift_preset_holds_the_dsrl_settings_chosen_for_it():
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(CONFIGS), version_base=None):
         lift = compose(config_name="robosuite_lift")
-    check_config(lift)
-    changed = {k for k, v in flat(OmegaConf.to_container(lift, resolve=False)).items() if base.get(k) != v}
-    assert changed == {"run_dir", "cache_dir", "env.task", "env.max_episode_steps", "finetune.dsrl.utd_ratio",
-                       "finetune.dsrl.alpha_init", "eval.other_actor_episodes"}
+    assert set(preset(CONFIGS / "robosuite_lift.yaml")) == {
+        "run_dir", "cache_dir", "env.task", "env.max_episode_steps", "finetune.dsrl.utd_ratio",
+        "finetune.dsrl.alpha_init", "eval.other_actor_episodes"}  # fmt: skip
     assert lift.env.task == "robosuite/lift" and lift.finetune.dsrl.distill_cache is False
+
+
+@pytest.mark.parametrize("recipe, task", [("metaworld_recipe", "push-v3"), ("robosuite_recipe", "robosuite/lift"),
+                                          ("pusht_recipe", "pusht/push-t"),
+                                          ("robotics_recipe", "robotics/pointmaze-fork")])  # fmt: skip
+def test_every_recipe_entry_point_composes_its_preset(recipe: str, task: str):
+    """``python -m recipes.<recipe> --cfg job`` prints the composed config of the benchmark's preset."""
+    out = subprocess.run([sys.executable, "-m", f"recipes.{recipe}", "--cfg", "job"], cwd=ROOT, capture_output=True,
+                         text=True, timeout=120)  # fmt: skip
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert OmegaConf.create(out.stdout).env.task == task
 
 
 @pytest.mark.learning
