@@ -25,7 +25,7 @@ demo: $(STAMP)
 	$(PY) -m recipes.demo
 
 lint: $(STAMP)
-	$(PY) -m ruff check postbc tests recipes benchmarks docs tools
+	$(PY) -m ruff check postbc tests recipes benchmarks studies docs tools
 
 test: lint
 	$(PY) -m pytest

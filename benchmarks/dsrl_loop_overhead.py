@@ -32,7 +32,6 @@ from pathlib import Path
 
 import torch
 
-from benchmarks.sample_efficiency import config
 from postbc import pipeline
 from postbc.data import Normalizer
 from postbc.losses.dsrl import make_dsrl_na, make_dsrl_sac
@@ -40,6 +39,7 @@ from postbc.modules.diffusion import DiffusionPolicy
 from postbc.train import FinetuneSchedule
 from postbc.train.finetune_dsrl import DSRLUpdater, finetune_dsrl, make_replay_buffer
 from postbc.transforms.noise_to_action import NoiseToAction
+from studies.sample_efficiency import config
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -22,12 +22,12 @@ Every method sees the same configurations in the same order (``evaluate``'s seed
 generator seed, per policy seed. Reported per (method, noise): held-out success over all seeds' episodes
 with a Wilson 95% interval, the paired difference to ``open_loop`` (same seed and episode index) with a
 95% t-interval, and the denoiser's forward passes per env step (a guided step counts 2).
-Writes ``benchmarks/results/deployment/<task>_<cell>.json`` (resumable per (method, noise, seed)) and
+Writes ``studies/results/deployment/<task>_<cell>.json`` (resumable per (method, noise, seed)) and
 ``deployment_<task>_<cell>.png``.
 
 Run (one core, ~1 h at the defaults)::
 
-    .venv/bin/python -m benchmarks.deployment --task push-v3 --demos 5 --noise 0.3 --seeds 0 1 2 --episodes 50
+    .venv/bin/python -m studies.deployment --task push-v3 --demos 5 --noise 0.3 --seeds 0 1 2 --episodes 50
 """
 
 from __future__ import annotations
@@ -44,7 +44,6 @@ import torch
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import InitTracker
 
-from benchmarks.sample_efficiency import config, study_policy
 from postbc import keys, pipeline
 from postbc.evaluate import evaluate, wilson_interval
 from postbc.files import atomic_save, atomic_write_json
@@ -60,9 +59,10 @@ from postbc.modules.best_of_n import BestOfNActor
 from postbc.modules.world_model import exploration_transitions, fit_world_model
 from postbc.pipeline import stream_seed
 from postbc.transforms import ObservationNoise, smoothing_pair
+from studies.sample_efficiency import config, study_policy
 
 ROOT = Path(__file__).resolve().parent.parent
-OUT = ROOT / "benchmarks" / "results" / "deployment"
+OUT = ROOT / "studies" / "results" / "deployment"
 METHODS = ("open_loop", "replan_1", "temporal_ensemble", "adaptive_chunking", "sgac", "smoothing", "smoothing_pair")
 SMOOTHED = ("smoothing", "smoothing_pair")  # the methods that run the smoothed policy
 GPC_METHODS = ("gpc_rank", "gpc_rank_noexplore", "gpc_opt")

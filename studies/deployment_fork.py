@@ -8,12 +8,12 @@ second policy of the seed pretrained with observation noise :data:`SMOOTHING_STD
 same noise on every observation (:func:`postbc.transforms.smoothing_pair`). GPC-RANK is
 :class:`~postbc.modules.best_of_n.BestOfNActor` scored by :class:`~postbc.modules.WorldModelScore`, GPC-OPT
 is :class:`~postbc.modules.WorldModelOptActor`; ``gpc_rank_true`` scores with the true simulator
-(:class:`postbc.envs.fork.ChunkModel`). Writes ``benchmarks/results/deployment/toy_fork.json`` (resumable
-per (method, seed)) and ``deployment_toy_fork.png``, with the same summary as ``benchmarks/deployment.py``.
+(:class:`postbc.envs.fork.ChunkModel`). Writes ``studies/results/deployment/toy_fork.json`` (resumable
+per (method, seed)) and ``deployment_toy_fork.png``, with the same summary as ``studies/deployment.py``.
 
 Run (one core, ~30 min)::
 
-    .venv/bin/python -m benchmarks.deployment_fork --seeds 0 1 2 --episodes 50
+    .venv/bin/python -m studies.deployment_fork --seeds 0 1 2 --episodes 50
 """
 
 from __future__ import annotations
@@ -26,7 +26,16 @@ from pathlib import Path
 
 import torch
 
-from benchmarks.deployment import (
+from postbc.data import Normalizer, demo_buffer
+from postbc.envs import config_pool, make_env
+from postbc.envs import fork as F
+from postbc.evaluate import evaluate
+from postbc.files import atomic_save, atomic_write_json
+from postbc.pipeline import stream_seed
+from postbc.toys import fork_study
+from postbc.train import pretrain
+from postbc.transforms import smoothing_pair
+from studies.deployment import (
     EXPLORATION_EPISODES,
     EXPLORATION_NOISE,
     GPC_OPT_LR,
@@ -40,15 +49,6 @@ from benchmarks.deployment import (
     plot,
     summarize,
 )
-from postbc.data import Normalizer, demo_buffer
-from postbc.envs import config_pool, make_env
-from postbc.envs import fork as F
-from postbc.evaluate import evaluate
-from postbc.files import atomic_save, atomic_write_json
-from postbc.pipeline import stream_seed
-from postbc.toys import fork_study
-from postbc.train import pretrain
-from postbc.transforms import smoothing_pair
 
 ROOT = Path(__file__).resolve().parent.parent
 RUNS = ROOT / "runs" / "deployment_fork"
@@ -81,7 +81,7 @@ def fork_policy(seed: int, args, obs_noise=None):
 
 
 def world_models(seed: int, policy, demos, args) -> dict:
-    """GPC's two world models of the seed (``benchmarks.deployment.gpc_world_models``), explored on "finetune"."""
+    """GPC's two world models of the seed (``studies.deployment.gpc_world_models``), explored on "finetune"."""
     env = make_env(fork_study.ENV, seed=seed, configs=config_pool(fork_study.ENV, "finetune", 100))
     return gpc_world_models(RUNS, "", seed, policy, demos, env, horizon=args.horizon, action_steps=args.action_steps)
 

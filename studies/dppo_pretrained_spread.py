@@ -1,14 +1,14 @@
 """The spread of one pretrained policy's 40-episode success estimate: the noise floor of a curve point.
 
-Evaluates the BC policy of one (task, cell, seed) of ``benchmarks/dsrl_lift.py`` three times on the same
+Evaluates the BC policy of one (task, cell, seed) of ``studies/dsrl_lift.py`` three times on the same
 configurations with the same env seeds, through the three views a DPPO run uses: the policy itself
 (sampled), and the DPPO chain actor before any update, deterministic (DDIM eta 0) and stochastic (eta 1
 with the std floor). Only the policies' sampling noise differs between the three. Writes
-``benchmarks/results/dppo_lift/pretrained_spread_<task>_<cell>_seed<k>_<split>.json``.
+``studies/results/dppo_lift/pretrained_spread_<task>_<cell>_seed<k>_<split>.json``.
 
 Run::
 
-    .venv/bin/python -m benchmarks.dppo_pretrained_spread --task push-v3 --noise 0.3 --seed 100 --split finetune
+    .venv/bin/python -m studies.dppo_pretrained_spread --task push-v3 --noise 0.3 --seed 100 --split finetune
 """
 
 from __future__ import annotations
@@ -16,15 +16,15 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import dsrl_lift as lift
 import torch
 
-from benchmarks.sample_efficiency import study_policy
 from postbc import pipeline
 from postbc.evaluate import evaluate
 from postbc.files import atomic_write_json
 from postbc.losses.dppo import make_dppo
 from postbc.pipeline import stream_seed
+from studies import dsrl_lift as lift
+from studies.sample_efficiency import study_policy
 
 ROOT = Path(__file__).resolve().parent.parent
 

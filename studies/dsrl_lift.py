@@ -8,7 +8,7 @@ the budget counts every env step (warm-up included); the diffusion weights stay 
 (>= 100) evaluate on the "finetune" pool, reported seeds (0-2) on the held-out "eval" pool.
 
 ``run`` trains one (task, cell, seed) with ``recipes/metaworld_recipe.py``'s own finetuning stage and writes
-``benchmarks/results/dsrl_lift/<task>_<cell>_seed<k>[_<tag>].json`` (``best_of_n_lift/`` for
+``studies/results/dsrl_lift/<task>_<cell>_seed<k>[_<tag>].json`` (``best_of_n_lift/`` for
 ``--method best_of_n``, ``dppo_lift/`` for ``dppo``, ``filtered_bc_lift/`` for ``filtered_bc``,
 ``sac_scratch/`` for ``sac``, SAC from scratch): the curve with its training diagnostics and per-episode successes, wall
 time, env steps and gradient steps per second. A killed run resumes from its checkpoint under
@@ -19,10 +19,10 @@ replay buffer.
 
 Run (2 CPU cores: one run per core)::
 
-    .venv/bin/python -m benchmarks.dsrl_lift run --task push-v3 --demos 5 --noise 0.3 --seed 100 --split finetune
-    .venv/bin/python -m benchmarks.dsrl_lift run --task pick-place-v3 --demos 5 --noise 0.1 --seed 0
-    .venv/bin/python -m benchmarks.dsrl_lift report
-    .venv/bin/python -m benchmarks.dsrl_lift critic push-v3_d5_n0.3_seed100_D
+    .venv/bin/python -m studies.dsrl_lift run --task push-v3 --demos 5 --noise 0.3 --seed 100 --split finetune
+    .venv/bin/python -m studies.dsrl_lift run --task pick-place-v3 --demos 5 --noise 0.1 --seed 0
+    .venv/bin/python -m studies.dsrl_lift report
+    .venv/bin/python -m studies.dsrl_lift critic push-v3_d5_n0.3_seed100_D
 
 Recipe overrides (``key=value``, e.g. ``finetune.dsrl.utd_ratio=0.5``) go after the options.
 """
@@ -38,19 +38,19 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from benchmarks.sample_efficiency import config, study_policy
 from postbc import pipeline
 from postbc.files import atomic_write_json
 from postbc.plots import markdown_table, plot_curve_panels
 from postbc.train.checkpoint import load_checkpoint
+from studies.sample_efficiency import config, study_policy
 
 ROOT = Path(__file__).resolve().parent.parent
 
-OUT = ROOT / "benchmarks" / "results" / "dsrl_lift"
+OUT = ROOT / "studies" / "results" / "dsrl_lift"
 RUNS = ROOT / "runs" / "dsrl_lift"
-BON_OUT = ROOT / "benchmarks" / "results" / "best_of_n_lift"
+BON_OUT = ROOT / "studies" / "results" / "best_of_n_lift"
 BON_RUNS = ROOT / "runs" / "best_of_n_lift"
-STEER_OUT = ROOT / "benchmarks" / "results" / "steerability"
+STEER_OUT = ROOT / "studies" / "results" / "steerability"
 METHOD_DIRS = {"best_of_n": "best_of_n_lift", "dppo": "dppo_lift", "sac": "sac_scratch",
                "filtered_bc": "filtered_bc_lift"}  # the others: dsrl_lift
 log = logging.getLogger("dsrl_lift")
@@ -61,7 +61,7 @@ def out_dirs(method: str) -> tuple[Path, Path]:
     if method in ("dsrl", "dsrl_na"):
         return OUT, RUNS
     name = METHOD_DIRS[method]
-    return ROOT / "benchmarks" / "results" / name, ROOT / "runs" / name
+    return ROOT / "studies" / "results" / name, ROOT / "runs" / name
 
 
 def result_path(task: str, cell: str, seed: int, tag: str, method: str = "dsrl") -> Path:
@@ -311,7 +311,7 @@ def critic_best_of_n(run_name: str) -> dict:
     its episode. Reports the ranking score (min over the heads) against those returns: means, Pearson,
     Spearman, each head's spread, and the same within the episodes that end in success (a failing
     episode's return is cut at the time limit, which the critic's target bootstraps through).
-    Writes ``benchmarks/results/best_of_n_lift/critic/<run>.json``.
+    Writes ``studies/results/best_of_n_lift/critic/<run>.json``.
     """
     from scipy.stats import spearmanr
     from tensordict import TensorDict
@@ -377,7 +377,7 @@ def critic(args) -> dict:
     """How well the final critic of a run predicts the returns in its own replay buffer.
 
     Loads ``runs/dsrl_lift/<run>/checkpoint.pt`` (the last one of the run) and writes
-    ``benchmarks/results/dsrl_lift/critic/<run>.json``, over every
+    ``studies/results/dsrl_lift/critic/<run>.json``, over every
     stored chunk transition: mean ``min_j Q_j(s, w)`` against the mean return-to-go (scaled units), their
     Pearson and Spearman correlations, Q on transitions of successful vs failing episodes, and Q at
     ``w = 0`` / uniform ``w`` / the stored ``w`` (how much the critic's value depends on the noise).

@@ -1,13 +1,13 @@
 """Which configurations a finetuned DSRL-NA actor solves, against the steerability test's first success (run by hand).
 
-For each of the 20 "eval" configurations of ``benchmarks/steerability.py`` (same ids, same env seed
+For each of the 20 "eval" configurations of ``studies/steerability.py`` (same ids, same env seed
 ``30_000 + seed``), the run's final noise actor (its last checkpoint, ``runs/dsrl_lift/<run>/checkpoint.pt``)
 plays one deterministic episode (``w = b tanh(loc)``, as the curve's points) and 4 sampled ones; the row
 also holds the index of the first of 64 uniform-noise rollouts that succeeded there (None: none did).
 Asks whether the configurations the actor misses are the ones that random noise solves late (hard for
 any noise choice) or easy ones (the actor's choice is the limit).
 
-Writes ``benchmarks/results/dsrl_lift/per_config/<run>.json``. With ``--episodes N`` it instead evaluates
+Writes ``studies/results/dsrl_lift/per_config/<run>.json``. With ``--episodes N`` it instead evaluates
 the same actor as the run's curve points do (``evaluate`` on the "eval" pool from the run's eval seed, the
 deterministic actor), over N episodes, into ``<run>_eval<N>.json``: the final point with a tighter interval.
 ``--rank K`` deploys the same actor as :class:`~postbc.modules.best_of_n.RankedNoiseActor` (at each decision the
@@ -15,9 +15,9 @@ mode and K - 1 draws of the actor, decoded and ranked by the run's own ``min_j Q
 on the same episodes, into ``<run>_eval<N>_rank<K>.json``; each file keeps its per-episode successes for pairing.
 Run::
 
-    .venv/bin/python -m benchmarks.dsrl_lift_per_config --seed 1 --tag NA_utd0.3_100k
-    .venv/bin/python -m benchmarks.dsrl_lift_per_config --seed 1 --tag NA_utd0.3_100k --episodes 200
-    .venv/bin/python -m benchmarks.dsrl_lift_per_config --seed 1 --tag NA_utd0.3 --episodes 120 --rank 16
+    .venv/bin/python -m studies.dsrl_lift_per_config --seed 1 --tag NA_utd0.3_100k
+    .venv/bin/python -m studies.dsrl_lift_per_config --seed 1 --tag NA_utd0.3_100k --episodes 200
+    .venv/bin/python -m studies.dsrl_lift_per_config --seed 1 --tag NA_utd0.3 --episodes 120 --rank 16
 """
 
 from __future__ import annotations
@@ -30,8 +30,6 @@ from pathlib import Path
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from benchmarks.dsrl_lift import run_state
-from benchmarks.sample_efficiency import config, study_policy
 from postbc import keys, pipeline
 from postbc.envs.configs import config_pool
 from postbc.evaluate import evaluate
@@ -41,6 +39,8 @@ from postbc.modules.best_of_n import RankedNoiseActor
 from postbc.pipeline import stream_seed
 from postbc.train.finetune_dsrl import GaussianNoisePolicy
 from postbc.transforms.noise_to_action import NoiseToAction
+from studies.dsrl_lift import run_state
+from studies.sample_efficiency import config, study_policy
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -60,7 +60,7 @@ def main(argv=None) -> None:
                                     "finetune.dsrl.utd_ratio=0.3", "env.max_episode_steps=200"])  # the run's settings
     _, policy = study_policy(cfg, "bc", seed)
     policy.eval()
-    steer_path = ROOT / "benchmarks" / "results" / "steerability" / f"robosuite_lift_d5_n0.1_seed{seed}_eval.json"
+    steer_path = ROOT / "studies" / "results" / "steerability" / f"robosuite_lift_d5_n0.1_seed{seed}_eval.json"
     steer = json.loads(steer_path.read_text())
     state = run_state(ROOT / "runs" / "dsrl_lift" / run / "checkpoint.pt")
     if args.episodes:
@@ -92,7 +92,7 @@ def main(argv=None) -> None:
                                                              r["first_uniform_success"] is not None and
                                                              r["first_uniform_success"] < 16 for r in rows.values()),
            "wall_s": time.perf_counter() - t0}  # fmt: skip
-    atomic_write_json(ROOT / "benchmarks" / "results" / "dsrl_lift" / "per_config" / f"{run}.json", out)
+    atomic_write_json(ROOT / "studies" / "results" / "dsrl_lift" / "per_config" / f"{run}.json", out)
     print(json.dumps({k: v for k, v in out.items() if k != "configs"}))
 
 
@@ -124,7 +124,7 @@ def evaluate_final(cfg, policy, state, seed: int, run: str, episodes: int, rank:
            "successes": [bool(x) for x in res["successes"]], "config_ids": list(res.get("config_ids", [])),
            "wall_s": time.perf_counter() - t0}  # fmt: skip
     name = f"{run}_eval{episodes}{f'_rank{rank}' if rank else ''}{'_base' if rank and proposal == 'base' else ''}.json"
-    atomic_write_json(ROOT / "benchmarks" / "results" / "dsrl_lift" / "per_config" / name, out)
+    atomic_write_json(ROOT / "studies" / "results" / "dsrl_lift" / "per_config" / name, out)
     print(json.dumps(out))
     return out
 

@@ -16,8 +16,8 @@ fit at 8S with K=16 and K=64 (wall time, steps run, time per step), and the time
 interleaved short fixed-step fits (median over rounds, so that a load change on the shared machine hits
 both alike).
 
-Run:  .venv/bin/python -m benchmarks.ensemble_calibration [--task metaworld/push-v3] [--base-steps 1000]
-      [--threads 1]     (several minutes on 2 shared CPU cores; writes benchmarks/results/ensemble_calibration.json)
+Run:  .venv/bin/python -m studies.ensemble_calibration [--task metaworld/push-v3] [--base-steps 1000]
+      [--threads 1]     (several minutes on 2 shared CPU cores; writes studies/results/ensemble_calibration.json)
 """
 
 from __future__ import annotations
@@ -96,7 +96,7 @@ def main(argv=None) -> None:
     p.add_argument("--base-steps", type=int, default=1000, help="S: fits at S, 2S, 4S, 8S")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--rounds", type=int, default=5, help="interleaved rounds of the per-step timing")
-    p.add_argument("--out", default="benchmarks/results/ensemble_calibration.json")
+    p.add_argument("--out", default="studies/results/ensemble_calibration.json")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     demos = demos_for(args.task, "demo", args.demos, args.noise, seed=0)

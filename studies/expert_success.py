@@ -8,9 +8,9 @@ one process, 1 thread).
 
 Run (a few minutes on 2 CPU cores)::
 
-    RL_LOGGING_LEVEL=WARNING .venv/bin/python -m benchmarks.expert_success
+    RL_LOGGING_LEVEL=WARNING .venv/bin/python -m studies.expert_success
 
-Writes benchmarks/results/expert_success.json (rewritten after every env, so a stopped run keeps
+Writes studies/results/expert_success.json (rewritten after every env, so a stopped run keeps
 what it finished; ``--resume`` skips entries already there).
 """
 

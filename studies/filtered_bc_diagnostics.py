@@ -9,13 +9,13 @@
 * ``more_demos``: BC on more *expert* demos (``--demos-list``, seed ``--bc-seed``), evaluated on the "eval" pool as
   a reported run's first point: what more successful data of the expert's kind gives.
 
-Writes ``benchmarks/results/filtered_bc_lift/diagnostics_<run>.json`` (each part added as it finishes).
+Writes ``studies/results/filtered_bc_lift/diagnostics_<run>.json`` (each part added as it finishes).
 
 Run::
 
-    .venv/bin/python -m benchmarks.filtered_bc_diagnostics --task robosuite/lift --noise 0.1 --seed 100 --tag A \\
+    .venv/bin/python -m studies.filtered_bc_diagnostics --task robosuite/lift --noise 0.1 --seed 100 --tag A \\
         env.max_episode_steps=200 --parts more_demos refit      # recipe overrides before the list options
-    .venv/bin/python -m benchmarks.filtered_bc_diagnostics --task push-v3 --noise 0.3 --seed 100 --tag A --parts pools
+    .venv/bin/python -m studies.filtered_bc_diagnostics --task push-v3 --noise 0.3 --seed 100 --tag A --parts pools
 """
 
 from __future__ import annotations
@@ -27,8 +27,6 @@ import time
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from benchmarks.dsrl_lift import out_dirs, result_path
-from benchmarks.sample_efficiency import config, study_policy
 from postbc import keys, pipeline
 from postbc.data import demo_buffer
 from postbc.evaluate import evaluate
@@ -36,6 +34,8 @@ from postbc.files import atomic_write_json
 from postbc.losses import DiffusionLoss, FlowMatchingLoss
 from postbc.pipeline import stream_seed
 from postbc.train import load_checkpoint, pretrain
+from studies.dsrl_lift import out_dirs, result_path
+from studies.sample_efficiency import config, study_policy
 
 
 def pools(cfg, policy, final_state: dict, seed: int, episodes: int = 100) -> dict:

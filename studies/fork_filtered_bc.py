@@ -1,7 +1,7 @@
 """A deployment wrapper inside a finetuning loop: filtered BC on toy/fork, learning from GPC-RANK's successes (by hand).
 
 The protocol (fixed before the run) is in ``docs/studies/execution.md``, "A deployment wrapper inside a finetuning
-loop". Per seed: the diffusion policy and the exploration world model of ``benchmarks/deployment_fork.py``
+loop". Per seed: the diffusion policy and the exploration world model of ``studies/deployment_fork.py``
 (its caches under ``runs/deployment_fork/``); then, from two copies of that policy, success-filtered BC
 (:func:`postbc.train.finetune_filtered_bc`, 100 expert demos kept in every round) whose rounds roll out
 
@@ -12,12 +12,12 @@ loop". Per seed: the diffusion policy and the exploration world model of ``bench
 
 on the "finetune" pool for :data:`BUDGET` env steps. Every point evaluates the plain policy (open loop,
 sampled) on the same held-out "eval" episodes; at the end the finetuned policy is also evaluated through
-GPC-RANK. Writes ``benchmarks/results/deployment/fork_filtered_bc.json`` (resumable per (arm, seed)) and
+GPC-RANK. Writes ``studies/results/deployment/fork_filtered_bc.json`` (resumable per (arm, seed)) and
 ``fork_filtered_bc.png``.
 
 Run (one core, ~20 min)::
 
-    .venv/bin/python -m benchmarks.fork_filtered_bc --seeds 0 1 2
+    .venv/bin/python -m studies.fork_filtered_bc --seeds 0 1 2
 """
 
 from __future__ import annotations
@@ -31,8 +31,6 @@ import matplotlib
 import numpy as np
 import torch
 
-from benchmarks.deployment import GPC_SAMPLES, OUT, paired_t
-from benchmarks.deployment_fork import RUNS, fork_policy, world_models
 from postbc.envs import config_pool, make_env
 from postbc.evaluate import evaluate
 from postbc.files import atomic_write_json
@@ -42,6 +40,8 @@ from postbc.modules.best_of_n import BestOfNActor
 from postbc.pipeline import stream_seed
 from postbc.toys import fork_study
 from postbc.train import FinetuneSchedule, finetune_filtered_bc
+from studies.deployment import GPC_SAMPLES, OUT, paired_t
+from studies.deployment_fork import RUNS, fork_policy, world_models
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402

@@ -1,6 +1,6 @@
 """Why GPC-RANK does not help on push-v3: the world model's chunk-reward error against its spread over candidates.
 
-For each policy seed of the push execution study (BC, 5 demos, expert noise 0.3; ``benchmarks/deployment.py``)
+For each policy seed of the push execution study (BC, 5 demos, expert noise 0.3; ``studies/deployment.py``)
 and its exploration world model (that study's cache), the policy runs open loop on ``--episodes`` held-out
 episodes with the task's dense reward (what the model's reward head learned). At every chunk decision:
 
@@ -10,11 +10,11 @@ episodes with the task's dense reward (what the model's reward head learned). At
   (:class:`~postbc.modules.WorldModelScore`), i.e. how far apart the candidates are in the model's eyes.
 
 A ranking is informative only where the candidates' spread is large against the model's error. Writes
-``benchmarks/results/deployment/gpc_push_diagnostics.json``.
+``studies/results/deployment/gpc_push_diagnostics.json``.
 
 Run (one core, ~5 min)::
 
-    .venv/bin/python -m benchmarks.gpc_push_diagnostics --seeds 0 1 2 --episodes 10
+    .venv/bin/python -m studies.gpc_push_diagnostics --seeds 0 1 2 --episodes 10
 """
 
 from __future__ import annotations
@@ -26,13 +26,13 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from benchmarks.deployment import GPC_SAMPLES, OUT, RUNS, gpc_world_models
-from benchmarks.sample_efficiency import config, study_policy
 from postbc import keys, pipeline
 from postbc.evaluate import evaluate
 from postbc.files import atomic_write_json
 from postbc.modules import WorldModelScore
 from postbc.pipeline import stream_seed
+from studies.deployment import GPC_SAMPLES, OUT, RUNS, gpc_world_models
+from studies.sample_efficiency import config, study_policy
 
 
 def ranks(x: np.ndarray) -> np.ndarray:

@@ -14,9 +14,9 @@ success column is the recipe's pretrained point). Policies come from the recipe'
 
 Run (about 6 min per arm and seed on one core; needs ``postbc[robosuite]``)::
 
-    .venv/bin/python -m benchmarks.lift_bc_failures --seeds 0 1 2 --arm default= --arm steps12k=pretrain.steps=12000
+    .venv/bin/python -m studies.lift_bc_failures --seeds 0 1 2 --arm default= --arm steps12k=pretrain.steps=12000
 
-Writes ``benchmarks/results/lift_bc_failures.json`` (one entry per arm and seed, written as it lands).
+Writes ``studies/results/lift_bc_failures.json`` (one entry per arm and seed, written as it lands).
 """
 
 from __future__ import annotations
@@ -28,14 +28,14 @@ from pathlib import Path
 
 import torch
 
-from benchmarks.sample_efficiency import config
 from postbc import keys, pipeline
 from postbc.evaluate import wilson_interval
 from postbc.files import atomic_write_json
 from postbc.pipeline import StageCache
+from studies.sample_efficiency import config
 
 ROOT = Path(__file__).resolve().parent.parent
-OUT = ROOT / "benchmarks" / "results" / "lift_bc_failures.json"
+OUT = ROOT / "studies" / "results" / "lift_bc_failures.json"
 CACHE = ROOT / "runs" / "lift_bc_failures" / "cache"
 CUBE_Z, GRIPPER_TO_CUBE = 11, slice(16, 19)  # in Lift's 19-dim observation (robomimic's object-state: cube pos,
 # cube quat, gripper-to-cube vector)

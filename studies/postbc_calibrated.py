@@ -19,11 +19,11 @@ A method is a name and its recipe overrides (``--method NAME[:key=value,key=valu
 the plain names ``bc``, ``sigma_bc`` and ``postbc`` take the recipe's settings. ``report`` pairs every method
 with BC by seed (and by configuration within a seed) and prints the differences with bootstrap 95% CIs.
 
-Run (one process per core; results under ``benchmarks/results/postbc_calibrated/``)::
+Run (one process per core; results under ``studies/results/postbc_calibrated/``)::
 
-    .venv/bin/python -m benchmarks.postbc_calibrated run --task push-v3 --demos 5 --noise 0.3 --seeds 100 101 \\
+    .venv/bin/python -m studies.postbc_calibrated run --task push-v3 --demos 5 --noise 0.3 --seeds 100 101 \\
         --split finetune --method bc --method postbc_oob:pretrain.method=postbc,posterior.stopping=oob
-    .venv/bin/python -m benchmarks.postbc_calibrated report
+    .venv/bin/python -m studies.postbc_calibrated report
 """
 
 from __future__ import annotations
@@ -40,8 +40,6 @@ from tensordict import TensorDict
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import ExplorationType, RandomPolicy, set_exploration_type
 
-from benchmarks.sample_efficiency import RUNS, config
-from benchmarks.steerability import configuration_envs
 from postbc import keys, pipeline
 from postbc.envs.configs import config_pool
 from postbc.evaluate import ChunkActor, solved_within
@@ -49,9 +47,11 @@ from postbc.files import atomic_write_json
 from postbc.metrics import stratified_bootstrap_ci
 from postbc.pipeline import StageCache, stream_seed
 from postbc.transforms.noise_to_action import NoiseToAction
+from studies.sample_efficiency import RUNS, config
+from studies.steerability import configuration_envs
 
 ROOT = Path(__file__).resolve().parent.parent
-OUT = ROOT / "benchmarks" / "results" / "postbc_calibrated"
+OUT = ROOT / "studies" / "results" / "postbc_calibrated"
 log = logging.getLogger("postbc_calibrated")
 
 

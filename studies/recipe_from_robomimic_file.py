@@ -8,9 +8,9 @@
    episodes per seed), ``env.task=robosuite/lift``, ``pretrain.method=[bc,postbc]`` and no finetuning:
    each policy is evaluated on held-out "eval" configurations of the env.
 
-Writes ``benchmarks/results/recipe_from_robomimic_file.json``. Needs ``postbc[robosuite]``. Run::
+Writes ``studies/results/recipe_from_robomimic_file.json``. Needs ``postbc[robosuite]``. Run::
 
-    .venv/bin/python -m benchmarks.recipe_from_robomimic_file
+    .venv/bin/python -m studies.recipe_from_robomimic_file
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ def main(argv=None) -> None:
     parser.add_argument("--num", type=int, default=5, help="demos.num: episodes each seed draws from the file")
     parser.add_argument("--seeds", default="[0,1,2]")
     parser.add_argument("--episodes", type=int, default=20, help="evaluation episodes per policy")
-    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "recipe_from_robomimic_file.json")
+    parser.add_argument("--out", type=Path, default=ROOT / "studies" / "results" / "recipe_from_robomimic_file.json")
     args = parser.parse_args()
     torch.set_num_threads(1)
     work = ROOT / "runs" / "robomimic_file"

@@ -1,7 +1,7 @@
 """robomimic-MH-like demonstrators on robosuite Lift and Can: each operator measured, and BC vs PostBC on their demos.
 
 Three steps per task, each resumable (a finished entry is skipped) and written as it lands to
-``benchmarks/results/robosuite_operators/<task>.json``:
+``studies/results/robosuite_operators/<task>.json``:
 
 1. ``operators``: every operator of :func:`postbc.envs.operators.mh_operators` on ``--episodes`` held-out
    "eval" configurations: success (Wilson 95% CI), mean episode length, env steps/s.
@@ -18,8 +18,8 @@ Three steps per task, each resumable (a finished entry is skipped) and written a
 Run (Lift ~40 min, Can ~2 h on one core; needs ``postbc[robosuite]``); the steps may run in parallel
 processes (``--steps operators`` beside ``--steps modes pretrain``), each writing only its own entries::
 
-    .venv/bin/python -m benchmarks.robosuite_operators --task lift
-    .venv/bin/python -m benchmarks.robosuite_operators --task can --num 10
+    .venv/bin/python -m studies.robosuite_operators --task lift
+    .venv/bin/python -m studies.robosuite_operators --task can --num 10
 """
 
 from __future__ import annotations
@@ -33,7 +33,6 @@ from pathlib import Path
 import torch
 from hydra import compose, initialize_config_dir
 
-from benchmarks.sample_efficiency import noise_std_ratios
 from postbc import keys, pipeline
 from postbc.data.formats import write_robomimic
 from postbc.envs import config_pool, make_env
@@ -50,10 +49,11 @@ from postbc.envs.robosuite import TASKS as ROBOSUITE_ENV_NAMES
 from postbc.evaluate import evaluate
 from postbc.files import atomic_write_json
 from postbc.pipeline import StageCache
+from studies.sample_efficiency import noise_std_ratios
 
 log = logging.getLogger(__name__)
 ROOT = Path(__file__).resolve().parent.parent
-OUT = ROOT / "benchmarks" / "results" / "robosuite_operators"
+OUT = ROOT / "studies" / "results" / "robosuite_operators"
 RUNS = ROOT / "runs" / "robosuite_operators"
 SPLIT_KEYS = {
     "lift": {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2, "object": 10},

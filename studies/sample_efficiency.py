@@ -25,16 +25,16 @@ only executes it. Five phases, all resumable (results are written after every un
 
 Run (2 CPU cores, one thread per process; each study's page under ``docs/studies/`` has its exact commands)::
 
-    .venv/bin/python -m benchmarks.sample_efficiency pilot --task push-v3
-    .venv/bin/python -m benchmarks.sample_efficiency tune finetune.env_steps=4000 --task push-v3 --cells d5_n0.3
-    .venv/bin/python -m benchmarks.sample_efficiency main finetune.env_steps=4000 --task push-v3 --seeds 0 1 2 --scratch
-    .venv/bin/python -m benchmarks.sample_efficiency main ... --backend ray   # that grid on a local Ray, 1 CPU a run
-    .venv/bin/python -m benchmarks.sample_efficiency main ... --backend ray --ray-address auto   # on a running cluster
-    .venv/bin/python -m benchmarks.sample_efficiency coverage --task push-v3 --seeds 0 1 2
-    .venv/bin/python -m benchmarks.sample_efficiency report --task push-v3
+    .venv/bin/python -m studies.sample_efficiency pilot --task push-v3
+    .venv/bin/python -m studies.sample_efficiency tune finetune.env_steps=4000 --task push-v3 --cells d5_n0.3
+    .venv/bin/python -m studies.sample_efficiency main finetune.env_steps=4000 --task push-v3 --seeds 0 1 2 --scratch
+    .venv/bin/python -m studies.sample_efficiency main ... --backend ray   # that grid on a local Ray, 1 CPU a run
+    .venv/bin/python -m studies.sample_efficiency main ... --backend ray --ray-address auto   # on a running cluster
+    .venv/bin/python -m studies.sample_efficiency coverage --task push-v3 --seeds 0 1 2
+    .venv/bin/python -m studies.sample_efficiency report --task push-v3
 
 Recipe overrides (``key=value``) go right after the phase name (the list options would swallow them).
-Writes ``benchmarks/results/sample_efficiency/{pilot,tune,coverage,main}_<task>.json``, the recipe runs
+Writes ``studies/results/sample_efficiency/{pilot,tune,coverage,main}_<task>.json``, the recipe runs
 under ``runs/sample_efficiency/<task>/<finetuner>/<cell>/seed<k>/`` and ``curves_<task>.png``.
 """
 
@@ -63,7 +63,7 @@ from postbc.plots import markdown_table, plot_curve_panels
 
 ROOT = Path(__file__).resolve().parent.parent
 
-OUT = ROOT / "benchmarks" / "results" / "sample_efficiency"
+OUT = ROOT / "studies" / "results" / "sample_efficiency"
 RUNS = ROOT / "runs" / "sample_efficiency"
 DEMO_COUNTS = (3, 5, 10)  # pilot grid: number of successful demos
 NOISES = (0.0, 0.1)  # pilot grid: expert action-noise std

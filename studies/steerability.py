@@ -10,15 +10,15 @@ above the ceiling misses it for lack of coverage, not for a defect of its own. T
 one the DSRL lift benchmark finetunes (the sample-efficiency study's BC policy of that cell and seed,
 from its cache).
 
-Writes ``benchmarks/results/steerability/<task>_<cell>_seed<k>_<split>.json``: per configuration the
+Writes ``studies/results/steerability/<task>_<cell>_seed<k>_<split>.json``: per configuration the
 index of the first successful rollout (None if none), the ceiling, and ``solved@k`` for k = 1 ... the
 rollout budget (``solved@1`` is one uniform-noise rollout's success rate, per configuration). The
 pretrained policy's own distribution (w ~ N(0, I)) is measured the same way with ``--noise normal``.
 
 Run (one per core; a full env name's "/" becomes "_" in the file name)::
 
-    .venv/bin/python -m benchmarks.steerability --task push-v3 --demos 5 --noise 0.3 --seed 100 --split finetune
-    .venv/bin/python -m benchmarks.steerability --task robosuite/lift --demos 5 --noise 0.1 --seed 1 --split eval \
+    .venv/bin/python -m studies.steerability --task push-v3 --demos 5 --noise 0.3 --seed 100 --split finetune
+    .venv/bin/python -m studies.steerability --task robosuite/lift --demos 5 --noise 0.1 --seed 1 --split eval \
         env.max_episode_steps=200
 """
 
@@ -36,17 +36,17 @@ from torchrl.envs import SerialEnv, TransformedEnv
 from torchrl.envs.utils import RandomPolicy
 from tqdm import tqdm
 
-from benchmarks.sample_efficiency import config, study_policy
 from postbc import keys, pipeline
 from postbc.envs.configs import config_pool
 from postbc.evaluate import solved_within
 from postbc.files import atomic_write_json
 from postbc.train.finetune_dsrl import GaussianNoisePolicy
 from postbc.transforms.noise_to_action import NoiseToAction
+from studies.sample_efficiency import config, study_policy
 
 ROOT = Path(__file__).resolve().parent.parent
 
-OUT = ROOT / "benchmarks" / "results" / "steerability"
+OUT = ROOT / "studies" / "results" / "steerability"
 log = logging.getLogger("steerability")
 
 

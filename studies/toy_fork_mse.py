@@ -8,9 +8,9 @@ histogram at the fork state F (left a_x < -0.5 / average |a_x| <= 0.5 / right a_
 
 Run (about 1 minute on 2 CPU cores)::
 
-    RL_LOGGING_LEVEL=WARNING .venv/bin/python -m benchmarks.toy_fork_mse
+    RL_LOGGING_LEVEL=WARNING .venv/bin/python -m studies.toy_fork_mse
 
-Writes benchmarks/results/toy_fork_mse.json and toy_fork_mse.png.
+Writes studies/results/toy_fork_mse.json and toy_fork_mse.png.
 """
 
 from __future__ import annotations

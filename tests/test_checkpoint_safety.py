@@ -28,9 +28,10 @@ def _keyword(call: ast.Call, name: str):
 
 
 def unsafe_loads(root: Path = ROOT) -> list[str]:
-    """Every call in postbc/, recipes/ and benchmarks/ that could unpickle a file: ``file:line: what``."""
+    """Every call in postbc/, recipes/, benchmarks/, studies/ and tools/ that could unpickle a file: ``file:line:
+    what``."""
     found = []
-    for folder in ("postbc", "recipes", "benchmarks"):
+    for folder in ("postbc", "recipes", "benchmarks", "studies", "tools"):
         for file in sorted((root / folder).rglob("*.py")):
             text = file.read_text()
             where = file.relative_to(root)
@@ -61,6 +62,8 @@ def test_the_scan_finds_an_unsafe_load(tmp_path):
     (tmp_path / "postbc").mkdir()
     (tmp_path / "recipes").mkdir()
     (tmp_path / "benchmarks").mkdir()
+    (tmp_path / "studies").mkdir()
+    (tmp_path / "tools").mkdir()
     code = "import torch\nx = torch.load('f.pt')\ny = torch.load('g.pt', weights_only=True)\n"
     (tmp_path / "postbc" / "m.py").write_text(code)
     assert unsafe_loads(tmp_path) == ["postbc/m.py:2: torch.load without weights_only=True"]

@@ -71,12 +71,12 @@ def test_scale_out_does_not_import_training():
 
 
 def test_nothing_outside_recipes_imports_a_recipe():
-    """Recipes are thin entry points over postbc.pipeline: the library, benchmarks, tools and tests import the
-    library (the tests of a recipe's own command line excepted)."""
+    """Recipes are thin entry points over postbc.pipeline: the library, benchmarks, studies, tools and tests import
+    the library (the tests of a recipe's own command line excepted)."""
     root = PKG.parent
     recipe_cli_tests = {"tests/test_demo.py", "tests/test_toy_fork_recipe.py", "tests/test_recipes.py"}
     found = []
-    for folder in ("postbc", "benchmarks", "tools", "tests", "docs"):
+    for folder in ("postbc", "benchmarks", "studies", "tools", "tests", "docs"):
         for path in sorted((root / folder).rglob("*.py")):
             if str(path.relative_to(root)) in recipe_cli_tests:
                 continue

@@ -20,7 +20,7 @@ two demonstrated actions are ``(-1, 1)`` and ``(1, 1)``; their average ``(0, 1)`
 step. The diamond's sides (slope 1.5) are steeper than the routes (slope 1), so a route gains clearance
 at every step after F, while a path that leaves F with ``|a_x| < a_y / 1.5`` runs into the obstacle.
 The price of the tight fork: Gaussian action noise of std 0.3 makes the expert touch the apex in
-about 1 episode in 5 (see ``benchmarks/results/expert_success.json``).
+about 1 episode in 5 (see ``studies/results/expert_success.json``).
 
 Reward is sparse: 1 on a step that ends inside the goal disc, else 0. Touching the obstacle (any of 5
 points on the step's segment inside the diamond) terminates the episode with ``info["collision"]``;

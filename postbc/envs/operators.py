@@ -27,7 +27,7 @@ with a probability per step; a looser alignment tolerance closes off-center, mis
 retries (robomimic's corrections).
 :func:`collect_operator_demos` gathers demos from each, :func:`operator_filter_keys` gives robomimic's
 filter keys for them, and :func:`approach_slopes` reads each demo's approach back from its actions.
-Each operator's held-out success is measured in ``benchmarks/robosuite_operators.py``.
+Each operator's held-out success is measured in ``studies/robosuite_operators.py``.
 
 >>> from tensordict import TensorDict
 >>> expert = OperatorExpert("lift", MH_OPERATORS[2], seed=0)

@@ -86,7 +86,7 @@ class PosteriorEnsemble(TensorDictModuleBase):
         action_dim: regression output size ``D``: A for single actions, ``H * A`` for chunks.
         num_members: K (>= 2). The default 64 leaves each demo state about 23 members that did not see
             its episode (the spread comes from them, ``(1 - 1/E)^E`` of K); at 16 it is about 6. Fit time
-            grows about linearly with K on a CPU (``benchmarks/ensemble_calibration.py``: 3.9x from 16 to 64).
+            grows about linearly with K on a CPU (``studies/ensemble_calibration.py``: 3.9x from 16 to 64).
         hidden_sizes: hidden widths of every member's MLP (ReLU).
         covariance: "full" (``[*B, D, D]``) or "diag" (``[*B, D]``).
         gaussian: fit a Gaussian NLL head instead of plain MSE.
