@@ -40,7 +40,7 @@ docs-check: docs  # screenshots of the built site in headless Chromium -> docs/s
 	$(PY) docs/screenshots.py
 
 stress: $(STAMP)  # kill -9 a tiny recipe run 20 times, inside each stage in turn, resuming each time (50 min beside two long jobs; not in `make test`)
-	$(PY) -m benchmarks.kill_resume_stress --kills 20 --seed 0
+	$(PY) -m tools.kill_resume_stress --kills 20 --seed 0
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache site

@@ -1,4 +1,5 @@
-"""Benchmarks, run by hand from the repository root: ``python -m benchmarks.<name>``.
+"""Performance benchmarks (speed and memory, measured side by side), run by hand from the repository root:
+``python -m benchmarks.<name>``.
 
-Results go to ``benchmarks/results/``.
+Results go to ``benchmarks/results/``. Studies are in ``studies/``, stress and mutation tools in ``tools/``.
 """

@@ -14,11 +14,11 @@ on disk at the kill. Every run must complete with ``results.json`` valid (a curv
 temporary file of a dead writer left, every stage directory with its ``DONE`` marker, and end bit-exact where
 the unkilled run ended: the same curves, the same tensors in every finetuning checkpoint and in every cached stage
 output (SHA-256 over each tensor's name, dtype, shape and bytes; :func:`tools.stage_hashes.tensor_hash`). Results:
-``benchmarks/results/kill_resume_stress.json``.
+``tools/results/kill_resume_stress.json``.
 
 Run (``make stress``; not part of ``make test``)::
 
-    .venv/bin/python -m benchmarks.kill_resume_stress --kills 20 --seed 0
+    .venv/bin/python -m tools.kill_resume_stress --kills 20 --seed 0
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ from tools.stage_hashes import stage_files, tensor_hash
 
 ROOT = Path(__file__).resolve().parent.parent
 
-OUT = ROOT / "benchmarks" / "results" / "kill_resume_stress.json"
+OUT = ROOT / "tools" / "results" / "kill_resume_stress.json"
 TEMPORARY = re.compile(r"^\..+\.pid\d+\.")
 
 

@@ -6,12 +6,12 @@ over a critic that never trained, ``gamma`` used where a chunk needs ``gamma ** 
 ignored. For each, the finetuning tests of ``make test`` run on the mutated copy with ``pytest -x``;
 a mutant is *caught* when some test fails. The unmutated copy runs first and must pass.
 
-Writes ``benchmarks/results/ladder_mutants.json`` (per mutant: caught, the first failing test, wall).
+Writes ``tools/results/ladder_mutants.json`` (per mutant: caught, the first failing test, wall).
 
 Run::
 
-    .venv/bin/python -m benchmarks.ladder_mutants              # every mutant
-    .venv/bin/python -m benchmarks.ladder_mutants --only sac_gamma_not_gamma_h --no-baseline
+    .venv/bin/python -m tools.ladder_mutants              # every mutant
+    .venv/bin/python -m tools.ladder_mutants --only sac_gamma_not_gamma_h --no-baseline
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-OUT = ROOT / "benchmarks" / "results" / "ladder_mutants.json"
+OUT = ROOT / "tools" / "results" / "ladder_mutants.json"
 TESTS = ["tests/test_dsrl.py", "tests/test_best_of_n.py", "tests/test_filtered_bc.py", "tests/test_chunk_ladder.py",
          "postbc/losses/dsrl.py",
          "postbc/train/finetune_best_of_n.py", "postbc/train/finetune_filtered_bc.py"]
