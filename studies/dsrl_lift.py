@@ -134,7 +134,7 @@ def run(args) -> dict:
 
 
 def run_results(out_dir: Path) -> list[tuple[Path, dict]]:
-    """The (path, result) of every finetuning run in ``out_dir``, by name; summaries and the other benchmarks'
+    """The (path, result) of every finetuning run in ``out_dir``, by name; summaries and the other studies'
     files there (e.g. ``pretrained_spread_*.json``) have no curve and are skipped."""
     found = ((p, json.loads(p.read_text())) for p in sorted(out_dir.glob("*.json")))
     return [(p, r) for p, r in found if "curve" in r]
