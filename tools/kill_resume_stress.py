@@ -12,8 +12,10 @@ a PostBC finetuning kill), the run is resumed to completion and checked, and a f
 with a fresh stage cache takes over. Each kill is logged with its target, delay and the stage found
 on disk at the kill. Every run must complete with ``results.json`` valid (a curve per method), no
 temporary file of a dead writer left, every stage directory with its ``DONE`` marker, and end bit-exact where
-the unkilled run ended: the same curves, the same tensors in every finetuning checkpoint and in every cached stage
-output (SHA-256 over each tensor's name, dtype, shape and bytes; :func:`tools.stage_hashes.tensor_hash`). Results:
+the unkilled run ended: the same curves, the same tensors in every finetuning checkpoint (the policy, critics,
+optimizers, replay rows and generators) and in every cached stage output (SHA-256 over each tensor's name, dtype,
+shape and bytes; :func:`tools.stage_hashes.tensor_hash`). The tiny run's policies do not succeed (its curves are
+zeros), so the weights carry the comparison. Results:
 ``tools/results/kill_resume_stress.json``.
 
 Run (``make stress``; not part of ``make test``)::
@@ -196,8 +198,8 @@ def main(argv=None) -> None:
 
         total_s, durations = time_stages(command(tmp / "timing", False), env, tmp / "timing")
         reference = fingerprint(tmp / "timing")
-        if not any(p["success_rate"] for c in reference["curves"].values() for p in c):
-            raise SystemExit(f"the unkilled run's curves are all zeros, nothing to compare: {reference['curves']}")
+        if sorted(reference["checkpoints"]) != [f"{m}_seed0.pt" for m in METHODS] or not reference["stages"]:
+            raise SystemExit(f"the unkilled run left nothing to compare: {reference}")
         print(f"an unkilled run takes {total_s:.1f} s; inside each stage: "
               + ", ".join(f"{s} {d:.1f} s" for s, d in durations.items()), flush=True)  # fmt: skip
         runs, run_dir, resume = 0, tmp / "run0", False
