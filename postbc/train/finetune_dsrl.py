@@ -31,6 +31,10 @@ when it enters the replay buffer, drawn from a generator of the finetuner's own 
 checkpoint); demo transitions get theirs when the buffer is built, from another seeded generator, so a
 resume rebuilds the same ones. An update then decodes only the TD target's next chunk.
 
+This module holds the finetuner and its :func:`finetune_dsrl` wrapper; the behaviour policies are in
+:mod:`postbc.train.dsrl_policies`, the optimizer step in :mod:`postbc.train.dsrl_updater` and the replay
+buffer and Monte Carlo returns in :mod:`postbc.train.dsrl_replay` (their names import from here too).
+
 Example:
     >>> import torch
     >>> from torchrl.envs import TransformedEnv
@@ -58,251 +62,21 @@ from typing import Any
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
-from tensordict.utils import NestedKey
 from torch import nn
-from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
 from torchrl.envs.utils import ExplorationType
 from torchrl.modules import RandomPolicy
-from torchrl.objectives import SoftUpdate
 
 from postbc import keys
 from postbc.data import offline_to_online_buffer
 from postbc.devices import as_device
-from postbc.losses.dsrl import DSRLNALoss
+from postbc.losses.dsrl_na import DSRLNALoss
 from postbc.train.driver import Finetuner, env_steps_of, run_finetuning
+from postbc.train.dsrl_policies import GaussianNoisePolicy, _BehaviourPolicy
+from postbc.train.dsrl_replay import discounted_returns, make_replay_buffer
+from postbc.train.dsrl_updater import DSRLUpdater
 from postbc.train.schedule import FinetuneSchedule, resolve_schedule
 from postbc.transforms.noise_to_action import NoiseToAction
 from postbc.transforms.utils import find_transform
-
-
-class GaussianNoisePolicy(TensorDictModuleBase):
-    """DSRL's warm-up policy: ``w ~ N(0, I)`` of size ``noise_dim``, clipped to ``[-b, b]``.
-
-    With ``unit_box`` it writes ``w / b`` (the action of a ``NoiseToAction(..., unit_box=True)`` env).
-
-    Through :class:`~postbc.transforms.noise_to_action.NoiseToAction` this plays the pretrained
-    policy itself (up to the clip). Draws from ``generator`` if given, else from the global RNG.
-
-    Keys read: ``observation_key`` (for the batch shape). Keys written: ``action_key`` ``[*B, noise_dim]``.
-
-    >>> from tensordict import TensorDict
-    >>> td = GaussianNoisePolicy(6, noise_bound=1.5)(TensorDict(observation=torch.zeros(4, 2), batch_size=[4]))
-    >>> td["action"].shape, bool(td["action"].abs().max() <= 1.5)
-    (torch.Size([4, 6]), True)
-    """
-
-    def __init__(
-        self,
-        noise_dim: int,
-        *,
-        noise_bound: float = 1.5,
-        unit_box: bool = False,
-        generator: torch.Generator | None = None,
-        observation_key: NestedKey = keys.OBSERVATION,
-        action_key: NestedKey = keys.ACTION,
-    ) -> None:
-        super().__init__()
-        self.noise_dim, self.noise_bound, self.generator = int(noise_dim), float(noise_bound), generator
-        self.unit_box = bool(unit_box)
-        self.observation_key, self.action_key = observation_key, action_key
-        self.in_keys, self.out_keys = [observation_key], [action_key]
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        obs = tensordict.get(self.observation_key)
-        shape = (*tensordict.batch_size, self.noise_dim)  # (*B, H*A)
-        draw_on = obs.device if self.generator is None else self.generator.device  # the generator's own device
-        w = torch.randn(shape, generator=self.generator, device=draw_on, dtype=obs.dtype).to(obs.device)
-        w = w.clamp(-self.noise_bound, self.noise_bound)
-        return tensordict.set(self.action_key, w / self.noise_bound if self.unit_box else w)
-
-
-class _BehaviourPolicy(TensorDictModuleBase):
-    """Warm-up policy while ``warmup`` is True, then the actor; writes only the action key.
-
-    Only the action is written (not the actor's loc/scale/log-prob), so warm-up and actor batches
-    have the same keys in the replay buffer. The switch is a buffer, so remote collectors receive it
-    with the actor's weights (``update_policy_weights_()`` sends parameters and buffers).
-    """
-
-    def __init__(self, actor, warmup_policy, action_key: NestedKey = keys.ACTION) -> None:
-        super().__init__()
-        self.actor, self.warmup_policy, self.action_key = actor, warmup_policy, action_key
-        self.in_keys = list(dict.fromkeys([*actor.in_keys, *getattr(warmup_policy, "in_keys", [])]))
-        self.out_keys = [action_key]
-        self.register_buffer("warmup_flag", torch.ones((), dtype=torch.bool))
-
-    @property
-    def warmup(self) -> bool:
-        return bool(self.warmup_flag)
-
-    @warmup.setter
-    def warmup(self, value: bool) -> None:
-        self.warmup_flag.fill_(bool(value))
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        source = self.warmup_policy if self.warmup else self.actor
-        out = source(tensordict.select(*self.in_keys, strict=False).copy())
-        return tensordict.set(self.action_key, out.get(self.action_key))
-
-
-class DSRLUpdater:
-    """One optimizer step on a DSRL loss: Adam per parameter group, gradient clipping, ``SoftUpdate``.
-
-    Groups: the actor (``actor_network_params``), the temperature (``log_alpha``) and the critics
-    (every other trainable parameter of the loss: ``Q`` for SAC, ``Q^A`` and ``Q^W`` for DSRL-NA).
-    One step minimizes the sum of the loss's ``loss_*`` outputs; the losses detach what must not
-    receive a gradient (the critics in the actor loss, the log-prob in the temperature loss).
-
-    Args:
-        loss: ``SACLoss`` or :class:`~postbc.losses.dsrl.DSRLNALoss`.
-        lr: the critics' Adam learning rate.
-        actor_lr: the actor's Adam learning rate (default ``lr``).
-        alpha_lr: the temperature's Adam learning rate (default ``lr``).
-        tau: Polyak rate of the target critics (``SoftUpdate(loss, tau=tau)``).
-        max_grad_norm: max gradient norm per group (None: no clipping).
-
-    >>> from torchrl.envs import TransformedEnv
-    >>> from postbc.envs.bandit import ContextualBandit
-    >>> from postbc.losses.dsrl import make_dsrl_na
-    >>> from postbc.modules.diffusion import DiffusionPolicy
-    >>> from postbc.transforms import ExecuteChunk
-    >>> from postbc.transforms.noise_to_action import NoiseToAction
-    >>> env = TransformedEnv(ContextualBandit(), ExecuteChunk(1))
-    >>> _ = env.append_transform(NoiseToAction(DiffusionPolicy(2, 2, width=16, num_blocks=1)))
-    >>> actor, qa, qw, loss = make_dsrl_na(env, hidden=16, num_layers=1)
-    >>> updater = DSRLUpdater(loss, lr=1e-3)
-    >>> stats = updater.update(env.rollout(8, actor, break_when_any_done=False))
-    >>> sorted(updater.optimizers), updater.num_updates
-    (['actor', 'alpha', 'critic'], 1)
-    """
-
-    def __init__(
-        self,
-        loss: nn.Module,
-        *,
-        lr: float = 3e-4,
-        actor_lr: float | None = None,
-        alpha_lr: float | None = None,
-        tau: float = 0.005,
-        max_grad_norm: float | None = None,
-    ) -> None:
-        self.loss = loss
-        groups: dict[str, list[nn.Parameter]] = {"actor": [], "critic": [], "alpha": []}
-        for name, p in loss.named_parameters():
-            if not p.requires_grad:
-                continue
-            if name.startswith("actor_network_params"):
-                groups["actor"].append(p)
-            elif name == "log_alpha":
-                groups["alpha"].append(p)
-            else:
-                groups["critic"].append(p)
-        if not groups["actor"] or not groups["critic"]:
-            raise ValueError(
-                f"DSRLUpdater: the loss needs trainable actor and critic parameters; got "
-                f"{ {k: len(v) for k, v in groups.items()} }"
-            )
-        rates = {
-            "actor": lr if actor_lr is None else actor_lr,
-            "critic": lr,
-            "alpha": lr if alpha_lr is None else alpha_lr,
-        }
-        self.optimizers = {k: torch.optim.Adam(v, lr=rates[k]) for k, v in groups.items() if v}
-        self.groups = groups
-        self.target_updater = SoftUpdate(loss, tau=tau)
-        self.max_grad_norm = max_grad_norm
-        self.num_updates = 0
-
-    def update(self, batch: TensorDictBase, *, critic_only: bool = False) -> dict[str, float]:
-        """One gradient step on ``batch``; returns the scalar outputs of the loss (floats) and grad norms.
-
-        With ``critic_only`` only the critic losses are minimized, so the actor and the temperature get
-        no gradient and keep their values: the critic pre-fit on warm-up data, which evaluates the
-        behaviour policy.
-        """
-        out = self.loss(batch)
-        skipped = ("loss_actor", "loss_alpha") if critic_only else ()
-        total = sum(v for k, v in out.items() if k.startswith("loss_") and k not in skipped)
-        stats = {k: float(v.detach()) for k, v in out.items() if torch.is_tensor(v) and v.numel() == 1}
-        stats.update(self.apply_gradients(total))
-        self.target_updater.step()
-        self.num_updates += 1
-        return stats
-
-    def apply_gradients(self, total: torch.Tensor, groups: tuple[str, ...] | None = None) -> dict[str, float]:
-        """Backpropagate ``total`` and step the optimizers of ``groups`` (all: None), clipping each group's norm.
-
-        Targets and ``num_updates`` are left alone (:meth:`update` moves them). Returns ``grad_norm_<group>``.
-        """
-        names = list(self.optimizers) if groups is None else list(groups)
-        for name in names:
-            self.optimizers[name].zero_grad(set_to_none=True)
-        total.backward()
-        limit = self.max_grad_norm if self.max_grad_norm is not None else float("inf")
-        norms = {f"grad_norm_{n}": float(torch.nn.utils.clip_grad_norm_(self.groups[n], limit)) for n in names}
-        for name in names:
-            self.optimizers[name].step()  # parameters without a gradient (the actor's during a pre-fit) are skipped
-        return norms
-
-    def state_dict(self) -> dict[str, Any]:
-        return {"optimizers": {k: v.state_dict() for k, v in self.optimizers.items()}, "num_updates": self.num_updates}
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        if set(state["optimizers"]) != set(self.optimizers):
-            raise KeyError(
-                f"optimizer groups differ: checkpoint {sorted(state['optimizers'])}, here {sorted(self.optimizers)}"
-            )
-        for k, v in state["optimizers"].items():
-            self.optimizers[k].load_state_dict(v)
-        self.num_updates = int(state["num_updates"])
-
-
-def make_replay_buffer(
-    size: int, batch_size: int, *, seed: int = 0, device: torch.device | str | None = None
-) -> TensorDictReplayBuffer:
-    """Uniform ``TensorDictReplayBuffer`` of ``size`` transitions with its own seeded generator.
-
-    ``device``: where the storage lives (``LazyTensorStorage(device=...)``; what is extended is moved there,
-    samples come from there); ``None``: the CPU. The sampler's generator draws the indices on the CPU either way.
-
-    >>> rb = make_replay_buffer(10, 4, device="cpu")
-    >>> rb.storage.device, rb.batch_size
-    (device(type='cpu'), 4)
-    """
-    return TensorDictReplayBuffer(
-        storage=LazyTensorStorage(int(size)) if device is None else LazyTensorStorage(int(size), device=device),
-        sampler=RandomSampler(),
-        batch_size=int(batch_size),
-        generator=torch.Generator().manual_seed(int(seed)),
-    )
-
-
-def discounted_returns(
-    reward: torch.Tensor, steps: torch.Tensor, done: torch.Tensor, gamma: float
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Monte Carlo returns of consecutive chunk transitions of one env: ``G_t = r_t + gamma^{h_t} (1 - d_t) G_{t+1}``.
-
-    ``reward``, ``steps`` (executed base steps ``h_t``) and ``done`` are ``[T]`` in the order collected.
-    Returns ``(G, complete)`` ``[T]``: ``complete`` marks the rows whose episode ended inside the data
-    (the rows after the last ``done`` have no full return). A cut that bootstraps (truncation without
-    termination) ends the sum too, so its return misses the tail beyond the cut.
-
-    Example:
-        >>> r, h, d = torch.tensor([-1.0, -1.0, 0.0, -1.0]), torch.ones(4), torch.tensor([0, 0, 1, 0]).bool()
-        >>> discounted_returns(r, h, d, 0.5)
-        (tensor([-1.5000, -1.0000,  0.0000, -1.0000]), tensor([ True,  True,  True, False]))
-    """
-    returns = torch.zeros_like(reward)
-    complete = torch.zeros_like(done, dtype=torch.bool)
-    running, ended = torch.zeros((), dtype=reward.dtype, device=reward.device), False
-    for t in range(reward.shape[0] - 1, -1, -1):
-        if bool(done[t]):
-            running, ended = torch.zeros((), dtype=reward.dtype, device=reward.device), True
-        running = reward[t] + gamma ** float(steps[t]) * running
-        returns[t], complete[t] = running, ended
-    return returns, complete
-
 
 DISTILL_SEED = 0x9E3779B9
 """Offset of the seeds of the distillation-pair generators from ``seed`` (online rows; demos: +1)."""
