@@ -101,3 +101,23 @@ def test_the_split_modules_keep_their_old_paths():
     assert lerobot.write_lerobot is lerobot_write.write_lerobot
     for name in ("VERSIONS", "INFO_PATH", "CHUNKS_SIZE", "DATA_PATHS"):
         assert getattr(lerobot, name) is getattr(lerobot_layout, name)
+
+
+def test_the_dsrl_modules_keep_their_old_paths():
+    """postbc.losses.dsrl and postbc.train.finetune_dsrl were split by responsibility; their public names (and the
+    warm-up switch a benchmark imports) still import from the old modules."""
+    from postbc.losses import dsrl, dsrl_na
+    from postbc.modules import mlp
+    from postbc.train import dsrl_policies, dsrl_replay, dsrl_updater
+    from postbc.transforms import utils
+
+    finetune_dsrl = importlib.import_module("postbc.train.finetune_dsrl")  # postbc.train.finetune_dsrl: the function
+
+    for name in ("DSRLNALoss", "AGGREGATES"):
+        assert getattr(dsrl, name) is getattr(dsrl_na, name)
+    assert dsrl.MLP is mlp.MLP and dsrl.find_transform is utils.find_transform
+    for name in ("GaussianNoisePolicy", "_BehaviourPolicy"):
+        assert getattr(finetune_dsrl, name) is getattr(dsrl_policies, name)
+    assert finetune_dsrl.DSRLUpdater is dsrl_updater.DSRLUpdater
+    for name in ("make_replay_buffer", "discounted_returns"):
+        assert getattr(finetune_dsrl, name) is getattr(dsrl_replay, name)
