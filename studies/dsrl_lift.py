@@ -40,6 +40,7 @@ import torch
 
 from postbc import pipeline
 from postbc.files import atomic_write_json
+from postbc.pipeline.finetuning import critics
 from postbc.plots import markdown_table, plot_curve_panels
 from postbc.train.checkpoint import load_checkpoint
 from studies.sample_efficiency import config, study_policy
@@ -335,7 +336,7 @@ def critic_best_of_n(run_name: str) -> dict:
     for i in range(n - 1, -1, -1):
         flag = bool(terminated[i]) if done[i] else flag
         success[i] = flag
-    q, v = pipeline.critics(None, obs.shape[-1], chunk.shape[-1], int(st["width"]), observation_key=key)
+    q, v = critics(None, obs.shape[-1], chunk.shape[-1], int(st["width"]), observation_key=key)
     loss = best_of_n_loss(q, v, num_qvalue_nets=int(st["num_qvalue_nets"]), expectile=float(st["expectile"]),
                           critic_observation_key=key)  # fmt: skip
     loss.make_value_estimator(ValueEstimators.TD0, gamma=float(st["gamma_per_step"]))  # as the loop did

@@ -34,71 +34,53 @@ Example:
     10000
 """
 
+from postbc._moved import moved_names
 from postbc.pipeline.cache import StageCache, stable_hash
 from postbc.pipeline.config_checks import (
     EPISODE_LIMIT,
     FAMILIES,
     FINETUNE_METHODS,
     PRETRAIN_METHODS,
-    as_list,
     check_config,
-    obs_noise_std,
     task_name,
 )
-from postbc.pipeline.demos import (
-    check_demo_sizes,
-    demo_inputs,
-    demo_stage,
-    expert_demo_inputs,
-    file_demo_inputs,
-    file_demo_stage,
-    fit_normalizer,
-    source_fingerprint,
-)
+from postbc.pipeline.demos import demo_inputs, demo_stage, fit_normalizer
 from postbc.pipeline.ensemble import ensemble_inputs, ensemble_report, ensemble_stage
 from postbc.pipeline.envs import (
     NORMALIZED_OBSERVATION,
     TIMED_OBSERVATION,
-    action_spec,
     append_finetune_tail,
-    append_reward_scale,
     make_base_env,
     make_chunk_env,
     normalized_observation,
-    with_time_feature,
-    with_time_feature_rows,
 )
 from postbc.pipeline.evaluation import eval_point, make_logger
-from postbc.pipeline.finetune_data import (
-    BEST_OF_N_NEXT_KEYS,
-    best_of_n_critic_key,
-    demo_chunk_rows,
-    demo_critic_transitions,
-    demo_noise_env_transitions,
-)
-from postbc.pipeline.finetuning import (
-    best_of_n_stage,
-    critics,
-    filtered_bc_stage,
-    finetune_stage,
-    sac_from_scratch,
-    sac_loop,
-)
-from postbc.pipeline.pretraining import PRETRAIN_FORMAT, make_policy, pretrain_inputs, pretrain_stage
-from postbc.pipeline.run_dir import RESUME_IGNORED, config_diff, git_commit, make_run_dir
+from postbc.pipeline.finetuning import finetune_stage
+from postbc.pipeline.pretraining import make_policy, pretrain_inputs, pretrain_stage
+from postbc.pipeline.run_dir import config_diff, git_commit, make_run_dir
 from postbc.pipeline.runner import run, run_one, summarize
 from postbc.pipeline.schema import RecipeConfig, typed_config
 from postbc.pipeline.seeds import SEED_STREAMS, stream_seed
 
 __all__ = [
-    "BEST_OF_N_NEXT_KEYS", "EPISODE_LIMIT", "FAMILIES", "FINETUNE_METHODS", "NORMALIZED_OBSERVATION",
-    "PRETRAIN_FORMAT", "PRETRAIN_METHODS", "RESUME_IGNORED", "SEED_STREAMS", "TIMED_OBSERVATION", "RecipeConfig",
-    "StageCache", "action_spec", "append_finetune_tail", "append_reward_scale", "as_list", "best_of_n_critic_key",
-    "best_of_n_stage", "check_config", "check_demo_sizes", "config_diff", "critics", "demo_chunk_rows",
-    "demo_critic_transitions", "demo_inputs", "demo_noise_env_transitions", "demo_stage", "ensemble_inputs",
-    "ensemble_report", "ensemble_stage", "eval_point", "expert_demo_inputs", "file_demo_inputs", "file_demo_stage",
-    "filtered_bc_stage", "finetune_stage", "fit_normalizer", "git_commit", "make_base_env", "make_chunk_env",
-    "make_logger", "make_policy", "make_run_dir", "normalized_observation", "obs_noise_std", "pretrain_inputs",
-    "pretrain_stage", "run", "run_one", "sac_from_scratch", "sac_loop", "source_fingerprint", "stable_hash",
-    "stream_seed", "summarize", "task_name", "typed_config", "with_time_feature", "with_time_feature_rows",
+    "EPISODE_LIMIT", "FAMILIES", "FINETUNE_METHODS", "NORMALIZED_OBSERVATION", "PRETRAIN_METHODS", "SEED_STREAMS",
+    "TIMED_OBSERVATION", "RecipeConfig", "StageCache", "append_finetune_tail", "check_config", "config_diff",
+    "demo_inputs", "demo_stage", "ensemble_inputs", "ensemble_report", "ensemble_stage", "eval_point",
+    "finetune_stage", "fit_normalizer", "git_commit", "make_base_env", "make_chunk_env", "make_logger", "make_policy",
+    "make_run_dir", "normalized_observation", "pretrain_inputs", "pretrain_stage", "run", "run_one", "stable_hash",
+    "stream_seed", "summarize", "task_name", "typed_config",
 ]  # fmt: skip
+
+# the stages' helpers the package exported before its __all__ kept the user-facing names -> their modules
+_HELPERS = {
+    "config_checks": ("as_list", "obs_noise_std"),
+    "demos": ("check_demo_sizes", "expert_demo_inputs", "file_demo_inputs", "file_demo_stage", "source_fingerprint"),
+    "envs": ("action_spec", "append_reward_scale", "with_time_feature", "with_time_feature_rows"),
+    "finetune_data": ("BEST_OF_N_NEXT_KEYS", "best_of_n_critic_key", "demo_chunk_rows", "demo_critic_transitions",
+                      "demo_noise_env_transitions"),
+    "finetuning": ("best_of_n_stage", "critics", "filtered_bc_stage", "sac_from_scratch", "sac_loop"),
+    "pretraining": ("PRETRAIN_FORMAT",),
+    "run_dir": ("RESUME_IGNORED",),
+}  # fmt: skip
+__getattr__ = moved_names(__name__, {name: f"postbc.pipeline.{module}" for module, names in _HELPERS.items()
+                                     for name in names})  # fmt: skip
