@@ -1,6 +1,6 @@
 """kill -9 a tiny recipe run inside each of its stages in turn, resume after each kill, check the end.
 
-The run (``recipes/metaworld_recipe.py`` on the test suite's tiny config: BC and PostBC, Best-of-N
+The run (``recipes/metaworld_recipe.py`` on the test suite's tiny config: BC and PostBC, DSRL-NA
 finetuning) has six stages in order: demos, BC pretraining, BC finetuning, the PostBC ensemble, PostBC
 pretraining, PostBC finetuning. An unkilled run is first timed, stage by stage. Kill ``i`` targets stage
 ``i mod 6``: the run is started (``resume=true`` after the first start), watched until it is inside that
@@ -13,9 +13,9 @@ with a fresh stage cache takes over. Each kill is logged with its target, delay 
 on disk at the kill. Every run must complete with ``results.json`` valid (a curve per method), no
 temporary file of a dead writer left, every stage directory with its ``DONE`` marker, and end bit-exact where
 the unkilled run ended: the same curves, the same tensors in every finetuning checkpoint (the policy, critics,
-optimizers, replay rows and generators) and in every cached stage output (SHA-256 over each tensor's name, dtype,
-shape and bytes; :func:`tools.stage_hashes.tensor_hash`). The tiny run's policies do not succeed (its curves are
-zeros), so the weights carry the comparison. Results:
+optimizers, replay rows and torch generator; :func:`without_global_generators`) and in every cached stage
+output (SHA-256 over each tensor's name, dtype, shape and bytes; :func:`tools.stage_hashes.tensor_hash`). The
+tiny run's policies do not succeed (its curves are zeros), so the weights carry the comparison. Results:
 ``tools/results/kill_resume_stress.json``.
 
 Run (``make stress``; not part of ``make test``)::
@@ -55,6 +55,11 @@ STAGES = ("demos", "bc: pretraining", "bc: finetuning", "postbc: ensemble", "pos
 CACHED = {"demos": "demos", "postbc: ensemble": "ensemble", "bc: pretraining": "pretrain",
           "postbc: pretraining": "pretrain"}  # fmt: skip
 POLL_S = 0.01
+# DSRL-NA at tiny sizes: the finetuner whose resume is bit-exact on one local env (it checkpoints at the end of an
+# episode and restarts its collection there, as a resumed process does); Best-of-N and DPPO resume from fresh
+# episodes, so their runs after a kill inside an episode differ from an unkilled one
+FINETUNE = ["finetune.method=dsrl_na", "finetune.dsrl.warmup_steps=16", "finetune.dsrl.hidden=16",
+            "finetune.dsrl.num_layers=1", "finetune.dsrl.utd_ratio=0.25"]  # fmt: skip
 
 
 def stage_reached(run_dir: Path, cache: Path) -> tuple[str, str]:
@@ -151,13 +156,20 @@ def fingerprint(run_dir: Path) -> dict:
     """What a finished run built: its curves, a hash of every finetuning checkpoint's tensors and of every cached
     stage output's (wall times, losses and other plain values left out)."""
     results = json.loads((run_dir / "results.json").read_text())
-    checkpoints = {p.name: tensor_hash(torch.load(p, weights_only=True))  # as stored: plain dicts of tensors
+    checkpoints = {p.name: tensor_hash(without_global_generators(torch.load(p, weights_only=True)))
                    for p in sorted((run_dir / "checkpoints").glob("*.pt"))}  # fmt: skip
     return {
         "curves": {m: r["0"]["curve"] for m, r in sorted(results["runs"].items())},
         "checkpoints": checkpoints,
         "stages": stage_files(Path(f"{run_dir}_cache")),
     }
+
+
+def without_global_generators(ckpt: dict) -> dict:
+    """A checkpoint without NumPy's and Python's global generator states: after a resume they differ from an
+    unkilled run's while every weight, optimizer moment, replay row and the torch generator agree (the finetuning
+    draws from torch; a fresh process draws from the global ones before it loads the checkpoint)."""
+    return {**ckpt, "rng": {k: v for k, v in ckpt.get("rng", {}).items() if k not in ("numpy", "python")}}
 
 
 def differences(run: dict, reference: dict) -> list[str]:
@@ -181,7 +193,7 @@ def main(argv=None) -> None:
 
         def command(run_dir: Path, resume: bool) -> list[str]:
             return [sys.executable, "-m", "recipes.metaworld_recipe", *TINY, f"run_dir={run_dir}",
-                    f"cache_dir={run_dir}_cache", f"pretrain.method=[{','.join(METHODS)}]", "finetune.method=best_of_n",
+                    f"cache_dir={run_dir}_cache", f"pretrain.method=[{','.join(METHODS)}]", *FINETUNE,
                     "finetune.env_steps=160", *(["resume=true"] if resume else [])]  # fmt: skip
 
         def finish(run_dir: Path, resume: bool) -> None:
