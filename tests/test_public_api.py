@@ -35,6 +35,13 @@ MOVED = {
     "squaredcos_cap_v2_betas": ("postbc.modules", "postbc.modules.schedules"),
     "ChainDistribution": ("postbc.modules", "postbc.modules.dppo"),
     "member_range": ("postbc.distributed", "postbc.distributed.ddp"),
+    "sac_loop": ("postbc.pipeline", "postbc.pipeline.finetuning"),
+    "critics": ("postbc.pipeline", "postbc.pipeline.finetuning"),
+    "demo_chunk_rows": ("postbc.pipeline", "postbc.pipeline.finetune_data"),
+    "with_time_feature": ("postbc.pipeline", "postbc.pipeline.envs"),
+    "as_list": ("postbc.pipeline", "postbc.pipeline.config_checks"),
+    "file_demo_stage": ("postbc.pipeline", "postbc.pipeline.demos"),
+    "RESUME_IGNORED": ("postbc.pipeline", "postbc.pipeline.run_dir"),
 }
 
 
