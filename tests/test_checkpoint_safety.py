@@ -28,11 +28,13 @@ def _keyword(call: ast.Call, name: str):
 
 
 def unsafe_loads(root: Path = ROOT) -> list[str]:
-    """Every call in postbc/, recipes/, benchmarks/, studies/ and tools/ that could unpickle a file: ``file:line:
-    what``."""
+    """Every call in postbc/, recipes/, benchmarks/, studies/, tools/ and tests/ (this file, which names what it
+    looks for, aside) that could unpickle a file: ``file:line: what``."""
     found = []
-    for folder in ("postbc", "recipes", "benchmarks", "studies", "tools"):
+    for folder in ("postbc", "recipes", "benchmarks", "studies", "tools", "tests"):
         for file in sorted((root / folder).rglob("*.py")):
+            if file == Path(__file__).resolve():
+                continue
             text = file.read_text()
             where = file.relative_to(root)
             for node in ast.walk(ast.parse(text)):

@@ -111,7 +111,7 @@ def test_a_non_finite_loss_stops_the_run_and_the_last_checkpoint_is_the_state_be
     path = tmp_path / "ft.pt"
     with pytest.raises(FloatingPointError, match=r"loss_actor.*env step 36 \(after 4 updates\).*ft\.pt keeps"):
         _run(Diverging(), total_steps=72, eval_every=12, checkpoint=path)
-    saved = torch.load(path, weights_only=False)
+    saved = torch.load(path, weights_only=True)
     assert saved["driver"]["env_steps"] == 36 and saved["finetuner"]["trained"] == [1, 2]  # batch 3 pending
 
 

@@ -324,7 +324,7 @@ def test_na_loop_mixes_demo_transitions_into_every_batch_and_resumes(tmp_path, m
     kwargs = dict(warmup_steps=8, utd_ratio=0.5, batch_size=16, frames_per_batch=2, demos=demos, demo_fraction=0.25)
     first = finetune_dsrl(env, eval_env, actor, loss, schedule.replace(stop_after=24), **kwargs)
     assert seen and all(f == 0.25 for f in seen), seen  # 4 of 16 rows from the demos in every batch
-    saved = torch.load(tmp_path / "na.pt", weights_only=False)["finetuner"]["buffer"]["_storage"]
+    saved = torch.load(tmp_path / "na.pt", weights_only=True)["finetuner"]["buffer"]["_storage"]
     assert int(saved["_len"]) == first["decisions"]  # the online part only; the demos are rebuilt
     second = finetune_dsrl(env, eval_env, actor, loss, schedule, **kwargs)
     assert second["resumed_from"] == first["env_steps"] and second["env_steps"] >= 48

@@ -81,7 +81,7 @@ def test_sigkill_in_each_stage_then_resume_completes(tmp_path: Path, monkeypatch
         proc.join()
         assert killed and inside(), f"could not kill inside {stage}: {log.read_text()[-2000:]}"
         assert not (run_dir / "results.json").exists()
-    rounds_at_kill = torch.load(ckpt, weights_only=False)["finetuner"]["rounds"]
+    rounds_at_kill = torch.load(ckpt, weights_only=True)["finetuner"]["rounds"]
     assert rounds_at_kill < 5
 
     log = tmp_path / "done.log"
@@ -93,7 +93,7 @@ def test_sigkill_in_each_stage_then_resume_completes(tmp_path: Path, monkeypatch
     steps = [p["env_steps"] for p in curve]
     assert steps[0] == 0 and steps == sorted(set(steps)) and steps[-1] >= 160, steps
     assert [s // 40 for s in steps[1:5]] == [1, 2, 3, 4], steps  # one point per crossing of 40 env steps
-    state = torch.load(ckpt, weights_only=False)  # written at the end of the run
+    state = torch.load(ckpt, weights_only=True)  # written at the end of the run
     assert state["driver"]["env_steps"] == steps[-1] and state["pending"] is None
     assert state["finetuner"]["rounds"] > rounds_at_kill
     stage_dirs = [d for d in cache.glob("*/*") if d.is_dir()]

@@ -86,7 +86,7 @@ def test_recipe_runs_caches_stages_and_validates(tmp_path):
     assert cached_stages(cache) == {"demos": 1, "ensemble": 1, "pretrain": 5}
     # the noise reaches the samples: had it not (its own generator, not the global RNG), the smoothed
     # policies would equal bc's / postbc's weight for weight
-    weights = [torch.load(p, weights_only=False)["policy"] for p in sorted((cache / "pretrain").glob("*/policy.pt"))]
+    weights = [torch.load(p, weights_only=True)["policy"] for p in sorted((cache / "pretrain").glob("*/policy.pt"))]
     assert len(weights) == 5
     for i in range(5):
         for j in range(i):

@@ -42,7 +42,7 @@ def test_ddp_pretraining_and_sharded_ensemble_match_one_process(tmp_path, world_
     half = ddp_pretrain.run(tmp_path / "half", batch_size=one["batch_size"] // 2)
     _, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 0, stderr[-3000:]
-    two = torch.load(tmp_path / "ddp" / "world2.pt", weights_only=False)
+    two = torch.load(tmp_path / "ddp" / "world2.pt", weights_only=True)
     assert two["world"] == 2
     diff = ddp_pretrain.max_abs_diff(one, two)
     assert diff["cov"] <= 1e-6, diff
