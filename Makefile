@@ -39,7 +39,7 @@ docs: $(STAMP)  # the documentation site, offline, warnings as errors -> site/in
 docs-check: docs  # screenshots of the built site in headless Chromium -> docs/screenshots/ (committed; not in `make test`)
 	$(PY) docs/screenshots.py
 
-stress: $(STAMP)  # kill -9 a tiny recipe run 20 times, inside each stage in turn, resuming each time (50 min beside two long jobs; not in `make test`)
+stress: $(STAMP)  # kill -9 a tiny recipe run 20 times, inside each stage in turn, resuming each time and comparing with an unkilled run (4 min beside two long jobs; not in `make test`)
 	$(PY) -m tools.kill_resume_stress --kills 20 --seed 0
 
 clean:
