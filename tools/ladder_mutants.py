@@ -31,7 +31,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "tools" / "results" / "ladder_mutants.json"
 TESTS = ["tests/test_dsrl.py", "tests/test_best_of_n.py", "tests/test_filtered_bc.py", "tests/test_chunk_ladder.py",
-         "postbc/losses/dsrl.py",
+         "postbc/losses/dsrl.py", "postbc/losses/dsrl_na.py",
          "postbc/train/finetune_best_of_n.py", "postbc/train/finetune_filtered_bc.py"]
 IGNORED = {".venv", "runs", ".git", ".pytest_cache", ".ruff_cache", "__pycache__", "wandb"}
 
@@ -46,7 +46,7 @@ class Mutant:
 
 
 MUTANTS = [
-    Mutant("na_entropy_bonus_sign", "entropy sign flip", "postbc/losses/dsrl.py",
+    Mutant("na_entropy_bonus_sign", "entropy sign flip", "postbc/losses/dsrl_na.py",
            "loss_actor = (self._alpha * log_prob - q_pi).mean()",
            "loss_actor = (-self._alpha * log_prob - q_pi).mean()"),
     Mutant("sac_target_entropy_sign", "entropy sign flip", "postbc/losses/dsrl.py",
@@ -57,12 +57,11 @@ MUTANTS = [
     Mutant("sac_gamma_not_gamma_h", "gamma instead of gamma^h", "postbc/losses/dsrl.py",
            "loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma**action_steps)",
            "loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)"),
-    Mutant("na_gamma_not_gamma_h", "gamma instead of gamma^h", "postbc/losses/dsrl.py",
-           "discount = torch.pow(torch.as_tensor(self.gamma, dtype=next_q.dtype), steps.to(next_q.dtype))",
-           "discount = torch.as_tensor(self.gamma, dtype=next_q.dtype)"),
+    Mutant("na_gamma_not_gamma_h", "gamma instead of gamma^h", "postbc/losses/dsrl_na.py",
+           "discount = torch.pow(gamma, steps.to(next_q.dtype))", "discount = gamma"),
     Mutant("best_of_n_gamma_not_gamma_h", "gamma instead of gamma^h", "postbc/train/finetune_best_of_n.py",
            "loss.value_estimator.set_keys(steps_to_next_obs=(keys.NEXT, keys.EXECUTED_STEPS))", "pass"),
-    Mutant("na_terminal_ignored", "terminal flag ignored", "postbc/losses/dsrl.py",
+    Mutant("na_terminal_ignored", "terminal flag ignored", "postbc/losses/dsrl_na.py",
            "discount * (~terminated.bool()).to(next_q.dtype) * next_q", "discount * next_q"),
     Mutant("sac_terminal_ignored", "terminal flag ignored", "postbc/losses/dsrl.py",
            "gamma=gamma**action_steps)\n    if not bootstrap_truncated:\n        loss.set_keys(terminated=keys.DONE)",
