@@ -247,12 +247,14 @@ def test_the_robosuite_lift_preset_holds_the_dsrl_settings_chosen_for_it():
 @pytest.mark.parametrize("recipe, task", [("metaworld_recipe", "push-v3"), ("robosuite_recipe", "robosuite/lift"),
                                           ("pusht_recipe", "pusht/push-t"),
                                           ("robotics_recipe", "robotics/pointmaze-fork")])  # fmt: skip
-def test_every_recipe_entry_point_composes_its_preset(recipe: str, task: str):
-    """``python -m recipes.<recipe> --cfg job`` prints the composed config of the benchmark's preset."""
-    out = subprocess.run([sys.executable, "-m", f"recipes.{recipe}", "--cfg", "job"], cwd=ROOT, capture_output=True,
-                         text=True, timeout=120)  # fmt: skip
-    assert out.returncode == 0, out.stderr[-2000:]
-    assert OmegaConf.create(out.stdout).env.task == task
+def test_every_recipe_entry_point_composes_its_preset(recipe: str, task: str, monkeypatch, capsys):
+    """``python -m recipes.<recipe> --cfg job`` prints the composed config of the benchmark's preset (run in this
+    process as ``-m`` runs it, so Hydra finds the configs beside the file)."""
+    import runpy
+
+    monkeypatch.setattr(sys, "argv", [f"recipes/{recipe}.py", "--cfg", "job"])
+    runpy.run_module(f"recipes.{recipe}", run_name="__main__")
+    assert OmegaConf.create(capsys.readouterr().out).env.task == task
 
 
 @pytest.mark.learning

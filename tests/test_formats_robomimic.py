@@ -175,6 +175,7 @@ def test_unsupported_requests_say_what_is_supported(tmp_path: Path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["x.hdf5"]  # no temporary left behind
 
 
+@pytest.mark.learning  # an end-to-end recipe run (demos, ensemble, two pretrainings)
 def test_recipe_trains_bc_and_postbc_from_a_robomimic_file_of_meta_world_demos(tmp_path: Path):
     """``demos.source``: the recipe reads a robomimic-layout file (obs split into named keys), draws
     ``demos.num`` of its episodes per seed, pretrains BC and PostBC on them and evaluates on ``env.task``."""
