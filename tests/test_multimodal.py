@@ -21,6 +21,8 @@ from postbc.modules import DiffusionPolicy, FlowPolicy, RegressionPolicy
 from postbc.train import pretrain
 
 N = 2048
+pytestmark = pytest.mark.learning  # every test reads policies trained in the module fixture (~10 s)
+
 STEPS = 800
 
 
