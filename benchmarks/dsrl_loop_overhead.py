@@ -37,7 +37,9 @@ from postbc.data import Normalizer
 from postbc.losses.dsrl import make_dsrl_na, make_dsrl_sac
 from postbc.modules.diffusion import DiffusionPolicy
 from postbc.train import FinetuneSchedule
-from postbc.train.finetune_dsrl import DSRLUpdater, finetune_dsrl, make_replay_buffer
+from postbc.train.dsrl_replay import make_replay_buffer
+from postbc.train.dsrl_updater import DSRLUpdater
+from postbc.train.finetune_dsrl import finetune_dsrl
 from postbc.transforms.noise_to_action import NoiseToAction
 from studies.sample_efficiency import config
 

@@ -50,7 +50,9 @@ from postbc.envs import make_env
 from postbc.losses.dsrl import make_dsrl_na, make_dsrl_sac
 from postbc.modules.diffusion import DiffusionPolicy
 from postbc.train import FinetuneSchedule
-from postbc.train.finetune_dsrl import DSRLUpdater, finetune_dsrl, make_replay_buffer
+from postbc.train.dsrl_replay import make_replay_buffer
+from postbc.train.dsrl_updater import DSRLUpdater
+from postbc.train.finetune_dsrl import finetune_dsrl
 from postbc.transforms.execute_chunk import ExecuteChunk
 from postbc.transforms.noise_to_action import NoiseToAction
 

@@ -68,12 +68,13 @@ from torch import nn
 from torch.utils._python_dispatch import TorchDispatchMode
 from torchrl.modules import ProbabilisticActor, TanhNormal, ValueOperator
 
-from postbc.losses.dsrl import DSRLNALoss
+from postbc.losses.dsrl_na import DSRLNALoss
 from postbc.modules import backbones
 from postbc.modules.backbones import DenoisingMLP, Linear, Mish, Tanh
 from postbc.modules.diffusion import DiffusionPolicy
 from postbc.modules.mlp import MLP
-from postbc.train.finetune_dsrl import DSRLUpdater, make_replay_buffer
+from postbc.train.dsrl_replay import make_replay_buffer
+from postbc.train.dsrl_updater import DSRLUpdater
 from postbc.transforms.noise_to_action import decode_executed
 
 RESULTS = os.path.join(os.path.dirname(__file__), "results", "na_update_cost.json")

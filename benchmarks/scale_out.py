@@ -95,7 +95,7 @@ def noise_env(task: str, seed: int):
 
 def collection(task: str, frames: int, batches: int) -> dict:
     from postbc.losses.dsrl import make_dsrl_sac
-    from postbc.train.finetune_dsrl import GaussianNoisePolicy, _BehaviourPolicy
+    from postbc.train.dsrl_policies import GaussianNoisePolicy, _BehaviourPolicy
 
     env_fn = functools.partial(noise_env, task, 0)
     env = env_fn()

@@ -37,7 +37,7 @@ from postbc.files import atomic_write_json
 from postbc.losses.dsrl import make_dsrl_na
 from postbc.modules.best_of_n import RankedNoiseActor
 from postbc.pipeline import stream_seed
-from postbc.train.finetune_dsrl import GaussianNoisePolicy
+from postbc.train.dsrl_policies import GaussianNoisePolicy
 from postbc.transforms.noise_to_action import NoiseToAction
 from studies.dsrl_lift import run_state
 from studies.sample_efficiency import config, study_policy

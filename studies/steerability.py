@@ -40,7 +40,7 @@ from postbc import keys, pipeline
 from postbc.envs.configs import config_pool
 from postbc.evaluate import solved_within
 from postbc.files import atomic_write_json
-from postbc.train.finetune_dsrl import GaussianNoisePolicy
+from postbc.train.dsrl_policies import GaussianNoisePolicy
 from postbc.transforms.noise_to_action import NoiseToAction
 from studies.sample_efficiency import config, study_policy
 

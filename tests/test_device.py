@@ -37,9 +37,11 @@ from postbc.modules import (
 from postbc.modules.best_of_n import BestOfNActor, LossQEnsemble
 from postbc.modules.dppo import DiffusionChainActor
 from postbc.posterior.ensemble import PosteriorEnsemble
+from postbc.train.dsrl_policies import GaussianNoisePolicy
+from postbc.train.dsrl_replay import make_replay_buffer
 from postbc.train.finetune_best_of_n import finetune_best_of_n
 from postbc.train.finetune_dppo import finetune_dppo
-from postbc.train.finetune_dsrl import DSRLFinetuner, GaussianNoisePolicy, finetune_dsrl, make_replay_buffer
+from postbc.train.finetune_dsrl import DSRLFinetuner, finetune_dsrl
 from postbc.train.finetune_filtered_bc import FilteredBCFinetuner, finetune_filtered_bc
 from postbc.train.pretrain import pretrain
 from postbc.train.schedule import FinetuneSchedule

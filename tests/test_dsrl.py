@@ -17,7 +17,8 @@ from postbc.data import demo_buffer
 from postbc.envs.bandit import ContextualBandit
 from postbc.evaluate import evaluate
 from postbc.losses.diffusion import DiffusionLoss
-from postbc.losses.dsrl import DSRLNALoss, find_noise_to_action, make_dsrl_na, make_dsrl_sac
+from postbc.losses.dsrl import find_noise_to_action, make_dsrl_na, make_dsrl_sac
+from postbc.losses.dsrl_na import DSRLNALoss
 from postbc.modules.diffusion import DiffusionPolicy
 from postbc.modules.flow import FlowPolicy
 from postbc.modules.regression import RegressionPolicy

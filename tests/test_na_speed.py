@@ -18,7 +18,8 @@ from torch import nn
 from torchrl.modules import MLP as TorchRLMLP
 from torchrl.modules import ValueOperator
 
-from postbc.losses.dsrl import DSRLNALoss, make_dsrl_na
+from postbc.losses.dsrl import make_dsrl_na
+from postbc.losses.dsrl_na import DSRLNALoss
 from postbc.modules import backbones
 from postbc.modules.backbones import DenoisingMLP, Linear, Mish, Tanh, linear, mish, tanh
 from postbc.modules.diffusion import DiffusionPolicy

@@ -167,8 +167,8 @@ def fingerprint(run_dir: Path) -> dict:
 
 def without_global_generators(ckpt: dict) -> dict:
     """A checkpoint without NumPy's and Python's global generator states: after a resume they differ from an
-    unkilled run's while every weight, optimizer moment, replay row and the torch generator agree (the finetuning
-    draws from torch; a fresh process draws from the global ones before it loads the checkpoint)."""
+    unkilled run's while every weight, optimizer moment, replay row and the torch generator agree (what draws from
+    them after the restore is not traced; nothing that the finetuning learns from does)."""
     return {**ckpt, "rng": {k: v for k, v in ckpt.get("rng", {}).items() if k not in ("numpy", "python")}}
 
 

@@ -10,7 +10,8 @@ from postbc.losses.best_of_n import best_of_n_loss, make_best_of_n
 from postbc.losses.bet import BeTLoss
 from postbc.losses.diffusion import DiffusionLoss
 from postbc.losses.dppo import DPPOLoss, clip_epsilon_schedule, make_dppo
-from postbc.losses.dsrl import DSRLNALoss, make_chunk_sac, make_dsrl_na, make_dsrl_sac, make_noise_actor
+from postbc.losses.dsrl import make_chunk_sac, make_dsrl_na, make_dsrl_sac, make_noise_actor
+from postbc.losses.dsrl_na import DSRLNALoss
 from postbc.losses.flow import FlowMatchingLoss
 from postbc.losses.regression import GaussianNLLLoss, RegressionLoss
 from postbc.losses.tokens import TokenLoss

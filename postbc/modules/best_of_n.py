@@ -318,10 +318,10 @@ class RankedNoiseActor(TensorDictModuleBase):
     actor plays in evaluation) and ``w^2..w^N ~ pi_W(. | s)``; ``score(tensordict, w)`` ``[N, *B]``
     ranks them and the best is written as the action, for the env's
     :class:`~postbc.transforms.noise_to_action.NoiseToAction` to decode. With DSRL-NA,
-    ``score = loss.noise_value`` (:meth:`postbc.losses.dsrl.DSRLNALoss.noise_value`: each noise decoded
+    ``score = loss.noise_value`` (:meth:`postbc.losses.dsrl_na.DSRLNALoss.noise_value`: each noise decoded
     and scored by ``min_j Q^A_j``). ``N = 1`` is the deterministic actor itself. The actor and the
     critics are not changed; no env step is spent. An actor without a distribution (e.g.
-    :class:`~postbc.train.finetune_dsrl.GaussianNoisePolicy`, the pretrained policy's own noise) is
+    :class:`~postbc.train.dsrl_policies.GaussianNoisePolicy`, the pretrained policy's own noise) is
     called N times: then every candidate is a draw, which ranks the base policy's samples (Best-of-N).
 
     Args:

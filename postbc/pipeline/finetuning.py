@@ -63,7 +63,7 @@ def sac_loop(cfg, env, eval_env, actor, loss, seed: int, ckpt: Path, logger, dem
     ``env_fn`` (a picklable callable building ``env``) is what remote collectors build their envs from
     (``finetune.dsrl.collector_backend=ray``).
     """
-    from postbc.losses.dsrl import DSRLNALoss
+    from postbc.losses.dsrl_na import DSRLNALoss
     from postbc.train.finetune_dsrl import finetune_dsrl
 
     d = cfg.finetune.dsrl

@@ -4,9 +4,11 @@ from postbc._moved import moved_names
 from postbc.losses.best_of_n import best_of_n_loss, make_best_of_n  # noqa: F401  (documented in postbc.losses, their home)
 from postbc.train.checkpoint import load_checkpoint, save_checkpoint
 from postbc.train.driver import CollectorFinetuner, Finetuner, run_finetuning
+from postbc.train.dsrl_policies import GaussianNoisePolicy
+from postbc.train.dsrl_updater import DSRLUpdater
 from postbc.train.finetune_best_of_n import BestOfNFinetuner, finetune_best_of_n
 from postbc.train.finetune_dppo import DPPOFinetuner, finetune_dppo
-from postbc.train.finetune_dsrl import DSRLFinetuner, DSRLUpdater, GaussianNoisePolicy, finetune_dsrl
+from postbc.train.finetune_dsrl import DSRLFinetuner, finetune_dsrl
 from postbc.train.finetune_filtered_bc import FilteredBCFinetuner, finetune_filtered_bc
 from postbc.train.pretrain import pretrain
 from postbc.train.schedule import FinetuneSchedule

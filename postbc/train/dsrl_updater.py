@@ -20,7 +20,7 @@ class DSRLUpdater:
     receive a gradient (the critics in the actor loss, the log-prob in the temperature loss).
 
     Args:
-        loss: ``SACLoss`` or :class:`~postbc.losses.dsrl.DSRLNALoss`.
+        loss: ``SACLoss`` or :class:`~postbc.losses.dsrl_na.DSRLNALoss`.
         lr: the critics' Adam learning rate.
         actor_lr: the actor's Adam learning rate (default ``lr``).
         alpha_lr: the temperature's Adam learning rate (default ``lr``).

@@ -2,7 +2,7 @@
 
 ``finetune_dsrl(env, eval_env, actor, loss, FinetuneSchedule(total_steps=...))`` trains a noise actor on an env built
 as ``base + ExecuteChunk(h) + NoiseToAction(policy)`` with either loss of :mod:`postbc.losses.dsrl`
-(stock ``SACLoss`` for DSRL-SAC, :class:`~postbc.losses.dsrl.DSRLNALoss` for DSRL-NA):
+(stock ``SACLoss`` for DSRL-SAC, :class:`~postbc.losses.dsrl_na.DSRLNALoss` for DSRL-NA):
 
 1. warm-up: for the first ``warmup_steps`` env steps the behaviour policy is
    :class:`GaussianNoisePolicy` (``w ~ N(0, I)`` clipped to the noise box: the pretrained policy's own
@@ -26,7 +26,7 @@ update bit-exactly. The frozen pretrained policy is not in the checkpoint (it is
 rebuild it from its own pretraining checkpoint.
 
 With a DSRL-NA loss built with ``distill_cache=True`` every transition gets its distillation pair
-(:meth:`~postbc.losses.dsrl.DSRLNALoss.distill_pairs`: a noise ``w ~ N(0, I)`` and its decoded chunk)
+(:meth:`~postbc.losses.dsrl_na.DSRLNALoss.distill_pairs`: a noise ``w ~ N(0, I)`` and its decoded chunk)
 when it enters the replay buffer, drawn from a generator of the finetuner's own (``seed``-derived, in the
 checkpoint); demo transitions get theirs when the buffer is built, from another seeded generator, so a
 resume rebuilds the same ones. An update then decodes only the TD target's next chunk.
@@ -372,7 +372,7 @@ def finetune_dsrl(
         eval_env: the same construction on held-out configurations (``configs="eval"``), or None.
         actor: the noise actor (e.g. from :func:`~postbc.losses.dsrl.make_dsrl_sac`); its parameters are
             the ones ``loss`` trains.
-        loss: ``SACLoss`` (DSRL-SAC) or :class:`~postbc.losses.dsrl.DSRLNALoss`.
+        loss: ``SACLoss`` (DSRL-SAC) or :class:`~postbc.losses.dsrl_na.DSRLNALoss`.
         schedule: the budget, evaluation points, checkpoints, resume and progress
             (:class:`~postbc.train.FinetuneSchedule`), run by :func:`~postbc.train.driver.run_finetuning`.
         warmup_steps: env steps collected with :class:`GaussianNoisePolicy`, before any update.
