@@ -1,61 +1,117 @@
-"""``make demo``: the PostBC chain end to end on small settings, in under 10 minutes on 2 CPU cores.
+"""``make demo``: the PostBC chain on a real benchmark, in under 10 minutes on 2 CPU cores.
 
-1. Noisy scripted experts on Meta-World push-v3 and toy/fork: demos collected from the "demo"
-   configuration pool, saved memory-mapped, and the experts evaluated on the disjoint "eval" pool.
-2. BC vs sigma-BC vs PostBC on the coverage toy (``recipes/coverage_toy.py``): per seed a new demo
-   draw, a bootstrap ensemble, three diffusion policies pretrained identically but for the target
-   noise, then Q-ranked Best-of-N finetuning with a learned IQL critic. Printed: pretrained success,
-   Best-of-N coverage, finetuned success and area under the success curve, mean and 95% bootstrap CI
-   over the seeds (the number of seeds is printed with the table).
+1. The scripted experts: demos from the "demo" configuration pool, success on the disjoint "eval" pool.
+2. BC vs PostBC on Fetch PickAndPlace (``recipes/demo_chain.py``): 10 noisy scripted demos, each method
+   pretrained by the recipe's stages, its held-out success (100 episodes) and coverage (20 held-out
+   configurations, each solved within k of the policy's own samples), then success-filtered BC for 6000 env
+   steps; and the control that filtered BC needs (PostBC + the same clean BC updates on the demos alone).
+3. The headline table of the project's committed sample-efficiency study, with its file, commit and seeds.
 
-``python -m recipes.demo --help`` lists the knobs; ``--quick`` is the smoke-test size.
+Every run starts from scratch under ``--out`` (its stage cache and checkpoints are removed first).
+``python -m recipes.demo --help`` lists the knobs; ``--quick`` is the smoke-test size (numbers meaningless).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
+import shutil
+import subprocess
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import torch
 
-from recipes import coverage_toy, expert_demos
+from recipes import demo_chain, expert_demos
+
+ROOT = Path(__file__).resolve().parent.parent
+STUDY = ROOT / "studies" / "results" / "sample_efficiency" / "main_pooled.json"
+RISE = 0.10  # the finetuning rise the demo is to show, on >= 20 held-out episodes
+
+
+def chain(out: Path, seed: int, quick: bool) -> dict:
+    """Both arms side by side (one process each), then the control once PostBC's update count is known."""
+    for stale in ("cache", "chain"):
+        shutil.rmtree(out / stale, ignore_errors=True)
+    cfg = demo_chain.demo_config(out, quick)
+    configs, tries = (2, 2) if quick else (20, 16)
+    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
+        postbc = pool.submit(demo_chain.arm, cfg, "postbc", seed, configs, tries)
+        bc = pool.submit(demo_chain.arm, cfg, "bc", seed, configs, tries)
+        arms = {"postbc": postbc.result()}
+        control = pool.submit(demo_chain.clean_updates_control, cfg, "postbc", seed, arms["postbc"]["updates"])
+        arms["bc"] = bc.result()
+        return {"arms": arms, "control": control.result()}
+
+
+def format_chain(result: dict, episodes: int) -> str:
+    lines = [f"{'method':<8} {'pretrained [95% CI]':>22} {'solved within 1/2/4/8/16 tries':>32} "
+             f"{'after filtered BC':>22} {'rise':>6}"]  # fmt: skip
+    for name, a in result["arms"].items():
+        p0, p1 = a["curve"][0], a["curve"][-1]
+        within = " ".join(f"{a['solved_within'][k]:.2f}" for k in sorted(a["solved_within"], key=int))
+        ci = p0.get("success_ci", (float("nan"),) * 2)
+        rise = p1["success_rate"] - p0["success_rate"]
+        lines.append(f"{name:<8} {p0['success_rate']:>7.2f} [{ci[0]:.2f}, {ci[1]:.2f}] {within:>32} "
+                     f"{p1['success_rate']:>9.2f} @{p1['env_steps']:>5} st {rise:>+6.2f}")
+    c = result["control"]
+    lines.append(f"control: PostBC + the same {c['updates']} clean BC updates on the demos alone -> "
+                 f"{c['success_rate']:.2f} [{c['success_ci'][0]:.2f}, {c['success_ci'][1]:.2f}]")
+    best = max(result["arms"].values(), key=lambda a: a["curve"][-1]["success_rate"] - a["curve"][0]["success_rate"])
+    rise = best["curve"][-1]["success_rate"] - best["curve"][0]["success_rate"]
+    lines.append(f"finetuning rise ({best['method']}): {rise:+.2f} on {episodes} held-out episodes "
+                 f"(the demo's target: >= {RISE:+.2f}: {'met' if round(rise, 9) >= RISE else 'NOT met'})")
+    return "\n".join(lines)
+
+
+def headline(path: Path = STUDY) -> str:
+    """The committed sample-efficiency study's table per finetuner, with the file, its commit and the seeds."""
+    study = json.loads(path.read_text())
+    rel = path.relative_to(ROOT)
+    git = subprocess.run(["git", "log", "--follow", "--format=%h %cs", "--", str(rel)], cwd=ROOT, capture_output=True,
+                         text=True).stdout.split("\n")  # fmt: skip
+    commits = [c for c in git if c] or ["unknown"]  # newest first
+    aucs = next(iter(study["finetuners"].values()))["auc"]["bc"]
+    seeds = "; ".join(f"{cell}: seeds {', '.join(sorted(s, key=int))}" for cell, s in aucs.items())
+    lines = [f"source: {rel} (written in commit {commits[-1]}, last moved or changed in {commits[0]}); {seeds}",
+             "measured before the chunk-reward fix (see docs/results.md); the study's page: "
+             "docs/studies/sample_efficiency_v2.md"]  # fmt: skip
+    cols = ("method", "runs", "pretrained (mean)", "AUC IQM [95% CI]", "AUC ratio vs BC [95% CI]")
+    for finetuner, block in study["finetuners"].items():
+        lines.append(f"\n{finetuner}:\n" + " | ".join(cols))
+        lines += [" | ".join(f"{r[c]:.3f}" if isinstance(r.get(c), float) else str(r.get(c, "-")) for c in cols)
+                  for r in block["rows"]]  # fmt: skip
+    return "\n".join(lines)
 
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("runs/demo"))
-    parser.add_argument("--seeds", type=int, default=4, help="coverage-toy seeds (independent demo draws)")
+    parser.add_argument("--seed", type=int, default=0, help="the chain's seed (its demo draw and every stream)")
     parser.add_argument("--quick", action="store_true", help="tiny budgets (smoke test, numbers meaningless)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     start = time.perf_counter()
     args.out.mkdir(parents=True, exist_ok=True)
-
+    episodes = 2 if args.quick else 20
     print("== 1. scripted experts: demos and held-out evaluation ==", flush=True)
-    rows = expert_demos.run(
-        ["metaworld/push-v3", "toy/fork"],
-        num_demos=2 if args.quick else 10,
-        demo_noise=0.1,
-        eval_episodes=2 if args.quick else 20,
-        out=args.out / "demos",
-        seed=0,
-    )
+    rows = expert_demos.run([demo_chain.TASK, "metaworld/push-v3"], num_demos=2 if args.quick else 10,
+                            demo_noise=0.1, eval_episodes=episodes, out=args.out / "demos", seed=0)  # fmt: skip
     (args.out / "experts.json").write_text(json.dumps(rows, indent=1))
-    print(expert_demos.format_table(rows, 0.1, 2 if args.quick else 20), flush=True)
+    print(expert_demos.format_table(rows, 0.1, episodes), flush=True)
 
-    print("\n== 2. BC vs sigma-BC vs PostBC, pretraining then Best-of-N finetuning (coverage toy) ==", flush=True)
-    budget = (
-        ["--steps", "100", "--ensemble-steps", "20", "--finetune-batch", "32", "--eval-episodes", "10",
-         "--eval-contexts", "8", "--samples", "8"]
-        if args.quick
-        else ["--steps", "4000", "--ensemble-steps", "1500", "--finetune-batch", "256", "--eval-episodes", "200"]
-    )  # fmt: skip
-    coverage_toy.main(
-        ["--seeds", str(1 if args.quick else args.seeds), "--finetune-rounds", "2", "--out", str(args.out / "coverage")]
-        + budget
-    )
+    full = demo_chain.QUICK if args.quick else demo_chain.FULL
+    print(f"\n== 2. BC vs PostBC on {demo_chain.TASK}: {full['demos.num']} scripted demos (noise "
+          f"{full['demos.noise_std']}), seed {args.seed}; success-filtered BC for {full['finetune.env_steps']} env "
+          f"steps ==", flush=True)  # fmt: skip
+    result = chain(args.out, args.seed, args.quick)
+    (args.out / "chain.json").write_text(json.dumps(result, indent=1))
+    print(format_chain(result, full["eval.episodes"]), flush=True)
+
+    print("\n== 3. the committed study: sample efficiency v2 (Meta-World push-v3 and pick-place-v3) ==")
+    print(headline())
     print(f"\nmake demo finished in {time.perf_counter() - start:.0f} s; outputs under {args.out}/")
 
 

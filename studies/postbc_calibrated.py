@@ -37,18 +37,13 @@ from pathlib import Path
 import numpy as np
 import torch
 from tensordict import TensorDict
-from torchrl.envs import TransformedEnv
-from torchrl.envs.utils import ExplorationType, RandomPolicy, set_exploration_type
 
 from postbc import keys, pipeline
 from postbc.envs.configs import config_pool
-from postbc.evaluate import ChunkActor, solved_within
 from postbc.files import atomic_write_json
 from postbc.metrics import stratified_bootstrap_ci
 from postbc.pipeline import StageCache, stream_seed
-from postbc.transforms.noise_to_action import NoiseToAction
 from studies.sample_efficiency import RUNS, config
-from studies.steerability import configuration_envs
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "studies" / "results" / "postbc_calibrated"
@@ -62,23 +57,6 @@ def parse_method(spec: str) -> tuple[str, list[str]]:
     if not any(o.startswith("pretrain.method=") for o in overrides):
         raise ValueError(f"--method {spec!r}: give pretrain.method=bc|sigma_bc|postbc among its overrides")
     return name, overrides
-
-
-def coverage(cfg, policy, ids: list[int], tries: int, seed: int, sampler: str) -> dict:
-    """Solved within k tries of the policy's own samples ("own") or of uniform noise in DSRL's box ("ceiling")."""
-    h = int(cfg.policy.action_steps)
-    if sampler == "own":
-        env, actor = configuration_envs(cfg, ids, seed), ChunkActor(policy, h)
-    else:
-        n2a = NoiseToAction(policy, noise_bound=float(cfg.finetune.dsrl.noise_bound), action_steps=h)
-        env = TransformedEnv(configuration_envs(cfg, ids, seed), n2a)
-        actor = RandomPolicy(env.action_spec)
-    torch.manual_seed(seed)
-    t0 = time.perf_counter()
-    with set_exploration_type(ExplorationType.RANDOM):
-        out = solved_within(actor, env, tries, seed=seed, progress=False)
-    env.close()
-    return {**out, "config_ids": list(ids), "tries": tries, "wall_s": time.perf_counter() - t0}
 
 
 def action_std(policy, demos, num_samples: int = 16, max_states: int = 256) -> float:
@@ -113,8 +91,8 @@ def unit(args, name: str, overrides: list[str], seed: int) -> dict:
         "task": args.task, "cell": cell, "method": name, "recipe_method": method, "seed": seed, "split": args.split,
         "overrides": [*args.overrides, *overrides], "build_s": build_s,
         "pass@1": pipeline.eval_point(cfg, policy, seed), "episodes": args.episodes,
-        "own": coverage(cfg, policy, ids, args.tries, cov_seed, "own"),
-        "ceiling": (coverage(cfg, policy, ids, args.tries, cov_seed, "ceiling")
+        "own": pipeline.coverage_point(cfg, policy, ids, args.tries, cov_seed, "own"),
+        "ceiling": (pipeline.coverage_point(cfg, policy, ids, args.tries, cov_seed, "ceiling")
                     if args.ceiling_methods is None or name in args.ceiling_methods else None),
         "noise_bound": float(cfg.finetune.dsrl.noise_bound),
         "policy_action_std": action_std(policy, demos),

@@ -25,14 +25,13 @@ Run (one per core; a full env name's "/" becomes "_" in the file name)::
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import logging
 import time
 from pathlib import Path
 
 import torch
-from torchrl.envs import SerialEnv, TransformedEnv
+from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import RandomPolicy
 from tqdm import tqdm
 
@@ -66,16 +65,11 @@ def noise_policy(env, n2a: NoiseToAction, args):
     return GaussianNoisePolicy(n2a.noise_dim, noise_bound=args.bound)
 
 
-def configuration_envs(cfg, ids: list[int], seed: int) -> SerialEnv:
-    """One chunk env per configuration, side by side (sub-env ``i`` always plays ``ids[i]``)."""
-    return SerialEnv(len(ids), [functools.partial(pipeline.make_chunk_env, cfg, [cid], seed) for cid in ids])
-
-
 def batched_first_success(cfg, policy, ids: list[int], args) -> dict[str, int | None]:
     """The configurations side by side (:func:`postbc.evaluate.solved_within`), the policy's decoding batched over
     them, each configuration stopped at its first success."""
     n2a = NoiseToAction(policy, noise_bound=args.bound, action_steps=int(cfg.policy.action_steps))
-    env = TransformedEnv(configuration_envs(cfg, ids, 30_000 + args.seed), n2a)
+    env = TransformedEnv(pipeline.configuration_envs(cfg, ids, 30_000 + args.seed), n2a)
     out = solved_within(noise_policy(env, n2a, args), env, args.rollouts, seed=30_000 + args.seed)
     env.close()
     return {str(cid): f for cid, f in zip(ids, out["first_success"])}

@@ -13,7 +13,7 @@ checked config (:func:`check_config`) and plain built objects:
 ``postbc.pipeline.pretraining``     stage 3: :func:`pretrain_stage` (BC, sigma-BC, PostBC)
 ``postbc.pipeline.finetune_data``   the demos as chunk transitions for the finetuning critics
 ``postbc.pipeline.finetuning``      stage 4: :func:`finetune_stage` (DSRL, DSRL-NA, DPPO, Best-of-N, ...)
-``postbc.pipeline.evaluation``      :func:`eval_point`, :func:`make_logger`
+``postbc.pipeline.evaluation``      :func:`eval_point`, :func:`coverage_point`, :func:`make_logger`
 ``postbc.pipeline.runner``          :func:`run` (the whole recipe), :func:`run_one`, :func:`summarize`
 ==================================  ====================================================================
 
@@ -50,11 +50,12 @@ from postbc.pipeline.envs import (
     NORMALIZED_OBSERVATION,
     TIMED_OBSERVATION,
     append_finetune_tail,
+    configuration_envs,
     make_base_env,
     make_chunk_env,
     normalized_observation,
 )
-from postbc.pipeline.evaluation import eval_point, make_logger
+from postbc.pipeline.evaluation import coverage_point, eval_point, make_logger
 from postbc.pipeline.finetuning import finetune_stage
 from postbc.pipeline.pretraining import make_policy, pretrain_inputs, pretrain_stage
 from postbc.pipeline.run_dir import config_diff, git_commit, make_run_dir
@@ -65,6 +66,7 @@ from postbc.pipeline.seeds import SEED_STREAMS, stream_seed
 __all__ = [
     "EPISODE_LIMIT", "FAMILIES", "FINETUNE_METHODS", "NORMALIZED_OBSERVATION", "PRETRAIN_METHODS", "SEED_STREAMS",
     "TIMED_OBSERVATION", "RecipeConfig", "StageCache", "append_finetune_tail", "check_config", "config_diff",
+    "configuration_envs", "coverage_point",
     "demo_inputs", "demo_stage", "ensemble_inputs", "ensemble_report", "ensemble_stage", "eval_point",
     "finetune_stage", "fit_normalizer", "git_commit", "make_base_env", "make_chunk_env", "make_logger", "make_policy",
     "make_run_dir", "normalized_observation", "pretrain_inputs", "pretrain_stage", "run", "run_one", "stable_hash",

@@ -1,7 +1,8 @@
 """The recipe's envs: a benchmark task on one configuration pool, its chunk-level MDP, and the finetuning transforms.
 
 :func:`make_base_env` cuts the task at ``env.max_episode_steps`` and pays the finetuning reward;
-:func:`make_chunk_env` makes one step execute ``policy.action_steps`` actions; the transforms write the
+:func:`make_chunk_env` makes one step execute ``policy.action_steps`` actions (:func:`configuration_envs`: one
+per configuration, side by side); the transforms write the
 observation in the policy's units (:func:`normalized_observation`), append the elapsed share of the episode
 (:func:`with_time_feature`, :func:`with_time_feature_rows` for stored transitions) and scale the reward
 (:func:`append_reward_scale`).
@@ -19,7 +20,7 @@ import functools
 
 import torch
 from tensordict import TensorDict
-from torchrl.envs import CatTensors, ObservationNorm, RewardScaling, StepCounter, UnaryTransform
+from torchrl.envs import CatTensors, ObservationNorm, RewardScaling, SerialEnv, StepCounter, UnaryTransform
 
 from postbc import keys
 from postbc.data import Normalizer
@@ -44,6 +45,11 @@ def make_base_env(cfg, split: str, seed: int, *, reward: bool = True):
 def make_chunk_env(cfg, split: str, seed: int):
     """The chunk-level MDP of the finetuning methods: one step executes ``policy.action_steps`` actions."""
     return chunk_env(make_base_env(cfg, split, seed), int(cfg.policy.action_steps), float(cfg.env.gamma))
+
+
+def configuration_envs(cfg, ids: list[int], seed: int) -> SerialEnv:
+    """One chunk env per configuration, side by side: sub-env ``i`` always plays configuration ``ids[i]``."""
+    return SerialEnv(len(ids), [functools.partial(make_chunk_env, cfg, [cid], seed) for cid in ids])
 
 
 @functools.cache

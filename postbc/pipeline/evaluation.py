@@ -1,15 +1,19 @@
-"""The recipe's evaluation point and its logger: the pretrained policy on the held-out pool, TorchRL's loggers."""
+"""The recipe's evaluation points and its logger: success on the held-out pool, coverage, TorchRL's loggers."""
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import torch
+from torchrl.envs import TransformedEnv
+from torchrl.envs.utils import ExplorationType, RandomPolicy, set_exploration_type
 from torchrl.record.loggers import get_logger
 
-from postbc.evaluate import evaluate
-from postbc.pipeline.envs import make_base_env
+from postbc.evaluate import ChunkActor, evaluate, solved_within
+from postbc.pipeline.envs import configuration_envs, make_base_env
 from postbc.pipeline.seeds import stream_seed
+from postbc.transforms.noise_to_action import NoiseToAction
 
 
 def make_logger(cfg, run_dir: Path, name: str):
@@ -32,3 +36,28 @@ def eval_point(cfg, policy, seed: int, env_steps: int = 0, episode_info=None) ->
                    progress=False, episode_info=episode_info)  # fmt: skip
     point = {"env_steps": env_steps, "success_rate": res["success_rate"], "success_ci": list(res["success_ci"])}
     return point if episode_info is None else {**point, "episode_info": res["episode_info"]}
+
+
+def coverage_point(cfg, policy, ids: list[int], tries: int, seed: int, sampler: str = "own") -> dict:
+    """Per configuration of ``ids``, the first of ``tries`` episodes that succeeds ("solved within k tries").
+
+    ``sampler="own"`` samples the policy's own actions; ``"ceiling"`` draws the diffusion noise of every chunk
+    uniformly in DSRL's box ``[-b, b]`` (``finetune.dsrl.noise_bound``): what a noise-space finetuner could
+    reach. The configurations run side by side, each stopped at its first success
+    (:func:`postbc.evaluate.solved_within`). Returns its dict plus ``config_ids``, ``tries`` and ``wall_s``.
+    """
+    if sampler not in ("own", "ceiling"):
+        raise ValueError(f"coverage_point: sampler must be 'own' or 'ceiling', got {sampler!r}")
+    h = int(cfg.policy.action_steps)
+    if sampler == "own":
+        env, actor = configuration_envs(cfg, ids, seed), ChunkActor(policy, h)
+    else:
+        n2a = NoiseToAction(policy, noise_bound=float(cfg.finetune.dsrl.noise_bound), action_steps=h)
+        env = TransformedEnv(configuration_envs(cfg, ids, seed), n2a)
+        actor = RandomPolicy(env.action_spec)
+    torch.manual_seed(seed)
+    t0 = time.perf_counter()
+    with set_exploration_type(ExplorationType.RANDOM):
+        out = solved_within(actor, env, tries, seed=seed, progress=False)
+    env.close()
+    return {**out, "config_ids": list(ids), "tries": tries, "wall_s": time.perf_counter() - t0}
