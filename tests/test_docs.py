@@ -29,6 +29,7 @@ EXPECTED_OUTPUT = {  # a line each tutorial prints when it reaches its end
     "dppo.py": "DPPO",
     "best_of_n.py": "Best-of-16",
     "dsrl.py": "DSRL-SAC",
+    "coverage_toy.py": "PostBC - BC, sparse half",
 }
 
 
