@@ -241,6 +241,30 @@ def _with_chunks(env: EnvBase, action_steps: int) -> EnvBase:
     return chunk_env(chunked, action_steps, gamma=1.0)
 
 
+def close_keeping_threads(env: EnvBase) -> None:
+    """``env.close()``, keeping torch's intra-op thread count as it was.
+
+    Closing a TorchRL batched env (``SerialEnv``, ``ParallelEnv``) that owns its workers sets the count to
+    ``min(the count at torchrl's import, current + num_workers)``: in a process that runs with one thread (one
+    process per core beside other jobs) every later update then runs on two threads that fight the other
+    processes for the cores (measured here: success-filtered BC's updates ~10x slower after one ``SerialEnv`` of 20
+    configurations had closed, two such processes on two cores).
+
+    Example:
+        >>> from torchrl.envs import SerialEnv
+        >>> from postbc.envs.bandit import ContextualBandit
+        >>> before = torch.get_num_threads()
+        >>> env = SerialEnv(2, ContextualBandit)
+        >>> _ = env.reset()
+        >>> close_keeping_threads(env)
+        >>> torch.get_num_threads() == before
+        True
+    """
+    threads = torch.get_num_threads()
+    env.close()
+    torch.set_num_threads(threads)
+
+
 def solved_within(
     policy,
     env: EnvBase,

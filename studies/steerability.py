@@ -37,7 +37,7 @@ from tqdm import tqdm
 
 from postbc import keys, pipeline
 from postbc.envs.configs import config_pool
-from postbc.evaluate import solved_within
+from postbc.evaluate import close_keeping_threads, solved_within
 from postbc.files import atomic_write_json
 from postbc.train.dsrl_policies import GaussianNoisePolicy
 from postbc.transforms.noise_to_action import NoiseToAction
@@ -71,7 +71,7 @@ def batched_first_success(cfg, policy, ids: list[int], args) -> dict[str, int | 
     n2a = NoiseToAction(policy, noise_bound=args.bound, action_steps=int(cfg.policy.action_steps))
     env = TransformedEnv(pipeline.configuration_envs(cfg, ids, 30_000 + args.seed), n2a)
     out = solved_within(noise_policy(env, n2a, args), env, args.rollouts, seed=30_000 + args.seed)
-    env.close()
+    close_keeping_threads(env)
     return {str(cid): f for cid, f in zip(ids, out["first_success"])}
 
 

@@ -60,3 +60,28 @@ def test_episode_info_sees_each_chunk_level_rollout_and_changes_nothing_else():
     assert info["episode_info"] == [(4, [3, 3, 3, 1])] * 2  # 10 steps in decisions of 3: one row per decision
     assert {k: v for k, v in info.items() if k != "episode_info"} == plain
     assert "episode_info" not in plain
+
+
+def test_closing_a_batched_env_keeps_the_thread_count():
+    """TorchRL's batched-env close raises torch's thread count; close_keeping_threads puts it back."""
+    import torchrl
+    from torchrl.envs import SerialEnv
+
+    from postbc.envs.bandit import ContextualBandit
+    from postbc.evaluate import close_keeping_threads
+
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        plain = SerialEnv(2, ContextualBandit)
+        plain.reset()
+        plain.close()
+        if torchrl._THREAD_POOL_INIT > 1:  # the pitfall itself: a plain close leaves the process on more threads
+            assert torch.get_num_threads() == min(torchrl._THREAD_POOL_INIT, 3)
+        torch.set_num_threads(1)
+        env = SerialEnv(2, ContextualBandit)
+        env.reset()
+        close_keeping_threads(env)
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)

@@ -10,7 +10,7 @@ from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import ExplorationType, RandomPolicy, set_exploration_type
 from torchrl.record.loggers import get_logger
 
-from postbc.evaluate import ChunkActor, evaluate, solved_within
+from postbc.evaluate import ChunkActor, close_keeping_threads, evaluate, solved_within
 from postbc.pipeline.envs import configuration_envs, make_base_env
 from postbc.pipeline.seeds import stream_seed
 from postbc.transforms.noise_to_action import NoiseToAction
@@ -59,5 +59,5 @@ def coverage_point(cfg, policy, ids: list[int], tries: int, seed: int, sampler: 
     t0 = time.perf_counter()
     with set_exploration_type(ExplorationType.RANDOM):
         out = solved_within(actor, env, tries, seed=seed, progress=False)
-    env.close()
+    close_keeping_threads(env)  # a plain close would leave this process on more torch threads
     return {**out, "config_ids": list(ids), "tries": tries, "wall_s": time.perf_counter() - t0}
