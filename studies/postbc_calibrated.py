@@ -145,8 +145,35 @@ def report(args) -> dict:
             for m, v in vs.items():
                 if v is not None:
                     print(f"    {m} - BC: {v['mean']:+.3f} [{v['ci'][0]:+.3f}, {v['ci'][1]:+.3f}]")
+    summary["selection"] = select(by)
+    print(json.dumps(summary["selection"], indent=1))
     atomic_write_json(OUT / "summary.json", summary)
     return summary
+
+
+def select(by: dict, split: str = "finetune", bound: float = -0.05, tie: float = 0.02) -> dict:
+    """The pre-registered selection rule over the tuning units: pooled over every (task, seed) that BC has,
+    paired with BC, keep the variants whose mean pass@1 - BC >= ``bound``; take the highest mean own@16 - BC,
+    a tie (within ``tie``) going to the better pass@1. A variant missing a (task, seed) is not eligible."""
+    cells = {(task, seed): rows for (task, _, sp), rows in by.items() if sp == split
+             for seed in rows.get("bc", {})}  # fmt: skip
+    variants = sorted({name for rows in cells.values() for name in rows if name != "bc"})
+    table = {}
+    for name in variants:
+        have = [(rows[name][seed], rows["bc"][seed]) for (_, seed), rows in cells.items() if seed in rows.get(name, {})]
+        if not have:
+            continue
+        d1 = [v["pass@1"]["success_rate"] - b["pass@1"]["success_rate"] for v, b in have]
+        d16 = [v["own"]["solved_within"]["16"] - b["own"]["solved_within"]["16"] for v, b in have]
+        table[name] = {"units": len(have), "of": len(cells), "pass@1-bc": float(np.mean(d1)),
+                       "own@16-bc": float(np.mean(d16)), "within_bound": bool(np.mean(d1) >= bound)}  # fmt: skip
+    eligible = [n for n, t in table.items() if t["units"] == t["of"] and t["within_bound"]]
+    chosen = None
+    if eligible:
+        top = max(table[n]["own@16-bc"] for n in eligible)
+        near = [n for n in eligible if table[n]["own@16-bc"] >= top - tie]
+        chosen = max(near, key=lambda n: table[n]["pass@1-bc"])
+    return {"cells": len(cells), "variants": table, "eligible": eligible, "chosen": chosen}
 
 
 def _has(f, r) -> bool:
