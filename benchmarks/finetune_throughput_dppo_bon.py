@@ -166,11 +166,9 @@ def bench_dppo(args) -> dict:
     # end to end: the loop with 5 epochs of minibatch 256 per batch
     actor_e2e = DiffusionChainActor(make_policy(obs_dim, action_dim), finetune_steps=4, action_steps=h)
     critic_e2e = ValueOperator(MLP(in_features=obs_dim, out_features=1, num_cells=[256, 256]), in_keys=["observation"])
-    collector = Collector(make_chunk_env(1), actor_e2e, frames_per_batch=args.frames, total_frames=-1,
-                          auto_register_policy_transforms=False)  # fmt: skip
     schedule = FinetuneSchedule(total_steps=args.e2e_batches * args.frames * h, progress=False)
-    e2e = finetune_dppo(DPPOLoss(actor_e2e, critic_e2e), collector, schedule, num_epochs=5, minibatch_size=256,
-                        gamma=GAMMA)  # fmt: skip
+    e2e = finetune_dppo(make_chunk_env(1), DPPOLoss(actor_e2e, critic_e2e), schedule, frames_per_batch=args.frames,
+                        num_epochs=5, minibatch_size=256, gamma=GAMMA)  # fmt: skip
     return {
         "setting": f"DDIM K=8 (eta=1), K'=4 finetuned, critic 256x2, minibatch {mb_size} chunks "
         f"({mb_size * 4} denoiser rows), 5 epochs of one minibatch per batch end to end",
@@ -230,11 +228,9 @@ def bench_best_of_n(args) -> dict:
     q2, v2 = critics()
     actor_e2e = BestOfNActor(make_policy(obs_dim, action_dim), q2, num_samples=args.num_samples)
     loss_e2e = IQLLoss(actor_e2e.policy, q2, v2, num_qvalue_nets=1, expectile=0.7)
-    collector = Collector(make_chunk_env(1), actor_e2e, frames_per_batch=args.frames, total_frames=-1,
-                          auto_register_policy_transforms=False)  # fmt: skip
-    rb2 = TensorDictReplayBuffer(storage=LazyTensorStorage(10_000), batch_size=256)
     schedule = FinetuneSchedule(total_steps=args.e2e_batches * args.frames * h, progress=False)
-    e2e = finetune_best_of_n(actor_e2e, loss_e2e, collector, rb2, schedule, utd_ratio=1.0, gamma=GAMMA)
+    e2e = finetune_best_of_n(make_chunk_env(1), actor_e2e, loss_e2e, schedule, frames_per_batch=args.frames,
+                             buffer_size=10_000, batch_size=256, utd_ratio=1.0, gamma=GAMMA)
     return {
         "setting": f"N={args.num_samples} chunks per decision (one batched sample), IQL Q/V 256x2, batch 256, utd 1",
         "collection_env_steps_per_s": coll_rate,

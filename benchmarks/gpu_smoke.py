@@ -7,7 +7,8 @@ On the contextual bandit (no simulator needed) and ``--device`` (default ``cuda`
 2. ``ensemble``: an 8-member posterior ensemble fitted on the device (``PosteriorEnsemble.fit(device=)``);
 3. ``dsrl``: DSRL-SAC and DSRL-NA on the noise-action env (env on the CPU, actor, critics, replay buffer and
    DSRL-NA's frozen decoder on the device), a warm-up batch and one batch of updates each;
-4. ``dppo``: one DPPO iteration (a ``Collector(policy_device=device, env_device="cpu")`` batch, GAE, one epoch).
+4. ``dppo``: one DPPO iteration (``finetune_dppo``'s ``Collector(policy_device=device, env_device="cpu")`` batch, GAE,
+   one epoch).
 
 Each stage prints its wall time and checks that the trained modules are on the device. Without CUDA (or with
 ``--device`` naming an absent one) it prints why and exits with status 0, so it can sit in any script.
@@ -73,7 +74,6 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     from tensordict import TensorDict
-    from torchrl.collectors import Collector
     from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
     from torchrl.envs import TransformedEnv
     from torchrl.modules import MLP, ValueOperator
@@ -130,11 +130,9 @@ def main(argv: list[str] | None = None) -> int:
     chunk_env = TransformedEnv(ContextualBandit(seed=args.seed), ExecuteChunk(horizon, gamma=0.9))
     chain = DiffusionChainActor(policy.cpu(), finetune_steps=2).to(device)
     critic = ValueOperator(MLP(in_features=2, out_features=1, num_cells=[64]), in_keys=["observation"]).to(device)
-    collector = Collector(chunk_env, chain, frames_per_batch=64, total_frames=-1, auto_register_policy_transforms=False,
-                          policy_device=device, env_device="cpu")  # fmt: skip
     out = _timed("dppo", device, lambda: finetune_dppo(
-        DPPOLoss(chain, critic), collector, FinetuneSchedule(total_steps=64 * horizon, eval_episodes=2, progress=False),
-        num_epochs=1, minibatch_size=32, gamma=0.9, eval_env=ContextualBandit(seed=args.seed + 1),
+        chunk_env, DPPOLoss(chain, critic), FinetuneSchedule(total_steps=64 * horizon, eval_episodes=2, progress=False),
+        frames_per_batch=64, num_epochs=1, minibatch_size=32, gamma=0.9, eval_env=ContextualBandit(seed=args.seed + 1),
         device=device))  # fmt: skip
     _on(chain.finetuned, device, "dppo")
     print(f"           {out['updates']} updates, final success {out['final']['success_rate']:.2f}")

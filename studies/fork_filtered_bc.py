@@ -76,7 +76,7 @@ def run_arm(arm: str, seed: int, episodes: int) -> dict:
                                 eval_seed=stream_seed("eval", seed), checkpoint_every=1, progress=False,
                                 checkpoint=RUNS / f"filtered_bc_{arm}_seed{seed}.pt")  # fmt: skip
     out = finetune_filtered_bc(
-        DiffusionLoss(policy), env, demos, schedule, episodes_per_round=EPISODES_PER_ROUND,
+        env, DiffusionLoss(policy), schedule, demos=demos, episodes_per_round=EPISODES_PER_ROUND,
         updates_per_round=UPDATES_PER_ROUND, lr=LR, action_steps=args.action_steps, rollout_policy=rollout, seed=seed,
         eval_env=eval_env(seed, episodes),
     )  # fmt: skip

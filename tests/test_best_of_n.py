@@ -96,16 +96,13 @@ def _bon_run(tmp_path, *, init_seed, total_steps, stop_after=None, checkpoint=Tr
     q, v = _critics(init_seed)
     actor = BestOfNActor(policy, q, num_samples=4)
     loss = IQLLoss(policy, q, v, num_qvalue_nets=1, expectile=0.7)
-    collector = Collector(
-        bandit_train_env(), actor, frames_per_batch=32, total_frames=-1, auto_register_policy_transforms=False
-    )
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(1000), batch_size=16)
     torch.manual_seed(1234)
     out = finetune_best_of_n(
-        actor, loss, collector, rb, FinetuneSchedule(total_steps=total_steps, progress=False, stop_after=stop_after,
-                                                     checkpoint=tmp_path / "bon.pt" if checkpoint else None,
-                                                     checkpoint_every=1),
-        utd_ratio=0.5, gamma=0.9,
+        bandit_train_env(), actor, loss, FinetuneSchedule(total_steps=total_steps, progress=False,
+                                                          stop_after=stop_after, checkpoint_every=1,
+                                                          checkpoint=tmp_path / "bon.pt" if checkpoint else None),
+        frames_per_batch=32, replay_buffer=rb, utd_ratio=0.5, gamma=0.9,
     )  # fmt: skip
     return out, q, v, rb
 
@@ -130,15 +127,16 @@ def test_loop_rejects_a_critic_the_loss_does_not_train():
     q, v = _critics()
     loss = IQLLoss(policy, q, v, num_qvalue_nets=2)
     with pytest.warns(UserWarning, match="template"), pytest.raises(ValueError, match="trains 2 Q heads"):
-        finetune_best_of_n(BestOfNActor(policy, q, num_samples=2), loss, None, None, FinetuneSchedule(total_steps=1))
+        finetune_best_of_n(bandit_train_env(), BestOfNActor(policy, q, num_samples=2), loss,
+                           FinetuneSchedule(total_steps=1))  # fmt: skip
     other = IQLLoss(policy, *_critics(1), num_qvalue_nets=2)
     with pytest.raises(ValueError, match="another loss"):
-        finetune_best_of_n(BestOfNActor(policy, LossQEnsemble(other), num_samples=2), loss, None, None,
+        finetune_best_of_n(bandit_train_env(), BestOfNActor(policy, LossQEnsemble(other), num_samples=2), loss,
                            FinetuneSchedule(total_steps=1))  # fmt: skip
     q_other, _ = _critics(2)
     single = IQLLoss(policy, q, v, num_qvalue_nets=1)
     with pytest.raises(ValueError, match="not the ones the loss trains"):
-        finetune_best_of_n(BestOfNActor(policy, q_other, num_samples=2), single, None, None,
+        finetune_best_of_n(bandit_train_env(), BestOfNActor(policy, q_other, num_samples=2), single,
                            FinetuneSchedule(total_steps=1))  # fmt: skip
 
 
@@ -252,13 +250,12 @@ def test_demo_transitions_join_the_online_data_and_resume_is_bit_exact(tmp_path)
         policy = DiffusionPolicy(2, 2, horizon=1, width=16, num_blocks=1, num_inference_steps=2)
         loss = IQLLoss(policy, *_critics(init_seed), num_qvalue_nets=2, expectile=0.7)
         actor = BestOfNActor(policy, LossQEnsemble(loss), num_samples=4)
-        collector = Collector(bandit_train_env(), actor, frames_per_batch=32, total_frames=-1,
-                              auto_register_policy_transforms=False)  # fmt: skip
         rb = offline_to_online_buffer(_bandit_demo_transitions(), online_capacity=1000, batch_size=16)
         torch.manual_seed(1234)
         schedule = FinetuneSchedule(total_steps=64, progress=False, checkpoint=path, checkpoint_every=1,
                                     stop_after=stop_after)  # fmt: skip
-        out = finetune_best_of_n(actor, loss, collector, rb, schedule, utd_ratio=0.5, prefit_updates=8, gamma=0.9)
+        out = finetune_best_of_n(bandit_train_env(), actor, loss, schedule, frames_per_batch=32, replay_buffer=rb,
+                                 utd_ratio=0.5, prefit_updates=8, gamma=0.9)  # fmt: skip
         return out, loss, rb
 
     full, loss_full, rb_full = run(None, init_seed=0)
@@ -284,13 +281,10 @@ def test_best_of_n_improves_a_weak_pretrained_policy():
     torch.manual_seed(1)
     loss = IQLLoss(policy, *_critics(1, width=128), num_qvalue_nets=2, expectile=0.7)
     actor = BestOfNActor(policy, LossQEnsemble(loss), num_samples=16)
-    collector = Collector(
-        bandit_train_env(), actor, frames_per_batch=512, total_frames=-1, auto_register_policy_transforms=False
-    )
     rb = offline_to_online_buffer(_bandit_demo_transitions(), online_capacity=2000, batch_size=256)
     out = finetune_best_of_n(
-        actor, loss, collector, rb, FinetuneSchedule(total_steps=512, eval_episodes=200, progress=False),
-        utd_ratio=2.0, lr=1e-3, gamma=0.9, eval_env=bandit_eval_env(),
+        bandit_train_env(), actor, loss, FinetuneSchedule(total_steps=512, eval_episodes=200, progress=False),
+        frames_per_batch=512, replay_buffer=rb, utd_ratio=2.0, lr=1e-3, gamma=0.9, eval_env=bandit_eval_env(),
     )  # fmt: skip
     curve = out["curve"]
     assert [(p["env_steps"], p["num_samples"]) for p in curve] == [(0, 1), (512, 16)]
@@ -306,11 +300,8 @@ def test_loop_discounts_a_chunk_by_gamma_to_its_executed_steps():
     q, v = _critics(0)
     loss = IQLLoss(policy, q, v, num_qvalue_nets=1)
     actor = BestOfNActor(policy, q, num_samples=2)
-    collector = Collector(bandit_train_env(), actor, frames_per_batch=8, total_frames=-1,
-                          auto_register_policy_transforms=False)  # fmt: skip
-    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100), batch_size=4)
-    finetune_best_of_n(actor, loss, collector, rb, FinetuneSchedule(total_steps=8, progress=False), utd_ratio=0.0,
-                       gamma=0.9)  # fmt: skip
+    finetune_best_of_n(bandit_train_env(), actor, loss, FinetuneSchedule(total_steps=8, progress=False),
+                       frames_per_batch=8, buffer_size=100, batch_size=4, utd_ratio=0.0, gamma=0.9)  # fmt: skip
     with torch.no_grad():
         head = v.module[-1]
         head.weight.zero_()
@@ -330,12 +321,9 @@ def test_budget_in_env_steps_and_evaluation_schedule():
     policy = DiffusionPolicy(2, 2, horizon=1, width=16, num_blocks=1, num_inference_steps=2)
     loss = IQLLoss(policy, *_critics(0), num_qvalue_nets=2)
     actor = BestOfNActor(policy, LossQEnsemble(loss), num_samples=2)
-    collector = Collector(bandit_train_env(), actor, frames_per_batch=16, total_frames=-1,
-                          auto_register_policy_transforms=False)  # fmt: skip
-    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(200), batch_size=8)
     schedule = FinetuneSchedule(total_steps=80, eval_every=32, eval_episodes=4, progress=False)
-    out = finetune_best_of_n(actor, loss, collector, rb, schedule, utd_ratio=0.25, gamma=0.9,
-                             eval_env=bandit_eval_env())  # fmt: skip
+    out = finetune_best_of_n(bandit_train_env(), actor, loss, schedule, frames_per_batch=16, buffer_size=200,
+                             batch_size=8, utd_ratio=0.25, gamma=0.9, eval_env=bandit_eval_env())  # fmt: skip
     assert out["env_steps"] == 80 and out["iterations"] == 5
     assert [p["env_steps"] for p in out["curve"]] == [0, 32, 64, 80]
     assert [p["num_samples"] for p in out["curve"]] == [1, 2, 2, 2]

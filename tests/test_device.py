@@ -314,9 +314,14 @@ def _dppo_pieces(**collector_kwargs):
 
 
 def _dppo_run(device):
-    loss, collector = _dppo_pieces(**({} if device is None else {"policy_device": device, "env_device": "cpu"}))
+    torch.manual_seed(0)
+    env = TransformedEnv(ContextualBandit(seed=0), ExecuteChunk(1, gamma=0.9))
+    actor = DiffusionChainActor(DiffusionPolicy(2, 2, width=16, num_blocks=1, num_inference_steps=2),
+                                finetune_steps=2)  # fmt: skip
+    critic = ValueOperator(MLP(in_features=2, out_features=1, num_cells=[16]), in_keys=["observation"])
+    loss = DPPOLoss(actor, critic)
     schedule = FinetuneSchedule(total_steps=32, eval_every=16, eval_episodes=2, progress=False)
-    out = finetune_dppo(loss, collector, schedule, gamma=0.9, minibatch_size=8, num_epochs=1,
+    out = finetune_dppo(env, loss, schedule, frames_per_batch=16, seed=0, gamma=0.9, minibatch_size=8, num_epochs=1,
                         eval_env=ContextualBandit(seed=1),
                         **({} if device is None else {"device": device}))  # fmt: skip
     return loss, out
@@ -329,8 +334,9 @@ def test_finetune_dppo_with_device_cpu_is_the_run_without_it():
 
 
 def test_finetune_dppo_refuses_a_collector_on_another_device():
+    """The old form (the caller's collector): one that does not run the actor on ``device`` is refused."""
     loss, collector = _dppo_pieces()
-    with pytest.raises(ValueError, match="policy_device='cpu'"):
+    with pytest.warns(DeprecationWarning, match="finetune_dppo"), pytest.raises(ValueError, match="policy_device="):
         finetune_dppo(loss, collector, FinetuneSchedule(total_steps=16, progress=False), device="cpu")
     collector.shutdown()
 
@@ -343,14 +349,9 @@ def _best_of_n_run(device):
     loss = best_of_n_loss(q, v)
     actor = BestOfNActor(policy, LossQEnsemble(loss), num_samples=4)
     env = TransformedEnv(ContextualBandit(seed=0), ExecuteChunk(1, gamma=0.9))
-    kwargs = {} if device is None else {"policy_device": device, "env_device": "cpu"}
-    collector = Collector(env, actor, frames_per_batch=16, total_frames=-1, auto_register_policy_transforms=False,
-                          **kwargs)  # fmt: skip
-    collector.set_seed(0)
-    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100), batch_size=8,
-                                generator=torch.Generator().manual_seed(0))  # fmt: skip
     schedule = FinetuneSchedule(total_steps=32, eval_every=16, eval_episodes=2, progress=False)
-    out = finetune_best_of_n(actor, loss, collector, rb, schedule, gamma=0.9, eval_env=ContextualBandit(seed=1),
+    out = finetune_best_of_n(env, actor, loss, schedule, frames_per_batch=16, buffer_size=100, batch_size=8, seed=0,
+                             gamma=0.9, eval_env=ContextualBandit(seed=1),
                              **({} if device is None else {"device": device}))  # fmt: skip
     return loss, out
 
@@ -365,7 +366,7 @@ def _filtered_bc_run(device):
     torch.manual_seed(0)
     policy = DiffusionPolicy(2, 2, horizon=1, width=16, num_blocks=1, num_inference_steps=2)
     schedule = FinetuneSchedule(total_steps=32, eval_episodes=4, progress=False)
-    out = finetune_filtered_bc(DiffusionLoss(policy), ContextualBandit(configs=range(1000, 2000)), schedule=schedule,
+    out = finetune_filtered_bc(ContextualBandit(configs=range(1000, 2000)), DiffusionLoss(policy), schedule,
                                episodes_per_round=16, updates_per_round=3,
                                eval_env=ContextualBandit(configs=range(5000, 5100)),
                                **({} if device is None else {"device": device}))  # fmt: skip

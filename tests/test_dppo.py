@@ -8,7 +8,6 @@ import math
 import pytest
 import torch
 from tensordict import TensorDict
-from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -307,13 +306,11 @@ def _dppo_run(tmp_path, *, init_seed, total_steps, stop_after=None, checkpoint=T
     policy = DiffusionPolicy(2, 2, horizon=1, width=16, num_blocks=1, num_inference_steps=4)
     actor = DiffusionChainActor(policy, finetune_steps=2)
     loss = DPPOLoss(actor, value_net(obs_dim=2), clip_epsilon=(0.05, 0.2))
-    collector = Collector(
-        bandit_train_env(), actor, frames_per_batch=32, total_frames=-1, auto_register_policy_transforms=False
-    )
     torch.manual_seed(1234)
     schedule = FinetuneSchedule(total_steps=total_steps, progress=False, log_every=32, stop_after=stop_after,
                                 checkpoint=tmp_path / "dppo.pt" if checkpoint else None, checkpoint_every=1)
-    out = finetune_dppo(loss, collector, schedule, num_epochs=2, minibatch_size=16, gamma=0.9, logger=logger)
+    out = finetune_dppo(bandit_train_env(), loss, schedule, frames_per_batch=32, num_epochs=2, minibatch_size=16,
+                        gamma=0.9, logger=logger)  # fmt: skip
     return out, actor
 
 
@@ -339,17 +336,14 @@ def test_critic_warmup_batches_train_the_critic_only():
     loss = DPPOLoss(actor, critic, clip_epsilon=(0.05, 0.2))
     actor0 = {k: v.clone() for k, v in actor.state_dict().items()}
     critic0 = {k: v.clone() for k, v in critic.state_dict().items()}
-    collector = Collector(bandit_train_env(), actor, frames_per_batch=32, total_frames=-1,
-                          auto_register_policy_transforms=False)  # fmt: skip
-    out = finetune_dppo(loss, collector, FinetuneSchedule(total_steps=64, progress=False), critic_warmup_batches=2,
-                        num_epochs=2, minibatch_size=16, gamma=0.9)  # fmt: skip
+    out = finetune_dppo(bandit_train_env(), loss, FinetuneSchedule(total_steps=64, progress=False),
+                        frames_per_batch=32, critic_warmup_batches=2, num_epochs=2, minibatch_size=16,
+                        gamma=0.9)  # fmt: skip
     assert out["updates"] == 8 and out["env_steps"] == 64  # warm-up batches count their env steps and updates
     assert all(torch.equal(actor0[k], v) for k, v in actor.state_dict().items())
     assert any(not torch.equal(critic0[k], v) for k, v in critic.state_dict().items())
-    collector = Collector(bandit_train_env(), actor, frames_per_batch=32, total_frames=-1,
-                          auto_register_policy_transforms=False)  # fmt: skip
-    finetune_dppo(loss, collector, FinetuneSchedule(total_steps=32, progress=False), num_epochs=1, minibatch_size=16,
-                  gamma=0.9)  # fmt: skip
+    finetune_dppo(bandit_train_env(), loss, FinetuneSchedule(total_steps=32, progress=False), frames_per_batch=32,
+                  num_epochs=1, minibatch_size=16, gamma=0.9)  # fmt: skip
     assert any(not torch.equal(actor0[k], v) for k, v in actor.state_dict().items())  # after it, the actor learns
 
 
@@ -365,12 +359,11 @@ def test_dppo_improves_a_weak_pretrained_policy():
     actor = DiffusionChainActor(policy, finetune_steps=8)
     critic = ValueOperator(MLP(in_features=2, out_features=1, num_cells=[64, 64]), in_keys=["observation"])
     loss = DPPOLoss(actor, critic, clip_epsilon=(0.05, 0.2))
-    collector = Collector(
-        bandit_train_env(), actor, frames_per_batch=256, total_frames=-1, auto_register_policy_transforms=False
-    )
     out = finetune_dppo(
-        loss, collector, FinetuneSchedule(total_steps=2048, eval_every=2048, eval_episodes=200, progress=False),
-        num_epochs=5, minibatch_size=64, actor_lr=1e-3, critic_lr=1e-3, gamma=0.9, eval_env=bandit_eval_env(),
+        bandit_train_env(), loss, FinetuneSchedule(total_steps=2048, eval_every=2048, eval_episodes=200,
+                                                   progress=False),
+        frames_per_batch=256, num_epochs=5, minibatch_size=64, actor_lr=1e-3, critic_lr=1e-3, gamma=0.9,
+        eval_env=bandit_eval_env(),
     )  # fmt: skip
     curve = out["curve"]
     assert [p["env_steps"] for p in curve] == [0, 2048]

@@ -147,9 +147,9 @@ def test_filtered_bc_improves_a_weak_pretrained_policy(tmp_path):
     schedule = FinetuneSchedule(total_steps=2048, eval_every=1024, eval_episodes=200, checkpoint=tmp_path / "ckpt.pt",
                                 checkpoint_every=1, progress=False)  # fmt: skip
     kwargs = dict(episodes_per_round=256, updates_per_round=200, lr=1e-3, eval_env=bandit_eval_env())
-    first = finetune_filtered_bc(DiffusionLoss(policy), env, schedule=schedule.replace(stop_after=256), **kwargs)
+    first = finetune_filtered_bc(env, DiffusionLoss(policy), schedule.replace(stop_after=256), **kwargs)
     assert first["stopped"] and first["env_steps"] == 256
-    out = finetune_filtered_bc(DiffusionLoss(policy), env, schedule=schedule, **kwargs)
+    out = finetune_filtered_bc(env, DiffusionLoss(policy), schedule, **kwargs)
     assert out["resumed_from"] == 256 and out["env_steps"] == 2048
     curve = out["curve"]
     assert [p["env_steps"] for p in curve] == [0, 1024, 2048]

@@ -215,9 +215,9 @@ def test_recipe_best_of_n_with_terminal_time_limit_cuts(tmp_path, monkeypatch):
     passed = {}
     real = finetuning.finetune_best_of_n
 
-    def spy(actor, loss, collector, replay_buffer, **kwargs):
-        passed.update(loss=loss, actor=actor, demos=replay_buffer.offline_buffer[:])
-        return real(actor, loss, collector, replay_buffer, **kwargs)
+    def spy(env, actor, loss, schedule, **kwargs):
+        passed.update(loss=loss, actor=actor, demos=kwargs["replay_buffer"].offline_buffer[:])
+        return real(env, actor, loss, schedule, **kwargs)
 
     monkeypatch.setattr(finetuning, "finetune_best_of_n", spy)
     cfg = compose_cfg([*TINY, f"cache_dir={tmp_path / 'cache'}", f"run_dir={tmp_path / 'run'}", "pretrain.method=bc",

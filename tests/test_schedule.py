@@ -7,8 +7,6 @@ import warnings
 
 import pytest
 import torch
-from torchrl.collectors import Collector
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import TransformedEnv
 from torchrl.modules import MLP, ValueOperator
 from torchrl.objectives import IQLLoss
@@ -57,25 +55,23 @@ def _best_of_n():
     loss = IQLLoss(policy, q, v, num_qvalue_nets=2, expectile=0.7)
     actor = BestOfNActor(policy, LossQEnsemble(loss), num_samples=4)
     env = TransformedEnv(ContextualBandit(), ExecuteChunk(1, gamma=0.9))
-    collector = Collector(env, actor, frames_per_batch=8, total_frames=-1, auto_register_policy_transforms=False)
-    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100), batch_size=8)
-    return lambda **kw: finetune_best_of_n(actor, loss, collector, rb, gamma=0.9, prefit_updates=4,
-                                           eval_env=ContextualBandit(seed=1), **kw)  # fmt: skip
+    return lambda **kw: finetune_best_of_n(env, actor, loss, frames_per_batch=8, buffer_size=100, batch_size=8,
+                                           gamma=0.9, prefit_updates=4, eval_env=ContextualBandit(seed=1),
+                                           **kw)  # fmt: skip
 
 
 def _dppo():
     env = TransformedEnv(ContextualBandit(), ExecuteChunk(1, gamma=0.9))
     actor = DiffusionChainActor(DiffusionPolicy(2, 2, width=16, num_blocks=1, num_inference_steps=2), finetune_steps=2)
     critic = ValueOperator(MLP(in_features=2, out_features=1, num_cells=[16]), in_keys=["observation"])
-    collector = Collector(env, actor, frames_per_batch=8, total_frames=-1, auto_register_policy_transforms=False)
-    return lambda **kw: finetune_dppo(DPPOLoss(actor, critic), collector, gamma=0.9, minibatch_size=8,
+    return lambda **kw: finetune_dppo(env, DPPOLoss(actor, critic), frames_per_batch=8, gamma=0.9, minibatch_size=8,
                                       eval_env=ContextualBandit(seed=1), **kw)  # fmt: skip
 
 
 def _filtered_bc():
     policy = DiffusionPolicy(2, 2, horizon=1, width=16, num_blocks=1, num_inference_steps=2)
     env = ContextualBandit(radius=1.0, configs=range(1000, 2000))  # a wide disc: rounds with successes to keep
-    return lambda **kw: finetune_filtered_bc(DiffusionLoss(policy), env, episodes_per_round=16, updates_per_round=3,
+    return lambda **kw: finetune_filtered_bc(env, DiffusionLoss(policy), episodes_per_round=16, updates_per_round=3,
                                              batch_size=8, eval_env=ContextualBandit(configs=range(5000, 5100)),
                                              **kw)  # fmt: skip
 

@@ -3,16 +3,16 @@
 The contextual bandit and the weak policy are those of the DPPO tutorial (``docs/tutorials/dppo.py``):
 the demonstrator hits the rewarding disc 15% of the time, so the pretrained policy succeeds 1-5% of
 the time with the right mode in its support. Best-of-N keeps the policy frozen: it samples N chunks and
-executes the one that a learned critic (TorchRL's ``IQLLoss``, two Q heads) ranks highest. A stock
-``Collector`` runs it on an env with :class:`~postbc.transforms.ExecuteChunk`; the shared driver owns the
-env-step budget, evaluation and checkpoints.
+executes the one that a learned critic (TorchRL's ``IQLLoss``, two Q heads) ranks highest.
+``finetune_best_of_n(env, actor, loss, schedule, ...)`` runs it in a stock TorchRL ``Collector`` that it builds on
+the env (one with :class:`~postbc.transforms.ExecuteChunk`); the critic's replay buffer, which holds the demos
+too, is passed in; the shared driver owns the env-step budget, evaluation and checkpoints.
 """
 
 import math
 
 import torch
 from tensordict import TensorDict
-from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import SerialEnv, TransformedEnv
 from torchrl.envs.utils import check_env_specs
@@ -63,11 +63,9 @@ replay = offline_to_online_buffer(demo_steps, online_capacity=4096, batch_size=2
 q = ValueOperator(MLP(in_features=4, out_features=1, num_cells=[64, 64]), in_keys=["observation", "action"])
 v = ValueOperator(MLP(in_features=2, out_features=1, num_cells=[64, 64]), in_keys=["observation"])
 bon_actor, iql = make_best_of_n(policy, q, v, num_samples=16, action_steps=1)
-collector = Collector(train_env(), bon_actor, frames_per_batch=128, total_frames=-1,
-                      auto_register_policy_transforms=False)  # fmt: skip
 schedule = FinetuneSchedule(total_steps=256, eval_episodes=50, progress=False)
-bon = finetune_best_of_n(bon_actor, iql, collector, replay, schedule, utd_ratio=0.5, lr=1e-3, gamma=0.9,
-                         eval_env=eval_env())  # fmt: skip
+bon = finetune_best_of_n(train_env(), bon_actor, iql, schedule, frames_per_batch=128, replay_buffer=replay,
+                         utd_ratio=0.5, lr=1e-3, gamma=0.9, eval_env=eval_env())  # fmt: skip
 print("Best-of-16  ", " -> ".join(f"{p['success_rate']:.2f} @ {p['env_steps']}" for p in bon["curve"]))
 
 # 3. What a wrong integration would fail: the lift, finite losses, chunks inside the env's action spec.

@@ -21,8 +21,6 @@ import math
 
 import torch
 from tensordict import TensorDict
-from torchrl.collectors import Collector
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import SerialEnv, TransformedEnv
 from torchrl.modules import MLP, ValueOperator
 
@@ -126,12 +124,9 @@ def finetune(policy):
                                for i in range(16)])  # 16 bandits: the actor ranks 16 contexts per call  # fmt: skip
     eval_envs = {h: ContextualBandit(radius=RADIUS, configs=half_config_ids(h, 2_000_000, 100), seed=SEED)
                  for h in HALVES}  # fmt: skip
-    collector = Collector(train_env, actor, frames_per_batch=256, total_frames=-1,
-                          auto_register_policy_transforms=False)  # fmt: skip
-    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(512), batch_size=256)
     schedule = FinetuneSchedule(total_steps=512, eval_every=256, eval_episodes=100, eval_seed=SEED, progress=False)
-    out = finetune_best_of_n(actor, iql, collector, buffer, schedule, utd_ratio=2.0, lr=1e-3, gamma=0.9,
-                             eval_env=eval_envs["sparse"])  # fmt: skip
+    out = finetune_best_of_n(train_env, actor, iql, schedule, frames_per_batch=256, buffer_size=512, batch_size=256,
+                             utd_ratio=2.0, lr=1e-3, gamma=0.9, eval_env=eval_envs["sparse"])  # fmt: skip
     dense = evaluate(actor.chunk_policy(), eval_envs["dense"], 100, seed=SEED, progress=False)["success_rate"]
     return {"dense": dense, "sparse": out["curve"][-1]["success_rate"], "curve": out["curve"]}
 

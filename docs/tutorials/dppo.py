@@ -5,10 +5,11 @@ in a small disc succeeds. The demonstrator hits the disc only 15% of the time an
 opposite side, so the pretrained policy succeeds 1-5% of the time: a weak policy with the right mode in
 its support, which is what finetuning needs. ``DiffusionChainActor`` exposes the denoising chain as a
 per-step Gaussian policy (so TorchRL's ``ClipPPOLoss`` machinery applies, through its subclass
-``DPPOLoss``); a stock TorchRL ``Collector`` runs it on an env with :class:`~postbc.transforms.ExecuteChunk`
-(one env step executes a whole chunk), and the shared driver owns the env-step budget, evaluation and
-checkpoints. The last section trains the same chain with stock TorchRL pieces only, in a loop written
-out: ``ClipPPOLoss``, ``GAE``, a ``Collector`` and a replay buffer of minibatches.
+``DPPOLoss``); ``finetune_dppo(env, loss, schedule, ...)`` runs it in a stock TorchRL ``Collector`` that it
+builds on an env with :class:`~postbc.transforms.ExecuteChunk` (one env step executes a whole chunk), and the
+shared driver owns the env-step budget, evaluation and checkpoints. The last section trains the same chain
+with stock TorchRL pieces only, in a loop written out: ``ClipPPOLoss``, ``GAE``, a ``Collector`` and a replay
+buffer of minibatches.
 """
 
 import math
@@ -62,9 +63,8 @@ pretrain(DiffusionLoss(policy), buffer, steps=800, lr=3e-3, ema=False, progress=
 #    ratio per (sample, denoising step) and a TorchRL ValueOperator critic; GAE discounts by gamma ** h.
 actor = DiffusionChainActor(policy, finetune_steps=8)  # finetunes a copy; `policy` stays the pretrained one
 critic = ValueOperator(MLP(in_features=2, out_features=1, num_cells=[64, 64]), in_keys=["observation"])
-collector = Collector(train_env(), actor, frames_per_batch=256, total_frames=-1, auto_register_policy_transforms=False)
 schedule = FinetuneSchedule(total_steps=768, eval_every=768, eval_episodes=50, progress=False)
-dppo = finetune_dppo(DPPOLoss(actor, critic, clip_epsilon=(0.1, 0.2)), collector, schedule,
+dppo = finetune_dppo(train_env(), DPPOLoss(actor, critic, clip_epsilon=(0.1, 0.2)), schedule, frames_per_batch=256,
                      num_epochs=8, minibatch_size=64, actor_lr=1e-3, critic_lr=1e-3, gamma=0.9,
                      eval_env=eval_env())  # fmt: skip
 print("DPPO        ", " -> ".join(f"{p['success_rate']:.2f} @ {p['env_steps']}" for p in dppo["curve"]))

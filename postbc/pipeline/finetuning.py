@@ -9,12 +9,10 @@ from pathlib import Path
 
 import torch
 from torchrl.collectors import Collector
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.modules import MLP, ValueOperator
 
 from postbc import keys
 from postbc.data import offline_to_online_buffer
-from postbc.distributed.collectors import make_collector
 from postbc.losses.diffusion import DiffusionLoss
 from postbc.losses.flow import FlowMatchingLoss
 from postbc.pipeline.config_checks import run_device
@@ -31,6 +29,7 @@ from postbc.pipeline.evaluation import eval_point
 from postbc.pipeline.finetune_data import best_of_n_critic_key, demo_critic_transitions, demo_noise_env_transitions
 from postbc.pipeline.seeds import stream_seed
 from postbc.train import FinetuneSchedule, finetune_best_of_n, finetune_filtered_bc, make_best_of_n
+from postbc.train.driver import finetune_collector
 
 
 def critics(cfg, obs_dim: int, chunk_dim: int, width: int, observation_key=keys.OBSERVATION):
@@ -41,11 +40,10 @@ def critics(cfg, obs_dim: int, chunk_dim: int, width: int, observation_key=keys.
 
 
 def collector(env, actor, frames_per_batch: int, device=None) -> Collector:
-    """TorchRL's Collector of Best-of-N and DPPO (:func:`~postbc.distributed.make_collector`, the env left as it
-    was seeded); on a ``device`` the actor moves there first and the data crosses at it."""
-    if device is not None:
-        actor.to(device)
-    return make_collector(env, actor, frames_per_batch=frames_per_batch, seed=None, policy_device=device)
+    """TorchRL's Collector of Best-of-N and DPPO, the env left as it was seeded: the one
+    :func:`~postbc.train.driver.finetune_collector` builds inside ``finetune_best_of_n`` / ``finetune_dppo``
+    (which the stages below now call with their env); on a ``device`` the actor moves there first."""
+    return finetune_collector(env, actor, frames_per_batch, seed=None, device=device)
 
 
 def finetune_schedule(cfg, seed: int, ckpt: Path, **changes) -> FinetuneSchedule:
@@ -120,18 +118,20 @@ def best_of_n_stage(cfg, policy, seed: int, ckpt: Path, logger, demos=None) -> d
                                  critic_observation_key=key, bootstrap_truncated=not timed)  # fmt: skip
     device = run_device(cfg)
     normalizer = policy.normalizer if device is None else copy.deepcopy(policy.normalizer)  # the demos' (CPU) copy
-    rounds = collector(env_for("finetune", stream_seed("finetune_env", seed)), actor, f.frames_per_batch, device)
+    env = env_for("finetune", stream_seed("finetune_env", seed))
     size, batch = int(cfg.replay_buffer.size), int(cfg.replay_buffer.batch_size)
-    if demos is not None and float(b.demo_fraction) > 0:
-        rb = offline_to_online_buffer(demo_critic_transitions(cfg, demos, normalizer), online_capacity=size,
-                                      batch_size=batch, offline_fraction=float(b.demo_fraction))  # fmt: skip
-    else:
-        rb = TensorDictReplayBuffer(storage=LazyTensorStorage(size), batch_size=batch)
+    if demos is not None and float(b.demo_fraction) > 0:  # the demos offline, the rounds online
+        buffer = {"replay_buffer": offline_to_online_buffer(demo_critic_transitions(cfg, demos, normalizer),
+                                                            online_capacity=size, batch_size=batch,
+                                                            offline_fraction=float(b.demo_fraction))}  # fmt: skip
+    else:  # the loop's own (unseeded: the env as it was seeded, samples from torch's generator)
+        buffer = {"buffer_size": size, "batch_size": batch}
     return finetune_best_of_n(
-        actor, loss, rounds, rb, schedule=finetune_schedule(cfg, seed, ckpt, checkpoint_every=1),  # each round
-        utd_ratio=float(b.utd_ratio), base_rounds=int(b.base_rounds), prefit_updates=int(b.prefit_updates),
-        lr=float(b.lr), tau=float(b.tau), gamma=float(cfg.env.gamma),
-        eval_env=env_for(cfg.eval.split, eval_seed, base=True), logger=logger, device=device,
+        env, actor, loss, finetune_schedule(cfg, seed, ckpt, checkpoint_every=1),  # checkpoint after each round
+        frames_per_batch=int(f.frames_per_batch), **buffer, utd_ratio=float(b.utd_ratio),
+        base_rounds=int(b.base_rounds), prefit_updates=int(b.prefit_updates), lr=float(b.lr), tau=float(b.tau),
+        gamma=float(cfg.env.gamma), eval_env=env_for(cfg.eval.split, eval_seed, base=True), logger=logger,
+        device=device,
     )  # fmt: skip
 
 
@@ -145,8 +145,8 @@ def filtered_bc_stage(cfg, policy, seed: int, ckpt: Path, logger, demos=None) ->
     eval_seed = stream_seed("eval", seed)
     loss = DiffusionLoss(policy) if cfg.policy.family == "diffusion" else FlowMatchingLoss(policy)
     return finetune_filtered_bc(
-        loss, make_base_env(cfg, "finetune", stream_seed("finetune_env", seed)), demos,
-        schedule=finetune_schedule(cfg, seed, ckpt, checkpoint_every=1),  # after every round's rollouts
+        make_base_env(cfg, "finetune", stream_seed("finetune_env", seed)), loss,
+        finetune_schedule(cfg, seed, ckpt, checkpoint_every=1), demos=demos,  # checkpoint after each round
         episodes_per_round=int(b.episodes_per_round), updates_per_round=int(b.updates_per_round),
         batch_size=int(cfg.pretrain.batch_size), lr=float(b.lr), action_steps=int(cfg.policy.action_steps),
         exploration_std=float(b.exploration_std), seed=seed, eval_env=make_base_env(cfg, cfg.eval.split, eval_seed),
@@ -213,14 +213,14 @@ def finetune_stage(cfg, policy, seed: int, ckpt: Path, logger, demos=None) -> di
     from postbc.train.finetune_dppo import finetune_dppo
 
     p = f.dppo
-    actor, _, loss = make_dppo(policy, finetune_steps=int(p.finetune_steps), action_steps=h,
-                               critic_width=int(p.critic_width))  # fmt: skip
+    _, _, loss = make_dppo(policy, finetune_steps=int(p.finetune_steps), action_steps=h,
+                           critic_width=int(p.critic_width))  # fmt: skip
     env = make_chunk_env(cfg, "finetune", stream_seed("finetune_env", seed))
     append_reward_scale(env, float(p.reward_scale))
     device = run_device(cfg)
     return finetune_dppo(
-        loss, collector(env, actor, f.frames_per_batch, device),
-        schedule=finetune_schedule(cfg, seed, ckpt, checkpoint_every=1),  # after every batch's collection
+        env, loss, finetune_schedule(cfg, seed, ckpt, checkpoint_every=1),  # checkpoint after each collection
+        frames_per_batch=int(f.frames_per_batch),
         num_epochs=int(p.num_epochs), minibatch_size=int(p.minibatch_size),
         critic_warmup_batches=int(p.critic_warmup_batches), actor_lr=float(p.actor_lr),
         critic_lr=float(p.critic_lr), gamma=float(cfg.env.gamma),

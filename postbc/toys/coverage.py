@@ -19,8 +19,6 @@ import time
 
 import torch
 from tensordict import TensorDict
-from torchrl.collectors import Collector
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import TransformedEnv
 from torchrl.modules import MLP, ValueOperator
 
@@ -102,14 +100,11 @@ def finetune_with_learned_critic(policy, args, seed: int) -> dict:
         half: ContextualBandit(radius=args.radius, configs=half_config_ids(half, EVAL_IDS, 200), seed=seed)
         for half in HALVES
     }
-    collector = Collector(
-        train_env, actor, frames_per_batch=args.finetune_batch, total_frames=-1, auto_register_policy_transforms=False
-    )
     capacity = args.finetune_batch * args.finetune_rounds
-    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(capacity), batch_size=256)
     schedule = FinetuneSchedule(total_steps=capacity, eval_every=args.finetune_batch, eval_episodes=args.eval_episodes,
                                 eval_seed=seed, progress=False)  # fmt: skip
-    out = finetune_best_of_n(actor, loss, collector, buffer, schedule, utd_ratio=2.0, lr=1e-3, gamma=0.9,
+    out = finetune_best_of_n(train_env, actor, loss, schedule, frames_per_batch=args.finetune_batch,
+                             buffer_size=capacity, batch_size=256, utd_ratio=2.0, lr=1e-3, gamma=0.9,
                              eval_env=eval_envs["sparse"])  # fmt: skip
     curve = [{"env_steps": p["env_steps"], "success": p["success_rate"]} for p in out["curve"]]
     steps = [p["env_steps"] for p in curve]

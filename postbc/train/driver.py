@@ -151,7 +151,10 @@ class Finetuner:
 
 
 class CollectorFinetuner(Finetuner):
-    """A :class:`Finetuner` fed by the caller's TorchRL collector, one batch per iteration (Best-of-N, DPPO).
+    """A :class:`Finetuner` fed by a TorchRL collector, one batch per iteration (Best-of-N, DPPO).
+
+    ``finetune_best_of_n`` and ``finetune_dppo`` build that collector from their env with
+    :func:`finetune_collector` (their old call forms took the caller's).
 
     ``start`` iterates the collector; ``close`` shuts it down if ``shutdown_collector`` and restores torch's
     thread count, which closing a TorchRL batched env raises (oversubscribing a small machine).
@@ -187,6 +190,22 @@ class CollectorFinetuner(Finetuner):
         if self.shutdown_collector and self.iterator is not None:
             self.collector.shutdown()
             torch.set_num_threads(self.num_threads)
+
+
+def finetune_collector(env, policy, frames_per_batch: int, *, seed: int | None = None, device=None):
+    """The TorchRL ``Collector`` a collector-fed finetuner builds from its env (Best-of-N, DPPO), endless.
+
+    :func:`~postbc.distributed.make_collector` with the local backend: ``frames_per_batch`` frames per batch,
+    TorchRL's meaning (all envs of a batched env together); ``seed``: ``env.set_seed(seed)`` before the first
+    reset (``None``: the env stays as it was seeded). On a ``device`` the policy moves there first and the data
+    crosses at it (``policy_device=device``; the env stays on its own device), as :class:`CollectorFinetuner`
+    requires. The recipe's Best-of-N and DPPO stages go through here.
+    """
+    from postbc.distributed.collectors import make_collector  # here: as in finetune_dsrl (its Ray side loads lazily)
+
+    if device is not None:
+        policy.to(device)
+    return make_collector(env, policy, frames_per_batch=int(frames_per_batch), seed=seed, policy_device=device)
 
 
 def env_steps_of(batch: TensorDictBase, executed_key: NestedKey = (keys.NEXT, keys.EXECUTED_STEPS)) -> int:

@@ -1,6 +1,7 @@
-"""The DSRL loop's replay data: :func:`make_replay_buffer`, a uniform ``TensorDictReplayBuffer`` with its own
-seeded generator, and :func:`discounted_returns`, the Monte Carlo returns of collected chunk transitions (what
-:meth:`~postbc.train.finetune_dsrl.DSRLFinetuner._mc_prefit` regresses the action critics on)."""
+"""The off-policy loops' replay data: :func:`make_replay_buffer`, a uniform ``TensorDictReplayBuffer`` with its own
+seeded generator (DSRL's, and Best-of-N's when the caller passes none), and :func:`discounted_returns`, the Monte
+Carlo returns of collected chunk transitions (what :meth:`~postbc.train.finetune_dsrl.DSRLFinetuner._mc_prefit`
+regresses the action critics on)."""
 
 from __future__ import annotations
 
@@ -9,10 +10,12 @@ from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffe
 
 
 def make_replay_buffer(
-    size: int, batch_size: int, *, seed: int = 0, device: torch.device | str | None = None
+    size: int, batch_size: int, *, seed: int | None = 0, device: torch.device | str | None = None
 ) -> TensorDictReplayBuffer:
     """Uniform ``TensorDictReplayBuffer`` of ``size`` transitions with its own seeded generator.
 
+    ``seed=None``: no generator of its own (the sampler draws from torch's global one; what
+    ``TensorDictReplayBuffer(storage=LazyTensorStorage(size), batch_size=batch_size)`` does).
     ``device``: where the storage lives (``LazyTensorStorage(device=...)``; what is extended is moved there,
     samples come from there); ``None``: the CPU. The sampler's generator draws the indices on the CPU either way.
 
@@ -24,7 +27,7 @@ def make_replay_buffer(
         storage=LazyTensorStorage(int(size)) if device is None else LazyTensorStorage(int(size), device=device),
         sampler=RandomSampler(),
         batch_size=int(batch_size),
-        generator=torch.Generator().manual_seed(int(seed)),
+        generator=None if seed is None else torch.Generator().manual_seed(int(seed)),
     )
 
 

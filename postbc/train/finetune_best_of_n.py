@@ -34,10 +34,6 @@ buffer and the round's batch) is written right after each round's collection, so
 critic fit resumes bit-exactly (collection after a resume restarts the envs from a reset).
 
 Example:
-    >>> import torch
-    >>> from tensordict.nn import TensorDictModule
-    >>> from torchrl.collectors import Collector
-    >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
     >>> from torchrl.envs import TransformedEnv
     >>> from torchrl.modules import MLP, ValueOperator
     >>> from torchrl.objectives import IQLLoss
@@ -51,14 +47,16 @@ Example:
     >>> loss = IQLLoss(policy, q, v, num_qvalue_nets=2, expectile=0.7)
     >>> actor = BestOfNActor(policy, LossQEnsemble(loss), num_samples=4)
     >>> env = TransformedEnv(ContextualBandit(), ExecuteChunk(1, gamma=0.9))
-    >>> collector = Collector(env, actor, frames_per_batch=16, total_frames=-1, auto_register_policy_transforms=False)
-    >>> rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100), batch_size=8)
     >>> from postbc.train import FinetuneSchedule
     >>> schedule = FinetuneSchedule(total_steps=32, eval_every=16, eval_episodes=4, progress=False)
-    >>> out = finetune_best_of_n(actor, loss, collector, rb, schedule, gamma=0.9, prefit_updates=10,
-    ...                          eval_env=ContextualBandit(seed=1))
+    >>> out = finetune_best_of_n(env, actor, loss, schedule, frames_per_batch=16, buffer_size=100, batch_size=8,
+    ...                          gamma=0.9, prefit_updates=10, seed=0, eval_env=ContextualBandit(seed=1))
     >>> out["env_steps"], out["updates"], [p["env_steps"] for p in out["curve"]]
     (32, 42, [0, 16, 32])
+
+A prebuilt buffer (e.g. demos offline, :func:`postbc.data.offline_to_online_buffer`) goes in as
+``replay_buffer=``; the old form with the caller's own ``Collector``, ``finetune_best_of_n(actor, loss,
+collector, replay_buffer, schedule, ...)``, still runs and warns.
 """
 
 from __future__ import annotations
@@ -73,7 +71,9 @@ from torchrl.objectives.utils import ValueEstimators
 from postbc import keys
 from postbc.losses.best_of_n import best_of_n_loss, make_best_of_n  # noqa: F401  (their home since the move)
 from postbc.modules.best_of_n import LossQEnsemble
-from postbc.train.driver import CollectorFinetuner, run_finetuning
+from postbc.train.call_forms import old_call_form
+from postbc.train.driver import CollectorFinetuner, finetune_collector, run_finetuning
+from postbc.train.dsrl_replay import make_replay_buffer
 from postbc.train.schedule import FinetuneSchedule, resolve_schedule
 
 
@@ -190,7 +190,7 @@ class BestOfNFinetuner(CollectorFinetuner):
         super().close()
 
 
-def finetune_best_of_n(
+def _finetune_best_of_n_old(
     actor,
     loss,
     collector,
@@ -210,21 +210,73 @@ def finetune_best_of_n(
     device: torch.device | str | None = None,
     **schedule_keywords: Any,
 ) -> dict[str, Any]:
-    """Fit the Best-of-N critic in collect / fit / evaluate rounds (see the module docstring).
+    """The old form (deprecated): the caller's ``collector`` and ``replay_buffer``, run as they are."""
+    schedule = resolve_schedule("finetune_best_of_n", schedule, schedule_keywords, stacklevel=4)
+    finetuner = BestOfNFinetuner(
+        actor, loss, collector, replay_buffer, utd_ratio=utd_ratio, base_rounds=base_rounds,
+        prefit_updates=prefit_updates, lr=lr, tau=tau, max_grad_norm=max_grad_norm, gamma=gamma,
+        shutdown_collector=shutdown_collector, device=device,
+    )  # fmt: skip
+    return run_finetuning(finetuner, schedule, eval_env=eval_env, logger=logger)
 
-    Builds a :class:`BestOfNFinetuner` and runs it with :func:`~postbc.train.driver.run_finetuning`.
+
+@old_call_form(
+    "finetune_best_of_n", old="actor, loss, collector, replay_buffer, schedule, ...",
+    new="env, actor, loss, schedule, frames_per_batch=..., replay_buffer=... or buffer_size=..., batch_size=..., ...",
+    legacy=_finetune_best_of_n_old, old_keywords=("collector", "shutdown_collector"),
+)  # fmt: skip
+def finetune_best_of_n(
+    env,
+    actor,
+    loss,
+    schedule: FinetuneSchedule | None = None,
+    *,
+    frames_per_batch: int = 250,
+    replay_buffer=None,
+    buffer_size: int | None = None,
+    batch_size: int | None = None,
+    seed: int | None = None,
+    utd_ratio: float = 1.0,
+    base_rounds: int = 1,
+    prefit_updates: int = 0,
+    lr: float = 3e-4,
+    tau: float = 0.005,
+    max_grad_norm: float | None = None,
+    gamma: float = 0.99,
+    eval_env=None,
+    logger=None,
+    device: torch.device | str | None = None,
+    **schedule_keywords: Any,
+) -> dict[str, Any]:
+    """Fit the Best-of-N critic in collect / fit / evaluate rounds on ``env`` (see the module docstring).
+
+    ``finetune_best_of_n(env, actor, loss, schedule, *, frames_per_batch=250, replay_buffer=None,
+    buffer_size=None, batch_size=None, seed=None, ...)``, the convention of every finetuner
+    (:mod:`postbc.train.call_forms`). It builds its TorchRL ``Collector`` on ``env`` with ``actor`` as policy
+    (:func:`~postbc.train.driver.finetune_collector`) and, unless given one, its replay buffer
+    (:func:`~postbc.train.dsrl_replay.make_replay_buffer`), then a :class:`BestOfNFinetuner`, and runs it with
+    :func:`~postbc.train.driver.run_finetuning`. The old form ``finetune_best_of_n(actor, loss, collector,
+    replay_buffer, schedule, ...)`` (with ``shutdown_collector=``) still runs, with a ``DeprecationWarning``.
 
     Args:
-        actor: a :class:`~postbc.modules.best_of_n.BestOfNActor` (also the collector's policy).
+        env: the env the rounds collect in, ending in :class:`~postbc.transforms.ExecuteChunk` (unbatched or
+            batched, e.g. a ``SerialEnv`` of chunk envs), or a callable returning it (what ``Collector`` takes).
+        actor: a :class:`~postbc.modules.best_of_n.BestOfNActor` (the collector's policy).
         loss: ``IQLLoss(actor.policy, q_template, value_net, num_qvalue_nets=K, expectile=...)``, with
             ``actor.qvalue = LossQEnsemble(loss)`` (or ``K = 1`` and ``q_template = actor.qvalue``).
-        collector: a TorchRL ``Collector`` over an ExecuteChunk env with ``actor`` as policy; one batch
-            per round (``total_frames=-1``).
-        replay_buffer: a TensorDict replay buffer with a ``batch_size``, or an
-            ``OfflineToOnlineReplayBuffer`` (demos offline); every round's data is added (online).
         schedule: the budget, evaluation points, checkpoints, resume and progress
             (:class:`~postbc.train.FinetuneSchedule`; the budget counts the base rounds' steps), run by
             :func:`~postbc.train.driver.run_finetuning`.
+        frames_per_batch: chunk transitions per round (the ``Collector``'s, all envs of a batched env together).
+        replay_buffer: a prebuilt TensorDict replay buffer with a ``batch_size``, or an
+            ``OfflineToOnlineReplayBuffer`` (demos offline; :func:`postbc.data.offline_to_online_buffer`); every
+            round's data is added (online). ``None``: ``make_replay_buffer(buffer_size, batch_size, seed=seed)``
+            (on the CPU; its samples are moved to ``device``).
+        buffer_size: the capacity of the buffer it builds (default 1_000_000); not with ``replay_buffer``.
+        batch_size: the critic's minibatch from the buffer it builds (default 256); not with ``replay_buffer``.
+        seed: ``torch.manual_seed(seed)``, then ``env.set_seed(seed)`` and the built buffer's sampler generator;
+            ``None``: nothing is seeded here (the env stays as it was seeded; the buffer samples from torch's
+            global generator), the recipe's choice.
         utd_ratio: critic gradient steps per collected chunk transition (update-to-data ratio).
         base_rounds: the first rounds collect with the base policy (N = 1).
         prefit_updates: extra critic updates after the last base round, before any Best-of-N decision.
@@ -233,24 +285,34 @@ def finetune_best_of_n(
         max_grad_norm: gradient clipping (``None``: off).
         gamma: per-base-step discount (``gamma ** h`` per chunk); must match the ExecuteChunk env's.
         eval_env: unbatched env on held-out configurations without ExecuteChunk (``evaluate`` adds it).
-        shutdown_collector: call ``collector.shutdown()`` at the end (then restore torch's thread count,
-            which closing a TorchRL batched env raises).
         logger: a TorchRL logger (``log_scalar``, see :func:`~postbc.train.driver.run_finetuning`).
+        device: where the critics (``loss``) and the actor live and train (both moved there); the collector runs
+            the actor there (``policy_device=device``; the env stays on the CPU) and the replay buffer's samples
+            are moved there. ``None``: where the modules already are.
         **schedule_keywords: deprecated: the schedule's fields as keywords (``total_steps=...``), the form
             before :class:`~postbc.train.FinetuneSchedule`; they warn and build one.
-        device: where the critics (``loss``) and the actor live and train (both moved there); the replay buffer's
-            samples are moved there (its storage may stay on the CPU, or be ``LazyTensorStorage(..., device=device)``).
-            The collector must run the actor there: build it with ``Collector(env, actor, ..., policy_device=device,
-            env_device="cpu")`` after ``actor.to(device)`` (else ``ValueError``; TorchRL would act with a copy whose
-            ``num_samples`` this loop does not set). ``None``: where the modules already are.
 
     Returns:
         :func:`~postbc.train.driver.run_finetuning`'s dict; its points also carry "num_samples".
     """
-    schedule = resolve_schedule("finetune_best_of_n", schedule, schedule_keywords)
-    finetuner = BestOfNFinetuner(
-        actor, loss, collector, replay_buffer, utd_ratio=utd_ratio, base_rounds=base_rounds,
-        prefit_updates=prefit_updates, lr=lr, tau=tau, max_grad_norm=max_grad_norm, gamma=gamma,
-        shutdown_collector=shutdown_collector, device=device,
-    )  # fmt: skip
+    schedule = resolve_schedule("finetune_best_of_n", schedule, schedule_keywords, stacklevel=4)
+    if replay_buffer is not None and (buffer_size is not None or batch_size is not None):
+        raise TypeError("finetune_best_of_n: give replay_buffer= or buffer_size= / batch_size= (for the buffer it "
+                        "builds), not both")  # fmt: skip
+    _check_critic(actor, loss)  # before anything is built
+    if seed is not None:
+        torch.manual_seed(seed)
+    if replay_buffer is None:
+        replay_buffer = make_replay_buffer(1_000_000 if buffer_size is None else buffer_size,
+                                           256 if batch_size is None else batch_size, seed=seed)  # fmt: skip
+    collector = finetune_collector(env, actor, frames_per_batch, seed=seed, device=device)
+    try:
+        finetuner = BestOfNFinetuner(
+            actor, loss, collector, replay_buffer, utd_ratio=utd_ratio, base_rounds=base_rounds,
+            prefit_updates=prefit_updates, lr=lr, tau=tau, max_grad_norm=max_grad_norm, gamma=gamma,
+            shutdown_collector=True, device=device,
+        )  # fmt: skip
+    except BaseException:
+        collector.shutdown()
+        raise
     return run_finetuning(finetuner, schedule, eval_env=eval_env, logger=logger)

@@ -16,8 +16,6 @@ update is bit-identical to the uninterrupted run's. Envs cannot be snapshotted, 
 a resume restarts the collector's envs from a reset (statistically, not bitwise, the same run).
 
 Example:
-    >>> import torch
-    >>> from torchrl.collectors import Collector
     >>> from torchrl.envs import TransformedEnv
     >>> from torchrl.modules import MLP, ValueOperator
     >>> from postbc.envs.bandit import ContextualBandit
@@ -29,13 +27,15 @@ Example:
     >>> actor = DiffusionChainActor(DiffusionPolicy(2, 2, width=16, num_blocks=1, num_inference_steps=2),
     ...                             finetune_steps=2)
     >>> critic = ValueOperator(MLP(in_features=2, out_features=1, num_cells=[16]), in_keys=["observation"])
-    >>> collector = Collector(env, actor, frames_per_batch=16, total_frames=-1, auto_register_policy_transforms=False)
     >>> from postbc.train import FinetuneSchedule
     >>> schedule = FinetuneSchedule(total_steps=32, eval_every=16, eval_episodes=4, progress=False)
-    >>> out = finetune_dppo(DPPOLoss(actor, critic), collector, schedule, gamma=0.9, minibatch_size=8,
-    ...                     eval_env=ContextualBandit(seed=1))
+    >>> out = finetune_dppo(env, DPPOLoss(actor, critic), schedule, frames_per_batch=16, gamma=0.9,
+    ...                     minibatch_size=8, seed=0, eval_env=ContextualBandit(seed=1))
     >>> out["env_steps"], [p["env_steps"] for p in out["curve"]]
     (32, [0, 16, 32])
+
+The old form with the caller's own ``Collector``, ``finetune_dppo(loss, collector, schedule, ...)``, still
+runs and warns.
 """
 
 from __future__ import annotations
@@ -46,7 +46,8 @@ import torch
 from torchrl.objectives.utils import ValueEstimators
 
 from postbc import keys
-from postbc.train.driver import CollectorFinetuner, run_finetuning
+from postbc.train.call_forms import old_call_form
+from postbc.train.driver import CollectorFinetuner, finetune_collector, run_finetuning
 from postbc.train.schedule import FinetuneSchedule, resolve_schedule
 
 
@@ -142,7 +143,7 @@ class DPPOFinetuner(CollectorFinetuner):
         self.batches = int(state["batches"])
 
 
-def finetune_dppo(
+def _finetune_dppo_old(
     loss,
     collector,
     schedule: FinetuneSchedule | None = None,
@@ -162,18 +163,63 @@ def finetune_dppo(
     device: torch.device | str | None = None,
     **schedule_keywords: Any,
 ) -> dict[str, Any]:
-    """Finetune ``loss.actor_network`` (a DiffusionChainActor) with DPPO (or stock PPO) on ``collector``.
+    """The old form (deprecated): the caller's ``collector``, run as it is."""
+    schedule = resolve_schedule("finetune_dppo", schedule, schedule_keywords, stacklevel=4)
+    finetuner = DPPOFinetuner(
+        loss, collector, num_epochs=num_epochs, minibatch_size=minibatch_size,
+        critic_warmup_batches=critic_warmup_batches, actor_lr=actor_lr, critic_lr=critic_lr,
+        max_grad_norm=max_grad_norm, gamma=gamma, lmbda=lmbda, eval_policy=eval_policy,
+        shutdown_collector=shutdown_collector, device=device,
+    )  # fmt: skip
+    return run_finetuning(finetuner, schedule, eval_env=eval_env, logger=logger)
 
-    Builds a :class:`DPPOFinetuner` and runs it with :func:`~postbc.train.driver.run_finetuning`.
+
+@old_call_form(
+    "finetune_dppo", old="loss, collector, schedule, ...", new="env, loss, schedule, frames_per_batch=..., ...",
+    legacy=_finetune_dppo_old, old_keywords=("collector", "shutdown_collector"),
+)  # fmt: skip
+def finetune_dppo(
+    env,
+    loss,
+    schedule: FinetuneSchedule | None = None,
+    *,
+    frames_per_batch: int = 250,
+    seed: int | None = None,
+    num_epochs: int = 5,
+    minibatch_size: int = 256,
+    critic_warmup_batches: int = 0,
+    actor_lr: float = 1e-4,
+    critic_lr: float = 1e-3,
+    max_grad_norm: float | None = 1.0,
+    gamma: float = 0.99,
+    lmbda: float = 0.95,
+    eval_env=None,
+    eval_policy=None,
+    logger=None,
+    device: torch.device | str | None = None,
+    **schedule_keywords: Any,
+) -> dict[str, Any]:
+    """Finetune ``loss.actor_network`` (a DiffusionChainActor) with DPPO (or stock PPO) on ``env``.
+
+    ``finetune_dppo(env, loss, schedule, *, frames_per_batch=250, seed=None, ...)``, the convention of every
+    finetuner (:mod:`postbc.train.call_forms`). It builds its TorchRL ``Collector`` on ``env`` with
+    ``loss.actor_network`` as policy (:func:`~postbc.train.driver.finetune_collector`), then a
+    :class:`DPPOFinetuner`, and runs it with :func:`~postbc.train.driver.run_finetuning`. The old form
+    ``finetune_dppo(loss, collector, schedule, ...)`` (with ``shutdown_collector=``) still runs, with a
+    ``DeprecationWarning``.
 
     Args:
+        env: the env the batches are collected in, ending in :class:`~postbc.transforms.ExecuteChunk`
+            (unbatched or batched), or a callable returning it (what ``Collector`` takes).
         loss: a :class:`~postbc.losses.dppo.DPPOLoss` (or a stock ``ClipPPOLoss`` on a ``per_step=False``
-            actor: the single-ratio baseline); its actor's trainable parameters get ``actor_lr``, the
-            critic's ``critic_lr``.
-        collector: a TorchRL ``Collector`` over an ExecuteChunk env with the same actor as policy
-            (``total_frames=-1``).
+            actor: the single-ratio baseline); its actor (``loss.actor_network``, the collector's policy) and
+            its trainable parameters get ``actor_lr``, the critic's ``critic_lr``.
         schedule: the budget, evaluation points, checkpoints, resume and progress
             (:class:`~postbc.train.FinetuneSchedule`), run by :func:`~postbc.train.driver.run_finetuning`.
+        frames_per_batch: chunk transitions per on-policy batch (the ``Collector``'s, all envs of a batched env
+            together).
+        seed: ``torch.manual_seed(seed)``, then ``env.set_seed(seed)``; ``None``: nothing is seeded here (the env
+            stays as it was seeded), the recipe's choice.
         num_epochs: PPO passes over each batch.
         minibatch_size: the minibatch size of those passes.
         critic_warmup_batches: the first batches train the critic only (``loss_critic``; the actor and
@@ -188,24 +234,28 @@ def finetune_dppo(
         eval_env: unbatched env on held-out configurations (no ExecuteChunk: ``evaluate`` adds it);
             ``None`` skips evaluation.
         eval_policy: policy evaluated after the first point (default ``actor.chunk_policy(deterministic=True)``).
-        shutdown_collector: call ``collector.shutdown()`` at the end (the caller's torch thread count is
-            restored afterwards: closing a TorchRL batched env raises it, which oversubscribes small machines).
         logger: a TorchRL logger (``log_scalar``, see :func:`~postbc.train.driver.run_finetuning`).
+        device: where the actor, the critic and the updates live (``loss.to(device)``; every batch is moved
+            there before GAE); the collector runs the actor there (``policy_device=device``; the env stays on
+            the CPU). ``None``: where the loss already is.
         **schedule_keywords: deprecated: the schedule's fields as keywords (``total_steps=...``), the form
             before :class:`~postbc.train.FinetuneSchedule`; they warn and build one.
-        device: where the actor, the critic and the updates live (``loss.to(device)``; every batch is moved
-            there before GAE); the collector must run the actor there: build it with ``Collector(env, actor, ...,
-            policy_device=device, env_device="cpu")`` after ``actor.to(device)`` (else ``ValueError``). ``None``:
-            where the loss already is.
 
     Returns:
         :func:`~postbc.train.driver.run_finetuning`'s dict.
     """
-    schedule = resolve_schedule("finetune_dppo", schedule, schedule_keywords)
-    finetuner = DPPOFinetuner(
-        loss, collector, num_epochs=num_epochs, minibatch_size=minibatch_size,
-        critic_warmup_batches=critic_warmup_batches, actor_lr=actor_lr, critic_lr=critic_lr,
-        max_grad_norm=max_grad_norm, gamma=gamma, lmbda=lmbda, eval_policy=eval_policy,
-        shutdown_collector=shutdown_collector, device=device,
-    )  # fmt: skip
+    schedule = resolve_schedule("finetune_dppo", schedule, schedule_keywords, stacklevel=4)
+    if seed is not None:
+        torch.manual_seed(seed)
+    collector = finetune_collector(env, loss.actor_network, frames_per_batch, seed=seed, device=device)
+    try:
+        finetuner = DPPOFinetuner(
+            loss, collector, num_epochs=num_epochs, minibatch_size=minibatch_size,
+            critic_warmup_batches=critic_warmup_batches, actor_lr=actor_lr, critic_lr=critic_lr,
+            max_grad_norm=max_grad_norm, gamma=gamma, lmbda=lmbda, eval_policy=eval_policy,
+            shutdown_collector=True, device=device,
+        )  # fmt: skip
+    except BaseException:
+        collector.shutdown()
+        raise
     return run_finetuning(finetuner, schedule, eval_env=eval_env, logger=logger)

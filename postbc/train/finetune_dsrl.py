@@ -363,7 +363,10 @@ def finetune_dsrl(
 ) -> dict[str, Any]:
     """DSRL finetuning of ``actor`` on ``env`` for ``schedule.total_steps`` base-env steps.
 
-    Builds a :class:`DSRLFinetuner` and runs it with :func:`~postbc.train.driver.run_finetuning`.
+    ``finetune_dsrl(env, eval_env, actor, loss, schedule, *, frames_per_batch=1, batch_size=256,
+    buffer_size=1_000_000, seed=0, ...)``, the convention of every finetuner (:mod:`postbc.train.call_forms`;
+    ``eval_env`` second, its form since its first version). Builds a :class:`DSRLFinetuner` (its collector
+    and replay buffer) and runs it with :func:`~postbc.train.driver.run_finetuning`.
 
     Args:
         env: the noise-action training env (``base + ExecuteChunk + NoiseToAction``), or a callable

@@ -30,7 +30,7 @@ Example (the contextual bandit: one-step episodes, a policy that succeeds one ti
     >>> env = ContextualBandit(configs=range(1000, 2000))
     >>> from postbc.train import FinetuneSchedule
     >>> schedule = FinetuneSchedule(total_steps=64, eval_episodes=8, progress=False)
-    >>> out = finetune_filtered_bc(DiffusionLoss(policy), env, schedule=schedule, episodes_per_round=32,
+    >>> out = finetune_filtered_bc(env, DiffusionLoss(policy), schedule, episodes_per_round=32,
     ...                            updates_per_round=5, eval_env=ContextualBandit(configs=range(5000, 5100)))
     >>> [p["env_steps"] for p in out["curve"]], out["iterations"]
     ([0, 64], 2)
@@ -51,6 +51,7 @@ from postbc import keys
 from postbc.data.buffers import demo_buffer
 from postbc.devices import OnDevice, as_device
 from postbc.modules.chunk_queue import ChunkQueueActor
+from postbc.train.call_forms import old_call_form
 from postbc.train.driver import Finetuner, run_finetuning
 from postbc.train.pretrain import pretrain
 from postbc.train.schedule import FinetuneSchedule, resolve_schedule
@@ -212,12 +213,20 @@ class FilteredBCFinetuner(Finetuner):
         self.kept, self.rounds = state["kept"], int(state["rounds"])
 
 
+def _finetune_filtered_bc_old(loss, env, demos: TensorDictBase | None = None,
+                              schedule: FinetuneSchedule | None = None, **keywords: Any) -> dict[str, Any]:
+    """The old form (deprecated): the loss before the env, the demos third."""
+    return finetune_filtered_bc.__wrapped__(env, loss, schedule, demos=demos, **keywords)
+
+
+@old_call_form("finetune_filtered_bc", old="loss, env, demos, schedule, ...",
+               new="env, loss, schedule, demos=..., ...", legacy=_finetune_filtered_bc_old)  # fmt: skip
 def finetune_filtered_bc(
-    loss,
     env,
-    demos: TensorDictBase | None = None,
+    loss,
     schedule: FinetuneSchedule | None = None,
     *,
+    demos: TensorDictBase | None = None,
     episodes_per_round: int = 20,
     updates_per_round: int = 500,
     batch_size: int = 256,
@@ -232,20 +241,24 @@ def finetune_filtered_bc(
     device: torch.device | str | None = None,
     **schedule_keywords: Any,
 ) -> dict[str, Any]:
-    """Finetune ``loss.policy`` by success-filtered BC for ``schedule.total_steps`` base-env steps.
+    """Finetune ``loss.policy`` by success-filtered BC on ``env`` for ``schedule.total_steps`` base-env steps.
 
-    Builds a :class:`FilteredBCFinetuner` (its arguments) and runs it on ``schedule`` (a
-    :class:`~postbc.train.FinetuneSchedule`) with :func:`~postbc.train.driver.run_finetuning`, with
-    ``eval_env`` and ``logger`` (the deprecated ``**schedule_keywords``: the schedule's fields as keywords, which
-    warn and build one). Returns run_finetuning's dict. ``checkpoint_every=1`` writes the checkpoint after every
-    round's rollouts.
+    ``finetune_filtered_bc(env, loss, schedule, *, demos=None, ...)``, the convention of every finetuner
+    (:mod:`postbc.train.call_forms`): ``env`` the unbatched base env it rolls whole episodes out in
+    (``env.rollout``, not a ``Collector``: a round is whole episodes), ``loss`` the policy's BC loss, ``schedule``
+    a :class:`~postbc.train.FinetuneSchedule`. Builds a :class:`FilteredBCFinetuner` (the other keywords are its
+    arguments) and runs it with :func:`~postbc.train.driver.run_finetuning`, with ``eval_env`` and ``logger``
+    (the deprecated ``**schedule_keywords``: the schedule's fields as keywords, which warn and build one).
+    Returns run_finetuning's dict. ``checkpoint_every=1`` writes the checkpoint after every round's rollouts.
+    The old form ``finetune_filtered_bc(loss, env, demos, schedule, ...)`` still runs, with a
+    ``DeprecationWarning``.
 
     ``device``: where the policy (``loss``, moved there) rolls out and trains; the env stays on the CPU (the
     rollouts cross over at the policy, :class:`~postbc.devices.OnDevice`) and so do the demos and kept
     episodes (each update's batch is moved, :func:`~postbc.train.pretrain`'s ``device``). ``None``: where the
     loss already is.
     """
-    schedule = resolve_schedule("finetune_filtered_bc", schedule, schedule_keywords)
+    schedule = resolve_schedule("finetune_filtered_bc", schedule, schedule_keywords, stacklevel=4)
     finetuner = FilteredBCFinetuner(
         loss, env, demos, episodes_per_round=episodes_per_round, updates_per_round=updates_per_round,
         batch_size=batch_size, lr=lr, action_steps=action_steps, rollout_policy=rollout_policy,

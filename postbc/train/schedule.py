@@ -116,11 +116,14 @@ class FinetuneSchedule:
 _FIELDS = frozenset(f.name for f in dataclasses.fields(FinetuneSchedule))
 
 
-def resolve_schedule(caller: str, schedule: FinetuneSchedule | None, keywords: dict[str, Any]) -> FinetuneSchedule:
+def resolve_schedule(
+    caller: str, schedule: FinetuneSchedule | None, keywords: dict[str, Any], *, stacklevel: int = 3
+) -> FinetuneSchedule:
     """``schedule``, or (deprecated) the schedule the old keywords describe, with a ``DeprecationWarning``.
 
     ``keywords`` are the schedule's fields a caller passed as keyword arguments of ``caller`` (the form before
-    :class:`FinetuneSchedule`); the fields left out take the schedule's defaults.
+    :class:`FinetuneSchedule`); the fields left out take the schedule's defaults. ``stacklevel``: the warning's,
+    3 for a ``caller`` its user calls directly (4 behind :func:`~postbc.train.call_forms.old_call_form`).
 
     >>> import warnings
     >>> with warnings.catch_warnings(record=True) as caught:
@@ -143,5 +146,5 @@ def resolve_schedule(caller: str, schedule: FinetuneSchedule | None, keywords: d
         raise TypeError(f"{caller}: missing schedule= (a postbc.train.FinetuneSchedule)")
     warnings.warn(f"{caller}: the keywords {sorted(keywords)} are deprecated; pass "
                   f"schedule=FinetuneSchedule({', '.join(f'{k}=...' for k in sorted(keywords))}) instead",
-                  DeprecationWarning, stacklevel=3)  # fmt: skip
+                  DeprecationWarning, stacklevel=stacklevel)  # fmt: skip
     return FinetuneSchedule(**keywords)
