@@ -6,7 +6,8 @@ every finetuner returns them), so results files can be analysed without torch.
 * :func:`iqm`, :func:`stratified_bootstrap_ci`: interquartile mean and its stratified bootstrap CI
   (Agarwal et al. 2021: resample runs with replacement within each task / cell); :func:`ratio_ci`
   the paired ratio of two IQMs.
-* :func:`curve_auc`, :func:`steps_to_threshold`: a success curve's normalized area and first crossing.
+* :func:`curve_auc`, :func:`steps_to_threshold`, :func:`steps_to_sustained`: a success curve's normalized area,
+  its first crossing, and its first crossing that holds (interpolated).
 * :func:`pass_at`: the unbiased pass@j estimate from n rollouts with c successes (Chen et al. 2021).
 
 >>> curve = [{"env_steps": 0, "success_rate": 0.0}, {"env_steps": 100, "success_rate": 1.0}]
@@ -107,6 +108,36 @@ def steps_to_threshold(curve: Sequence[Mapping[str, float]], threshold: float) -
     for p in curve:
         if p["success_rate"] >= threshold:
             return float(p["env_steps"])
+    return float("inf")
+
+
+def steps_to_sustained(curve: Sequence[Mapping[str, float]], threshold: float, consecutive: int = 2) -> float:
+    """Env steps until success reaches ``threshold`` and stays there for ``consecutive`` evaluation points.
+
+    The crossing is interpolated linearly between the point before the first of those points and that point;
+    a curve whose held run starts at its first point (the pretrained policy is already there) counts one
+    evaluation interval (its second point's steps minus its first's). ``inf`` if no run of ``consecutive``
+    points reaches the threshold (censored at the budget).
+
+    >>> curve = [{"env_steps": 0, "success_rate": 0.5}, {"env_steps": 10, "success_rate": 0.8},
+    ...          {"env_steps": 20, "success_rate": 0.6}, {"env_steps": 30, "success_rate": 1.0},
+    ...          {"env_steps": 40, "success_rate": 0.9}]
+    >>> steps_to_sustained(curve, 0.75)  # 0.8 at 10 does not hold; 0.6 -> 1.0 crosses 0.75 at 20 + 10 * 0.15 / 0.4
+    23.75
+    >>> early = [{"env_steps": 0, "success_rate": 0.8}] + curve[1:]  # at the threshold from the start
+    >>> steps_to_sustained(curve[:4], 0.75), steps_to_sustained(early, 0.75)
+    (inf, 10.0)
+    """
+    if consecutive < 1:
+        raise ValueError(f"steps_to_sustained: consecutive must be >= 1, got {consecutive}")
+    xs = [float(p["env_steps"]) for p in curve]
+    ys = [float(p["success_rate"]) for p in curve]
+    for i in range(len(ys) - consecutive + 1):
+        if all(y >= threshold for y in ys[i : i + consecutive]):
+            if i == 0:
+                return xs[1] - xs[0] if len(xs) > 1 else 0.0
+            frac = (threshold - ys[i - 1]) / (ys[i] - ys[i - 1])  # ys[i - 1] < threshold <= ys[i]
+            return xs[i - 1] + frac * (xs[i] - xs[i - 1])
     return float("inf")
 
 
