@@ -151,13 +151,17 @@ def report(args) -> dict:
     return summary
 
 
+CANDIDATES = ("P1", "P2", "P3", "P4", "P5", "P6")  # the pre-registered PostBC variants (amendment 3 added P6)
+
+
 def select(by: dict, split: str = "finetune", bound: float = -0.05, tie: float = 0.02) -> dict:
     """The pre-registered selection rule over the tuning units: pooled over every (task, seed) that BC has,
     paired with BC, keep the variants whose mean pass@1 - BC >= ``bound``; take the highest mean own@16 - BC,
-    a tie (within ``tie``) going to the better pass@1. A variant missing a (task, seed) is not eligible."""
+    a tie (within ``tie``) going to the better pass@1. A variant missing a (task, seed) is not eligible; the
+    candidates are :data:`CANDIDATES` (other methods, e.g. the sigma-BC calibration units, are not)."""
     cells = {(task, seed): rows for (task, _, sp), rows in by.items() if sp == split
              for seed in rows.get("bc", {})}  # fmt: skip
-    variants = sorted({name for rows in cells.values() for name in rows if name != "bc"})
+    variants = sorted({name for rows in cells.values() for name in rows if name in CANDIDATES})
     table = {}
     for name in variants:
         have = [(rows[name][seed], rows["bc"][seed]) for (_, seed), rows in cells.items() if seed in rows.get(name, {})]
