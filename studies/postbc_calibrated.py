@@ -50,12 +50,13 @@ OUT = ROOT / "studies" / "results" / "postbc_calibrated"
 log = logging.getLogger("postbc_calibrated")
 
 
-def parse_method(spec: str) -> tuple[str, list[str]]:
-    """``"name:key=value,key=value"`` -> (name, overrides); a bare recipe method name sets ``pretrain.method``."""
+def parse_method(spec: str, flag: str = "--method") -> tuple[str, list[str]]:
+    """``"name:key=value,key=value"`` -> (name, overrides); a bare recipe method name sets ``pretrain.method``.
+    ``flag``: the command-line option the spec came from (named in the error)."""
     name, _, rest = spec.partition(":")
     overrides = [o for o in rest.split(",") if o] if rest else [f"pretrain.method={name}"]
     if not any(o.startswith("pretrain.method=") for o in overrides):
-        raise ValueError(f"--method {spec!r}: give pretrain.method=bc|sigma_bc|postbc among its overrides")
+        raise ValueError(f"{flag} {spec!r}: give pretrain.method=bc|sigma_bc|postbc among its overrides")
     return name, overrides
 
 

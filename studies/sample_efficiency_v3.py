@@ -36,6 +36,7 @@ from postbc import pipeline
 from postbc.files import atomic_write_json
 from postbc.metrics import curve_auc, steps_to_sustained, stratified_bootstrap_ci
 from postbc.plots import markdown_table, plot_curves
+from studies.postbc_calibrated import parse_method
 from studies.sample_efficiency import config, study_policy
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -47,11 +48,7 @@ log = logging.getLogger("sample_efficiency_v3")
 
 def parse_arm(spec: str) -> tuple[str, list[str]]:
     """``"name:key=value,key=value"`` -> (name, overrides); a bare name is a recipe pretraining method."""
-    name, _, rest = spec.partition(":")
-    overrides = [o for o in rest.split(",") if o] if rest else [f"pretrain.method={name}"]
-    if not any(o.startswith("pretrain.method=") for o in overrides):
-        raise ValueError(f"--arm {spec!r}: give pretrain.method=bc|sigma_bc|postbc among its overrides")
-    return name, overrides
+    return parse_method(spec, flag="--arm")
 
 
 def run_config(args, overrides: list[str]):
