@@ -8,9 +8,10 @@ policy is queried again.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import numbers
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import torch
@@ -241,14 +242,34 @@ def _with_chunks(env: EnvBase, action_steps: int) -> EnvBase:
     return chunk_env(chunked, action_steps, gamma=1.0)
 
 
-def close_keeping_threads(env: EnvBase) -> None:
-    """``env.close()``, keeping torch's intra-op thread count as it was.
+@contextlib.contextmanager
+def keeping_threads(threads: int | None = None) -> Iterator[None]:
+    """Run the block, then set torch's intra-op thread count back to ``threads`` (default: its value on entry).
 
-    Closing a TorchRL batched env (``SerialEnv``, ``ParallelEnv``) that owns its workers sets the count to
-    ``min(the count at torchrl's import, current + num_workers)``: in a process that runs with one thread (one
-    process per core beside other jobs) every later update then runs on two threads that fight the other
-    processes for the cores (measured here: success-filtered BC's updates ~10x slower after one ``SerialEnv`` of 20
-    configurations had closed, two such processes on two cores).
+    Closing a TorchRL batched env (``SerialEnv``, ``ParallelEnv``) that owns its workers, directly or through a
+    collector's ``shutdown()``, sets the count to ``min(the count at torchrl's import, current + num_workers)``:
+    in a process that runs with one thread (one process per core beside other jobs) every later update then runs
+    on two threads that fight the other processes for the cores (measured here: success-filtered BC's updates
+    ~10x slower after one ``SerialEnv`` of 20 configurations had closed, two such processes on two cores). Every
+    close of a batched env in the library goes through here (:func:`close_keeping_threads`,
+    :meth:`postbc.train.driver.CollectorFinetuner.close`).
+
+    Example:
+        >>> before = torch.get_num_threads()
+        >>> with keeping_threads():
+        ...     torch.set_num_threads(before + 1)  # what a batched env's close does
+        >>> torch.get_num_threads() == before
+        True
+    """
+    threads = torch.get_num_threads() if threads is None else int(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
+def close_keeping_threads(env: EnvBase) -> None:
+    """``env.close()`` inside :func:`keeping_threads`: the process keeps its torch thread count.
 
     Example:
         >>> from torchrl.envs import SerialEnv
@@ -260,9 +281,8 @@ def close_keeping_threads(env: EnvBase) -> None:
         >>> torch.get_num_threads() == before
         True
     """
-    threads = torch.get_num_threads()
-    env.close()
-    torch.set_num_threads(threads)
+    with keeping_threads():
+        env.close()
 
 
 def solved_within(

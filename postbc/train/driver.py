@@ -68,7 +68,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm.auto import tqdm
 
 from postbc import keys
-from postbc.evaluate import evaluate
+from postbc.evaluate import evaluate, keeping_threads
 from postbc.train.checkpoint import check_same_run, load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from postbc.train.schedule import FinetuneSchedule, resolve_schedule
 
@@ -156,8 +156,8 @@ class CollectorFinetuner(Finetuner):
     ``finetune_best_of_n`` and ``finetune_dppo`` build that collector from their env with
     :func:`finetune_collector` (their old call forms took the caller's).
 
-    ``start`` iterates the collector; ``close`` shuts it down if ``shutdown_collector`` and restores torch's
-    thread count, which closing a TorchRL batched env raises (oversubscribing a small machine).
+    ``start`` iterates the collector; ``close`` shuts it down if ``shutdown_collector``, keeping the thread count
+    the run started with (:func:`~postbc.evaluate.keeping_threads`: closing a TorchRL batched env raises it).
 
     ``device`` (not None): the collector must run its policy there (``Collector(env, actor,
     policy_device=device, env_device="cpu")``, built once the actor is on ``device``: TorchRL acts with a
@@ -188,8 +188,8 @@ class CollectorFinetuner(Finetuner):
 
     def close(self) -> None:
         if self.shutdown_collector and self.iterator is not None:
-            self.collector.shutdown()
-            torch.set_num_threads(self.num_threads)
+            with keeping_threads(self.num_threads):  # the count the run started with
+                self.collector.shutdown()
 
 
 def finetune_collector(env, policy, frames_per_batch: int, *, seed: int | None = None, device=None):
