@@ -208,6 +208,18 @@ def finetune_collector(env, policy, frames_per_batch: int, *, seed: int | None =
     return make_collector(env, policy, frames_per_batch=int(frames_per_batch), seed=seed, policy_device=device)
 
 
+def run_on_own_collector(build, collector, schedule: FinetuneSchedule, *, eval_env=None, logger=None) -> dict[str, Any]:
+    """Run the collector-fed finetuner ``build(collector)`` on a collector the caller made for it
+    (:func:`finetune_collector`): :func:`run_finetuning`'s dict. A build that fails shuts the collector down
+    (nothing else owns it); a finetuner that was built shuts it down in its :meth:`~Finetuner.close`."""
+    try:
+        finetuner = build(collector)
+    except BaseException:
+        collector.shutdown()
+        raise
+    return run_finetuning(finetuner, schedule, eval_env=eval_env, logger=logger)
+
+
 def env_steps_of(batch: TensorDictBase, executed_key: NestedKey = (keys.NEXT, keys.EXECUTED_STEPS)) -> int:
     """Base-env steps in a batch of chunk transitions: ``sum(executed_steps)`` (1 per row without the key)."""
     executed = batch.get(executed_key, None)

@@ -72,9 +72,9 @@ from postbc import keys
 from postbc.losses.best_of_n import best_of_n_loss, make_best_of_n  # noqa: F401  (their home since the move)
 from postbc.modules.best_of_n import LossQEnsemble
 from postbc.train.call_forms import old_call_form
-from postbc.train.driver import CollectorFinetuner, finetune_collector, run_finetuning
+from postbc.train.driver import CollectorFinetuner, finetune_collector, run_finetuning, run_on_own_collector
 from postbc.train.dsrl_replay import make_replay_buffer
-from postbc.train.schedule import FinetuneSchedule, resolve_schedule
+from postbc.train.schedule import FinetuneSchedule, resolve_schedule, split_schedule_keywords
 
 
 def _check_critic(actor, loss) -> None:
@@ -190,33 +190,13 @@ class BestOfNFinetuner(CollectorFinetuner):
         super().close()
 
 
-def _finetune_best_of_n_old(
-    actor,
-    loss,
-    collector,
-    replay_buffer,
-    schedule: FinetuneSchedule | None = None,
-    *,
-    utd_ratio: float = 1.0,
-    base_rounds: int = 1,
-    prefit_updates: int = 0,
-    lr: float = 3e-4,
-    tau: float = 0.005,
-    max_grad_norm: float | None = None,
-    gamma: float = 0.99,
-    eval_env=None,
-    logger=None,
-    shutdown_collector: bool = True,
-    device: torch.device | str | None = None,
-    **schedule_keywords: Any,
-) -> dict[str, Any]:
-    """The old form (deprecated): the caller's ``collector`` and ``replay_buffer``, run as they are."""
+def _finetune_best_of_n_old(actor, loss, collector, replay_buffer, schedule: FinetuneSchedule | None = None, *,
+                            eval_env=None, logger=None, **keywords: Any) -> dict[str, Any]:
+    """The old form (deprecated): the caller's ``collector`` and ``replay_buffer``, run as they are; ``keywords``
+    are :class:`BestOfNFinetuner`'s (``shutdown_collector`` included) and, deprecated, the schedule's fields."""
+    schedule_keywords, finetuner_keywords = split_schedule_keywords(keywords)
     schedule = resolve_schedule("finetune_best_of_n", schedule, schedule_keywords, stacklevel=4)
-    finetuner = BestOfNFinetuner(
-        actor, loss, collector, replay_buffer, utd_ratio=utd_ratio, base_rounds=base_rounds,
-        prefit_updates=prefit_updates, lr=lr, tau=tau, max_grad_norm=max_grad_norm, gamma=gamma,
-        shutdown_collector=shutdown_collector, device=device,
-    )  # fmt: skip
+    finetuner = BestOfNFinetuner(actor, loss, collector, replay_buffer, **finetuner_keywords)
     return run_finetuning(finetuner, schedule, eval_env=eval_env, logger=logger)
 
 
@@ -306,13 +286,10 @@ def finetune_best_of_n(
         replay_buffer = make_replay_buffer(1_000_000 if buffer_size is None else buffer_size,
                                            256 if batch_size is None else batch_size, seed=seed)  # fmt: skip
     collector = finetune_collector(env, actor, frames_per_batch, seed=seed, device=device)
-    try:
-        finetuner = BestOfNFinetuner(
-            actor, loss, collector, replay_buffer, utd_ratio=utd_ratio, base_rounds=base_rounds,
-            prefit_updates=prefit_updates, lr=lr, tau=tau, max_grad_norm=max_grad_norm, gamma=gamma,
-            shutdown_collector=True, device=device,
-        )  # fmt: skip
-    except BaseException:
-        collector.shutdown()
-        raise
-    return run_finetuning(finetuner, schedule, eval_env=eval_env, logger=logger)
+    return run_on_own_collector(
+        lambda own: BestOfNFinetuner(
+            actor, loss, own, replay_buffer, utd_ratio=utd_ratio, base_rounds=base_rounds,
+            prefit_updates=prefit_updates, lr=lr, tau=tau, max_grad_norm=max_grad_norm, gamma=gamma, device=device,
+        ),
+        collector, schedule, eval_env=eval_env, logger=logger,
+    )  # fmt: skip

@@ -47,8 +47,8 @@ from torchrl.objectives.utils import ValueEstimators
 
 from postbc import keys
 from postbc.train.call_forms import old_call_form
-from postbc.train.driver import CollectorFinetuner, finetune_collector, run_finetuning
-from postbc.train.schedule import FinetuneSchedule, resolve_schedule
+from postbc.train.driver import CollectorFinetuner, finetune_collector, run_finetuning, run_on_own_collector
+from postbc.train.schedule import FinetuneSchedule, resolve_schedule, split_schedule_keywords
 
 
 class DPPOFinetuner(CollectorFinetuner):
@@ -143,35 +143,14 @@ class DPPOFinetuner(CollectorFinetuner):
         self.batches = int(state["batches"])
 
 
-def _finetune_dppo_old(
-    loss,
-    collector,
-    schedule: FinetuneSchedule | None = None,
-    *,
-    num_epochs: int = 5,
-    minibatch_size: int = 256,
-    critic_warmup_batches: int = 0,
-    actor_lr: float = 1e-4,
-    critic_lr: float = 1e-3,
-    max_grad_norm: float | None = 1.0,
-    gamma: float = 0.99,
-    lmbda: float = 0.95,
-    eval_env=None,
-    eval_policy=None,
-    logger=None,
-    shutdown_collector: bool = True,
-    device: torch.device | str | None = None,
-    **schedule_keywords: Any,
-) -> dict[str, Any]:
-    """The old form (deprecated): the caller's ``collector``, run as it is."""
+def _finetune_dppo_old(loss, collector, schedule: FinetuneSchedule | None = None, *, eval_env=None, logger=None,
+                       **keywords: Any) -> dict[str, Any]:
+    """The old form (deprecated): the caller's ``collector``, run as it is; ``keywords`` are
+    :class:`DPPOFinetuner`'s (``shutdown_collector`` included) and, deprecated, the schedule's fields."""
+    schedule_keywords, finetuner_keywords = split_schedule_keywords(keywords)
     schedule = resolve_schedule("finetune_dppo", schedule, schedule_keywords, stacklevel=4)
-    finetuner = DPPOFinetuner(
-        loss, collector, num_epochs=num_epochs, minibatch_size=minibatch_size,
-        critic_warmup_batches=critic_warmup_batches, actor_lr=actor_lr, critic_lr=critic_lr,
-        max_grad_norm=max_grad_norm, gamma=gamma, lmbda=lmbda, eval_policy=eval_policy,
-        shutdown_collector=shutdown_collector, device=device,
-    )  # fmt: skip
-    return run_finetuning(finetuner, schedule, eval_env=eval_env, logger=logger)
+    return run_finetuning(DPPOFinetuner(loss, collector, **finetuner_keywords), schedule, eval_env=eval_env,
+                          logger=logger)  # fmt: skip
 
 
 @old_call_form(
@@ -248,14 +227,11 @@ def finetune_dppo(
     if seed is not None:
         torch.manual_seed(seed)
     collector = finetune_collector(env, loss.actor_network, frames_per_batch, seed=seed, device=device)
-    try:
-        finetuner = DPPOFinetuner(
-            loss, collector, num_epochs=num_epochs, minibatch_size=minibatch_size,
+    return run_on_own_collector(
+        lambda own: DPPOFinetuner(
+            loss, own, num_epochs=num_epochs, minibatch_size=minibatch_size,
             critic_warmup_batches=critic_warmup_batches, actor_lr=actor_lr, critic_lr=critic_lr,
-            max_grad_norm=max_grad_norm, gamma=gamma, lmbda=lmbda, eval_policy=eval_policy,
-            shutdown_collector=True, device=device,
-        )  # fmt: skip
-    except BaseException:
-        collector.shutdown()
-        raise
-    return run_finetuning(finetuner, schedule, eval_env=eval_env, logger=logger)
+            max_grad_norm=max_grad_norm, gamma=gamma, lmbda=lmbda, eval_policy=eval_policy, device=device,
+        ),
+        collector, schedule, eval_env=eval_env, logger=logger,
+    )  # fmt: skip

@@ -116,6 +116,16 @@ class FinetuneSchedule:
 _FIELDS = frozenset(f.name for f in dataclasses.fields(FinetuneSchedule))
 
 
+def split_schedule_keywords(keywords: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``(the schedule's fields among keywords, the others)``: a deprecated call form's keywords, apart.
+
+    >>> split_schedule_keywords({"total_steps": 10, "lr": 1e-3})
+    ({'total_steps': 10}, {'lr': 0.001})
+    """
+    return ({k: v for k, v in keywords.items() if k in _FIELDS},
+            {k: v for k, v in keywords.items() if k not in _FIELDS})  # fmt: skip
+
+
 def resolve_schedule(
     caller: str, schedule: FinetuneSchedule | None, keywords: dict[str, Any], *, stacklevel: int = 3
 ) -> FinetuneSchedule:
