@@ -46,21 +46,25 @@ def chain(out: Path, seed: int, quick: bool) -> dict:
         return {"arms": arms, "control": control.result()}
 
 
+def _rise(arm: dict) -> float:
+    """Held-out success after finetuning minus before (the curve's last point minus its first)."""
+    return arm["curve"][-1]["success_rate"] - arm["curve"][0]["success_rate"]
+
+
 def format_chain(result: dict, episodes: int) -> str:
     lines = [f"{'method':<8} {'pretrained [95% CI]':>22} {'solved within 1/2/4/8/16 tries':>32} "
              f"{'after filtered BC':>22} {'rise':>6}"]  # fmt: skip
     for name, a in result["arms"].items():
         p0, p1 = a["curve"][0], a["curve"][-1]
         within = " ".join(f"{a['solved_within'][k]:.2f}" for k in sorted(a["solved_within"], key=int))
-        ci = p0.get("success_ci", (float("nan"),) * 2)
-        rise = p1["success_rate"] - p0["success_rate"]
+        ci = p0["success_ci"]
         lines.append(f"{name:<8} {p0['success_rate']:>7.2f} [{ci[0]:.2f}, {ci[1]:.2f}] {within:>32} "
-                     f"{p1['success_rate']:>9.2f} @{p1['env_steps']:>5} st {rise:>+6.2f}")
+                     f"{p1['success_rate']:>9.2f} @{p1['env_steps']:>5} st {_rise(a):>+6.2f}")
     c = result["control"]
     lines.append(f"control: PostBC + the same {c['updates']} clean BC updates on the demos alone -> "
                  f"{c['success_rate']:.2f} [{c['success_ci'][0]:.2f}, {c['success_ci'][1]:.2f}]")
-    best = max(result["arms"].values(), key=lambda a: a["curve"][-1]["success_rate"] - a["curve"][0]["success_rate"])
-    rise = best["curve"][-1]["success_rate"] - best["curve"][0]["success_rate"]
+    best = max(result["arms"].values(), key=_rise)
+    rise = _rise(best)
     lines.append(f"finetuning rise ({best['method']}): {rise:+.2f} on {episodes} held-out episodes "
                  f"(the demo's target: >= {RISE:+.2f}: {'met' if round(rise, 9) >= RISE else 'NOT met'})")
     return "\n".join(lines)

@@ -44,18 +44,20 @@ def demo_config(out: Path, quick: bool) -> str:
 
 
 def _stages(cfg_yaml: str, method: str, seed: int):
+    """``(cfg, demos, policy)`` in a worker process; ``policy()`` loads a fresh copy of the pretrained policy from
+    the stage cache (finetuning changes the copy it gets)."""
     torch.set_num_threads(1)
     cfg = pipeline.check_config(OmegaConf.create(cfg_yaml))
     cache = StageCache(cfg.cache_dir)
     demos = pipeline.demo_stage(cfg, seed, cache)
     normalizer = pipeline.fit_normalizer(cfg, demos)
-    return cfg, cache, demos, lambda: pipeline.pretrain_stage(cfg, method, seed, demos, normalizer, cache)
+    return cfg, demos, lambda: pipeline.pretrain_stage(cfg, method, seed, demos, normalizer, cache)
 
 
 def arm(cfg_yaml: str, method: str, seed: int, configs: int, tries: int) -> dict:
     """One pretraining method: coverage of the pretrained policy, then filtered BC (its curve starts pretrained)."""
     t0 = time.perf_counter()
-    cfg, _, demos, policy = _stages(cfg_yaml, method, seed)
+    cfg, demos, policy = _stages(cfg_yaml, method, seed)
     ids = config_pool(pipeline.task_name(cfg), str(cfg.eval.split), configs)
     coverage = pipeline.coverage_point(cfg, policy(), ids, tries, stream_seed("pass_at_k", seed))
     run_dir = Path(str(cfg.run_dir))
@@ -63,7 +65,7 @@ def arm(cfg_yaml: str, method: str, seed: int, configs: int, tries: int) -> dict
                                   pipeline.make_logger(cfg, run_dir, f"{method}_seed{seed}"), demos=demos)  # fmt: skip
     return {"method": method, "seed": seed, "episodes": int(demos[keys.EPISODE].max()) + 1,
             "solved_within": coverage["solved_within"], "coverage_configs": len(ids),
-            "curve": [{k: p[k] for k in ("env_steps", "success_rate", "success_ci") if k in p} for p in out["curve"]],
+            "curve": [{k: p[k] for k in ("env_steps", "success_rate", "success_ci")} for p in out["curve"]],
             "updates": int(out["updates"]), "wall_s": time.perf_counter() - t0}  # fmt: skip
 
 
@@ -76,7 +78,7 @@ def clean_updates_control(cfg_yaml: str, method: str, seed: int, updates: int) -
     episode and is evaluated on the same held-out episodes.
     """
     t0 = time.perf_counter()
-    cfg, _, demos, policy = _stages(cfg_yaml, method, seed)
+    cfg, demos, policy = _stages(cfg_yaml, method, seed)
     policy = policy()
     b, loss = cfg.finetune.filtered_bc, DiffusionLoss(policy)
     data = demos.select(keys.OBSERVATION, keys.ACTION, keys.EPISODE).clone()
