@@ -17,7 +17,12 @@ its config pool (``--split``: "finetune" for tuning seeds >= 100, "eval" for the
 A method is a name and its recipe overrides (``--method NAME[:key=value,key=value]``), e.g.
 ``postbc_oob_a0.5:pretrain.method=postbc,posterior.stopping=oob,posterior.num_members=64,posterior.alpha=0.5``;
 the plain names ``bc``, ``sigma_bc`` and ``postbc`` take the recipe's settings. ``report`` pairs every method
-with BC by seed (and by configuration within a seed) and prints the differences with bootstrap 95% CIs.
+with BC by seed and prints the differences with bootstrap 95% CIs, and the tuning phase's selection
+(:func:`select`); for the reported phase (split "eval", :func:`reported`) it adds the declared table: pass@1 - BC
+paired by seed, own@16 and ceiling@16 - BC paired by seed and by configuration within a seed
+(:func:`hierarchical_paired_bootstrap`), the pre-registered targets' verdicts, and a plot of the share of
+configurations solved within k tries (``reported_solved_within.png``). The coverage numbers are "solved within k
+tries" (early-stopped), not the unbiased pass@k estimator.
 
 Run (one process per core; results under ``studies/results/postbc_calibrated/``)::
 
@@ -40,9 +45,10 @@ from tensordict import TensorDict
 
 from postbc import keys, pipeline
 from postbc.envs.configs import config_pool
-from postbc.files import atomic_write_json
+from postbc.files import atomic_write, atomic_write_json
 from postbc.metrics import stratified_bootstrap_ci
 from postbc.pipeline import StageCache, stream_seed
+from postbc.plots import markdown_table
 from studies.sample_efficiency import RUNS, config
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -71,10 +77,15 @@ def action_std(policy, demos, num_samples: int = 16, max_states: int = 256) -> f
     return float(policy.normalize_action(chunks).flatten(-2).std(0).mean(-1).median())
 
 
+def result_path(task: str, cell: str, name: str, seed: int, split: str) -> Path:
+    """The result file of one unit: ``OUT/<task>_<cell>_<method>_seed<k>_<split>.json`` (the task's "/" as "_")."""
+    return OUT / f"{task.replace('/', '_')}_{cell}_{name}_seed{seed}_{split}.json"
+
+
 def unit(args, name: str, overrides: list[str], seed: int) -> dict:
     """One pretrained policy, measured (see the module docstring); written to its own result file."""
     cell = f"d{args.demos}_n{args.noise}"
-    path = OUT / f"{args.task.replace('/', '_')}_{cell}_{name}_seed{seed}_{args.split}.json"
+    path = result_path(args.task, cell, name, seed, args.split)
     if path.exists():
         return json.loads(path.read_text())
     cfg = config(args.task, [f"demos.num={args.demos}", f"demos.noise_std={args.noise}", f"eval.split={args.split}",
@@ -148,6 +159,11 @@ def report(args) -> dict:
                     print(f"    {m} - BC: {v['mean']:+.3f} [{v['ci'][0]:+.3f}, {v['ci'][1]:+.3f}]")
     summary["selection"] = select(by)
     print(json.dumps(summary["selection"], indent=1))
+    rep = reported(by)
+    if rep is not None:  # the reported phase's units have landed (none: the summary holds the tuning phase only)
+        rep["plot"] = getattr(plot_solved_within(by, OUT / "reported_solved_within.png"), "name", None)
+        print_reported(rep)
+        summary["reported"] = rep
     atomic_write_json(OUT / "summary.json", summary)
     return summary
 
@@ -181,6 +197,207 @@ def select(by: dict, split: str = "finetune", bound: float = -0.05, tie: float =
     return {"cells": len(cells), "variants": table, "eligible": eligible, "chosen": chosen}
 
 
+# The reported phase, as declared in the protocol ("Reported phase, declared").
+REPORTED_TASKS = {"push-v3": "d5_n0.3", "pick-place-v3": "d5_n0.1", "robosuite/lift": "d5_n0.1",
+                  "robosuite/can": "d10_n0.1"}  # task -> its declared cell  # fmt: skip
+REPORTED_METHODS = {"P3": "primary", "sigma_bc": "secondary", "sigma_matched": "secondary"}  # each paired with BC
+COVERAGE_K = 16  # every coverage measure of the reported phase is at k = 16 (``--tries 16``)
+PASS1_MEAN, PASS1_LOWER = -0.03, -0.08  # pass@1 - BC: mean >= -0.03 and lower 95% bound >= -0.08, on every task
+COVERAGE_GAIN, COVERAGE_TASKS = 0.10, 2  # own@16 - BC: mean >= +0.10 and lower bound > 0, on >= 2 of the 4 tasks
+COVERAGE_NOTE = (
+    f"own@{COVERAGE_K} / ceiling@{COVERAGE_K}: the share of configurations solved within {COVERAGE_K} tries"
+    " (early-stopped at the first success), not the unbiased pass@k estimator"
+)
+
+
+def solved(res: dict, kind: str, k) -> np.ndarray:
+    """Whether each configuration of ``res[kind]`` ("own" or "ceiling") had its first success within ``k`` tries.
+
+    ``k``: a number, or an array of them. Returns bool, shape ``(*k.shape, C)`` (C: the unit's configurations,
+    in the order of its ``config_ids``). Raises ValueError where the unit tried fewer than ``max(k)`` times.
+    """
+    cov = res[kind]
+    if np.max(k) > cov["tries"]:
+        raise ValueError(f"{result_path(res['task'], res['cell'], res['method'], res['seed'], res['split'])}: "
+                         f"{kind} has {cov['tries']} tries, fewer than k = {np.max(k)}")  # fmt: skip
+    first = np.array([np.inf if f is None else f for f in cov["first_success"]], dtype=float)  # (C,); never: inf
+    return first < np.asarray(k)[..., None]
+
+
+def config_differences(rows: dict, base: str, name: str, kind: str, k: int = COVERAGE_K) -> tuple[list, np.ndarray]:
+    """``name``'s solved-within-``k`` indicator minus ``base``'s on the same configuration and seed, for ``kind``.
+
+    ``rows``: method -> seed -> unit result. Only the seeds where both methods measured ``kind`` count. Returns
+    ``(seeds, d)``, ``d`` of shape (seeds, C) with values in {-1, 0, 1}, configurations in ``base``'s order.
+    Raises ValueError, naming both files, where a seed's two units tried different configurations.
+    """
+    seeds = sorted(s for s in set(rows.get(base, {})) & set(rows.get(name, {}))
+                   if rows[base][s].get(kind) and rows[name][s].get(kind))  # fmt: skip
+    d = []
+    for s in seeds:
+        a, b = rows[name][s], rows[base][s]
+        ids_a, ids_b = a[kind]["config_ids"], b[kind]["config_ids"]
+        if len(set(ids_a)) != len(ids_a) or sorted(ids_a) != sorted(ids_b):
+            files = " and ".join(str(result_path(r["task"], r["cell"], r["method"], s, r["split"])) for r in (a, b))
+            raise ValueError(f"{files}: their {kind} coverage tried different configurations (config_ids {ids_a} "
+                             f"and {ids_b}); the pairing by configuration needs the same ones")  # fmt: skip
+        order = [ids_a.index(c) for c in ids_b]  # a's configurations in b's order
+        d.append(solved(a, kind, k)[order].astype(float) - solved(b, kind, k).astype(float))  # (C,)
+    return seeds, np.stack(d) if d else np.zeros((0, 0))
+
+
+def hierarchical_paired_bootstrap(d, *, reps: int = 2000, level: float = 0.95, seed: int = 0) -> tuple[float, ...]:
+    """Mean of paired per-configuration differences and its two-level bootstrap percentile CI.
+
+    ``d``: (seeds, configurations) differences, e.g. a method's solved-within-k indicator minus BC's on the same
+    configuration and seed (:func:`config_differences`). Each of ``reps`` replicates draws the seeds with
+    replacement and then, within each drawn seed, its configurations with replacement; its statistic is the mean
+    over the drawn cells. Returns ``(point, lo, hi)``: the mean over seeds and configurations and the interval;
+    with fewer than two seeds the interval is NaN (as :func:`paired`'s: one seed says nothing of the seeds' spread).
+
+    Example:
+        >>> d = np.array([[1, 0, 1, 0], [1, 1, 0, 0], [1, 1, 1, 0]])  # 3 seeds x 4 configurations
+        >>> point, lo, hi = hierarchical_paired_bootstrap(d)
+        >>> round(point, 3), bool(0 < lo <= point <= hi <= 1)
+        (0.583, True)
+    """
+    d = np.asarray(d, dtype=float)  # (S, C)
+    point = float(d.mean())
+    if d.shape[0] < 2:
+        return point, float("nan"), float("nan")
+    rng = np.random.default_rng(seed)
+    s, c = d.shape
+    seeds = rng.integers(0, s, (reps, s))  # (reps, S): the drawn seeds
+    configs = rng.integers(0, c, (reps, s, c))  # (reps, S, C): each drawn seed's drawn configurations
+    boots = d[seeds[..., None], configs].mean((1, 2))  # (reps,)
+    a = (1 - level) / 2
+    return point, float(np.quantile(boots, a)), float(np.quantile(boots, 1 - a))
+
+
+def _at_least(x: float, bound: float) -> bool:
+    """``x >= bound`` up to float rounding (the shares are multiples of 1/episodes or 1/configurations); NaN: False."""
+    return bool(x >= bound - 1e-9)
+
+
+def reported(by: dict, split: str = "eval") -> dict | None:
+    """The reported phase: every method of :data:`REPORTED_METHODS` paired with BC on every task of
+    :data:`REPORTED_TASKS`, and the pre-registered targets' verdicts.
+
+    ``by``: (task, cell, split) -> method -> seed -> unit result (as :func:`report` reads them). Per task and
+    method: pass@1 - BC paired by seed (:func:`paired`), own@16 and ceiling@16 - BC paired by seed and by
+    configuration within a seed (:func:`hierarchical_paired_bootstrap`); only the seeds that both units have
+    count. Returns ``{"split", "k", "note", "lines": {"<task> <cell> <method>": ...}, "verdicts": {method: ...}}``,
+    or None where ``by`` holds no unit of ``split``.
+    """
+    if not any(sp == split for _, _, sp in by):
+        return None
+    lines = {}
+    for task, cell in REPORTED_TASKS.items():
+        rows = by.get((task, cell, split), {})
+        for name, role in REPORTED_METHODS.items():
+            line = {"task": task, "cell": cell, "method": name, "role": role,
+                    "pass@1-bc": paired(rows, "bc", name, lambda r: r["pass@1"]["success_rate"])}  # fmt: skip
+            for kind in ("own", "ceiling"):
+                seeds, d = config_differences(rows, "bc", name, kind)
+                mean, lo, hi = hierarchical_paired_bootstrap(d) if seeds else (float("nan"),) * 3
+                line[f"{kind}@{COVERAGE_K}-bc"] = (
+                    {"mean": mean, "ci": [lo, hi], "seeds": seeds, "configs": d.shape[1]} if seeds else None
+                )
+            lines[f"{task} {cell} {name}"] = line
+    verdicts = {name: verdict(lines, name) for name in REPORTED_METHODS}
+    return {"split": split, "k": COVERAGE_K, "note": COVERAGE_NOTE, "lines": lines, "verdicts": verdicts}
+
+
+def verdict(lines: dict, name: str) -> dict:
+    """The pre-registered targets for ``name`` against BC over :data:`REPORTED_TASKS` (``lines``: as
+    :func:`reported` builds them): pass@1 - BC mean >= -0.03 with the lower 95% bound >= -0.08 on every task;
+    own@16 - BC mean >= +0.10 with the lower bound > 0 on at least two of the four tasks. A task without paired
+    seeds (or with one: no interval) fails both. Returns per target ``met`` and the tasks that failed / passed."""
+    p1, cov = {}, {}
+    for task, cell in REPORTED_TASKS.items():
+        line = lines[f"{task} {cell} {name}"]
+        v, c = line["pass@1-bc"], line[f"own@{COVERAGE_K}-bc"]
+        p1[task] = v is not None and _at_least(v["mean"], PASS1_MEAN) and _at_least(v["ci"][0], PASS1_LOWER)
+        cov[task] = c is not None and _at_least(c["mean"], COVERAGE_GAIN) and bool(c["ci"][0] > 0)
+    pass1 = {"met": all(p1.values()), "failed": [t for t, ok in p1.items() if not ok]}
+    coverage = {"met": sum(cov.values()) >= COVERAGE_TASKS, "passed": [t for t, ok in cov.items() if ok],
+                "need": COVERAGE_TASKS}  # fmt: skip
+    return {"role": REPORTED_METHODS[name], "pass@1": pass1, "coverage": coverage,
+            "met": pass1["met"] and coverage["met"]}  # fmt: skip
+
+
+def print_reported(rep: dict) -> None:
+    """Print :func:`reported`'s table (differences from BC with their 95% CIs and seed counts) and verdicts."""
+
+    def ci(v):
+        if v is None:
+            return "- (0 seeds)"
+        n = f"{len(v['seeds'])} seeds" + (f" x {v['configs']} configs" if "configs" in v else "")
+        return f"{v['mean']:+.3f} [{v['ci'][0]:+.3f}, {v['ci'][1]:+.3f}] ({n})"
+
+    k = rep["k"]
+    print(f"\nReported phase (split {rep['split']}), paired with BC, bootstrap 95% CIs; {rep['note']}.")
+    table = [{"task": f"{ln['task']} {ln['cell']}", "method": f"{ln['method']} ({ln['role']})",
+              "pass@1 - BC": ci(ln["pass@1-bc"]), f"own@{k} - BC": ci(ln[f"own@{k}-bc"]),
+              f"ceiling@{k} - BC": ci(ln[f"ceiling@{k}-bc"])} for ln in rep["lines"].values()]  # fmt: skip
+    print(markdown_table(table, list(table[0])))
+    for name, v in rep["verdicts"].items():
+        p1, cov = v["pass@1"], v["coverage"]
+        print(f"{name} ({v['role']}): pass@1 target (mean >= {PASS1_MEAN:+.2f}, lower bound >= {PASS1_LOWER:+.2f}, "
+              f"every task) {'met' if p1['met'] else 'NOT met: ' + ', '.join(p1['failed'])}; coverage target "
+              f"(own@{k} mean >= {COVERAGE_GAIN:+.2f}, lower bound > 0, >= {cov['need']} of {len(REPORTED_TASKS)} "
+              f"tasks) {'met' if cov['met'] else 'NOT met'} ({len(cov['passed'])} of {len(REPORTED_TASKS)}"
+              f"{': ' + ', '.join(cov['passed']) if cov['passed'] else ''}); "
+              f"both: {'MET' if v['met'] else 'NOT MET'}")  # fmt: skip
+
+
+def plot_solved_within(by: dict, path: Path, split: str = "eval") -> Path | None:
+    """The share of configurations solved within k tries against k (log2), one panel per task of
+    :data:`REPORTED_TASKS` that has units: mean over each method's seeds, from ``first_success`` (every k from 1 to
+    the tries); each method's own samples solid, BC's and P3's ceiling dashed; the legend gives the mean pass@1.
+    Returns the PNG path (None without matplotlib or without units)."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:  # pragma: no cover
+        return None
+    panels = {f"{t} {c}": by[(t, c, split)] for t, c in REPORTED_TASKS.items() if by.get((t, c, split))}
+    if not panels:
+        return None
+    methods = ["bc", *REPORTED_METHODS]
+    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 4), squeeze=False)
+    for ax, (title, rows) in zip(axes[0], panels.items(), strict=True):
+        tries = 1
+        for i, name in enumerate(methods):  # a method's colour: the same in every panel
+            if name not in rows:
+                continue
+            units = list(rows[name].values())
+            p1 = np.mean([r["pass@1"]["success_rate"] for r in units])
+            for kind, style in (("own", "-"), ("ceiling", "--")):
+                have = [r for r in units if r.get(kind)]
+                if not have or (kind == "ceiling" and name not in ("bc", "P3")):
+                    continue
+                ks = np.arange(1, min(r[kind]["tries"] for r in have) + 1)  # (K,)
+                share = np.mean([solved(r, kind, ks).mean(-1) for r in have], 0)  # (units, K) -> (K,)
+                label = f"{name} own (pass@1 {p1:.2f}, n={len(have)})" if kind == "own" else f"{name} ceiling"
+                ax.plot(ks, share, style, color=f"C{i}", label=label)
+                tries = max(tries, int(ks[-1]))
+        ax.set_xscale("log", base=2)
+        ticks = 2 ** np.arange(int(np.log2(tries)) + 1)
+        ax.set_xticks(ticks, [str(t) for t in ticks])
+        ax.set_xlabel("k (tries per configuration)")
+        ax.set_ylabel("share of configurations solved within k tries")
+        ax.set_ylim(-0.02, 1.02)
+        ax.set_title(title, fontsize=9)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=120))
+    plt.close(fig)
+    return path
+
+
 def _has(f, r) -> bool:
     try:
         f(r)
@@ -203,7 +420,7 @@ def main(argv=None) -> None:
     r.add_argument("--configs", type=int, default=20, help="coverage configurations")
     r.add_argument("--tries", type=int, default=64, help="coverage tries per configuration")
     r.add_argument("--ceiling-methods", nargs="+", default=None,
-                   help="the methods whose uniform-noise ceiling is measured (default: every method)")
+                   help="the methods whose uniform-noise ceiling is measured (default: every method)")  # fmt: skip
     r.add_argument("overrides", nargs="*", help="recipe overrides shared by every method")
     sub.add_parser("report")
     args = parser.parse_args(argv)
