@@ -27,6 +27,7 @@ from postbc import pipeline
 from postbc.data import collect_demos
 from postbc.data.formats import read_robomimic, robomimic_env_args, write_robomimic
 from postbc.envs import make_env, make_expert
+from studies.sample_efficiency import UNCALIBRATED_POSTBC
 
 ROOT = Path(__file__).resolve().parent.parent
 KEYS = {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2, "object": 10}  # robomimic Lift
@@ -56,7 +57,7 @@ def main(argv=None) -> None:
                  f"demos.num={args.num}", f"demos.noise_std={args.noise}", "env.task=robosuite/lift",
                  "env.max_episode_steps=150", "pretrain.method=[bc,postbc]", "finetune.method=none",
                  f"eval.episodes={args.episodes}", f"seeds={args.seeds}", f"run_dir={work / 'run'}",
-                 f"cache_dir={work / 'cache'}", "resume=true", "resume_force=true"]  # fmt: skip
+                 f"cache_dir={work / 'cache'}", "resume=true", "resume_force=true", *UNCALIBRATED_POSTBC]  # fmt: skip
     with initialize_config_dir(config_dir=str(ROOT / "recipes" / "configs"), version_base=None):
         cfg = compose(config_name="metaworld", overrides=overrides)
     results = pipeline.run(cfg)

@@ -49,7 +49,7 @@ from postbc.envs.robosuite import TASKS as ROBOSUITE_ENV_NAMES
 from postbc.evaluate import evaluate
 from postbc.files import atomic_write_json
 from postbc.pipeline import StageCache
-from studies.sample_efficiency import noise_std_ratios
+from studies.sample_efficiency import UNCALIBRATED_POSTBC, noise_std_ratios
 
 log = logging.getLogger(__name__)
 ROOT = Path(__file__).resolve().parent.parent
@@ -151,7 +151,7 @@ def pretrain_config(task: str, file: Path, filter_key: str, num: int, episodes: 
     overrides = [f"demos.source={file}", f"demos.observation_keys=[{','.join(SPLIT_KEYS[task])}]",
                  f"demos.filter_key={filter_key}", f"demos.num={num}", f"env.task=robosuite/{task}",
                  f"env.max_episode_steps={EPISODE_STEPS[task]}", "finetune.method=none", f"eval.episodes={episodes}",
-                 f"cache_dir={RUNS / 'cache'}", "progress=false"]  # fmt: skip
+                 f"cache_dir={RUNS / 'cache'}", "progress=false", *UNCALIBRATED_POSTBC]  # fmt: skip
     with initialize_config_dir(config_dir=str(ROOT / "recipes" / "configs"), version_base=None):
         return compose(config_name="metaworld", overrides=overrides), overrides
 

@@ -79,11 +79,17 @@ PRESETS = {"robosuite/lift": "robosuite_lift"}
 """The recipe's preset of a task (``recipes/configs/<name>.yaml``); a task without one uses ``metaworld``."""
 
 
+UNCALIBRATED_POSTBC = ("posterior.num_members=16", "posterior.stopping=steps", "posterior.beta=1.0")
+"""The recipe's PostBC settings before the PostBC-calibrated study changed its defaults (to out-of-bag stopping,
+K 64, beta 0.5): the studies committed before that change compose their configs with these first, so that
+their commands still reproduce their numbers; a study's own overrides (e.g. a PostBC arm's) come after them."""
+
+
 def config(task: str, overrides: list[str]):
     """The recipe's own config of ``task`` (its preset, if it has one), composed with Hydra's API (no run
-    directory side effects), typed and checked."""
+    directory side effects), typed and checked; PostBC's settings start from :data:`UNCALIBRATED_POSTBC`."""
     with initialize_config_dir(config_dir=str(ROOT / "recipes" / "configs"), version_base=None):
-        fixed = [f"env.task={task}", f"cache_dir={RUNS / 'cache'}", "progress=false"]
+        fixed = [f"env.task={task}", f"cache_dir={RUNS / 'cache'}", "progress=false", *UNCALIBRATED_POSTBC]
         cfg = compose(config_name=PRESETS.get(task, "metaworld"), overrides=[*fixed, *overrides])
     return pipeline.check_config(cfg)
 

@@ -53,3 +53,18 @@ def test_an_arm_names_its_pretraining_method():
                                                                                "posterior.beta=0.5"]
     with pytest.raises(ValueError, match="pretrain.method"):
         v3.parse_arm("pb:posterior.beta=0.5")
+
+
+def test_studies_compose_the_uncalibrated_postbc_and_their_arms_override_it():
+    """The recipe's PostBC defaults are the calibrated variant's; the studies committed before keep the old ones."""
+    from postbc.pipeline.schema import PosteriorConfig
+    from studies.sample_efficiency import config
+
+    recipe = PosteriorConfig()
+    assert (recipe.stopping, recipe.num_members, recipe.beta) == ("oob", 64, 0.5)
+    old = config("push-v3", []).posterior
+    assert (old.stopping, old.num_members, old.beta) == ("steps", 16, 1.0)
+    _, overrides = v3.parse_arm("postbc:pretrain.method=postbc,posterior.stopping=oob,posterior.num_members=64,"
+                                "posterior.beta=0.5")  # fmt: skip
+    arm = config("push-v3", overrides).posterior
+    assert (arm.stopping, arm.num_members, arm.beta) == ("oob", 64, 0.5)

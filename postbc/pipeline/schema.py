@@ -121,20 +121,20 @@ class PolicyConfig:
 @dataclass
 class PosteriorConfig:
     KEY: ClassVar[str] = "posterior."
-    num_members: int = doc(16, "ensemble size K (paper: 100 on Robomimic; scaled down)")
+    num_members: int = doc(64, "ensemble size K (paper: 100 on Robomimic; 64: the PostBC-calibrated study's choice)")
     hidden_sizes: list[int] = doc([128, 128], "hidden widths of each member")
     covariance: Literal["full", "diag"] = doc("full", "full or diag covariance over the flattened, normalized chunk")
     bootstrap: Literal["trajectory", "transition", "noise"] = doc(
         "trajectory", "trajectory | transition | noise resampling of the demos")
     stopping: Literal["steps", "oob"] = doc(
-        "steps", "steps: every member trains `steps` Adam steps; oob: each member keeps its parameters at its lowest "
-                 "out-of-bag loss, at most `steps` (PostBC's calibrated rule)")  # fmt: skip
+        "oob", "steps: every member trains `steps` Adam steps; oob: each member keeps its parameters at its lowest "
+                 "out-of-bag loss, at most `steps` (default: the scale does not depend on the step cap)")  # fmt: skip
     steps: int = doc(2000, "Adam steps of the ensemble fit (the maximum with stopping=oob)")
     batch_size: int = doc(256, "minibatch per member")
     lr: float = doc(0.001, "Adam learning rate of the ensemble fit")
     alpha: float = doc(1.0, "PostBC noise scale (paper: 0.25-1 on Robomimic)")
-    beta: float = doc(1.0, "share of samples whose target is noised (the paper's mixture: the clean target with "
-                           "probability 1 - beta); 1: every sample")  # fmt: skip
+    beta: float = doc(0.5, "share of samples whose target is noised (the paper's mixture: the clean target with "
+                           "probability 1 - beta); 1: every sample; 0.5: the calibrated study's choice")  # fmt: skip
 
     def __post_init__(self):
         switches(self)

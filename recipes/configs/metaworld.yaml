@@ -35,16 +35,16 @@ policy:
   num_inference_steps: 8             # DDIM steps (diffusion) / Euler steps (flow)
 
 posterior:
-  num_members: 16                    # ensemble size K (paper: 100 on Robomimic; scaled down)
+  num_members: 64                    # ensemble size K (paper: 100 on Robomimic; 64: the PostBC-calibrated study's choice)
   hidden_sizes: [128, 128]           # hidden widths of each member
   covariance: full                   # full or diag covariance over the flattened, normalized chunk
   bootstrap: trajectory              # trajectory | transition | noise resampling of the demos
-  stopping: steps                    # steps: every member trains `steps` Adam steps; oob: each member keeps its parameters at its lowest out-of-bag loss, at most `steps` (PostBC's calibrated rule)
+  stopping: oob                      # steps: every member trains `steps` Adam steps; oob: each member keeps its parameters at its lowest out-of-bag loss, at most `steps` (default: the scale does not depend on the step cap)
   steps: 2000                        # Adam steps of the ensemble fit (the maximum with stopping=oob)
   batch_size: 256                    # minibatch per member
   lr: 0.001                          # Adam learning rate of the ensemble fit
   alpha: 1.0                         # PostBC noise scale (paper: 0.25-1 on Robomimic)
-  beta: 1.0                          # share of samples whose target is noised (the paper's mixture: the clean target with probability 1 - beta); 1: every sample
+  beta: 0.5                          # share of samples whose target is noised (the paper's mixture: the clean target with probability 1 - beta); 1: every sample; 0.5: the calibrated study's choice
 
 pretrain:
   method: [bc, sigma_bc, postbc]     # one of bc | sigma_bc | postbc, or a list (all on the same demos); scratch: none (finetune.method=sac)
