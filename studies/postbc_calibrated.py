@@ -201,6 +201,7 @@ def select(by: dict, split: str = "finetune", bound: float = -0.05, tie: float =
 REPORTED_TASKS = {"push-v3": "d5_n0.3", "pick-place-v3": "d5_n0.1", "robosuite/lift": "d5_n0.1",
                   "robosuite/can": "d10_n0.1"}  # task -> its declared cell  # fmt: skip
 REPORTED_METHODS = {"P3": "primary", "sigma_bc": "secondary", "sigma_matched": "secondary"}  # each paired with BC
+REPORTED_SEEDS = (0, 1, 2, 3, 4)  # the declared seeds: a verdict with fewer paired seeds on a task is provisional
 COVERAGE_K = 16  # every coverage measure of the reported phase is at k = 16 (``--tries 16``)
 PASS1_MEAN, PASS1_LOWER = -0.03, -0.08  # pass@1 - BC: mean >= -0.03 and lower 95% bound >= -0.08, on every task
 COVERAGE_GAIN, COVERAGE_TASKS = 0.10, 2  # own@16 - BC: mean >= +0.10 and lower bound > 0, on >= 2 of the 4 tasks
@@ -312,18 +313,22 @@ def verdict(lines: dict, name: str) -> dict:
     """The pre-registered targets for ``name`` against BC over :data:`REPORTED_TASKS` (``lines``: as
     :func:`reported` builds them): pass@1 - BC mean >= -0.03 with the lower 95% bound >= -0.08 on every task;
     own@16 - BC mean >= +0.10 with the lower bound > 0 on at least two of the four tasks. A task without paired
-    seeds (or with one: no interval) fails both. Returns per target ``met`` and the tasks that failed / passed."""
-    p1, cov = {}, {}
+    seeds (or with one: no interval) fails both. Returns per target ``met`` and the tasks that failed / passed, and
+    ``pending``: the tasks with fewer paired seeds than :data:`REPORTED_SEEDS` (while any is, the verdict is
+    provisional)."""
+    p1, cov, pending = {}, {}, []
     for task, cell in REPORTED_TASKS.items():
         line = lines[f"{task} {cell} {name}"]
         v, c = line["pass@1-bc"], line[f"own@{COVERAGE_K}-bc"]
+        if any(x is None or len(x["seeds"]) < len(REPORTED_SEEDS) for x in (v, c)):
+            pending.append(task)
         p1[task] = v is not None and _at_least(v["mean"], PASS1_MEAN) and _at_least(v["ci"][0], PASS1_LOWER)
         cov[task] = c is not None and _at_least(c["mean"], COVERAGE_GAIN) and bool(c["ci"][0] > 0)
     pass1 = {"met": all(p1.values()), "failed": [t for t, ok in p1.items() if not ok]}
     coverage = {"met": sum(cov.values()) >= COVERAGE_TASKS, "passed": [t for t, ok in cov.items() if ok],
                 "need": COVERAGE_TASKS}  # fmt: skip
     return {"role": REPORTED_METHODS[name], "pass@1": pass1, "coverage": coverage,
-            "met": pass1["met"] and coverage["met"]}  # fmt: skip
+            "met": pass1["met"] and coverage["met"], "pending": pending}  # fmt: skip
 
 
 def print_reported(rep: dict) -> None:
@@ -334,6 +339,9 @@ def print_reported(rep: dict) -> None:
             return "- (0 seeds)"
         n = f"{len(v['seeds'])} seeds" + (f" x {v['configs']} configs" if "configs" in v else "")
         return f"{v['mean']:+.3f} [{v['ci'][0]:+.3f}, {v['ci'][1]:+.3f}] ({n})"
+
+    def provisional(pending):
+        return f" (provisional: fewer than the declared seeds on {', '.join(pending)})" if pending else ""
 
     k = rep["k"]
     print(f"\nReported phase (split {rep['split']}), paired with BC, bootstrap 95% CIs; {rep['note']}.")
@@ -348,7 +356,7 @@ def print_reported(rep: dict) -> None:
               f"(own@{k} mean >= {COVERAGE_GAIN:+.2f}, lower bound > 0, >= {cov['need']} of {len(REPORTED_TASKS)} "
               f"tasks) {'met' if cov['met'] else 'NOT met'} ({len(cov['passed'])} of {len(REPORTED_TASKS)}"
               f"{': ' + ', '.join(cov['passed']) if cov['passed'] else ''}); "
-              f"both: {'MET' if v['met'] else 'NOT MET'}")  # fmt: skip
+              f"both: {'MET' if v['met'] else 'NOT MET'}{provisional(v['pending'])}")  # fmt: skip
 
 
 def plot_solved_within(by: dict, path: Path, split: str = "eval") -> Path | None:

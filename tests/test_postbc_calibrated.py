@@ -110,7 +110,7 @@ def test_report_passes_on_data_built_to_pass(out, capsys):
     assert line["ceiling@16-bc"]["mean"] == pytest.approx(0.3)
     assert line["pass@1-bc"]["mean"] == pytest.approx(0.0)
     p3 = rep["verdicts"]["P3"]
-    assert p3["pass@1"]["met"] and p3["coverage"]["met"] and p3["met"]
+    assert p3["pass@1"]["met"] and p3["coverage"]["met"] and p3["met"] and p3["pending"] == []
     assert len(p3["coverage"]["passed"]) == 4
     sigma = rep["verdicts"]["sigma_bc"]  # BC's coverage: the coverage target fails
     assert sigma["role"] == "secondary" and sigma["pass@1"]["met"] and not sigma["coverage"]["met"]
@@ -151,6 +151,8 @@ def test_incomplete_seeds_do_not_count(out):
     rep = pc.reported(by)
     assert rep["lines"]["robosuite/can d10_n0.1 P3"]["pass@1-bc"] is None
     assert rep["verdicts"]["P3"]["pass@1"]["failed"] == ["robosuite/can"]
+    assert rep["verdicts"]["P3"]["pending"] == ["robosuite/can"]  # 3 of 5 seeds, then none: provisional
+    assert rep["verdicts"]["sigma_bc"]["pending"] == ["robosuite/can"]
 
 
 def test_configurations_paired_by_id(out):
