@@ -14,7 +14,7 @@ Example:
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -72,6 +72,17 @@ def plot_curve_panels(
     panels: Mapping[str, Mapping[str, Sequence[Sequence[Mapping[str, float]]]]], path: str | os.PathLike
 ) -> Path | None:
     """Several :func:`plot_curves` panels side by side in one PNG: ``{panel title: curves}``."""
+    return plot_panels(panels, path, lambda ax, title, curves: _draw_curves(ax, curves, title))
+
+
+def plot_panels(
+    panels: Mapping[str, Any], path: str | os.PathLike, draw: Callable[[Any, str, Any], None], *, width: float = 6
+) -> Path | None:
+    """One PNG of panels side by side (``width`` x 4 inches each), written atomically.
+
+    ``draw(ax, title, data)`` fills one panel per ``{title: data}`` item of ``panels``. Returns the PNG path
+    (None without matplotlib).
+    """
     try:
         import matplotlib
 
@@ -79,9 +90,9 @@ def plot_curve_panels(
         import matplotlib.pyplot as plt
     except ImportError:  # pragma: no cover
         return None
-    fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 4), squeeze=False)
-    for ax, (title, curves) in zip(axes[0], panels.items(), strict=True):
-        _draw_curves(ax, curves, title)
+    fig, axes = plt.subplots(1, len(panels), figsize=(width * len(panels), 4), squeeze=False)
+    for ax, (title, data) in zip(axes[0], panels.items(), strict=True):
+        draw(ax, title, data)
     fig.tight_layout()
     path = atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=120))
     plt.close(fig)

@@ -45,10 +45,10 @@ from tensordict import TensorDict
 
 from postbc import keys, pipeline
 from postbc.envs.configs import config_pool
-from postbc.files import atomic_write, atomic_write_json
+from postbc.files import atomic_write_json
 from postbc.metrics import stratified_bootstrap_ci
 from postbc.pipeline import StageCache, stream_seed
-from postbc.plots import markdown_table
+from postbc.plots import markdown_table, plot_panels
 from studies.sample_efficiency import RUNS, config
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -364,46 +364,35 @@ def plot_solved_within(by: dict, path: Path, split: str = "eval") -> Path | None
     :data:`REPORTED_TASKS` that has units: mean over each method's seeds, from ``first_success`` (every k from 1 to
     the tries); each method's own samples solid, BC's and P3's ceiling dashed; the legend gives the mean pass@1.
     Returns the PNG path (None without matplotlib or without units)."""
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:  # pragma: no cover
-        return None
     panels = {f"{t} {c}": by[(t, c, split)] for t, c in REPORTED_TASKS.items() if by.get((t, c, split))}
-    if not panels:
-        return None
-    methods = ["bc", *REPORTED_METHODS]
-    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 4), squeeze=False)
-    for ax, (title, rows) in zip(axes[0], panels.items(), strict=True):
-        tries = 1
-        for i, name in enumerate(methods):  # a method's colour: the same in every panel
-            if name not in rows:
+    return plot_panels(panels, path, _draw_solved_within, width=5) if panels else None
+
+
+def _draw_solved_within(ax, title: str, rows: dict) -> None:
+    """One task's panel of :func:`plot_solved_within` (``rows``: method -> seed -> unit result)."""
+    tries = 1
+    for i, name in enumerate(["bc", *REPORTED_METHODS]):  # a method's colour: the same in every panel
+        if name not in rows:
+            continue
+        units = list(rows[name].values())
+        p1 = np.mean([r["pass@1"]["success_rate"] for r in units])
+        for kind, style in (("own", "-"), ("ceiling", "--")):
+            have = [r for r in units if r.get(kind)]
+            if not have or (kind == "ceiling" and name not in ("bc", "P3")):
                 continue
-            units = list(rows[name].values())
-            p1 = np.mean([r["pass@1"]["success_rate"] for r in units])
-            for kind, style in (("own", "-"), ("ceiling", "--")):
-                have = [r for r in units if r.get(kind)]
-                if not have or (kind == "ceiling" and name not in ("bc", "P3")):
-                    continue
-                ks = np.arange(1, min(r[kind]["tries"] for r in have) + 1)  # (K,)
-                share = np.mean([solved(r, kind, ks).mean(-1) for r in have], 0)  # (units, K) -> (K,)
-                label = f"{name} own (pass@1 {p1:.2f}, n={len(have)})" if kind == "own" else f"{name} ceiling"
-                ax.plot(ks, share, style, color=f"C{i}", label=label)
-                tries = max(tries, int(ks[-1]))
-        ax.set_xscale("log", base=2)
-        ticks = 2 ** np.arange(int(np.log2(tries)) + 1)
-        ax.set_xticks(ticks, [str(t) for t in ticks])
-        ax.set_xlabel("k (tries per configuration)")
-        ax.set_ylabel("share of configurations solved within k tries")
-        ax.set_ylim(-0.02, 1.02)
-        ax.set_title(title, fontsize=9)
-        ax.legend(fontsize=8)
-    fig.tight_layout()
-    path = atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=120))
-    plt.close(fig)
-    return path
+            ks = np.arange(1, min(r[kind]["tries"] for r in have) + 1)  # (K,)
+            share = np.mean([solved(r, kind, ks).mean(-1) for r in have], 0)  # (units, K) -> (K,)
+            label = f"{name} own (pass@1 {p1:.2f}, n={len(have)})" if kind == "own" else f"{name} ceiling"
+            ax.plot(ks, share, style, color=f"C{i}", label=label)
+            tries = max(tries, int(ks[-1]))
+    ax.set_xscale("log", base=2)
+    ticks = 2 ** np.arange(int(np.log2(tries)) + 1)
+    ax.set_xticks(ticks, [str(t) for t in ticks])
+    ax.set_xlabel("k (tries per configuration)")
+    ax.set_ylabel("share of configurations solved within k tries")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=8)
 
 
 def _has(f, r) -> bool:
