@@ -300,10 +300,11 @@ def reported(by: dict, split: str = "eval") -> dict | None:
                     "pass@1-bc": paired(rows, "bc", name, lambda r: r["pass@1"]["success_rate"])}  # fmt: skip
             for kind in ("own", "ceiling"):
                 seeds, d = config_differences(rows, "bc", name, kind)
-                mean, lo, hi = hierarchical_paired_bootstrap(d) if seeds else (float("nan"),) * 3
-                line[f"{kind}@{COVERAGE_K}-bc"] = (
-                    {"mean": mean, "ci": [lo, hi], "seeds": seeds, "configs": d.shape[1]} if seeds else None
-                )
+                line[f"{kind}@{COVERAGE_K}-bc"] = None
+                if seeds:
+                    mean, lo, hi = hierarchical_paired_bootstrap(d)
+                    line[f"{kind}@{COVERAGE_K}-bc"] = {"mean": mean, "ci": [lo, hi], "seeds": seeds,
+                                                       "configs": d.shape[1]}  # fmt: skip
             lines[f"{task} {cell} {name}"] = line
     verdicts = {name: verdict(lines, name) for name in REPORTED_METHODS}
     return {"split": split, "k": COVERAGE_K, "note": COVERAGE_NOTE, "lines": lines, "verdicts": verdicts}

@@ -95,9 +95,10 @@ def paired_log_ratio(base: dict[int, dict], arm: dict[int, dict]) -> dict | None
     seeds = sorted(set(base) & set(arm))
     if len(seeds) < 2:
         return None
-    steps = {name: [min(runs[s]["steps"], runs[s]["budget"]) for s in seeds]  # censored -> the budget: conservative
-             for name, runs in (("arm", arm), ("base", base))}  # fmt: skip
-    d = np.log(np.array(steps["arm"]) / np.array(steps["base"]))  # (seeds,) paired log-ratios
+    def steps(runs):  # (seeds,); a censored run counts as the budget: conservative
+        return np.array([min(runs[s]["steps"], runs[s]["budget"]) for s in seeds])
+
+    d = np.log(steps(arm) / steps(base))  # (seeds,) paired log-ratios
     half = stats.t.ppf(0.975, len(d) - 1) * d.std(ddof=1) / math.sqrt(len(d))
     lo, hi = d.mean() - half, d.mean() + half
     return {"seeds": seeds, "mean_log_ratio": float(d.mean()), "t_interval": [float(lo), float(hi)],
