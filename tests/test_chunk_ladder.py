@@ -10,6 +10,8 @@ learns to miss (the defect this rung guards against: 0.02 -> 0.085 with it, 0.02
 
 from __future__ import annotations
 
+import copy
+
 import pytest
 import torch
 from torchrl.envs import RewardScaling
@@ -51,9 +53,24 @@ def test_the_env_pays_a_hit_that_ends_inside_the_chunk_more_than_a_miss():
     assert hit["next", "reward"].item() == torch.tensor(-0.1).item() > miss["next", "reward"].item()
 
 
+@pytest.fixture(scope="module")
+def weak_pretrained():
+    """The weak diffusion policy (1500 BC steps on :func:`weak_chunk_demos`) and the global RNG state after it.
+
+    Pretrained once for every loop seed and box: each run takes a copy and restores the RNG state, which is what
+    pretraining afresh from ``torch.manual_seed(0)`` before every run would give, bit for bit.
+    """
+    torch.manual_seed(0)
+    demos = weak_chunk_demos()
+    policy = DiffusionPolicy(2, 2, horizon=H, width=64, num_blocks=1)
+    pretrain(DiffusionLoss(policy), demo_buffer(demos, batch_size=128, horizon=H, seed=0), steps=1500, lr=1e-3,
+             progress=False)  # fmt: skip
+    return policy, torch.get_rng_state()
+
+
 @pytest.mark.learning
-@pytest.mark.parametrize("unit_box", [False, True])
-def test_dsrl_improves_a_weak_policy_whose_successes_end_inside_chunks(unit_box):
+@pytest.mark.parametrize("unit_box", [pytest.param(False, marks=pytest.mark.slow), True])
+def test_dsrl_improves_a_weak_policy_whose_successes_end_inside_chunks(unit_box, weak_pretrained):
     """Weak pretrained policy (it hits the disc ~2% of the time), DSRL-SAC for 2400 env steps, loop seeds 0-2.
 
     Measured (one thread, final success over 200 eval episodes, loop seeds 0 / 1 / 2; the collector's env seeded
@@ -61,15 +78,13 @@ def test_dsrl_improves_a_weak_policy_whose_successes_end_inside_chunks(unit_box)
     [-1, 1], the noise 1.5 x its action; the recipe's DSRL-SAC) 0.82 / 0.19 / 0.915 (mean 0.64). One loop seed
     varies by more than the binomial sd (<= 0.035), so the rung averages three. With the transforms after the
     chunk skipped on cut chunks (the defect): 0.085 and 0.00 at loop seeds 0 and 1 (the earlier streams), so a
-    mean of 0.2 separates the two by > 0.1 on either side.
+    mean of 0.2 separates the two by > 0.1 on either side. The [-b, b] box is marked ``slow`` (``pytest -m slow``):
+    the recipes use the unit box, and each box costs about 100 s.
     """
     finals = []
     for loop_seed in (0, 1, 2):
-        torch.manual_seed(0)
-        demos = weak_chunk_demos()
-        policy = DiffusionPolicy(2, 2, horizon=H, width=64, num_blocks=1)
-        pretrain(DiffusionLoss(policy), demo_buffer(demos, batch_size=128, horizon=H, seed=0), steps=1500, lr=1e-3,
-                 progress=False)  # fmt: skip
+        policy, rng = copy.deepcopy(weak_pretrained[0]), weak_pretrained[1]
+        torch.set_rng_state(rng)
         env = late_disc_env(policy, seed=0, unit_box=unit_box)
         eval_env = late_disc_env(policy, configs=EVAL_CONFIGS, seed=1, unit_box=unit_box)
         actor, _, loss = make_dsrl_sac(env, hidden=64, num_layers=2, gamma=0.99, alpha_init=0.01,
