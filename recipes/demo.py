@@ -4,7 +4,7 @@
 2. BC vs PostBC on Fetch PickAndPlace (``recipes/demo_chain.py``): 10 noisy scripted demos, each method
    pretrained by the recipe's stages, its held-out success (100 episodes) and coverage (20 held-out
    configurations, each solved within k of the policy's own samples), then success-filtered BC for 6000 env
-   steps; and the control that filtered BC needs (PostBC + the same clean BC updates on the demos alone).
+   steps; and the control that filtered BC needs, per method (the same clean BC updates on the demos alone).
 3. The headline table of the project's committed sample-efficiency study, with its file, commit and seeds.
 
 Every run starts from scratch under ``--out`` (its stage cache and checkpoints are removed first).
@@ -32,18 +32,19 @@ RISE = 0.10  # the finetuning rise the demo is to show, on >= 20 held-out episod
 
 
 def chain(out: Path, seed: int, quick: bool) -> dict:
-    """Both arms side by side (one process each), then the control once PostBC's update count is known."""
+    """Both arms side by side (one process each), then each arm's control once its update count is known."""
     for stale in ("cache", "chain"):
         shutil.rmtree(out / stale, ignore_errors=True)
     cfg = demo_chain.demo_config(out, quick)
     configs, tries = (2, 2) if quick else (20, 16)
     with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
-        postbc = pool.submit(demo_chain.arm, cfg, "postbc", seed, configs, tries)
-        bc = pool.submit(demo_chain.arm, cfg, "bc", seed, configs, tries)
-        arms = {"postbc": postbc.result()}
-        control = pool.submit(demo_chain.clean_updates_control, cfg, "postbc", seed, arms["postbc"]["updates"])
-        arms["bc"] = bc.result()
-        return {"arms": arms, "control": control.result()}
+        running = {m: pool.submit(demo_chain.arm, cfg, m, seed, configs, tries) for m in ("postbc", "bc")}
+        arms, controls = {}, {}
+        for method, future in running.items():
+            arms[method] = future.result()
+            controls[method] = pool.submit(demo_chain.clean_updates_control, cfg, method, seed,
+                                           arms[method]["updates"])  # fmt: skip
+        return {"arms": arms, "controls": {m: c.result() for m, c in controls.items()}}
 
 
 def _rise(arm: dict) -> float:
@@ -60,9 +61,9 @@ def format_chain(result: dict, episodes: int) -> str:
         ci = p0["success_ci"]
         lines.append(f"{name:<8} {p0['success_rate']:>7.2f} [{ci[0]:.2f}, {ci[1]:.2f}] {within:>32} "
                      f"{p1['success_rate']:>9.2f} @{p1['env_steps']:>5} st {_rise(a):>+6.2f}")
-    c = result["control"]
-    lines.append(f"control: PostBC + the same {c['updates']} clean BC updates on the demos alone -> "
-                 f"{c['success_rate']:.2f} [{c['success_ci'][0]:.2f}, {c['success_ci'][1]:.2f}]")
+    for name, c in result["controls"].items():
+        lines.append(f"control: {name} + the same {c['updates']} clean BC updates on the demos alone -> "
+                     f"{c['success_rate']:.2f} [{c['success_ci'][0]:.2f}, {c['success_ci'][1]:.2f}]")
     best = max(result["arms"].values(), key=_rise)
     rise = _rise(best)
     lines.append(f"finetuning rise ({best['method']}): {rise:+.2f} on {episodes} held-out episodes "

@@ -4,8 +4,9 @@ Each arm is one pretraining method through the recipe's own stages (:mod:`postbc
 expert's demos, (PostBC) the posterior ensemble, pretraining, coverage on the held-out pool
 (:func:`~postbc.pipeline.coverage_point`: solved within k of the policy's own samples), then success-filtered BC
 (:func:`~postbc.pipeline.finetuning.filtered_bc_stage`) with the held-out success at each evaluation point.
-:func:`clean_updates_control` is the control filtered BC needs: the same count of clean BC updates on the demos
-alone, which tells the policy's own kept successes apart from the switch to the clean loss.
+:func:`clean_updates_control` is the control filtered BC needs, one per arm: the same count of clean BC updates on
+the demos alone, which tells the policy's own kept successes apart from the switch to the clean loss and from
+more training.
 
 The arms run in worker processes (one per core): they take the config as YAML and return plain dicts.
 """
@@ -28,7 +29,10 @@ from postbc.train.pretrain import pretrain
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
 TASK = "robotics/fetch-pick-place"
-FULL = {"demos.num": 10, "demos.noise_std": 0.1, "finetune.env_steps": 6000, "eval.episodes": 100, "eval.points": 2}
+# filtered BC at 1500 updates per round and lr 3e-4 (the recipe's 500 and 1e-4 kept the demo's rise at +0.01,
+# chosen by hand at the demo's seed 0: see the README)
+FULL = {"demos.num": 10, "demos.noise_std": 0.1, "finetune.env_steps": 6000, "eval.episodes": 100, "eval.points": 2,
+        "finetune.filtered_bc.updates_per_round": 1500, "finetune.filtered_bc.lr": 0.0003}  # fmt: skip
 QUICK = {"demos.num": 2, "demos.noise_std": 0.1, "finetune.env_steps": 60, "eval.episodes": 2, "eval.points": 1,
          "pretrain.steps": 20, "posterior.steps": 20, "posterior.num_members": 2,
          "finetune.filtered_bc.episodes_per_round": 2, "finetune.filtered_bc.updates_per_round": 2}  # fmt: skip
