@@ -31,7 +31,7 @@ CONFIGS = Path(__file__).resolve().parent / "configs"
 TASK = "robotics/fetch-pick-place"
 # filtered BC at 1500 updates per round and lr 3e-4 (the recipe's 500 and 1e-4 kept the demo's rise at +0.01,
 # chosen by hand at the demo's seed 0: see the README)
-FULL = {"demos.num": 10, "demos.noise_std": 0.1, "finetune.env_steps": 6000, "eval.episodes": 100, "eval.points": 2,
+FULL = {"demos.num": 10, "demos.noise_std": 0.1, "finetune.env_steps": 6000, "eval.episodes": 100, "eval.points": 1,
         "finetune.filtered_bc.updates_per_round": 1500, "finetune.filtered_bc.lr": 0.0003}  # fmt: skip
 QUICK = {"demos.num": 2, "demos.noise_std": 0.1, "finetune.env_steps": 60, "eval.episodes": 2, "eval.points": 1,
          "pretrain.steps": 20, "posterior.steps": 20, "posterior.num_members": 2,
