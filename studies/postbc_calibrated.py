@@ -36,6 +36,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import time
 from pathlib import Path
 
@@ -339,7 +340,8 @@ def print_reported(rep: dict) -> None:
         if v is None:
             return "- (0 seeds)"
         n = f"{len(v['seeds'])} seeds" + (f" x {v['configs']} configs" if "configs" in v else "")
-        return f"{v['mean']:+.3f} [{v['ci'][0]:+.3f}, {v['ci'][1]:+.3f}] ({n})"
+        interval = "no interval" if math.isnan(v["ci"][0]) else f"[{v['ci'][0]:+.3f}, {v['ci'][1]:+.3f}]"
+        return f"{v['mean']:+.3f} {interval} ({n})"
 
     def provisional(pending):
         return f" (provisional: fewer than the declared seeds on {', '.join(pending)})" if pending else ""
