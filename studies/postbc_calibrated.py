@@ -36,7 +36,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import math
 import time
 from pathlib import Path
 
@@ -133,8 +132,13 @@ def paired(rows: dict, base: str, name: str, measure) -> dict | None:
     if not seeds:
         return None
     d = np.array([measure(rows[name][s]) - measure(rows[base][s]) for s in seeds])
-    _, lo, hi = stratified_bootstrap_ci({"all": d}, np.mean, seed=0) if len(d) > 1 else (0, float("nan"), float("nan"))
-    return {"mean": float(d.mean()), "ci": [float(lo), float(hi)], "seeds": seeds}
+    ci = [float(x) for x in stratified_bootstrap_ci({"all": d}, np.mean, seed=0)[1:]] if len(d) > 1 else None
+    return {"mean": float(d.mean()), "ci": ci, "seeds": seeds}  # ci None: one seed says nothing of their spread
+
+
+def interval_text(ci: list[float] | None) -> str:
+    """``[lo, hi]`` of a paired difference, or "no interval" (one seed)."""
+    return "no interval" if ci is None else f"[{ci[0]:+.3f}, {ci[1]:+.3f}]"
 
 
 def report(args) -> dict:
@@ -157,7 +161,7 @@ def report(args) -> dict:
                   ", ".join(f"{m} {v:.3f}" for m, v in line.items()))  # fmt: skip
             for m, v in vs.items():
                 if v is not None:
-                    print(f"    {m} - BC: {v['mean']:+.3f} [{v['ci'][0]:+.3f}, {v['ci'][1]:+.3f}]")
+                    print(f"    {m} - BC: {v['mean']:+.3f} {interval_text(v['ci'])}")
     summary["selection"] = select(by)
     print(json.dumps(summary["selection"], indent=1))
     rep = reported(by)
@@ -304,8 +308,8 @@ def reported(by: dict, split: str = "eval") -> dict | None:
                 line[f"{kind}@{COVERAGE_K}-bc"] = None
                 if seeds:
                     mean, lo, hi = hierarchical_paired_bootstrap(d)
-                    line[f"{kind}@{COVERAGE_K}-bc"] = {"mean": mean, "ci": [lo, hi], "seeds": seeds,
-                                                       "configs": d.shape[1]}  # fmt: skip
+                    line[f"{kind}@{COVERAGE_K}-bc"] = {"mean": mean, "ci": None if len(seeds) < 2 else [lo, hi],
+                                                       "seeds": seeds, "configs": d.shape[1]}  # fmt: skip
             lines[f"{task} {cell} {name}"] = line
     verdicts = {name: verdict(lines, name) for name in REPORTED_METHODS}
     return {"split": split, "k": COVERAGE_K, "note": COVERAGE_NOTE, "lines": lines, "verdicts": verdicts}
@@ -324,8 +328,8 @@ def verdict(lines: dict, name: str) -> dict:
         v, c = line["pass@1-bc"], line[f"own@{COVERAGE_K}-bc"]
         if any(x is None or len(x["seeds"]) < len(REPORTED_SEEDS) for x in (v, c)):
             pending.append(task)
-        p1[task] = v is not None and _at_least(v["mean"], PASS1_MEAN) and _at_least(v["ci"][0], PASS1_LOWER)
-        cov[task] = c is not None and _at_least(c["mean"], COVERAGE_GAIN) and bool(c["ci"][0] > 0)
+        p1[task] = bool(v and v["ci"]) and _at_least(v["mean"], PASS1_MEAN) and _at_least(v["ci"][0], PASS1_LOWER)
+        cov[task] = bool(c and c["ci"]) and _at_least(c["mean"], COVERAGE_GAIN) and bool(c["ci"][0] > 0)
     pass1 = {"met": all(p1.values()), "failed": [t for t, ok in p1.items() if not ok]}
     coverage = {"met": sum(cov.values()) >= COVERAGE_TASKS, "passed": [t for t, ok in cov.items() if ok],
                 "need": COVERAGE_TASKS}  # fmt: skip
@@ -340,8 +344,7 @@ def print_reported(rep: dict) -> None:
         if v is None:
             return "- (0 seeds)"
         n = f"{len(v['seeds'])} seeds" + (f" x {v['configs']} configs" if "configs" in v else "")
-        interval = "no interval" if math.isnan(v["ci"][0]) else f"[{v['ci'][0]:+.3f}, {v['ci'][1]:+.3f}]"
-        return f"{v['mean']:+.3f} {interval} ({n})"
+        return f"{v['mean']:+.3f} {interval_text(v['ci'])} ({n})"
 
     def provisional(pending):
         return f" (provisional: fewer than the declared seeds on {', '.join(pending)})" if pending else ""

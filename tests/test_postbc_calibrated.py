@@ -3,6 +3,7 @@ targets' verdicts, the solved-within-k plot, and the tuning phase's selection, o
 
 from __future__ import annotations
 
+import copy
 import doctest
 import json
 
@@ -147,6 +148,17 @@ def test_incomplete_seeds_do_not_count(out):
         del by[("robosuite/can", "d10_n0.1", "eval")][name][4]  # seed 4: BC without the others
     line = pc.reported(by)["lines"]["robosuite/can d10_n0.1 P3"]
     assert line["pass@1-bc"]["seeds"] == line["own@16-bc"]["seeds"] == [0, 1, 2]
+    one = copy.deepcopy(by)
+    for seed in (1, 2):
+        del one[("robosuite/can", "d10_n0.1", "eval")]["P3"][seed]  # one paired seed: a mean, no interval
+    rep = pc.reported(one)
+    line = rep["lines"]["robosuite/can d10_n0.1 P3"]
+    assert line["own@16-bc"]["mean"] == pytest.approx(0.3) and line["pass@1-bc"]["seeds"] == [0]
+    assert line["pass@1-bc"]["ci"] is None and line["own@16-bc"]["ci"] is None
+    assert "robosuite/can" in rep["verdicts"]["P3"]["pass@1"]["failed"]  # a mean alone passes no target
+    assert "robosuite/can" not in rep["verdicts"]["P3"]["coverage"]["passed"]
+    json.dumps(rep, allow_nan=False)  # strict JSON: no NaN for the missing interval
+    assert pc.interval_text(None) == "no interval" and pc.interval_text([-0.1, 0.25]) == "[-0.100, +0.250]"
     del by[("robosuite/can", "d10_n0.1", "eval")]["P3"]  # no P3 on Can: its line is empty, its targets fail there
     rep = pc.reported(by)
     assert rep["lines"]["robosuite/can d10_n0.1 P3"]["pass@1-bc"] is None
